@@ -1,6 +1,7 @@
 """``egomotion run``: bad input exits non-zero with a message naming the problem; Estimator input checks."""
 from __future__ import annotations
 
+import logging
 import shutil
 
 import numpy as np
@@ -35,6 +36,20 @@ def test_corrupt_frame_exits_2_naming_the_file(sample_root, tmp_path, capsys):
     code = main(["run", "--data", str(data), "--sequence", "06", "--out", str(tmp_path / "o"), "--quiet"])
     assert code == 2
     assert "image_1/000001.png" in capsys.readouterr().err
+
+
+def test_partial_ground_truth_runs_without_metrics_and_warns(sample_root, tmp_path, caplog):
+    data = _small_copy(sample_root, tmp_path, frames=4)
+    (data / "poses").mkdir()
+    rows = (sample_root / "poses" / "06.txt").read_text().splitlines()[:2]
+    (data / "poses" / "06.txt").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "o"
+    with caplog.at_level(logging.WARNING, logger="egomotion.data.kitti"):
+        assert main(["run", "--data", str(data), "--sequence", "06", "--out", str(out), "--quiet"]) == 0
+    assert len((out / "poses.txt").read_text().splitlines()) == 4
+    assert not (out / "metrics.json").exists()
+    warning = " ".join(r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+    assert "poses/06.txt: 2 poses cover 2 of the 4 frames 0..3" in warning and "without ground truth" in warning
 
 
 def test_bad_size_option_exits_2(sample_root, tmp_path, capsys):

@@ -1,6 +1,7 @@
 """KITTI odometry layout reader: real extracts, odd start indices, clear errors."""
 from __future__ import annotations
 
+import logging
 import shutil
 from pathlib import Path
 
@@ -69,7 +70,13 @@ def test_errors_name_the_problem(sample_root, tmp_path):
     seq = open_kitti_sequence(tmp_path, "06")
     with pytest.raises(ImageError, match="000001.png"):
         seq.frame(1)
+
+
+def test_partial_ground_truth_is_ignored_with_a_warning(sample_root, tmp_path, caplog):
+    _copy_frames(sample_root, tmp_path, range(0, 3))
     (tmp_path / "poses").mkdir()
     (tmp_path / "poses/06.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
-    with pytest.raises(DatasetError, match="do not cover"):
-        open_kitti_sequence(tmp_path, "06")
+    with caplog.at_level(logging.WARNING, logger="egomotion.data.kitti"):
+        seq = open_kitti_sequence(tmp_path, "06")
+    assert len(seq) == 3 and seq.gt_poses is None
+    assert "1 poses cover 1 of the 3 frames 0..2: running without ground truth" in caplog.text

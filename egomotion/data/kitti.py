@@ -2,10 +2,12 @@
 
 ``ROOT/sequences/SS/image_0, image_1`` (grey) or ``image_2, image_3`` (colour), ``calib.txt``,
 optional ``times.txt``, optional ground truth ``ROOT/poses/SS.txt``. Frame files may start at
-any index; ground-truth rows are matched to frames by index when the pose file covers them.
+any index; ground-truth rows are matched to frames by index when the pose file covers them. A pose
+file that covers only some of the frames is ignored with a warning (the run goes on without metrics).
 """
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +22,8 @@ from ..poses import read_kitti_poses
 
 CAMERA_PAIRS = {"gray": ("image_0", "image_1", "P0", "P1"), "color": ("image_2", "image_3", "P2", "P3")}
 _FRAME = re.compile(r"^(\d+)\.(png|jpg|jpeg)$", re.IGNORECASE)
+
+log = logging.getLogger(__name__)
 
 
 class DatasetError(ValueError):
@@ -136,19 +140,26 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto") 
         if all_times and indices[-1] < len(all_times):
             timestamps = [all_times[i] for i in indices]
 
-    gt = None
-    pose_file = root / "poses" / f"{sequence}.txt"
-    if pose_file.is_file():
-        all_gt = read_kitti_poses(pose_file)
-        if indices[-1] < len(all_gt):
-            gt = all_gt[indices]
-        elif len(all_gt) == len(indices):
-            gt = all_gt  # pose file written for exactly these frames
-        else:
-            raise DatasetError(
-                f"{pose_file}: {len(all_gt)} poses do not cover frames {indices[0]}..{indices[-1]}"
-            )
+    gt = _ground_truth(root / "poses" / f"{sequence}.txt", indices)
     return KittiSequence(
         root, sequence, [left[i] for i in indices], [right[i] for i in indices], indices, camera,
         timestamps, gt, cameras,
     )
+
+
+def _ground_truth(pose_file: Path, indices: list[int]) -> np.ndarray | None:
+    """The ground-truth poses of the frames ``indices``, or None when there is no pose file or it covers
+    only some of the frames (a warning says so: the run goes on, without metrics)."""
+    if not pose_file.is_file():
+        return None
+    all_gt = read_kitti_poses(pose_file)
+    if indices[-1] < len(all_gt):
+        return all_gt[indices]
+    if len(all_gt) == len(indices):
+        return all_gt  # pose file written for exactly these frames
+    covered = sum(i < len(all_gt) for i in indices)
+    # Why not metrics on the covered frames: gt_poses is frame-aligned for every consumer (write_results,
+    # the report, the benchmarks); a shorter array would break them. A clear warning and no metrics instead.
+    log.warning("%s: %d poses cover %d of the %d frames %d..%d: running without ground truth (no metrics.json)",
+                pose_file, len(all_gt), covered, len(indices), indices[0], indices[-1])
+    return None
