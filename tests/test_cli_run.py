@@ -1,6 +1,7 @@
 """``egomotion run``: bad input exits non-zero with a message naming the problem; Estimator input checks."""
 from __future__ import annotations
 
+import csv
 import logging
 import shutil
 
@@ -12,6 +13,7 @@ from egomotion.data.kitti import open_kitti_sequence
 from egomotion.estimator import Estimator, EstimatorConfig, parse_size
 from egomotion.frontends import make_frontend
 from egomotion.images import ImageError
+from egomotion.poses import read_kitti_poses
 
 
 def _small_copy(sample_root, tmp_path, frames: int = 3):
@@ -30,12 +32,52 @@ def test_missing_sequence_exits_2_naming_it(tmp_path, capsys):
     assert "sequence folder not found" in capsys.readouterr().err
 
 
-def test_corrupt_frame_exits_2_naming_the_file(sample_root, tmp_path, capsys):
-    data = _small_copy(sample_root, tmp_path)
+def test_no_estimable_pair_exits_2_naming_the_corrupt_file(sample_root, tmp_path, capsys):
+    """Two frames, the second corrupt: no pair is left to estimate, so the run fails naming the file."""
+    data = _small_copy(sample_root, tmp_path, frames=2)
     (data / "sequences/06/image_1/000001.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
     code = main(["run", "--data", str(data), "--sequence", "06", "--out", str(tmp_path / "o"), "--quiet"])
     assert code == 2
     assert "image_1/000001.png" in capsys.readouterr().err
+
+
+def _pipeline_skips_unreadable_frames() -> bool:
+    """Whether estimate_sequence honours ``KittiSequence.skip_unreadable`` (the lead's part of the skip)."""
+    import inspect
+
+    from egomotion.pipeline import estimate_sequence
+
+    return "skip_unreadable" in inspect.getsource(estimate_sequence)
+
+
+@pytest.mark.xfail(not _pipeline_skips_unreadable_frames(), strict=True, reason="needs estimate_sequence skip")
+def test_unreadable_frame_mid_sequence_is_reported_and_bridged(sample_root, tmp_path, capsys):
+    """A truncated PNG in the middle: warning naming it, a no_estimate row with the reason, the pose held at
+    that frame and the next frame estimated from the one before the gap (so the trajectory does not lose it)."""
+    data = _small_copy(sample_root, tmp_path, frames=6)
+    bad = data / "sequences/06/image_0/000003.png"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    out = tmp_path / "o"
+    code = main(["run", "--data", str(data), "--sequence", "06", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "warning: frame 3 skipped" in err and "unreadable image" in err and "image_0/000003.png" in err
+
+    with open(out / "motion.csv", newline="") as handle:
+        rows = {int(r["frame"]): r for r in csv.DictReader(handle)}
+    assert sorted(rows) == [1, 2, 3, 4, 5]
+    assert rows[3]["status"] == "no_estimate" and "image_0/000003.png" in rows[3]["reason"]
+    assert all(rows[f]["status"] == "ok" for f in (1, 2, 4, 5))
+
+    poses = np.loadtxt(out / "poses.txt").reshape(-1, 3, 4)
+    assert poses.shape[0] == 6
+    np.testing.assert_array_equal(poses[3], poses[2])  # held
+    gt = read_kitti_poses(sample_root / "poses" / "06.txt")[:6]
+    gt_positions = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
+    # The bridged pair (2 -> 4) carries both steps (~2.4 m): frames 4 and 5 land within a few cm of the ground
+    # truth (measured 5 and 7 cm); holding the missing step as identity would leave them ~1.2 m short.
+    for frame in (4, 5):
+        assert np.linalg.norm(poses[frame][:, 3] - gt_positions[frame]) < 0.25, frame
 
 
 def test_partial_ground_truth_runs_without_metrics_and_warns(sample_root, tmp_path, caplog):

@@ -70,6 +70,8 @@ def test_errors_name_the_problem(sample_root, tmp_path):
     seq = open_kitti_sequence(tmp_path, "06")
     with pytest.raises(ImageError, match="000001.png"):
         seq.frame(1)
+    assert 1 in seq.unreadable and "000001.png" in seq.unreadable[1]  # recorded for whoever skips it
+    assert seq.unreadable[1] in seq.skipped_pair_reason(1)
 
 
 def test_partial_ground_truth_is_ignored_with_a_warning(sample_root, tmp_path, caplog):
@@ -80,3 +82,18 @@ def test_partial_ground_truth_is_ignored_with_a_warning(sample_root, tmp_path, c
         seq = open_kitti_sequence(tmp_path, "06")
     assert len(seq) == 3 and seq.gt_poses is None
     assert "1 poses cover 1 of the 3 frames 0..2: running without ground truth" in caplog.text
+
+
+def test_a_corrupt_first_frame_does_not_stop_opening(sample_root, tmp_path):
+    _copy_frames(sample_root, tmp_path, range(0, 3))
+    (tmp_path / "sequences/06/image_0/000000.png").write_bytes(b"\x89PNG truncated")
+    seq = open_kitti_sequence(tmp_path, "06")
+    assert seq.camera.size == (1226, 370)  # from the first readable frame
+    with pytest.raises(ImageError, match="000000.png"):
+        seq.frame(0)
+    assert list(seq.unreadable) == [0] and seq.frame(1).left.shape == (370, 1226)
+    assert "no readable frame before it" in seq.skipped_pair_reason(1) and "000000.png" in seq.skipped_pair_reason(1)
+    for i in (1, 2):
+        (tmp_path / f"sequences/06/image_0/00000{i}.png").write_bytes(b"")
+    with pytest.raises(ImageError, match="000000.png, and no other left image"):
+        open_kitti_sequence(tmp_path, "06")

@@ -6,12 +6,12 @@ import json
 import sys
 from pathlib import Path
 
-from . import CommandParsers, output_folder
+from . import CommandParsers, UserError, output_folder
 
 
 def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -> None:
     """Flags of ``egomotion.estimator_options.EstimatorOptions`` (run, worker, report, submit; defaults are the
-    model's). ``local=False`` leaves out where the Estimator runs (--device, --torch-threads): for ``submit``,
+    model's). ``local=False`` leaves out where the Estimator runs (--device, --torch-threads, --opencv-threads): for ``submit``,
     whose Estimator is the server's."""
     from ..estimator_options import DEVICE_HELP, EstimatorOptions
 
@@ -31,7 +31,9 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
         parser.add_argument("--device", default=default["device"],
                             help=f"where the learned front end runs: {DEVICE_HELP} (default {default['device']})")
         parser.add_argument("--torch-threads", type=int, default=default["torch_threads"],
-                            help="torch intra-op threads (default: torch's own)")
+                            help=f"torch intra-op threads (default {default['torch_threads']})")
+        parser.add_argument("--opencv-threads", type=int, default=default["opencv_threads"],
+                            help=f"OpenCV threads, 0 = OpenCV's sequential mode (default {default['opencv_threads']})")
 
 
 def parse_lengths(text: str) -> list[float]:
@@ -57,6 +59,7 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
     from ..pipeline import run_sequence
 
     sequence = open_kitti_sequence(data, sequence_name).truncated(args.max_frames)
+    sequence.skip_unreadable = True  # one bad frame is reported and bridged over, not the end of the run
     estimator = EstimatorOptions.from_args(args).build()
     bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence_name}", file=sys.stderr,
                disable=args.quiet)
@@ -69,6 +72,11 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
         result = run_sequence(sequence, estimator, args.out, lengths=parse_lengths(args.lengths), progress=progress)
     finally:
         bar.close()
+    for index, problem in sorted(sequence.unreadable.items()):
+        print(f"warning: frame {index} skipped, the trajectory bridges over it: {problem}", file=sys.stderr)
+    if not any(m.ok for m in result.motions):
+        reason = next((m.reason for m in result.motions if m.reason), "no reason given")
+        raise UserError(f"no frame pair could be estimated (first reason: {reason}); output in {args.out}")
     failed = sum(not m.ok for m in result.motions)
     print(f"{len(result.motions)} frame pairs in {result.wall_s:.1f} s "
           f"({len(result.motions) / max(result.wall_s, 1e-9):.1f} frames/s), {failed} without estimate",

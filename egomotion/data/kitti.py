@@ -4,6 +4,10 @@
 optional ``times.txt``, optional ground truth ``ROOT/poses/SS.txt``. Frame files may start at
 any index; ground-truth rows are matched to frames by index when the pose file covers them. A pose
 file that covers only some of the frames is ignored with a warning (the run goes on without metrics).
+
+An unreadable frame raises ``ImageError`` from ``KittiSequence.frame`` and is recorded in
+``KittiSequence.unreadable``; with ``skip_unreadable`` set, ``egomotion.pipeline.estimate_sequence``
+bridges over it instead of stopping (docs/architecture.md, "Unreadable frames").
 """
 from __future__ import annotations
 
@@ -54,12 +58,27 @@ class KittiSequence:
     gt_poses: np.ndarray | None = None  # (N, 4, 4), aligned with the frames, first frame's pose first
     cameras: str = "gray"
     meta: dict = field(default_factory=dict)
+    # True: a frame that raises ImageError is skipped and bridged over by estimate_sequence (egomotion run);
+    # False (the service, Ray, the benchmarks): it stops the run.
+    skip_unreadable: bool = False
+    # Frame index -> what was wrong with it (naming the file), filled in by frame() as it meets them.
+    unreadable: dict[int, str] = field(default_factory=dict, compare=False, repr=False)
 
     def __len__(self) -> int:
         return len(self.left_paths)
 
     def frame(self, i: int) -> StereoFrame:
-        """The ``i``-th frame of the sequence (position, not file index)."""
+        """The ``i``-th frame of the sequence (position, not file index).
+
+        Raises ``ImageError`` naming the file for an unreadable or wrongly sized image, after recording
+        the problem in ``unreadable`` (so that whoever skips the frame can report it)."""
+        try:
+            return self._read_frame(i)
+        except ImageError as error:
+            self.unreadable[self.frame_indices[i]] = str(error)
+            raise
+
+    def _read_frame(self, i: int) -> StereoFrame:
         left, right = read_image(self.left_paths[i]), read_image(self.right_paths[i])
         if left.shape[:2] != right.shape[:2]:
             raise ImageError(
@@ -73,6 +92,17 @@ class KittiSequence:
             )
         stamp = self.timestamps[i] if self.timestamps else None
         return StereoFrame(self.frame_indices[i], left, right, stamp)
+
+    def skipped_pair_reason(self, i: int) -> str:
+        """The ``reason`` of the ``no_estimate`` motion of the pair (``i``-1, ``i``) when frame ``i`` is
+        unreadable, or when no frame before it was readable (what motion.csv shows)."""
+        index = self.frame_indices[i]
+        if index in self.unreadable:
+            return (f"frame {index} skipped: {self.unreadable[index]} (pose held from the previous frame; "
+                    f"the next readable frame is paired across it)")
+        before = self.frame_indices[i - 1]  # unreadable too, like every frame before it
+        return (f"frame {index}: no readable frame before it to pair with "
+                f"(frame {before}: {self.unreadable.get(before, 'not read')})")
 
     def __iter__(self) -> Iterator[StereoFrame]:
         for i in range(len(self)):
@@ -89,6 +119,7 @@ class KittiSequence:
             self.root, self.sequence, self.left_paths[:n], self.right_paths[:n], self.frame_indices[:n],
             self.camera, self.timestamps[:n] if self.timestamps else None,
             None if self.gt_poses is None else self.gt_poses[:n], self.cameras, dict(self.meta),
+            self.skip_unreadable,
         )
 
 
@@ -127,10 +158,7 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto") 
     indices = sorted(left)
     if len(indices) < 2:
         raise DatasetError(f"{seq_dir}: need at least 2 frames, found {len(indices)}")
-    first = cv2.imread(str(left[indices[0]]), cv2.IMREAD_UNCHANGED)
-    if first is None:
-        raise ImageError(f"unreadable image (corrupt or not an image): {left[indices[0]]}")
-    height, width = first.shape[:2]
+    width, height = _frame_size(left[i] for i in indices)
     camera = Camera.from_kitti_calib(seq_dir / "calib.txt", width, height, p_left, p_right)
 
     timestamps = None
@@ -145,6 +173,19 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto") 
         root, sequence, [left[i] for i in indices], [right[i] for i in indices], indices, camera,
         timestamps, gt, cameras,
     )
+
+
+def _frame_size(paths: Iterator[Path]) -> tuple[int, int]:
+    """(width, height) of the first readable image: one corrupt first frame must not stop the whole sequence
+    (it is skipped like any other unreadable frame). ``ImageError`` when none is readable."""
+    first = None
+    for path in paths:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is not None:
+            return image.shape[1], image.shape[0]
+        first = first or path
+    raise ImageError(f"unreadable image (corrupt or not an image): {first}, and no other left image of the "
+                     f"sequence is readable either")
 
 
 def _ground_truth(pose_file: Path, indices: list[int]) -> np.ndarray | None:
