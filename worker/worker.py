@@ -77,6 +77,7 @@ class Worker:
         self.settings = settings
         self.worker_id = settings.worker_id or default_worker_id()
         self.estimator = estimator
+        self.device: str | None = None  # settings.device resolved (auto -> cpu / cuda) by start()
         self.limits = FrameLimits(max_bytes=settings.max_frame_bytes, max_pixels=settings.max_image_pixels)
         self.membership = Membership(self.worker_id)
         self.stats: Counter[str] = Counter()
@@ -106,6 +107,7 @@ class Worker:
 
         if self.estimator is None:
             self.estimator = estimator_from_settings(self.settings)
+        self.device = EstimatorOptions.from_fields(self.settings).resolved_device()
         if self._session is None:
             self._session = open_session(self.settings)
         session = self._session
@@ -127,7 +129,7 @@ class Worker:
         self._ready.wait(5.0)
         log.info("worker serving via %s (frontend %s, model %s, size %s, device %s, policy %s)",
                  ", ".join(self.settings.zenoh_connect) or self.settings.zenoh_mode, self.estimator.frontend.name,
-                 self.estimator.frontend.model_id, self.settings.size, self.settings.device,
+                 self.estimator.frontend.model_id, self.settings.size, self.device,
                  self.settings.behind_policy,
                  extra={"worker_id": self.worker_id})
         return self
@@ -170,7 +172,7 @@ class Worker:
             "pending_frames": pending, "stats": dict(self.stats),
             "frontend": self.estimator.frontend.name if self.estimator else None,
             "model_id": self.estimator.frontend.model_id if self.estimator else None,
-            "size": self.settings.size, "device": self.settings.device, "behind_policy": self.settings.behind_policy,
+            "size": self.settings.size, "device": self.device, "behind_policy": self.settings.behind_policy,
         }
 
     # ----------------------------------------------------------------------------------- zenoh callbacks
