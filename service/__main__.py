@@ -11,6 +11,8 @@ log = logging.getLogger("service")
 
 def add_service_options(parser: argparse.ArgumentParser) -> None:
     """Flags shared by ``python -m service`` and ``egomotion serve`` (each overrides its EGOMOTION_* setting)."""
+    from egomotion.estimator_options import DEVICE_HELP  # pydantic only: keeps --help fast
+
     parser.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     parser.add_argument("--config", default=None, help="settings file (.toml or .json)")
@@ -19,6 +21,7 @@ def add_service_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-root", default=None, help="server-side datasets jobs may name by path")
     parser.add_argument("--models-dir", default=None, help="checkpoints jobs may name")
     parser.add_argument("--executor", default=None, choices=["local", "ray"], help="where jobs run (default local)")
+    parser.add_argument("--device", default=None, help=f"where the learned front end runs: {DEVICE_HELP} (default cpu)")
     parser.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     parser.add_argument("--concurrency", type=int, default=None, help="jobs running at once (default 1)")
 
@@ -42,6 +45,19 @@ def _check_database_url(url: str) -> None:
                             f"{shown}: {exc}") from None
 
 
+def _check_device(device: str) -> None:
+    """A ``SettingsError`` at start for a CUDA device this machine does not have (else every job would fail)."""
+    if device == "cpu":
+        return  # nothing to check, and no torch import at start
+    from egomotion.estimator_options import EstimatorOptions, EstimatorOptionsError
+    from egomotion.settings import SettingsError
+
+    try:
+        EstimatorOptions(device=device).resolved_device()
+    except EstimatorOptionsError as exc:
+        raise SettingsError(f"invalid configuration: {exc}") from None
+
+
 def settings_from_args(args: argparse.Namespace):
     """ServiceSettings from defaults < config file < environment < flags; generates a key if none is set."""
     from pydantic import SecretStr
@@ -52,10 +68,11 @@ def settings_from_args(args: argparse.Namespace):
     settings = load_settings(
         ServiceSettings, args.config, host=args.host, port=args.port, state_dir=args.state_dir,
         database_url=args.database_url, data_root=args.data_root, models_dir=args.models_dir,
-        executor=args.executor, ray_address=args.ray_address, concurrency=args.concurrency,
+        executor=args.executor, ray_address=args.ray_address, concurrency=args.concurrency, device=args.device,
         log_level=getattr(args, "log_level", None),
     )
     _check_database_url(settings.resolved_database_url)
+    _check_device(settings.device)
     if not settings.api_keys and not settings.admin_api_keys:
         key = secrets.token_urlsafe(24)
         # model_copy does not validate: the key must already be the SecretStr the settings hold

@@ -58,8 +58,9 @@ def resolve_checkpoint(name: str | None, settings: ServiceSettings) -> str | Non
 
 
 def estimator_options(options: JobOptions, settings: ServiceSettings) -> EstimatorOptions:
-    """A job's API options as ``EstimatorOptions`` (the one conversion; the checkpoint name becomes its file)."""
-    return EstimatorOptions.from_fields({**options.model_dump(),
+    """A job's API options as ``EstimatorOptions`` (the one conversion; the checkpoint name becomes its file,
+    and the device is the server's ``device`` setting: a job does not choose where it runs)."""
+    return EstimatorOptions.from_fields({**options.model_dump(), "device": settings.device,
                                          "checkpoint": resolve_checkpoint(options.checkpoint, settings)})
 
 

@@ -47,7 +47,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     listen = args.zenoh_listen or [DEFAULT_ZENOH_LISTEN]
     try:
         worker_settings = load_settings(WorkerSettings, args.config, zenoh_connect=[_connect_endpoint(listen[0])],
-                                        log_level=settings.log_level)
+                                        log_level=settings.log_level, device=args.device)  # --device: both
     except SettingsError as exc:
         raise UserError(str(exc)) from None
     stop = threading.Event()
