@@ -191,16 +191,6 @@ def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float, dof
     return depth
 
 
-def depth_to_disparity(depth: np.ndarray, focal: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    """Inverse of :func:`disparity_to_depth`; 0 where the depth is not positive."""
-    z = np.asarray(depth, dtype=np.float64)
-    out = np.zeros(z.shape, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(z) & (z > 0)
-    out[ok] = focal * baseline / z[ok] - doffs
-    return out
-
-
 def kitti_focal_for_width(width: int) -> float:
     """monodepth's KITTI focal length for an image ``width`` (ValueError for an unknown width)."""
     if width not in KITTI_WIDTH_TO_FOCAL:
