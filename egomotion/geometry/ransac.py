@@ -17,9 +17,11 @@ the search used a random subsample (``max_points``).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..camera import Camera
@@ -91,50 +93,76 @@ def _check_inputs(flow: torch.Tensor, disparity: torch.Tensor, camera: Camera,
     return height, width
 
 
+@functools.lru_cache(maxsize=8)
+def _normalized_grid(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised coordinates ``x = (u - cx) / fx``, ``y = (v - cy) / fy`` of every pixel, flat float32
+    (read-only, cached per camera: one gather per point instead of an index split and two conversions)."""
+    u = np.arange(camera.width, dtype=np.float32)
+    v = np.arange(camera.height, dtype=np.float32)
+    x = np.broadcast_to((u - np.float32(camera.cx)) * np.float32(1.0 / camera.fx), (camera.height, camera.width))
+    y = np.broadcast_to(((v - np.float32(camera.cy)) * np.float32(1.0 / camera.fy))[:, None],
+                        (camera.height, camera.width))
+    x, y = x.reshape(-1).copy(), y.reshape(-1).copy()
+    x.flags.writeable = y.flags.writeable = False
+    return x, y
+
+
 class _Points:
     """Valid pixels as augmented motion-field rows: ``residual_u = a_u . [theta; 1]`` (and v).
 
-    ``au, av`` are (7, N) float32 (rows ``r_u``/``r_v`` then ``-flow``), computed once. The (7, N) layout
-    makes every later step a row gather or a matmul instead of a slow column gather. Least squares does
-    not use them: it runs on the image through :func:`~.refit.masked_least_squares` in float64.
+    ``au, av`` are (7, N) float32 (rows ``r_u``/``r_v`` then ``-flow``), built in numpy (its per-call
+    overhead is a fraction of torch's on these small vectors) and shared with torch without a copy. The
+    (7, N) layout makes every later step a row gather or a matmul instead of a slow column gather. Least
+    squares does not use them: it runs on the image through :func:`~.refit.masked_least_squares` in float64.
     """
 
-    def __init__(self, index: torch.Tensor, flow: torch.Tensor, disparity: torch.Tensor, camera: Camera,
-                 width: int, all_pixels: bool) -> None:
-        self.index = index
+    def __init__(self, index: np.ndarray, flow: np.ndarray, disparity: np.ndarray, camera: Camera,
+                 width: int) -> None:
         c = camera
-        if all_pixels:  # no gathers needed
-            u = torch.arange(width, dtype=torch.float32).repeat(flow.shape[1])
-            v = torch.arange(flow.shape[1], dtype=torch.float32).repeat_interleave(width)
-            d, fu, fv = disparity.reshape(-1), flow[0].reshape(-1), flow[1].reshape(-1)
-        else:
-            u = (index % width).float()
-            v = torch.div(index, width, rounding_mode="floor").float()
-            d, fu, fv = disparity.reshape(-1)[index], flow[0].reshape(-1)[index], flow[1].reshape(-1)[index]
-        x = (u - c.cx) / c.fx
-        y = (v - c.cy) / c.fy
-        sd = d / c.baseline
-        r = c.fy / c.fx
-        zero = torch.zeros_like(x)
-        # Same rows as refit.motion_rows, built directly in the (7, N) layout.
-        self.au = torch.stack((-sd, zero, x * sd, c.fx * x * y, -c.fx * (1 + x * x), c.fx * y, -fu))
-        self.av = torch.stack((zero, -r * sd, r * y * sd, c.fy * (1 + y * y), -c.fy * x * y, -c.fy * x, -fv))
+        grid_x, grid_y = _normalized_grid(c)
+        x, y = grid_x[index], grid_y[index]
+        sd = disparity.reshape(-1)[index] * np.float32(1.0 / c.baseline)
+        r, fx, fy = np.float32(c.fy / c.fx), np.float32(c.fx), np.float32(c.fy)
+        # Same rows as refit.motion_rows, written straight into the (7, N) layout.
+        au = np.empty((7, index.shape[0]), dtype=np.float32)
+        av = np.empty_like(au)
+        np.negative(sd, out=au[0])
+        au[1] = 0.0
+        np.multiply(x, sd, out=au[2])
+        xy = x * y
+        np.multiply(xy, fx, out=au[3])
+        np.multiply(x, x, out=au[4])
+        au[4] += 1.0
+        au[4] *= -fx
+        np.multiply(y, fx, out=au[5])
+        np.negative(flow[0].reshape(-1)[index], out=au[6])
+        av[0] = 0.0
+        np.multiply(sd, -r, out=av[1])
+        np.multiply(y, sd, out=av[2])
+        av[2] *= r
+        np.multiply(y, y, out=av[3])
+        av[3] += 1.0
+        av[3] *= fy
+        np.multiply(xy, -fy, out=av[4])
+        np.multiply(x, -fy, out=av[5])
+        np.negative(flow[1].reshape(-1)[index], out=av[6])
+        self.au, self.av = torch.from_numpy(au), torch.from_numpy(av)
 
     def __len__(self) -> int:
-        return self.index.numel()
+        return self.au.shape[1]
 
     def squared_residuals(self, theta: torch.Tensor) -> torch.Tensor:
         """||flow_model(theta) - flow||^2 per point (float32), for one theta (6,)."""
         t1 = torch.cat((theta.float(), torch.ones(1)))
         return (t1 @ self.au).square_() + (t1 @ self.av).square_()
 
-    def coefficients(self, sel: torch.Tensor | None, threshold: float) -> torch.Tensor:
-        """Quadratic-form coefficients (28, n) float32 of the selected points (None: all).
+    def coefficients(self, threshold: float) -> torch.Tensor:
+        """Quadratic-form coefficients (28, N) float32 of the points.
 
         ``threshold**2`` is subtracted from the constant term, so ``phi(theta) @ coeff`` is directly
         ``r^2 - threshold^2`` (negative for inliers), saving a pass over the (K, N) block.
         """
-        au, av = (self.au, self.av) if sel is None else (self.au.index_select(1, sel), self.av.index_select(1, sel))
+        au, av = self.au, self.av
         coeff = torch.empty(28, au.shape[1])
         row = 0
         for i in range(7):  # monomials theta~_i theta~_j, j >= i, in triu order (7 row blocks, no gathers)
@@ -145,6 +173,28 @@ class _Points:
             row += 7 - i
         coeff[27].sub_(threshold * threshold)  # the constant monomial 1 * 1
         return coeff
+
+
+class _ValidPixels:
+    """Every valid pixel, for the squared residuals of one theta at a time (the final inlier test).
+
+    When the search scores a subsample, building the rows of all valid pixels at once would cost more
+    than the search itself (200k pixels at native size); they are built in cache-sized chunks instead.
+    """
+
+    def __init__(self, index: np.ndarray, flow: np.ndarray, disparity: np.ndarray, camera: Camera,
+                 width: int, chunk: int = 16384, points: _Points | None = None) -> None:
+        self.index, self.flow, self.disparity, self.camera, self.width, self.chunk = (
+            index, flow, disparity, camera, width, chunk)
+        self.points = points  # the rows of all of them, when already built for the search
+
+    def squared_residuals(self, theta: torch.Tensor) -> torch.Tensor:
+        if self.points is not None:
+            return self.points.squared_residuals(theta)
+        parts = [_Points(self.index[start:start + self.chunk], self.flow, self.disparity, self.camera,
+                         self.width).squared_residuals(theta)
+                 for start in range(0, self.index.shape[0], self.chunk)]
+        return torch.cat(parts)
 
 
 def _minimal_solutions(points: _Points, samples: torch.Tensor, max_condition: float
@@ -209,13 +259,19 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
     config = config or RansacConfig()
     height, width = _check_inputs(flow, disparity, camera, valid)
     shape = (height, width)
-    flow = flow.detach().to("cpu", torch.float32)
-    disparity = disparity.detach().to("cpu", torch.float32)
-    usable = torch.isfinite(flow).all(dim=0) & torch.isfinite(disparity) & (disparity > config.min_disparity)
+    flow = flow.detach().to("cpu", torch.float32).contiguous()
+    disparity = disparity.detach().to("cpu", torch.float32).contiguous()
+    flow_np, disparity_np = flow.numpy(), disparity.numpy()
+    # One isfinite on the sum (a NaN or inf in any of the three survives it), in numpy: 10x faster than
+    # torch's isfinite per input here (0.5 against 4 ms for a native-size flow field).
+    with np.errstate(invalid="ignore", over="ignore"):
+        usable_np = np.isfinite(flow_np[0] + flow_np[1] + disparity_np) & (disparity_np > config.min_disparity)
     if valid is not None:
-        usable &= valid.detach().to("cpu", torch.bool)
-    index = usable.reshape(-1).nonzero().squeeze(1)
-    num_valid = index.numel()
+        usable_np &= valid.detach().to("cpu", torch.bool).numpy()
+    usable = torch.from_numpy(usable_np)
+    index_np = np.flatnonzero(usable_np)
+    index = torch.from_numpy(index_np)
+    num_valid = index_np.shape[0]
     need = max(config.min_valid_points, 3)
     if num_valid < need:
         return RansacResult.failure(
@@ -227,7 +283,6 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
         generator.seed()
     else:
         generator.manual_seed(config.seed)
-    points = _Points(index, flow, disparity, camera, width, all_pixels=num_valid == height * width)
     clean: list[torch.Tensor] = []  # finite copies (zero where unusable), made on the first refit only
     k = torch.tensor([[camera.fx, camera.fy, camera.cx, camera.cy, camera.baseline]], dtype=torch.float64)
 
@@ -241,16 +296,22 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
         return masked_least_squares(clean_flow, clean_disparity, image_mask.view(1, 1, height, width), k,
                                     finite=True)[0]
 
-    search = None  # all valid points
     n_search = num_valid
     if config.max_points is not None and num_valid > config.max_points:
-        search = torch.randperm(num_valid, generator=generator)[:config.max_points]
-        n_search = config.max_points
+        # max_points draws with replacement, duplicates dropped (a bool mask: no full permutation, which
+        # costs 1.5 ms for 200k points), so about max_points distinct points in image order
+        drawn = torch.zeros(num_valid, dtype=torch.bool)
+        drawn[torch.randint(num_valid, (config.max_points,), generator=generator)] = True
+        search = np.flatnonzero(drawn.numpy())
+        n_search = search.shape[0]
+        points = _Points(index_np[search], flow_np, disparity_np, camera, width)
+        pixels = _ValidPixels(index_np, flow_np, disparity_np, camera, width)
+    else:
+        points = _Points(index_np, flow_np, disparity_np, camera, width)
+        pixels = _ValidPixels(index_np, flow_np, disparity_np, camera, width, points=points)
 
     draws = max(config.hypotheses, math.ceil(config.hypotheses * config.oversample))
     samples = torch.randint(n_search, (draws, 3), generator=generator)
-    if search is not None:
-        samples = search[samples]
     theta, ok = _minimal_solutions(points, samples, config.max_condition)
     theta = theta[ok][:config.hypotheses]
     if theta.shape[0] == 0:
@@ -258,11 +319,11 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
             f"all {draws} sampled 3-point systems were degenerate (ill-conditioned or repeated points); "
             "the valid pixels may be too few or too clustered", shape, num_valid)
 
-    scores = _score(points.coefficients(search, config.threshold_px), theta, config.threshold_px, config.scoring, config.chunk_points)
+    scores = _score(points.coefficients(config.threshold_px), theta, config.threshold_px, config.scoring, config.chunk_points)
     best = theta[int(torch.argmax(scores))]
 
     thr2 = config.threshold_px ** 2
-    inliers = points.squared_residuals(best) < thr2
+    inliers = pixels.squared_residuals(best) < thr2
     if int(inliers.sum()) < config.min_inliers:
         return RansacResult.failure(
             f"best hypothesis has only {int(inliers.sum())} inliers of {num_valid} valid pixels "
@@ -272,7 +333,7 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
         refit = least_squares(inliers)
         if not bool(torch.isfinite(refit).all()):
             break
-        new_inliers = points.squared_residuals(refit) < thr2
+        new_inliers = pixels.squared_residuals(refit) < thr2
         if int(new_inliers.sum()) < config.min_inliers:
             break
         converged = torch.equal(new_inliers, inliers)
