@@ -283,16 +283,18 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
 
     if not (bool(torch.isfinite(R0).all()) and bool(torch.isfinite(t0).all())):
         return failure("initial pose is not finite")
-    flow_np = flow.detach().cpu().numpy().astype(np.float64, copy=False).reshape(2, -1)
-    disp_np = disparity.detach().cpu().numpy().astype(np.float64, copy=False).reshape(-1)
-    with np.errstate(invalid="ignore"):
-        usable = np.isfinite(flow_np).all(0) & np.isfinite(disp_np) & (disp_np > config.min_disparity)
+    flow_np = flow.detach().cpu().numpy().reshape(2, -1)
+    disp_np = disparity.detach().cpu().numpy().reshape(-1)
+    # One isfinite on the sum (a NaN or inf in any input survives it), before any float64 copy: the
+    # refinement converts only the pixels it uses (~1.5 ms less at native size).
+    with np.errstate(invalid="ignore", over="ignore"):
+        usable = np.isfinite(flow_np[0] + flow_np[1] + disp_np) & (disp_np > config.min_disparity)
         if config.max_depth_m is not None:
             usable &= disp_np >= camera.fx * camera.baseline / config.max_depth_m
     if valid is not None:
-        usable &= valid.detach().cpu().numpy().astype(bool).reshape(-1)
+        usable &= valid.detach().cpu().numpy().astype(bool, copy=False).reshape(-1)
     usable_index = np.flatnonzero(usable)
-    mask_np = mask.detach().cpu().numpy().astype(bool).reshape(-1)
+    mask_np = mask.detach().cpu().numpy().astype(bool, copy=False).reshape(-1)
     selected = np.flatnonzero(usable & mask_np)
     if selected.shape[0] < config.min_points:
         return failure(f"only {selected.shape[0]} usable inlier pixels (need {config.min_points})")
@@ -301,27 +303,33 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
     reselect = config.reselect_threshold_px is not None and config.reselect_rounds > 0
     # All usable pixels are back-projected once when inliers may be re-selected, else only the inliers.
     pool = usable_index if reselect else selected
-    base = _Problem(camera, (pool % width).astype(np.float64), (pool // width).astype(np.float64),
-                    disp_np[pool], flow_np[0, pool], flow_np[1, pool])
+    f64 = np.float64
+    base = _Problem(camera, (pool % width).astype(f64), (pool // width).astype(f64), disp_np[pool].astype(f64),
+                    flow_np[0, pool].astype(f64), flow_np[1, pool].astype(f64))
     chosen = np.flatnonzero(mask_np[pool]) if reselect else np.arange(pool.shape[0])  # positions in pool
 
-    def exact_inliers(Rp: np.ndarray, tp: np.ndarray) -> np.ndarray:
+    def exact_inliers(Rp: np.ndarray, tp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions in pool of the exact inliers at (Rp, tp), with every pool point's squared residual and
+        inverse depth there."""
         ru, rv, _, _, iz = base.residuals(base.transform(Rp, tp))
         r2 = ru * ru + rv * rv
         threshold = config.reselect_threshold_px
         if config.reselect_sigmas is not None:  # robust noise of the current inliers (chosen: read at call time)
-            current = r2[chosen][iz[chosen] > 0]
+            # the median of an evenly strided sample of at most 8192 inliers: a robust noise estimate does
+            # not need all 150k of them (3 ms of median at native size)
+            sample = chosen[::max(1, chosen.shape[0] // 8192)]
+            current = r2[sample][iz[sample] > 0]
             if current.size:
                 sigma = math.sqrt(float(np.median(current))) / 1.1774
                 threshold = min(threshold, max(config.reselect_min_px, config.reselect_sigmas * sigma))
-        return np.flatnonzero((iz > 0) & (r2 < threshold * threshold))
+        return np.flatnonzero((iz > 0) & (r2 < threshold * threshold)), r2, iz
 
     R0n, t0n = R0.numpy(), t0.numpy()
     Rp, tp = R0n.T.copy(), -(R0n.T @ t0n)  # the inverse pose maps X (frame t) to X' (frame t+1)
     total_iterations = 0
     for round_ in range(1 + (config.reselect_rounds if reselect else 0)):
         if round_ > 0:
-            candidate = exact_inliers(Rp, tp)
+            candidate = exact_inliers(Rp, tp)[0]
             if candidate.shape[0] < config.min_points:
                 break
             chosen = candidate
@@ -329,16 +337,19 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
         total_iterations += its
         if not (np.isfinite(Rp).all() and np.isfinite(tp).all()):
             return failure("exact refinement diverged (non-finite pose)")
-    if reselect:  # the mask that goes with the final pose
-        candidate = exact_inliers(Rp, tp)
+    if reselect:  # the mask that goes with the final pose, and its residuals
+        candidate, r2_pool, iz_pool = exact_inliers(Rp, tp)
         if candidate.shape[0] >= config.min_points:
             chosen = candidate
-    final = base.subset(chosen)
-    ru, rv, _, _, iz = final.residuals(final.transform(Rp, tp))
+        r2, iz = r2_pool[chosen], iz_pool[chosen]
+    else:
+        final = base.subset(chosen)
+        ru, rv, _, _, iz = final.residuals(final.transform(Rp, tp))
+        r2 = ru * ru + rv * rv
     front = iz > 0  # an inlier the refined motion puts behind camera t+1 is no inlier
     if int(front.sum()) < config.min_points:
         return failure(f"the refined pose puts all but {int(front.sum())} inliers behind the camera")
-    rms = float(np.sqrt(np.mean((ru * ru + rv * rv)[front])))
+    rms = float(np.sqrt(np.mean(r2[front])))
     if not math.isfinite(rms):
         return failure("exact refinement gave non-finite residuals")
     selected = pool[chosen[front]]
