@@ -52,15 +52,14 @@ def stage_means(timings: Iterable[dict[str, float]]) -> dict[str, float]:
 
 
 def machine_description() -> str:
-    """A one-line description of where the figures were measured."""
-    cores = os.cpu_count() or 0
-    try:
-        import torch
+    """A one-line description of where the figures were measured, with the thread settings in force now
+    (building an Estimator sets them: call this after building one)."""
+    import cv2
+    import torch
 
-        threads = torch.get_num_threads()
-    except ImportError:  # pragma: no cover - torch is a dependency
-        threads = 0
-    return f"{platform.processor() or platform.machine()}, {cores} CPU cores, torch threads {threads}, {platform.system()}"
+    cores = os.cpu_count() or 0
+    return (f"{platform.processor() or platform.machine()}, {cores} CPU cores, torch threads {torch.get_num_threads()}, "
+            f"OpenCV threads {cv2.getNumThreads()}, {platform.system()}")
 
 
 def format_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:

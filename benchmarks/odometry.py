@@ -112,8 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no KITTI stereo extract with ground truth under {args.data}", file=sys.stderr)
         return 1
 
-    machine = machine_description()
-    print(f"odometry benchmark on {machine}; segments {', '.join(f'{v:g}' for v in LENGTHS)} m", file=sys.stderr)
+    print(f"odometry benchmark; segments {', '.join(f'{v:g}' for v in LENGTHS)} m", file=sys.stderr)
     results = []
     started = time.perf_counter()
     for clip in clips:
@@ -123,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)
+    machine = machine_description()  # after the builds, which set the thread counts
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .frontends.base import Frontend
+from .frontends.base import Frontend, FrontendOutput
 from .geometry import ExactRefinementConfig, RansacConfig, ransac_motion_field, refine_pose_exact, so3_exp
 from .images import ImageError, normalize_image, resize
 from .motion import Motion
@@ -50,6 +50,16 @@ class EstimatorConfig:
         }
 
 
+@dataclass
+class Measurement:
+    """The front end's output for one step, at the processing resolution, waiting for the geometry."""
+
+    output: FrontendOutput
+    camera: Camera  # at the processing resolution
+    timings_ms: dict[str, float]  # preprocess and the front end's stages
+    measure_ms: float  # wall time of Estimator.measure
+
+
 class Estimator:
     """Runs a front end and the motion-field geometry on one stereo step."""
 
@@ -77,6 +87,15 @@ class Estimator:
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Motion:
         """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1."""
+        return self.solve(self.measure(left_t, right_t, left_t1, camera))
+
+    def measure(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Measurement:
+        """The first half of :meth:`step`: validate and resize the images, run the front end.
+
+        Calls must come in sequence order from one thread at a time (the resize cache and the front end's
+        buffers are per estimator); :meth:`solve` may run on another thread meanwhile, which is how
+        :func:`egomotion.pipeline.estimate_sequence` overlaps the front end of one pair with the geometry
+        of the previous one."""
         started = time.perf_counter()
         cam = self.processing_camera(camera)
         cached = self._last_left_t1
@@ -94,6 +113,18 @@ class Estimator:
 
         out = self.frontend.predict(*images, cam)
         timings.update(out.timings_ms)
+        return Measurement(out, cam, timings, (time.perf_counter() - started) * 1e3)
+
+    def solve(self, measurement: Measurement) -> Motion:
+        """The second half of :meth:`step`: RANSAC on the motion field, then the exact refinement.
+
+        Stateless: safe to run on another thread than :meth:`measure`."""
+        started = time.perf_counter()
+        out, cam, timings = measurement.output, measurement.camera, dict(measurement.timings_ms)
+
+        def total() -> float:  # the time this step cost, both halves, whichever threads ran them
+            return measurement.measure_ms + (time.perf_counter() - started) * 1e3
+
         depth = cam.depth_from_disparity(out.disparity)
         shape = out.disparity.shape
         ident = {"frontend": self.frontend.name, "model_id": self.frontend.model_id}
@@ -111,7 +142,7 @@ class Estimator:
         result = ransac_motion_field(flow, disparity, cam, valid=valid, config=ransac_config)
         timings["ransac"] = (time.perf_counter() - t0) * 1e3
         if not result.ok:
-            timings["total"] = (time.perf_counter() - started) * 1e3
+            timings["total"] = total()
             return Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings, **ident)
 
         rotation = so3_exp(result.w.double()).numpy()
@@ -129,7 +160,7 @@ class Estimator:
         pose[:3, :3], pose[:3, 3] = rotation, translation
         mask_np = mask.numpy().astype(bool)
         n_valid = max(int(valid.sum()), 1)
-        timings["total"] = (time.perf_counter() - started) * 1e3
+        timings["total"] = total()
         return Motion(
             status="ok", pose=pose, v=result.v.double().numpy(), w=result.w.double().numpy(),
             inlier_mask=mask_np, depth=depth, inlier_ratio=float(mask_np.sum()) / n_valid,

@@ -63,8 +63,13 @@ class EstimatorOptions(BaseModel):
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
-    torch_threads: int | None = Field(default=None, ge=1,
+    # One thread per library: a sequence runs decoding, the front end and the geometry on three threads at once
+    # (egomotion.pipeline.estimate_sequence), and on 2 cores single-threaded stages measured fastest (448x128:
+    # 33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md). Both are process-wide settings.
+    torch_threads: int | None = Field(default=1, ge=1,
                                       description="torch intra-op threads, set when building (None: torch's default)")
+    opencv_threads: int | None = Field(default=1, ge=0,
+                                       description="OpenCV threads, set when building (None: OpenCV's default)")
 
     @field_validator("size")
     @classmethod
@@ -146,6 +151,10 @@ class EstimatorOptions(BaseModel):
         device = self.resolved_device()
         if self.torch_threads is not None:
             torch.set_num_threads(self.torch_threads)
+        if self.opencv_threads is not None:
+            import cv2
+
+            cv2.setNumThreads(self.opencv_threads)
         config = EstimatorConfig(
             size=parse_size(self.size),
             ransac=RansacConfig(hypotheses=self.hypotheses, threshold_px=self.threshold, seed=self.seed),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -15,7 +15,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .data.kitti import KittiSequence
-from .estimator import Estimator
+from .estimator import Estimator, Measurement
+from .images import ImageError
 from .motion import Motion
 from .poses import accumulate, write_kitti_poses
 
@@ -59,29 +60,64 @@ def estimate_sequence(
     estimator: Estimator,
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,
+    overlap: bool = True,
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
 
-    The next frame is decoded on a background thread while the current pair is estimated
-    (PNG decoding releases the GIL; it was ~8 ms of ~35 ms a frame at 448x128)."""
+    Three stages run at once, each on its own thread: decoding frame i+2 (PNG decoding releases the GIL;
+    ~8 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
+    GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). The motions
+    are exactly those of calling ``estimator.step`` pair by pair; ``overlap=False`` does just that (one
+    pair at a time, decoding still ahead). An error in any pair is raised in sequence order."""
     motions: list[Motion] = []
     total = len(sequence) - 1
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") as reader:
+
+    def finish(measurement: Measurement) -> None:
+        add(estimator.solve(measurement))
+
+    def add(motion: Motion) -> None:
+        motions.append(motion)
+        if progress is not None:
+            progress(len(motions), total, motion)
+
+    skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") as reader, \
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="frontend") as frontend:
         upcoming = reader.submit(sequence.frame, 0)
         previous = None
+        measuring: Future[Measurement] | None = None  # the front end of the pair after the one being solved
         for i in range(len(sequence)):
             if should_cancel is not None and should_cancel():
                 upcoming.cancel()
                 raise Cancelled()
-            frame = upcoming.result()
+            try:
+                frame = upcoming.result()
+            except Exception as error:
+                if not (sequence.skip_unreadable and isinstance(error, ImageError)):
+                    if measuring is not None:  # the pairs before the bad frame first, as step by step would
+                        finish(measuring.result())
+                    raise
+                frame = None  # skipped: sequence.unreadable names the file and the problem
             if i + 1 < len(sequence):
                 upcoming = reader.submit(sequence.frame, i + 1)
-            if previous is not None:
-                motion = estimator.step(previous.left, previous.right, frame.left, sequence.camera)
-                motions.append(motion)
-                if progress is not None:
-                    progress(len(motions), total, motion)
-            previous = frame
+            if i > 0 and (frame is None or previous is None):  # no pair here: pose held (docs/architecture.md)
+                if measuring is not None:  # the pairs before it first, in sequence order
+                    finish(measuring.result())
+                    measuring = None
+                add(Motion.no_estimate(sequence.skipped_pair_reason(i), skipped_shape))
+            elif previous is not None:  # previous is older than i-1 after a skip: this pair bridges the gap
+                if not overlap:
+                    finish(estimator.measure(previous.left, previous.right, frame.left, sequence.camera))
+                else:
+                    ready, measuring = measuring, frontend.submit(
+                        estimator.measure, previous.left, previous.right, frame.left, sequence.camera)
+                    if ready is not None:
+                        finish(ready.result())
+            if frame is not None:
+                previous = frame
+        if measuring is not None:
+            finish(measuring.result())
     return motions
 
 
@@ -133,6 +169,8 @@ def write_results(
         files["trajectory.png"] = str(out / "trajectory.png")
         count = min(overlays, len(motions))
         for k in sorted(set(np.linspace(0, len(motions) - 1, num=count, dtype=int).tolist())) if count else []:
+            if sequence.frame_indices[k] in sequence.unreadable:
+                continue  # a skipped frame: no image to draw on
             name = f"inliers_{sequence.frame_indices[k]:06d}.png"
             save_inlier_overlay(out / name, sequence.frame(k).left, motions[k].inlier_mask,
                                 valid=motions[k].depth > 0)

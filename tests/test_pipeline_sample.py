@@ -9,6 +9,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from egomotion.cli import main
 
@@ -47,3 +48,48 @@ def test_run_on_the_bundled_sample(sample_root, tmp_path, capsys):
     png = (out / "trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     assert list(out.glob("inliers_*.png"))
+
+
+def test_overlapped_stages_give_the_motions_of_step_by_step(sample_root):
+    """estimate_sequence runs the front end of the next pair while the geometry solves this one; the
+    motions must be exactly those of calling Estimator.step pair by pair, in order."""
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.estimator_options import EstimatorOptions
+    from egomotion.pipeline import estimate_sequence
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(8)
+    seen: list[int] = []
+    overlapped = estimate_sequence(sequence, EstimatorOptions().build(),
+                                   progress=lambda done, total, motion: seen.append(done))
+    estimator = EstimatorOptions().build()
+    frames = [sequence.frame(i) for i in range(len(sequence))]
+    stepped = [estimator.step(a.left, a.right, b.left, sequence.camera) for a, b in zip(frames, frames[1:])]
+    assert seen == list(range(1, len(sequence)))
+    assert len(overlapped) == len(stepped) == 7
+    for a, b in zip(overlapped, stepped):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+    assert {"preprocess", "disparity", "flow", "ransac", "exact", "total"} <= set(overlapped[0].timings_ms)
+
+
+def test_overlapped_stages_raise_a_bad_frame_in_sequence_order(sample_root, tmp_path):
+    """A frame that cannot be read stops the run with the error naming it, after the pairs before it."""
+    import shutil
+
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.estimator_options import EstimatorOptions
+    from egomotion.images import ImageError
+    from egomotion.pipeline import estimate_sequence
+
+    seq_dir = tmp_path / "sequences" / "06"
+    for cam in ("image_0", "image_1"):
+        (seq_dir / cam).mkdir(parents=True)
+        for i in range(6):
+            shutil.copy(sample_root / "sequences/06" / cam / f"{i:06d}.png", seq_dir / cam / f"{i:06d}.png")
+    shutil.copy(sample_root / "sequences/06/calib.txt", seq_dir / "calib.txt")
+    (seq_dir / "image_1" / "000004.png").write_bytes(b"not a png")
+    done: list[int] = []
+    with pytest.raises(ImageError, match="000004.png"):
+        estimate_sequence(open_kitti_sequence(tmp_path, "06"), EstimatorOptions().build(),
+                          progress=lambda n, total, motion: done.append(n))
+    assert done == [1, 2, 3]  # pairs (0,1), (1,2), (2,3) were solved; (3,4) needs the bad frame
