@@ -34,6 +34,7 @@ import numpy as np
 from egomotion.camera import Camera
 from egomotion.images import read_image, resize
 from egomotion.protocol import ProtocolError, ResultMessage, decode_result, encode_frame, keys
+from egomotion.protocol.codecs import both
 from egomotion.settings.streaming import StreamSettings
 
 log = logging.getLogger("egomotion.clients.stream")
@@ -191,7 +192,7 @@ class FramePublisher(_SessionOwner):
                seq: int | None = None) -> tuple[int, bytes]:
         """Encode one pair (resizing first if ``send_size``); returns (seq, message)."""
         if self.send_size is not None:
-            left, right = resize(np.asarray(left), *self.send_size), resize(np.asarray(right), *self.send_size)
+            left, right = both(lambda image: resize(np.asarray(image), *self.send_size), left, right)
         with self._lock:
             if seq is None:
                 seq = self._seq

@@ -7,8 +7,10 @@
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
-from typing import Literal
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Literal, TypeVar
 
 import cv2
 import numpy as np
@@ -21,6 +23,35 @@ DepthEncoding = Literal["f16-zlib", "f32-zlib"]
 IMAGE_ENCODINGS = ("png", "jpeg", "raw")
 DEPTH_ENCODINGS = ("f16-zlib", "f32-zlib")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Z_RLE at level 1 with the SUB row filter only: on KITTI frames at 448x128 ~2x faster to encode than zlib's
+# default strategy with adaptive filters (0.58 against 1.0-1.3 ms an image), 15 % faster to decode, 4-10 % larger.
+_PNG_PARAMS = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
+    _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+T = TypeVar("T")
+R = TypeVar("R")
+_pair_pool: ThreadPoolExecutor | None = None
+_pair_pool_lock = threading.Lock()
+
+
+def both(function: Callable[[T], R], first: T, second: T) -> tuple[R, R]:
+    """``(function(first), function(second))``, the first on a helper thread while the second runs here.
+
+    For the two images of a stereo pair: OpenCV's codecs and resize release the GIL, so the pair costs
+    about one image's time (~0.6 ms saved per PNG pair at 448x128). An exception from either is raised,
+    the first's before the second's."""
+    global _pair_pool
+    with _pair_pool_lock:
+        if _pair_pool is None:
+            _pair_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="pair-codec")
+    future = _pair_pool.submit(function, first)
+    try:
+        second_result = function(second)
+    except BaseException:
+        future.result()  # the first's error, if it has one, takes precedence
+        raise
+    return future.result(), second_result
 
 
 def encode_image(image: np.ndarray, encoding: str = "png", jpeg_quality: int = 95, png_level: int = 1) -> bytes:
@@ -31,9 +62,7 @@ def encode_image(image: np.ndarray, encoding: str = "png", jpeg_quality: int = 9
         return np.ascontiguousarray(image).tobytes()
     bgr = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     if encoding == "png":
-        # Z_RLE at level 1: on KITTI frames ~25 % faster and ~10 % smaller than zlib's default strategy.
-        ok, data = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, int(png_level),
-                                              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+        ok, data = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, int(png_level), *_PNG_PARAMS])
     elif encoding == "jpeg":
         ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     else:

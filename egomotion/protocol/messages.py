@@ -193,7 +193,8 @@ def encode_frame(
         **{name: ImageInfo(encoding=encoding, width=img.shape[1], height=img.shape[0],
                            channels=1 if img.ndim == 2 else 3, blob=name) for name, img in images.items()},
     )
-    blobs = {name: codecs.encode_image(img, encoding, jpeg_quality=jpeg_quality) for name, img in images.items()}
+    encoded = codecs.both(lambda img: codecs.encode_image(img, encoding, jpeg_quality=jpeg_quality), left, right)
+    blobs = dict(zip(images, encoded))
     return envelope.pack(header.model_dump(mode="json"), blobs)
 
 
@@ -216,7 +217,6 @@ def decode_frame(payload: bytes, limits: FrameLimits | None = None) -> Frame:
         raise ProtocolError("oversized", f"frame is {len(payload)} bytes, the limit is {limits.max_bytes}")
     env = envelope.unpack(payload)
     header = _frame_header(env.header)
-    images = []
     for name in ("left", "right"):
         info: ImageInfo = getattr(header, name)
         if info.width * info.height > limits.max_pixels:
@@ -224,9 +224,12 @@ def decode_frame(payload: bytes, limits: FrameLimits | None = None) -> Frame:
                                              f"{limits.max_pixels} pixels")
         if info.blob not in env.blobs:
             raise ProtocolError("malformed", f"{name}: blob '{info.blob}' is not in the message")
-        images.append(codecs.decode_image(env.blobs[info.blob], info.encoding, info.width, info.height,
-                                          info.channels, name))
-    left, right = images
+
+    def decode(name: str) -> np.ndarray:
+        info: ImageInfo = getattr(header, name)
+        return codecs.decode_image(env.blobs[info.blob], info.encoding, info.width, info.height, info.channels, name)
+
+    left, right = codecs.both(decode, "left", "right")  # a bad left image is reported before a bad right one
     if left.shape != right.shape:
         raise ProtocolError("wrong_shape", f"left is {header.left.width}x{header.left.height}x{header.left.channels}, "
                                            f"right is {header.right.width}x{header.right.height}x{header.right.channels}")
