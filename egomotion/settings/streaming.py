@@ -49,8 +49,12 @@ class WorkerSettings(StreamingZenohSettings):
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int = Field(default=0, description="RANSAC seed")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
-    torch_threads: int | None = Field(default=None, ge=1,
+    # One thread each, as EstimatorOptions: with torch's default (all cores) its OpenMP threads keep spinning
+    # after every op, on the core that the zenoh and codec threads need (docs/streaming.md).
+    torch_threads: int | None = Field(default=1, ge=1,
                                       description="torch intra-op threads of the worker (unset: torch's default)")
+    opencv_threads: int | None = Field(default=1, ge=0,
+                                       description="OpenCV threads of the worker (unset: OpenCV's default)")
     behind_policy: Literal["newest", "queue"] = Field(
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
