@@ -119,31 +119,33 @@ def bench_inference(repeats: int) -> None:
 
 
 def bench_pipeline(data: Path, frames: int) -> None:
+    """Frames/s of ``egomotion run --frontend learned`` (estimate_sequence: frames read from disk, stages
+    overlapped), with untrained weights: the networks cost the same, the geometry's time depends on what they
+    predict (a trained model's flow has more structure; rerun with a checkpoint when there is one)."""
     from egomotion.data.kitti import open_kitti_sequence
-    from egomotion.estimator import Estimator, EstimatorConfig
-    from egomotion.frontends.learned import LearnedFrontend
+    from egomotion.estimator_options import EstimatorOptions
     from egomotion.models import NetworkConfig, Networks, save_checkpoint
+    from egomotion.pipeline import estimate_sequence
 
     sequence = open_kitti_sequence(data, "06").truncated(frames + 1)
-    loaded = [sequence.frame(i) for i in range(len(sequence))]
-    print(f"learned pipeline end to end at 448x128 ({len(loaded) - 1} frame pairs of KITTI 06, images preloaded)")
+    print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk)")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.ckpt"
         save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
-        frontend = LearnedFrontend(path, runtime="onnx", threads=torch.get_num_threads())
         for linear_only in (False, True):
-            estimator = Estimator(frontend, EstimatorConfig(linear_only=linear_only))
-            estimator.step(loaded[0].left, loaded[0].right, loaded[1].left, sequence.camera)  # warm-up
+            estimator = EstimatorOptions(frontend="learned", checkpoint=str(path), linear_only=linear_only).build()
+            estimate_sequence(sequence.truncated(3), estimator)  # warm-up
             stages: dict[str, list[float]] = {}
             start = time.perf_counter()
-            for a, b in zip(loaded[:-1], loaded[1:]):
-                motion = estimator.step(a.left, a.right, b.left, sequence.camera)
+            motions = estimate_sequence(sequence, estimator)
+            fps = len(motions) / (time.perf_counter() - start)
+            for motion in motions:
                 for k, v in motion.timings_ms.items():
                     stages.setdefault(k, []).append(v)
-            fps = (len(loaded) - 1) / (time.perf_counter() - start)
             detail = ", ".join(f"{k} {np.median(v):.1f}" for k, v in stages.items())
             label = "linear only (paper)" if linear_only else "with exact SE(3) refinement (default)"
             print(f"  {label:<40s} {fps:6.1f} frames/s   (target >= 25)   median ms: {detail}", flush=True)
+    print(f"  (stage threads: {machine_description()})")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -14,6 +14,9 @@ def _session(model: bytes | str | Path, threads: int | None):
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.intra_op_num_threads = threads or min(os.cpu_count() or 1, 8)
     options.inter_op_num_threads = 1
+    # No spin-waiting between runs: the spinning threads took the cores that the geometry, the frame reader
+    # and the other network need (both networks at 448x128 on 2 cores: 40 ms spinning, 21 ms not).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     source = model if isinstance(model, bytes) else str(model)
     return ort.InferenceSession(source, sess_options=options, providers=["CPUExecutionProvider"])
 
