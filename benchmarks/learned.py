@@ -131,6 +131,7 @@ def bench_pipeline(data: Path, frames: int) -> None:
     print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk)")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.ckpt"
+        torch.manual_seed(0)  # the same untrained weights every run: the geometry's time depends on their output
         save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
         for linear_only in (False, True):
             estimator = EstimatorOptions(frontend="learned", checkpoint=str(path), linear_only=linear_only).build()

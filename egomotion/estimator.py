@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .frontends.base import Frontend, FrontendOutput
+from .frontends.base import Frontend, FrontendOutput, uses_right_image
 from .geometry import ExactRefinementConfig, RansacConfig, ransac_motion_field, refine_pose_exact, so3_exp
 from .images import ImageError, normalize_image, resize
 from .motion import Motion
@@ -85,11 +85,17 @@ class Estimator:
             image = resize(image, *self.config.size)
         return image
 
-    def step(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Motion:
+    def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera) -> Motion:
         """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1."""
         return self.solve(self.measure(left_t, right_t, left_t1, camera))
 
-    def measure(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Measurement:
+    @property
+    def uses_right_image(self) -> bool:
+        """False when the front end ignores the right image (``right_t`` may then be None)."""
+        return uses_right_image(self.frontend)
+
+    def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
+                camera: Camera) -> Measurement:
         """The first half of :meth:`step`: validate and resize the images, run the front end.
 
         Calls must come in sequence order from one thread at a time (the resize cache and the front end's
@@ -104,8 +110,11 @@ class Estimator:
             prepared_left_t = cached[2]
         else:
             prepared_left_t = self._prepare(left_t, "left_t", camera)
-        images = [prepared_left_t, self._prepare(right_t, "right_t", camera),
-                  self._prepare(left_t1, "left_t1", camera)]
+        if right_t is None and self.uses_right_image:
+            raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
+        # a right image the front end ignores is not resized (it may be None)
+        prepared_right_t = self._prepare(right_t, "right_t", camera) if self.uses_right_image else None
+        images = [prepared_left_t, prepared_right_t, self._prepare(left_t1, "left_t1", camera)]
         self._last_left_t1 = None
         if isinstance(left_t1, np.ndarray) and not np.shares_memory(images[2], left_t1):  # a resized copy
             self._last_left_t1 = (left_t1.copy(), camera, images[2])

@@ -80,11 +80,12 @@ def estimate_sequence(
         if progress is not None:
             progress(len(motions), total, motion)
 
+    with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
 
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") as reader, \
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="frontend") as frontend:
-        upcoming = reader.submit(sequence.frame, 0)
+        upcoming = reader.submit(sequence.frame, 0, with_right)
         previous = None
         measuring: Future[Measurement] | None = None  # the front end of the pair after the one being solved
         for i in range(len(sequence)):
@@ -100,7 +101,7 @@ def estimate_sequence(
                     raise
                 frame = None  # skipped: sequence.unreadable names the file and the problem
             if i + 1 < len(sequence):
-                upcoming = reader.submit(sequence.frame, i + 1)
+                upcoming = reader.submit(sequence.frame, i + 1, with_right)
             if i > 0 and (frame is None or previous is None):  # no pair here: pose held (docs/architecture.md)
                 if measuring is not None:  # the pairs before it first, in sequence order
                     finish(measuring.result())

@@ -89,6 +89,33 @@ def test_estimator_and_run_command(checkpoint, frames, shared_data, tmp_path):
     assert len((out / "poses.txt").read_text().splitlines()) == 3
 
 
+def test_left_images_only(checkpoint, frames):
+    """The learned front end ignores the right image: a sequence run reads only the left ones, the estimator
+    takes right_t=None with the same result, and the classical front end refuses None naming right_t."""
+    from egomotion.images import ImageError
+    from egomotion.pipeline import estimate_sequence
+
+    _, _, seq = frames
+    estimator = Estimator(make_frontend("learned", checkpoint=str(checkpoint[0])), EstimatorConfig())
+    assert not estimator.uses_right_image
+    f0, f1 = seq.frame(0), seq.frame(1, right=False)
+    assert f1.right is None
+    with_right = estimator.step(f0.left, f0.right, f1.left, seq.camera)
+    without = estimator.step(f0.left, None, f1.left, seq.camera)
+    np.testing.assert_array_equal(with_right.pose, without.pose)
+    read = []
+    original = type(seq).frame
+    try:
+        type(seq).frame = lambda self, i, right=True: read.append(right) or original(self, i, right)
+        motions = estimate_sequence(seq.truncated(3), estimator)
+    finally:
+        type(seq).frame = original
+    assert len(motions) == 2 and read == [False, False, False]
+    classical = Estimator(make_frontend("classical"), EstimatorConfig())
+    with pytest.raises(ImageError, match="right_t"):
+        classical.step(f0.left, None, f1.left, seq.camera)
+
+
 def test_errors_are_clear(checkpoint, frames, tmp_path):
     images, cam, _ = frames
     with pytest.raises(ValueError, match="runtime"):

@@ -40,7 +40,7 @@ class StereoFrame:
 
     index: int
     left: np.ndarray
-    right: np.ndarray
+    right: np.ndarray | None  # None when read with right=False (a front end that needs the left image only)
     timestamp: float | None = None
 
 
@@ -67,20 +67,22 @@ class KittiSequence:
     def __len__(self) -> int:
         return len(self.left_paths)
 
-    def frame(self, i: int) -> StereoFrame:
-        """The ``i``-th frame of the sequence (position, not file index).
+    def frame(self, i: int, right: bool = True) -> StereoFrame:
+        """The ``i``-th frame of the sequence (position, not file index); ``right=False`` leaves the right
+        image unread (``StereoFrame.right`` is None).
 
         Raises ``ImageError`` naming the file for an unreadable or wrongly sized image, after recording
         the problem in ``unreadable`` (so that whoever skips the frame can report it)."""
         try:
-            return self._read_frame(i)
+            return self._read_frame(i, right)
         except ImageError as error:
             self.unreadable[self.frame_indices[i]] = str(error)
             raise
 
-    def _read_frame(self, i: int) -> StereoFrame:
-        left, right = read_image(self.left_paths[i]), read_image(self.right_paths[i])
-        if left.shape[:2] != right.shape[:2]:
+    def _read_frame(self, i: int, with_right: bool = True) -> StereoFrame:
+        left = read_image(self.left_paths[i])
+        right = read_image(self.right_paths[i]) if with_right else None
+        if right is not None and left.shape[:2] != right.shape[:2]:
             raise ImageError(
                 f"frame {self.frame_indices[i]}: left {left.shape[1]}x{left.shape[0]} and right "
                 f"{right.shape[1]}x{right.shape[0]} differ in size"

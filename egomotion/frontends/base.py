@@ -41,9 +41,17 @@ class Frontend(Protocol):
 
     name: str  # "classical", "learned", ...
     model_id: str  # identifies weights/parameters, reported with every result
+    # False: predict() ignores right_t, which may then be None (a Monodepth-style disparity network sees the
+    # left image only); sequence runs then skip reading and resizing the right images.
+    uses_right_image: bool
 
     def predict(
-        self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera
+        self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera
     ) -> FrontendOutput:
         """Images are uint8 HxW or HxWx3 at the processing size; ``camera`` matches that size."""
         ...
+
+
+def uses_right_image(frontend: Frontend) -> bool:
+    """Whether ``frontend`` needs the right image (front ends that do not say so do)."""
+    return bool(getattr(frontend, "uses_right_image", True))

@@ -91,6 +91,7 @@ class ClassicalFrontend:
     """StereoSGBM left disparity + DIS flow t->t+1, implementing the ``Frontend`` protocol."""
 
     name = "classical"
+    uses_right_image = True
 
     def __init__(self, config: ClassicalConfig | None = None, **overrides) -> None:
         base = config or ClassicalConfig()

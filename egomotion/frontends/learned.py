@@ -29,6 +29,7 @@ class LearnedFrontend:
     """Dense flow (left t -> t+1) and left disparity at t from the trained networks."""
 
     name = "learned"
+    uses_right_image = False  # the disparity network sees the left image only (Monodepth-style)
 
     def __init__(self, checkpoint: str | Path, runtime: str = "onnx", threads: int | None = None,
                  device: str = "cpu", channels_last: bool = False) -> None:
@@ -102,12 +103,13 @@ class LearnedFrontend:
             timings["flow"] = (time.perf_counter() - t0) * 1e3
         return flow, disparity, timings
 
-    def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> FrontendOutput:
+    def predict(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
+                camera: Camera) -> FrontendOutput:
         """Flow and left disparity in pixels of the input (processing) size; ``right_t`` is not needed by the
-        Monodepth-style disparity network but is checked for consistency."""
+        Monodepth-style disparity network (it may be None) but, when given, is checked for consistency."""
         height, width = left_t.shape[:2]
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
-            if image.shape[:2] != (height, width):
+            if image is not None and image.shape[:2] != (height, width):
                 raise ImageError(f"{name}: size {image.shape[1]}x{image.shape[0]} differs from left_t's {width}x{height}")
         if camera.size != (width, height):
             raise ImageError(f"camera is {camera.width}x{camera.height} but the images are {width}x{height}")
