@@ -164,17 +164,18 @@ def main(argv: list[str] | None = None) -> None:
         dense_flow, dense_disp, cam, config=RansacConfig(max_points=20000)), args.repeats))
 
     # Stage breakdown, calling the same internal steps ransac_motion_field runs.
-    index = torch.arange(n)
-    _row("  stage: per-point rows", _time(lambda: ransac_module._Points(index, dense_flow, dense_disp, cam, 448, all_pixels=True),
+    index = np.arange(n)
+    flow_np, disp_np = dense_flow.numpy(), dense_disp.numpy()
+    _row("  stage: per-point rows", _time(lambda: ransac_module._Points(index, flow_np, disp_np, cam, 448),
                                           args.repeats))
-    points = ransac_module._Points(index, dense_flow, dense_disp, cam, 448, all_pixels=True)
+    points = ransac_module._Points(index, flow_np, disp_np, cam, 448)
     samples = torch.randint(n, (150, 3), generator=g)
     _row("  stage: 150 minimal 6x6 solves + conditioning", _time(
         lambda: ransac_module._minimal_solutions(points, samples, 1e6), args.repeats))
     theta, ok = ransac_module._minimal_solutions(points, samples, 1e6)
     theta = theta[ok][:100]
-    _row("  stage: quadratic-form coefficients", _time(lambda: points.coefficients(None, 1.0), args.repeats))
-    coeff = points.coefficients(None, 1.0)
+    _row("  stage: quadratic-form coefficients", _time(lambda: points.coefficients(1.0), args.repeats))
+    coeff = points.coefficients(1.0)
     _row("  stage: scoring 100 hypotheses (fused matmul)", _time(
         lambda: ransac_module._score(coeff, theta, 1.0, "count", 4096), args.repeats))
     inliers = (points.squared_residuals(theta[0]) < 1.0).view(1, 1, 128, 448)
