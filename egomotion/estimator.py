@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -60,6 +61,22 @@ class Measurement:
     measure_ms: float  # wall time of Estimator.measure
 
 
+@dataclass
+class PreparedFrame:
+    """A stereo frame made ready for the step that starts at it, before the next frame exists
+    (:meth:`Estimator.prepare`)."""
+
+    left: np.ndarray  # the arrays it was made from: measure() uses it for these very arrays only
+    right: np.ndarray | None
+    camera: Camera
+    images: tuple[np.ndarray, np.ndarray | None]  # left and right at the processing size
+    frontend_state: Any  # the front end's per-frame work (classical: SGBM disparity), or None
+    prepare_ms: float
+
+    def belongs_to(self, left: np.ndarray, right: np.ndarray | None, camera: Camera) -> bool:
+        return self.left is left and self.right is right and self.camera == camera
+
+
 class Estimator:
     """Runs a front end and the motion-field geometry on one stereo step."""
 
@@ -85,43 +102,71 @@ class Estimator:
             image = resize(image, *self.config.size)
         return image
 
-    def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera) -> Motion:
-        """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1."""
-        return self.solve(self.measure(left_t, right_t, left_t1, camera))
+    def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
+             prepared: PreparedFrame | None = None) -> Motion:
+        """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``: see
+        :meth:`prepare`)."""
+        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared))
 
     @property
     def uses_right_image(self) -> bool:
         """False when the front end ignores the right image (``right_t`` may then be None)."""
         return uses_right_image(self.frontend)
 
-    def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                camera: Camera) -> Measurement:
-        """The first half of :meth:`step`: validate and resize the images, run the front end.
-
-        Calls must come in sequence order from one thread at a time (the resize cache and the front end's
-        buffers are per estimator); :meth:`solve` may run on another thread meanwhile, which is how
-        :func:`egomotion.pipeline.estimate_sequence` overlaps the front end of one pair with the geometry
-        of the previous one."""
+    def prepare(self, left: np.ndarray, right: np.ndarray | None, camera: Camera) -> PreparedFrame:
+        """Do now what the step that starts at this frame needs from it alone: validate and resize its
+        images and, where the front end can (the classical one: its SGBM disparity), the front end's
+        per-frame work. For live streams, between frames: the worker calls it once a result is out, so
+        the next frame's step skips that work (``step(..., prepared=...)``; the motion is identical)."""
         started = time.perf_counter()
         cam = self.processing_camera(camera)
-        cached = self._last_left_t1
-        if (cached is not None and cached[1] == camera and isinstance(left_t, np.ndarray)
-                and np.array_equal(cached[0], left_t)):
-            prepared_left_t = cached[2]
-        else:
-            prepared_left_t = self._prepare(left_t, "left_t", camera)
+        if right is None and self.uses_right_image:
+            raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
+        images = (self._prepare(left, "left_t", camera),
+                  self._prepare(right, "right_t", camera) if self.uses_right_image else None)
+        prepare = getattr(self.frontend, "prepare", None)
+        state = prepare(images[0], images[1], cam) if prepare is not None else None
+        return PreparedFrame(left, right, camera, images, state, (time.perf_counter() - started) * 1e3)
+
+    def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
+                camera: Camera, prepared: PreparedFrame | None = None) -> Measurement:
+        """The first half of :meth:`step`: validate and resize the images, run the front end.
+
+        ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (by identity; any other
+        prepared frame is ignored), whose work is then not repeated. Calls must come in sequence order from
+        one thread at a time (the resize cache and the front end's buffers are per estimator); :meth:`solve`
+        may run on another thread meanwhile, which is how :func:`egomotion.pipeline.estimate_sequence`
+        overlaps the front end of one pair with the geometry of the previous one."""
+        started = time.perf_counter()
+        cam = self.processing_camera(camera)
+        if prepared is not None and not prepared.belongs_to(left_t, right_t, camera):
+            prepared = None
         if right_t is None and self.uses_right_image:
             raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
-        # a right image the front end ignores is not resized (it may be None)
-        prepared_right_t = self._prepare(right_t, "right_t", camera) if self.uses_right_image else None
+        cached = self._last_left_t1
+        if prepared is not None:
+            prepared_left_t, prepared_right_t = prepared.images
+        else:
+            if (cached is not None and cached[1] == camera and isinstance(left_t, np.ndarray)
+                    and np.array_equal(cached[0], left_t)):
+                prepared_left_t = cached[2]
+            else:
+                prepared_left_t = self._prepare(left_t, "left_t", camera)
+            # a right image the front end ignores is not resized (it may be None)
+            prepared_right_t = self._prepare(right_t, "right_t", camera) if self.uses_right_image else None
         images = [prepared_left_t, prepared_right_t, self._prepare(left_t1, "left_t1", camera)]
         self._last_left_t1 = None
         if isinstance(left_t1, np.ndarray) and not np.shares_memory(images[2], left_t1):  # a resized copy
             self._last_left_t1 = (left_t1.copy(), camera, images[2])
         timings = {"preprocess": (time.perf_counter() - started) * 1e3}
 
-        out = self.frontend.predict(*images, cam)
+        if prepared is not None and prepared.frontend_state is not None:
+            out = self.frontend.predict(*images, cam, prepared=prepared.frontend_state)
+        else:
+            out = self.frontend.predict(*images, cam)
         timings.update(out.timings_ms)
+        if prepared is not None:
+            timings["prepared_ahead"] = prepared.prepare_ms  # spent before this step, not in its total
         return Measurement(out, cam, timings, (time.perf_counter() - started) * 1e3)
 
     def solve(self, measurement: Measurement) -> Motion:

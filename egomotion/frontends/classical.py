@@ -184,34 +184,66 @@ class ClassicalFrontend:
             inside[margin:height - margin, margin:width - margin] = True
         return inside
 
-    def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray,
-                camera: Camera) -> FrontendOutput:
-        """Flow t->t+1 and left disparity at t for uint8 grey or RGB images at the camera's size.
-
-        Raises ``ImageError`` for an unusable image (wrong shape or dtype, NaN), images of different
-        sizes, or images that do not match the camera.
-        """
-        started = time.perf_counter()
-        names = ("left_t", "right_t", "left_t1")
-        images = [to_gray(normalize_image(image, name)) for image, name in zip((left_t, right_t, left_t1), names)]
-        if len({img.shape for img in images}) != 1:
-            sizes = ", ".join(f"{n} {img.shape[1]}x{img.shape[0]}" for n, img in zip(names, images))
+    def _grey(self, images: tuple[np.ndarray, ...], names: tuple[str, ...], camera: Camera) -> list[np.ndarray]:
+        """Grey uint8 versions of ``images``, checked to share one size that matches ``camera``."""
+        grey = [to_gray(normalize_image(image, name)) for image, name in zip(images, names)]
+        if len({img.shape for img in grey}) != 1:
+            sizes = ", ".join(f"{n} {img.shape[1]}x{img.shape[0]}" for n, img in zip(names, grey))
             raise ImageError(f"images differ in size: {sizes}")
-        height, width = images[0].shape
+        height, width = grey[0].shape
         if (width, height) != camera.size:
             raise ImageError(f"images are {width}x{height} but the camera is {camera.width}x{camera.height}")
-        timings = {"frontend_prep": (time.perf_counter() - started) * 1e3}
+        return grey
 
-        t0 = time.perf_counter()
-        disparity, disparity_valid = self.disparity(images[0], images[1])
-        timings["disparity"] = (time.perf_counter() - t0) * 1e3
+    def prepare(self, left_t: np.ndarray, right_t: np.ndarray, camera: Camera) -> PreparedDisparity:
+        """The disparity of a stereo pair ahead of time, for ``predict(..., prepared=...)`` once the next
+        left image exists (the SGBM half of the work; ``Estimator.prepare`` calls it between frames)."""
+        started = time.perf_counter()
+        grey_left, grey_right = self._grey((left_t, right_t), ("left_t", "right_t"), camera)
+        disparity, valid = self.disparity(grey_left, grey_right)
+        return PreparedDisparity(left_t, right_t, grey_left, disparity, valid, (time.perf_counter() - started) * 1e3)
 
+    def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray,
+                camera: Camera, prepared: PreparedDisparity | None = None) -> FrontendOutput:
+        """Flow t->t+1 and left disparity at t for uint8 grey or RGB images at the camera's size.
+
+        ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (else ignored), whose
+        disparity is used instead of computing it again. Raises ``ImageError`` for an unusable image (wrong
+        shape or dtype, NaN), images of different sizes, or images that do not match the camera.
+        """
+        started = time.perf_counter()
+        if prepared is not None and not (prepared.left is left_t and prepared.right is right_t):
+            prepared = None
+        timings: dict[str, float] = {}
+        if prepared is None:
+            grey = self._grey((left_t, right_t, left_t1), ("left_t", "right_t", "left_t1"), camera)
+            timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
+            t0 = time.perf_counter()
+            disparity, disparity_valid = self.disparity(grey[0], grey[1])
+            timings["disparity"] = (time.perf_counter() - t0) * 1e3
+        else:
+            grey = [prepared.grey_left, None, *self._grey((prepared.grey_left, left_t1), ("left_t", "left_t1"), camera)[1:]]
+            timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
+            disparity, disparity_valid = prepared.disparity, prepared.valid
+        height, width = grey[0].shape
         t0 = time.perf_counter()
-        flow, flow_valid = self.flow(images[0], images[2])
+        flow, flow_valid = self.flow(grey[0], grey[2])
         flow_valid &= self.border_mask(height, width)
         timings["flow"] = (time.perf_counter() - t0) * 1e3
         return FrontendOutput(flow=flow, disparity=disparity, flow_valid=flow_valid,
                               disparity_valid=disparity_valid, timings_ms=timings)
 
 
-__all__ = ["ClassicalConfig", "ClassicalFrontend", "REFERENCE_WIDTH"]
+@dataclass(frozen=True, eq=False)
+class PreparedDisparity:
+    """``ClassicalFrontend.prepare``'s result: the disparity of one stereo pair, computed ahead of time."""
+
+    left: np.ndarray  # the arrays it was computed from (predict uses it for these very arrays only)
+    right: np.ndarray
+    grey_left: np.ndarray
+    disparity: np.ndarray
+    valid: np.ndarray
+    prepare_ms: float
+
+
+__all__ = ["ClassicalConfig", "ClassicalFrontend", "PreparedDisparity", "REFERENCE_WIDTH"]
