@@ -82,3 +82,6 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
         np.testing.assert_array_equal(result.accumulated_pose, accumulated)
         assert result.header.frontend == offline.frontend.name and result.header.model_id == offline.frontend.model_id
         assert result.header.timings_ms["decode"] > 0 and result.latency_s > 0
+    # request() waits for each answer, so the worker had time to prepare the next step ahead (its SGBM
+    # disparity; unless the next frame beat it to the queue): the identity above holds for prepared steps
+    assert any("estimator_prepared_ahead" in r.header.timings_ms for r in rest)

@@ -9,6 +9,7 @@ after the estimator failed on the previous frame.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +22,7 @@ class PreviousFrame:
     left: np.ndarray
     right: np.ndarray
     camera: Camera
+    prepared: Any = None  # Estimator.prepare() of this frame, done while waiting for the next one
 
 
 @dataclass

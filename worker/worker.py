@@ -274,6 +274,8 @@ class Worker:
                     self._handle_release(*item[1:])
                 else:
                     self._handle_vehicle(item[1])
+                    if self.settings.prepare_ahead and self._work.empty():
+                        self._prepare_ahead(item[1])
             except Exception:  # serving must go on for every other vehicle
                 self.stats["internal_errors"] += 1
                 log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
@@ -334,6 +336,19 @@ class Worker:
                                                              f"{headers[chosen].seq}")
             else:
                 self._process(vehicle, header, item, state)
+
+    def _prepare_ahead(self, vehicle: str) -> None:
+        """While nothing waits: the per-frame work of the vehicle's next step (resize, SGBM disparity) on the
+        frame it will start from, so the next frame's latency lacks it. Work the next step needs anyway,
+        done only when no other frame is waiting; a failure here only means the step does it itself."""
+        state = self._states.get(vehicle)
+        previous = state.previous if state is not None else None
+        if previous is None or previous.prepared is not None:
+            return
+        try:
+            previous.prepared = self.estimator.prepare(previous.left, previous.right, previous.camera)
+        except Exception as exc:  # the step reports the problem with the frame itself
+            log.debug("prepare ahead failed: %s", exc, extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
 
     def _state(self, vehicle: str) -> VehicleState:
         state = self._states.get(vehicle)
@@ -403,7 +418,7 @@ class Worker:
             return
         previous = state.previous
         try:
-            motion = self.estimator.step(previous.left, previous.right, frame.left, camera)
+            motion = self.estimator.step(previous.left, previous.right, frame.left, camera, prepared=previous.prepared)
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self._publish_error(vehicle, header, item, "wrong_shape", str(exc))

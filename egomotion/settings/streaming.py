@@ -61,6 +61,8 @@ class WorkerSettings(StreamingZenohSettings):
                            description="frames pending per vehicle before the oldest is skipped (either policy)")
     max_frame_bytes: int = Field(default=16 * 1024 * 1024, gt=0, description="larger frame messages are rejected")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="larger images are rejected")
+    prepare_ahead: bool = Field(default=True, description="between frames, do the next step's per-frame work "
+                                                        "(resize, SGBM disparity) on the last frame")
     send_mask: bool = Field(default=True, description="send the inlier mask with each result")
     send_depth: bool = Field(default=True, description="send the depth map with each result")
     depth_encoding: Literal["f16-zlib", "f32-zlib"] = Field(default="f16-zlib", description="depth map encoding")
