@@ -27,7 +27,11 @@ class FrontendOutput:
 
     def valid_mask(self) -> np.ndarray:
         """Pixels usable by the geometry: valid flow, valid positive finite disparity."""
-        valid = (self.disparity > 0) & np.isfinite(self.disparity) & np.all(np.isfinite(self.flow), axis=2)
+        # one isfinite on the sum (NaN or inf in any channel survives it): a reduction over the length-2
+        # channel axis cost 8 ms at native size
+        with np.errstate(invalid="ignore", over="ignore"):
+            finite = np.isfinite(self.flow[..., 0] + self.flow[..., 1] + self.disparity)
+        valid = (self.disparity > 0) & finite
         if self.flow_valid is not None:
             valid &= self.flow_valid
         if self.disparity_valid is not None:
