@@ -50,6 +50,9 @@ class ExactRefinementConfig:
     # unchanged (its noise puts 3 sigma near 1 px). None: the fixed reselect_threshold_px.
     reselect_sigmas: float | None = 3.0
     reselect_min_px: float = 0.25
+    # The re-selections between rounds only choose where the next round's max_points come from, so they test a
+    # random subset of this many usable pixels (None: all); the final mask always tests every usable pixel.
+    reselect_points: int | None = 20000
     weighting: str = "disparity_noise"  # "disparity_noise" (whiten by the noise model) or "uniform"
     flow_noise_px: float = 0.5  # sigma of the flow, pixels (noise model)
     disparity_noise_px: float = 0.5  # sigma of the disparity, pixels (noise model)
@@ -308,28 +311,41 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
                     flow_np[0, pool].astype(f64), flow_np[1, pool].astype(f64))
     chosen = np.flatnonzero(mask_np[pool]) if reselect else np.arange(pool.shape[0])  # positions in pool
 
-    def exact_inliers(Rp: np.ndarray, tp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions in pool of the exact inliers at (Rp, tp), with every pool point's squared residual and
-        inverse depth there."""
-        ru, rv, _, _, iz = base.residuals(base.transform(Rp, tp))
+    probe = None  # positions in pool tested by the intermediate re-selections (None: all)
+    if reselect and config.reselect_points is not None and pool.shape[0] > config.reselect_points:
+        probe = _subsample(np.arange(pool.shape[0]), config.reselect_points, rng)
+        probe_problem = base.subset(probe)
+        probe_index = np.full(pool.shape[0], -1)  # pool position -> index in probe
+        probe_index[probe] = np.arange(probe.shape[0])
+
+    def exact_inliers(Rp: np.ndarray, tp: np.ndarray, final: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions in pool of the exact inliers at (Rp, tp) among all pool points (``final``) or the probe,
+        with the squared residual and inverse depth of each point tested."""
+        tested = None if final or probe is None else probe
+        problem = base if tested is None else probe_problem
+        ru, rv, _, _, iz = problem.residuals(problem.transform(Rp, tp))
         r2 = ru * ru + rv * rv
         threshold = config.reselect_threshold_px
         if config.reselect_sigmas is not None:  # robust noise of the current inliers (chosen: read at call time)
+            current_at = chosen if tested is None else probe_index[chosen]
+            if tested is not None:
+                current_at = current_at[current_at >= 0]
             # the median of an evenly strided sample of at most 8192 inliers: a robust noise estimate does
             # not need all 150k of them (3 ms of median at native size)
-            sample = chosen[::max(1, chosen.shape[0] // 8192)]
+            sample = current_at[::max(1, current_at.shape[0] // 8192)]
             current = r2[sample][iz[sample] > 0]
             if current.size:
                 sigma = math.sqrt(float(np.median(current))) / 1.1774
                 threshold = min(threshold, max(config.reselect_min_px, config.reselect_sigmas * sigma))
-        return np.flatnonzero((iz > 0) & (r2 < threshold * threshold)), r2, iz
+        passed = np.flatnonzero((iz > 0) & (r2 < threshold * threshold))
+        return (passed if tested is None else tested[passed]), r2, iz
 
     R0n, t0n = R0.numpy(), t0.numpy()
     Rp, tp = R0n.T.copy(), -(R0n.T @ t0n)  # the inverse pose maps X (frame t) to X' (frame t+1)
     total_iterations = 0
     for round_ in range(1 + (config.reselect_rounds if reselect else 0)):
         if round_ > 0:
-            candidate = exact_inliers(Rp, tp)[0]
+            candidate = exact_inliers(Rp, tp, final=False)[0]
             if candidate.shape[0] < config.min_points:
                 break
             chosen = candidate
@@ -338,7 +354,7 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
         if not (np.isfinite(Rp).all() and np.isfinite(tp).all()):
             return failure("exact refinement diverged (non-finite pose)")
     if reselect:  # the mask that goes with the final pose, and its residuals
-        candidate, r2_pool, iz_pool = exact_inliers(Rp, tp)
+        candidate, r2_pool, iz_pool = exact_inliers(Rp, tp, final=True)
         if candidate.shape[0] >= config.min_points:
             chosen = candidate
         r2, iz = r2_pool[chosen], iz_pool[chosen]
