@@ -6,8 +6,10 @@ forward-backward check, ``cv2.solvePnPRansac`` on the 3-D/2-D matches, then Leve
 refinement on the RANSAC inliers. A straightforward, honest implementation with standard settings
 (no per-clip tuning); pixel quantities are given at KITTI's native width and scaled with the image.
 
-``OpenCVStereoVO`` has the estimator's surface (``step``, ``config.describe()``, ``frontend.name``),
-so ``egomotion.pipeline.run_sequence`` and the benchmark run it exactly as they run ``Estimator``.
+``OpenCVStereoVO`` has the estimator's surface (``step``, ``measure`` / ``solve``, ``uses_right_image``,
+``config.describe()``, ``frontend.name``), so ``egomotion.pipeline.run_sequence`` and the benchmark run it
+exactly as they run ``Estimator``; its step is not split (``measure`` does it all), so a sequence run overlaps
+only the image decoding with it.
 """
 from __future__ import annotations
 
@@ -55,6 +57,7 @@ class OpenCVStereoVO:
     """GFTT + SGBM depth + KLT + PnP-RANSAC stereo VO with the ``Estimator`` surface."""
 
     name = "opencv-vo"
+    uses_right_image = True
 
     def __init__(self, config: OpenCVVOConfig | None = None) -> None:
         self.config = config or OpenCVVOConfig()
@@ -75,6 +78,14 @@ class OpenCVStereoVO:
             raise ImageError(f"{name}: size {image.shape[1]}x{image.shape[0]} does not match the camera's "
                              f"{camera.width}x{camera.height}")
         return image if self.config.size is None else resize(image, *self.config.size)
+
+    def measure(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Motion:
+        """The whole step (the peer has no separate geometry half); :meth:`solve` passes it on."""
+        return self.step(left_t, right_t, left_t1, camera)
+
+    @staticmethod
+    def solve(motion: Motion) -> Motion:
+        return motion
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Motion:
         """Estimate ``T(t->t+1)`` (pose of camera t+1 in camera t's frame)."""
