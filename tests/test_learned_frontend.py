@@ -116,6 +116,21 @@ def test_left_images_only(checkpoint, frames):
         classical.step(f0.left, None, f1.left, seq.camera)
 
 
+def test_a_frame_prepared_ahead_skips_the_disparity_network(checkpoint, frames):
+    """Estimator.prepare runs the disparity network on a frame before the next one exists (the worker does it
+    between frames); the step then runs only the flow network and gives the identical motion."""
+    _, _, seq = frames
+    estimator = Estimator(make_frontend("learned", checkpoint=str(checkpoint[0])), EstimatorConfig())
+    f0, f1 = seq.frame(0), seq.frame(1)
+    prepared = estimator.prepare(f0.left, f0.right, seq.camera)
+    ahead = estimator.step(f0.left, f0.right, f1.left, seq.camera, prepared=prepared)
+    plain = estimator.step(f0.left, f0.right, f1.left, seq.camera)
+    np.testing.assert_array_equal(ahead.pose, plain.pose)
+    np.testing.assert_array_equal(ahead.depth, plain.depth)
+    assert "disparity" not in ahead.timings_ms and "flow" in ahead.timings_ms and ahead.timings_ms["prepared_ahead"] > 0
+    assert "disparity" in plain.timings_ms
+
+
 def test_errors_are_clear(checkpoint, frames, tmp_path):
     images, cam, _ = frames
     with pytest.raises(ValueError, match="runtime"):

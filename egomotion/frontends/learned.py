@@ -12,6 +12,7 @@ output is always in pixels of the processing size, as the front-end interface re
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -79,46 +80,60 @@ class LearnedFrontend:
             image = image[:, :, None]
         return (image.transpose(2, 0, 1)[None].astype(np.float32) / 255.0)
 
-    def _run(self, image0: np.ndarray, image1: np.ndarray, left: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        timings = {}
+    def _disparity(self, left: np.ndarray) -> np.ndarray:
+        """The disparity network on a (1, C, h, w) input: (1, 2, h, w), network pixels."""
         if self._onnx is not None:
-            t0 = time.perf_counter()
-            disparity = self._onnx.disparity(left)
-            timings["disparity"] = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-            flow = self._onnx.flow(image0, image1)
-            timings["flow"] = (time.perf_counter() - t0) * 1e3
-            return flow, disparity, timings
-        nets = self._networks
-
-        def to_torch(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(a).to(self.device).contiguous(memory_format=self._memory_format)
-
+            return self._onnx.disparity(left)
         with torch.inference_mode():
-            t0 = time.perf_counter()
-            disparity = nets.disparity(to_torch(left))[0].float().cpu().numpy()
-            timings["disparity"] = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-            flow = nets.flow(torch.cat((to_torch(image0), to_torch(image1)), dim=1))[0].float().cpu().numpy()
-            timings["flow"] = (time.perf_counter() - t0) * 1e3
-        return flow, disparity, timings
+            return self._networks.disparity(self._to_torch(left))[0].float().cpu().numpy()
+
+    def _flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:
+        """The flow network on two (1, C, h, w) inputs: (1, 2, h, w), network pixels."""
+        if self._onnx is not None:
+            return self._onnx.flow(image0, image1)
+        with torch.inference_mode():
+            pair = torch.cat((self._to_torch(image0), self._to_torch(image1)), dim=1)
+            return self._networks.flow(pair)[0].float().cpu().numpy()
+
+    def _to_torch(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(self.device).contiguous(memory_format=self._memory_format)
+
+    def prepare(self, left_t: np.ndarray, right_t: np.ndarray | None, camera: Camera) -> PreparedLeft:
+        """The disparity network on a left image ahead of time, for ``predict(..., prepared=...)`` once the
+        next left image exists (``Estimator.prepare`` calls it between frames of a stream)."""
+        started = time.perf_counter()
+        if camera.size != (left_t.shape[1], left_t.shape[0]):
+            raise ImageError(f"camera is {camera.width}x{camera.height} but the images are "
+                             f"{left_t.shape[1]}x{left_t.shape[0]}")
+        tensor = self._tensor(left_t, "left_t")
+        return PreparedLeft(left_t, tensor, self._disparity(tensor), (time.perf_counter() - started) * 1e3)
 
     def predict(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                camera: Camera) -> FrontendOutput:
+                camera: Camera, prepared: PreparedLeft | None = None) -> FrontendOutput:
         """Flow and left disparity in pixels of the input (processing) size; ``right_t`` is not needed by the
-        Monodepth-style disparity network (it may be None) but, when given, is checked for consistency."""
+        Monodepth-style disparity network (it may be None) but, when given, is checked for consistency.
+        ``prepared``: :meth:`prepare` of this very ``left_t`` array (else ignored), whose disparity is used."""
         height, width = left_t.shape[:2]
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
             if image is not None and image.shape[:2] != (height, width):
                 raise ImageError(f"{name}: size {image.shape[1]}x{image.shape[0]} differs from left_t's {width}x{height}")
         if camera.size != (width, height):
             raise ImageError(f"camera is {camera.width}x{camera.height} but the images are {width}x{height}")
+        if prepared is not None and prepared.left is not left_t:
+            prepared = None
         t0 = time.perf_counter()
-        left = self._tensor(left_t, "left_t")
+        left = prepared.tensor if prepared is not None else self._tensor(left_t, "left_t")
         nxt = self._tensor(left_t1, "left_t1")
-        prep = (time.perf_counter() - t0) * 1e3
-        flow, disparity, timings = self._run(left, nxt, left)
-        timings["network_preprocess"] = prep
+        timings = {"network_preprocess": (time.perf_counter() - t0) * 1e3}
+        if prepared is None:
+            t0 = time.perf_counter()
+            disparity = self._disparity(left)
+            timings["disparity"] = (time.perf_counter() - t0) * 1e3
+        else:
+            disparity = prepared.disparity
+        t0 = time.perf_counter()
+        flow = self._flow(left, nxt)
+        timings["flow"] = (time.perf_counter() - t0) * 1e3
         flow = flow[0].transpose(1, 2, 0)  # (h, w, 2)
         disp = disparity[0, 0]
         net_w, net_h = self.input_size
@@ -135,3 +150,13 @@ class LearnedFrontend:
         disparity_valid = (disp > 0) & (xs - disp >= 0)  # the matching right pixel is inside the image
         return FrontendOutput(flow=flow, disparity=disp, flow_valid=flow_valid, disparity_valid=disparity_valid,
                               timings_ms=timings)
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedLeft:
+    """``LearnedFrontend.prepare``'s result: a left image's network input and disparity, computed ahead."""
+
+    left: np.ndarray  # the array it was computed from (predict uses it for this very array only)
+    tensor: np.ndarray
+    disparity: np.ndarray
+    prepare_ms: float
