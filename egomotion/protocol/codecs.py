@@ -6,6 +6,7 @@
 """
 from __future__ import annotations
 
+import os
 import struct
 import threading
 import zlib
@@ -31,7 +32,7 @@ if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
 
 T = TypeVar("T")
 R = TypeVar("R")
-_pair_pool: ThreadPoolExecutor | None = None
+_pair_pool: tuple[int, ThreadPoolExecutor] | None = None  # (pid that made it, pool)
 _pair_pool_lock = threading.Lock()
 
 
@@ -43,9 +44,11 @@ def both(function: Callable[[T], R], first: T, second: T) -> tuple[R, R]:
     the first's before the second's."""
     global _pair_pool
     with _pair_pool_lock:
-        if _pair_pool is None:
-            _pair_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="pair-codec")
-    future = _pair_pool.submit(function, first)
+        # a forked child inherits the pool object but not its threads: it makes its own
+        if _pair_pool is None or _pair_pool[0] != os.getpid():
+            _pair_pool = (os.getpid(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="pair-codec"))
+        pool = _pair_pool[1]
+    future = pool.submit(function, first)
     try:
         second_result = function(second)
     except BaseException:
