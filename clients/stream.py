@@ -34,7 +34,7 @@ import numpy as np
 from egomotion.camera import Camera
 from egomotion.images import read_image, resize
 from egomotion.protocol import ProtocolError, ResultMessage, decode_result, encode_frame, keys
-from egomotion.protocol.codecs import both
+from egomotion.concurrency import both
 from egomotion.settings.streaming import StreamSettings
 
 log = logging.getLogger("egomotion.clients.stream")

@@ -382,19 +382,3 @@ def test_pairing_rules():
     s.observe(3)
     assert "estimator failed" in s.reset_reason(3, cam)
 
-
-def test_pair_codec_works_in_a_forked_child():
-    """codecs.both keeps a helper thread; a child forked after its first use must not wait on the parent's."""
-    import multiprocessing
-
-    image = np.arange(64 * 48, dtype=np.uint8).reshape(48, 64)
-    codecs.both(lambda img: codecs.encode_image(img, "png"), image, image)  # the pool exists in this process
-    context = multiprocessing.get_context("fork")
-    with context.Pool(1) as pool:
-        sizes = pool.apply_async(_encode_pair_sizes, (image,)).get(timeout=30)
-    assert sizes[0] == sizes[1] > 0
-
-
-def _encode_pair_sizes(image):
-    first, second = codecs.both(lambda img: codecs.encode_image(img, "png"), image, image)
-    return len(first), len(second)

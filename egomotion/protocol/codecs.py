@@ -6,12 +6,9 @@
 """
 from __future__ import annotations
 
-import os
 import struct
-import threading
 import zlib
-from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Literal, TypeVar
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -29,33 +26,6 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_PARAMS = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
     _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
-
-T = TypeVar("T")
-R = TypeVar("R")
-_pair_pool: tuple[int, ThreadPoolExecutor] | None = None  # (pid that made it, pool)
-_pair_pool_lock = threading.Lock()
-
-
-def both(function: Callable[[T], R], first: T, second: T) -> tuple[R, R]:
-    """``(function(first), function(second))``, the first on a helper thread while the second runs here.
-
-    For the two images of a stereo pair: OpenCV's codecs and resize release the GIL, so the pair costs
-    about one image's time (~0.6 ms saved per PNG pair at 448x128). An exception from either is raised,
-    the first's before the second's."""
-    global _pair_pool
-    with _pair_pool_lock:
-        # a forked child inherits the pool object but not its threads: it makes its own
-        if _pair_pool is None or _pair_pool[0] != os.getpid():
-            _pair_pool = (os.getpid(), ThreadPoolExecutor(max_workers=2, thread_name_prefix="pair-codec"))
-        pool = _pair_pool[1]
-    future = pool.submit(function, first)
-    try:
-        second_result = function(second)
-    except BaseException:
-        future.result()  # the first's error, if it has one, takes precedence
-        raise
-    return future.result(), second_result
-
 
 def encode_image(image: np.ndarray, encoding: str = "png", jpeg_quality: int = 95, png_level: int = 1) -> bytes:
     """Encode a ``uint8`` HxW (grey) or HxWx3 (RGB) image."""

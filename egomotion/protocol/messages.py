@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from ..camera import CalibrationError, Camera
 from ..images import ImageError, normalize_image
+from ..concurrency import both
 from . import codecs, envelope
 from .errors import ProtocolError
 from .keys import ID_PATTERN
@@ -193,7 +194,7 @@ def encode_frame(
         **{name: ImageInfo(encoding=encoding, width=img.shape[1], height=img.shape[0],
                            channels=1 if img.ndim == 2 else 3, blob=name) for name, img in images.items()},
     )
-    encoded = codecs.both(lambda img: codecs.encode_image(img, encoding, jpeg_quality=jpeg_quality), left, right)
+    encoded = both(lambda img: codecs.encode_image(img, encoding, jpeg_quality=jpeg_quality), left, right)
     blobs = dict(zip(images, encoded))
     return envelope.pack(header.model_dump(mode="json"), blobs)
 
@@ -229,7 +230,7 @@ def decode_frame(payload: bytes, limits: FrameLimits | None = None) -> Frame:
         info: ImageInfo = getattr(header, name)
         return codecs.decode_image(env.blobs[info.blob], info.encoding, info.width, info.height, info.channels, name)
 
-    left, right = codecs.both(decode, "left", "right")  # a bad left image is reported before a bad right one
+    left, right = both(decode, "left", "right")  # a bad left image is reported before a bad right one
     if left.shape != right.shape:
         raise ProtocolError("wrong_shape", f"left is {header.left.width}x{header.left.height}x{header.left.channels}, "
                                            f"right is {header.right.width}x{header.right.height}x{header.right.channels}")
