@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
+from ..concurrency import concurrently
 from ..images import ImageError, normalize_image, to_gray
 from .base import FrontendOutput
 
@@ -63,6 +64,7 @@ class ClassicalConfig:
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
     border: float = 60.0
+    concurrent: bool = True  # SGBM and DIS of a pair on two threads (same result)
 
     def __post_init__(self) -> None:
         if self.sgbm_mode not in SGBM_MODES:
@@ -217,19 +219,32 @@ class ClassicalFrontend:
         timings: dict[str, float] = {}
         if prepared is None:
             grey = self._grey((left_t, right_t, left_t1), ("left_t", "right_t", "left_t1"), camera)
-            timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
-            t0 = time.perf_counter()
-            disparity, disparity_valid = self.disparity(grey[0], grey[1])
-            timings["disparity"] = (time.perf_counter() - t0) * 1e3
         else:
             grey = [prepared.grey_left, None, *self._grey((prepared.grey_left, left_t1), ("left_t", "left_t1"), camera)[1:]]
-            timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
-            disparity, disparity_valid = prepared.disparity, prepared.valid
+        timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
         height, width = grey[0].shape
-        t0 = time.perf_counter()
-        flow, flow_valid = self.flow(grey[0], grey[2])
-        flow_valid &= self.border_mask(height, width)
-        timings["flow"] = (time.perf_counter() - t0) * 1e3
+
+        def timed_disparity() -> tuple[np.ndarray, np.ndarray]:
+            t0 = time.perf_counter()
+            result = self.disparity(grey[0], grey[1])
+            timings["disparity"] = (time.perf_counter() - t0) * 1e3
+            return result
+
+        def timed_flow() -> tuple[np.ndarray, np.ndarray]:
+            t0 = time.perf_counter()
+            flow, valid = self.flow(grey[0], grey[2])
+            valid &= self.border_mask(height, width)
+            timings["flow"] = (time.perf_counter() - t0) * 1e3
+            return flow, valid
+
+        if prepared is not None:
+            (disparity, disparity_valid), (flow, flow_valid) = (prepared.disparity, prepared.valid), timed_flow()
+        elif self.config.concurrent:
+            # SGBM on a helper thread while DIS runs here: at native size the front end was the pipeline's
+            # slowest stage with a core to spare (docs/benchmarks.md, "Speed")
+            (disparity, disparity_valid), (flow, flow_valid) = concurrently(timed_disparity, timed_flow)
+        else:
+            (disparity, disparity_valid), (flow, flow_valid) = timed_disparity(), timed_flow()
         return FrontendOutput(flow=flow, disparity=disparity, flow_valid=flow_valid,
                               disparity_valid=disparity_valid, timings_ms=timings)
 
