@@ -63,13 +63,17 @@ class EstimatorOptions(BaseModel):
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
-    # One thread per library: a sequence runs decoding, the front end and the geometry on three threads at once
+    # One thread per library (torch, OpenCV, BLAS): a sequence runs decoding, the front end and the geometry on three threads at once
     # (egomotion.pipeline.estimate_sequence), and on 2 cores single-threaded stages measured fastest (448x128:
     # 33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md). Both are process-wide settings.
     torch_threads: int | None = Field(default=1, ge=1,
                                       description="torch intra-op threads, set when building (None: torch's default)")
     opencv_threads: int | None = Field(default=1, ge=0,
                                        description="OpenCV threads, set when building (None: OpenCV's default)")
+    # numpy's OpenBLAS threads spin after each matmul of the exact refinement: at native size they burned 0.4 of
+    # a core (CPU a frame 351 -> 224 ms with one thread, same motions)
+    blas_threads: int | None = Field(default=1, ge=1,
+                                     description="BLAS (OpenBLAS/MKL) threads, set when building (None: the library's default)")
 
     @field_validator("size")
     @classmethod
@@ -155,6 +159,10 @@ class EstimatorOptions(BaseModel):
             import cv2
 
             cv2.setNumThreads(self.opencv_threads)
+        if self.blas_threads is not None:
+            from threadpoolctl import threadpool_limits
+
+            threadpool_limits(limits=self.blas_threads, user_api="blas")
         config = EstimatorConfig(
             size=parse_size(self.size),
             ransac=RansacConfig(hypotheses=self.hypotheses, threshold_px=self.threshold, seed=self.seed),

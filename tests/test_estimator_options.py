@@ -120,10 +120,31 @@ def test_torch_threads_are_set_when_building():
         EstimatorOptions(torch_threads=wanted).build()
         assert torch.get_num_threads() == wanted
         torch.set_num_threads(before)
-        EstimatorOptions().build()  # None leaves torch's setting alone
+        EstimatorOptions(torch_threads=None).build()  # None leaves torch's setting alone
         assert torch.get_num_threads() == before
     finally:
         torch.set_num_threads(before)
+
+
+def test_opencv_and_blas_threads_are_set_when_building():
+    """One thread each by default (the overlapped sequence stages); None leaves the library's setting alone."""
+    import cv2
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> set[int]:
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    before_cv, saved_blas = cv2.getNumThreads(), threadpool_limits(limits=None)
+    try:
+        cv2.setNumThreads(2)
+        threadpool_limits(limits=2, user_api="blas")
+        EstimatorOptions(opencv_threads=None, blas_threads=None).build()
+        assert cv2.getNumThreads() == 2 and blas_threads() == {2}
+        EstimatorOptions().build()
+        assert cv2.getNumThreads() == 1 and blas_threads() == {1}
+    finally:
+        cv2.setNumThreads(before_cv)
+        saved_blas.restore_original_limits()
 
 
 def test_model_dump_round_trips_through_json():

@@ -11,7 +11,7 @@ from . import CommandParsers, UserError, output_folder
 
 def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -> None:
     """Flags of ``egomotion.estimator_options.EstimatorOptions`` (run, worker, report, submit; defaults are the
-    model's). ``local=False`` leaves out where the Estimator runs (--device, --torch-threads, --opencv-threads): for ``submit``,
+    model's). ``local=False`` leaves out where the Estimator runs (--device, --torch-threads, --opencv-threads, --blas-threads): for ``submit``,
     whose Estimator is the server's."""
     from ..estimator_options import DEVICE_HELP, EstimatorOptions
 
@@ -34,6 +34,8 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
                             help=f"torch intra-op threads (default {default['torch_threads']})")
         parser.add_argument("--opencv-threads", type=int, default=default["opencv_threads"],
                             help=f"OpenCV threads, 0 = OpenCV's sequential mode (default {default['opencv_threads']})")
+        parser.add_argument("--blas-threads", type=int, default=default["blas_threads"],
+                            help=f"BLAS threads of numpy (default {default['blas_threads']})")
 
 
 def parse_lengths(text: str) -> list[float]:

@@ -55,6 +55,8 @@ class WorkerSettings(StreamingZenohSettings):
                                       description="torch intra-op threads of the worker (unset: torch's default)")
     opencv_threads: int | None = Field(default=1, ge=0,
                                        description="OpenCV threads of the worker (unset: OpenCV's default)")
+    blas_threads: int | None = Field(default=1, ge=1,
+                                     description="BLAS threads of the worker's numpy (unset: the library's default)")
     behind_policy: Literal["newest", "queue"] = Field(
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
