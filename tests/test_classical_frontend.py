@@ -130,6 +130,18 @@ def test_grey_and_rgb_give_the_same_result(sample_root, frontend):
     np.testing.assert_array_equal(grey.flow, rgb.flow)
 
 
+def test_concurrent_stages_give_the_sequential_result(sample_root):
+    """SGBM, forward and backward DIS on three threads (the default) change nothing in the output."""
+    left = read_image(sample_root / "sequences/06/image_0/000000.png")
+    right = read_image(sample_root / "sequences/06/image_1/000000.png")
+    nxt = read_image(sample_root / "sequences/06/image_0/000001.png")
+    camera = dummy_camera(left.shape[1], left.shape[0])
+    concurrent = ClassicalFrontend().predict(left, right, nxt, camera)
+    sequential = ClassicalFrontend(concurrent=False).predict(left, right, nxt, camera)
+    for name in ("flow", "disparity", "flow_valid", "disparity_valid"):
+        np.testing.assert_array_equal(getattr(concurrent, name), getattr(sequential, name))
+
+
 def test_bad_input_raises_a_clear_image_error(frontend):
     camera = dummy_camera(64, 48)
     good = np.random.default_rng(0).integers(0, 255, (48, 64), dtype=np.uint8)

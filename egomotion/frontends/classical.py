@@ -64,7 +64,7 @@ class ClassicalConfig:
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
     border: float = 60.0
-    concurrent: bool = True  # SGBM and DIS of a pair on two threads (same result)
+    concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
         if self.sgbm_mode not in SGBM_MODES:
@@ -100,7 +100,7 @@ class ClassicalFrontend:
         self.config = ClassicalConfig(**{**asdict(base), **overrides}) if overrides else base
         self.model_id = self.config.model_id()
         self._matchers: dict[int, tuple[cv2.StereoSGBM, int]] = {}
-        self._dis: dict[int, cv2.DISOpticalFlow] = {}
+        self._dis: dict[tuple[int, str], cv2.DISOpticalFlow] = {}
         self._grids_size: tuple[int, int] | None = None
         self._grids: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
 
@@ -130,13 +130,14 @@ class ClassicalFrontend:
             scale += 1
         return scale
 
-    def _flow_engine(self, width: int) -> cv2.DISOpticalFlow:
-        finest = self.dis_finest_scale(width)
-        if finest not in self._dis:
+    def _flow_engine(self, width: int, direction: str = "forward") -> cv2.DISOpticalFlow:
+        """The DIS engine for this width, one per direction so forward and backward may run at once."""
+        key = (self.dis_finest_scale(width), direction)
+        if key not in self._dis:
             engine = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.dis_preset])
-            engine.setFinestScale(finest)
-            self._dis[finest] = engine
-        return self._dis[finest]
+            engine.setFinestScale(key[0])
+            self._dis[key] = engine
+        return self._dis[key]
 
     def _grid(self, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinate maps (float32), cached per size."""
@@ -165,13 +166,19 @@ class ClassicalFrontend:
         """DIS flow t->t+1 (float32 HxWx2, px) and its validity mask: the flow stays inside the image and,
         unless ``fb_threshold`` is 0, the backward flow at the target brings it back within the threshold."""
         height, width = left_t.shape
-        engine = self._flow_engine(width)
-        forward = engine.calc(left_t, left_t1, None)
+        forward_engine = self._flow_engine(width, "forward")
+        check = self.config.fb_threshold > 0
+        if check and self.config.concurrent:  # the backward pass on a helper thread while the forward runs here
+            backward_engine = self._flow_engine(width, "backward")
+            backward, forward = concurrently(lambda: backward_engine.calc(left_t1, left_t, None),
+                                             lambda: forward_engine.calc(left_t, left_t1, None))
+        else:
+            forward = forward_engine.calc(left_t, left_t1, None)
+            backward = self._flow_engine(width, "backward").calc(left_t1, left_t, None) if check else None
         grid_x, grid_y = self._grid(height, width)
         map_x, map_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
         valid = (map_x >= 0) & (map_x <= width - 1) & (map_y >= 0) & (map_y <= height - 1)
-        if self.config.fb_threshold > 0:
-            backward = engine.calc(left_t1, left_t, None)
+        if backward is not None:
             back_at = cv2.remap(backward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             error = cv2.magnitude(forward[..., 0] + back_at[..., 0], forward[..., 1] + back_at[..., 1])
             # the bound never drops below 0.25 px: DIS's own precision at small sizes
@@ -240,8 +247,9 @@ class ClassicalFrontend:
         if prepared is not None:
             (disparity, disparity_valid), (flow, flow_valid) = (prepared.disparity, prepared.valid), timed_flow()
         elif self.config.concurrent:
-            # SGBM on a helper thread while DIS runs here: at native size the front end was the pipeline's
-            # slowest stage with a core to spare (docs/benchmarks.md, "Speed")
+            # SGBM on a helper thread while DIS (itself two threads) runs here: at native size the front end
+            # was the pipeline's slowest stage with a core to spare, and a single step's latency drops by a
+            # third (docs/benchmarks.md, "Speed")
             (disparity, disparity_valid), (flow, flow_valid) = concurrently(timed_disparity, timed_flow)
         else:
             (disparity, disparity_valid), (flow, flow_valid) = timed_disparity(), timed_flow()
