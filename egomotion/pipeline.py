@@ -64,7 +64,7 @@ def estimate_sequence(
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
 
-    Three stages run at once, each on its own thread: decoding frame i+2 (PNG decoding releases the GIL;
+    Three stages run at once, each on its own thread: decoding frame i+3 (PNG decoding releases the GIL;
     ~8 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
     GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). The motions
     are exactly those of calling ``estimator.step`` pair by pair; ``overlap=False`` does just that (one
