@@ -248,8 +248,8 @@ class ClassicalFrontend:
             (disparity, disparity_valid), (flow, flow_valid) = (prepared.disparity, prepared.valid), timed_flow()
         elif self.config.concurrent:
             # SGBM on a helper thread while DIS (itself two threads) runs here: at native size the front end
-            # was the pipeline's slowest stage with a core to spare, and a single step's latency drops by a
-            # third (docs/benchmarks.md, "Speed")
+            # was the pipeline's slowest stage with a core to spare, and a single 448x128 step takes ~32
+            # instead of ~40 ms (docs/benchmarks.md, "Speed")
             (disparity, disparity_valid), (flow, flow_valid) = concurrently(timed_disparity, timed_flow)
         else:
             (disparity, disparity_valid), (flow, flow_valid) = timed_disparity(), timed_flow()
