@@ -192,7 +192,10 @@ class Estimator:
             ransac_config = replace(ransac_config, refit_iterations=0)
         if (not self.config.linear_only and ransac_config.max_points is None
                 and self.config.search_points_before_exact is not None):
-            ransac_config = replace(ransac_config, max_points=self.config.search_points_before_exact)
+            # the exact refinement re-selects its inliers among all valid pixels: RANSAC tests its own only on
+            # the searched ones (and again on all, below, in the rare case the refinement fails)
+            ransac_config = replace(ransac_config, max_points=self.config.search_points_before_exact,
+                                    test_all_points=False)
         result = ransac_motion_field(flow, disparity, cam, valid=valid, config=ransac_config)
         timings["ransac"] = (time.perf_counter() - t0) * 1e3
         if not result.ok:
@@ -210,6 +213,10 @@ class Estimator:
             if refined.ok:
                 rotation, translation = refined.rotation.numpy(), refined.translation.numpy()
                 mask = refined.inlier_mask
+            elif not ransac_config.test_all_points:  # the linear estimate stays: its mask over all valid pixels
+                full = ransac_motion_field(flow, disparity, cam, valid=valid,
+                                           config=replace(ransac_config, test_all_points=True))
+                mask = full.inlier_mask if full.ok else mask
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rotation, translation
         mask_np = mask.numpy().astype(bool)

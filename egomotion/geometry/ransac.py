@@ -46,6 +46,10 @@ class RansacConfig:
     max_condition: float = 1e6  # minimal 6x6 systems worse conditioned (after column scaling) are skipped
     oversample: float = 1.5  # draw this many times `hypotheses` samples so skipped ones are replaced
     chunk_points: int = 4096  # points per scoring block (keeps the K x chunk block in cache)
+    # False (with max_points): the final inliers are tested on the searched points only, and the mask marks the
+    # inliers among them. For a caller that re-selects inliers itself (the estimator before exact refinement):
+    # testing all 200k pixels of a native frame cost 5 ms there for nothing.
+    test_all_points: bool = True
 
     def __post_init__(self) -> None:
         if self.hypotheses < 1:
@@ -292,11 +296,12 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
             clean.extend((torch.where(usable, flow, 0.0)[None], torch.where(usable, disparity, 0.0)[None, None]))
         clean_flow, clean_disparity = clean
         image_mask = torch.zeros(height * width, dtype=torch.bool)
-        image_mask[index[inliers]] = True
+        image_mask[tested[inliers]] = True
         return masked_least_squares(clean_flow, clean_disparity, image_mask.view(1, 1, height, width), k,
                                     finite=True)[0]
 
     n_search = num_valid
+    tested = index  # the pixels whose final inlier test the mask holds
     if config.max_points is not None and num_valid > config.max_points:
         # max_points draws with replacement, duplicates dropped (a bool mask: no full permutation, which
         # costs 1.5 ms for 200k points), so about max_points distinct points in image order
@@ -305,7 +310,11 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
         search = np.flatnonzero(drawn.numpy())
         n_search = search.shape[0]
         points = _Points(index_np[search], flow_np, disparity_np, camera, width)
-        pixels = _ValidPixels(index_np, flow_np, disparity_np, camera, width)
+        if config.test_all_points:
+            pixels = _ValidPixels(index_np, flow_np, disparity_np, camera, width)
+        else:
+            tested = torch.from_numpy(index_np[search])
+            pixels = _ValidPixels(index_np[search], flow_np, disparity_np, camera, width, points=points)
     else:
         points = _Points(index_np, flow_np, disparity_np, camera, width)
         pixels = _ValidPixels(index_np, flow_np, disparity_np, camera, width, points=points)
@@ -326,7 +335,7 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
     inliers = pixels.squared_residuals(best) < thr2
     if int(inliers.sum()) < config.min_inliers:
         return RansacResult.failure(
-            f"best hypothesis has only {int(inliers.sum())} inliers of {num_valid} valid pixels "
+            f"best hypothesis has only {int(inliers.sum())} inliers of {tested.numel()} valid pixels tested "
             f"(need {config.min_inliers}); flow and disparity disagree with any rigid motion",
             shape, num_valid, theta.shape[0])
     for _ in range(config.refit_iterations):
@@ -342,7 +351,7 @@ def ransac_motion_field(flow: torch.Tensor, disparity: torch.Tensor, camera: Cam
             break
 
     mask = torch.zeros(height * width, dtype=torch.bool)
-    mask[index[inliers]] = True
+    mask[tested[inliers]] = True
     best = best.double()
     return RansacResult(True, None, best[:3].clone(), best[3:].clone(), mask.reshape(shape), int(inliers.sum()),
                         num_valid, theta.shape[0])
