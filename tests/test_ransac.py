@@ -85,6 +85,20 @@ def test_subsampled_search_and_msac_still_recover_and_mask_every_pixel(frame):
         assert result.num_inliers > 0.6 * float(valid.sum())
 
 
+def test_testing_only_the_searched_points_keeps_the_estimate(frame):
+    """test_all_points=False (what the estimator asks for before exact refinement): the same hypotheses and
+    best motion, and a mask that holds only inliers among the searched points."""
+    flow, disparity, valid, v, w, moving, injected = _model_flow_scene(frame, seed=1)
+    everywhere = ransac_motion_field(flow, disparity, frame.camera, valid=valid,
+                                     config=RansacConfig(max_points=5000, refit_iterations=0))
+    searched = ransac_motion_field(flow, disparity, frame.camera, valid=valid,
+                                   config=RansacConfig(max_points=5000, refit_iterations=0, test_all_points=False))
+    assert searched.ok and everywhere.ok
+    assert torch.equal(searched.v, everywhere.v) and torch.equal(searched.w, everywhere.w)
+    assert 0.6 * 5000 * 0.7 < searched.num_inliers <= 5000 < everywhere.num_inliers
+    assert bool((searched.inlier_mask <= everywhere.inlier_mask).all())  # a subset of the full test
+
+
 def test_seeded_ransac_is_deterministic(frame):
     flow, disparity, valid, *_ = _model_flow_scene(frame, outlier_fraction=0.5, noise_px=0.3, seed=2)
     config = RansacConfig(hypotheses=20, seed=123, refit_iterations=0)
