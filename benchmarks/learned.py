@@ -162,9 +162,9 @@ def main(argv: list[str] | None = None) -> None:
     data = Path(args.data_root) / "kitti_odom_06_stereo_f000-050"
     print(f"{machine_description()}; load average {os.getloadavg()[0]:.2f}")
     bench_inference(args.repeats)
-    bench_pipeline(data, args.frames)
-    if not args.skip_train:
+    if not args.skip_train:  # before the pipeline, whose EstimatorOptions set one thread per stage
         bench_training(data, max(3, args.repeats // 2))
+    bench_pipeline(data, args.frames)
 
 
 if __name__ == "__main__":
