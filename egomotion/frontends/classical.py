@@ -32,7 +32,9 @@ DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DI
 class ClassicalConfig:
     """Parameters of the classical front end (pixel quantities at ``REFERENCE_WIDTH``, scaled with the width).
 
-    Disparity (StereoSGBM, 3-way): ``max_disparity`` covers objects down to ~3 m on KITTI (fx*b = 386 px m);
+    Disparity (StereoSGBM, 3-way): ``max_disparity`` (96 at 1241 px) covers objects down to ~4 m on KITTI
+    (fx*b = 386 px m; at 448x128 the rounding to 16 gives 48 levels, ~2.9 m); 128 (~3 m native) measured the
+    same pooled t_rel over 4 RANSAC seeds (2.138 against 2.130 %) for 15-20 % more native time (docs/benchmarks.md);
     ``block_size`` 5 at every size (3 and 7 measured the same on KITTI 06/00); ``p1``/``p2`` are OpenCV's
     recommended 8 and 32 times the window area; ``uniqueness``, ``speckle_*`` and ``disp12_max_diff`` (SGBM's
     built-in left-right check) reject ambiguous, isolated and left-right inconsistent matches. The images are
@@ -51,7 +53,7 @@ class ClassicalConfig:
     """
 
     sgbm_mode: str = "3way"
-    max_disparity: float = 128.0
+    max_disparity: float = 96.0
     block_size: int = 5
     p1_factor: int = 8
     p2_factor: int = 32
