@@ -5,9 +5,9 @@ on the same frames in the same run.
 
 For each mode (frames sent at 448x128 and processed at 448x128; native KITTI frames processed natively):
 1. lockstep: a worker subprocess (``egomotion worker``) behind an embedded router; the vehicle (``VehicleClient``)
-   sends the next frame when the previous answer arrived. The offline reference ``Estimator.step`` runs the same
-   pairs in this process in a pass just before and one just after (the worker idle then; not interleaved, since the
-   worker prepares each next step between frames). End-to-end latency = ``send()`` called -> result
+   sends the next frame when the previous answer arrived. Just before each frame is sent, the offline reference
+   ``Estimator.step`` runs the same pair in this process, after a wait that lets the worker finish preparing its
+   next step (so both see the same CPU phase and neither shares it). End-to-end latency = ``send()`` called -> result
    received, so it includes PNG encoding, zenoh both ways, decoding, the estimator and the result codecs;
 2. paced: the same frames at ``--rate`` Hz (default policy: skip to the newest frame when behind).
 Also the raw zenoh figure: one-way time of a 1.4 MiB payload through the router.
@@ -119,34 +119,32 @@ def warm_up(endpoint: str, camera, frames, send_size) -> None:
             client.request(frame.left, frame.right)
 
 
-def offline_pass(estimator, camera, frames) -> list[float]:
-    """The offline Estimator's time (ms) for each consecutive pair, one after the other (no worker running)."""
-    return [timed_step(estimator, camera, a, b) for a, b in zip(frames, frames[1:])]
-
-
-def add_offline(run: dict, offline_times: list[float]) -> None:
-    """Add the offline Estimator's times of the same pairs to a lockstep ``run``, and e2e / offline per pair.
-
-    The offline passes run on their own, just before and after the streamed one, not interleaved with its frames:
-    the worker prepares the next step between frames (``prepare_ahead``) and would share the CPU with them."""
-    run["offline_ms"] = percentiles(offline_times)
-    ratios = [latency / t for latency, t in zip(run.pop("pair_latency_ms"), offline_times) if latency is not None]
-    run["e2e_over_offline_p50"] = float(np.median(ratios)) if ratios else None
-
-
-def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, vehicle: str) -> dict:
+def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, vehicle: str,
+               offline=None) -> dict:
     """One pass over the frames as a new vehicle; lockstep when ``rate`` is None. The first frame (it only starts
-    the pairing) is left out of the figures."""
+    the pairing) is left out of the figures.
+
+    With ``offline`` (lockstep only) the offline Estimator runs the same pair just before each frame is sent, so
+    that both see the same phase of a drifting CPU. Before it, the benchmark waits 1.5x the previous offline
+    time: the worker prepares the next step between frames (``prepare_ahead``) and must be idle again, or the
+    offline step would share the CPU with it. Neither wait nor offline step counts in the streamed figures."""
     from clients.stream import ResultTimeout, VehicleClient
     from egomotion.settings.streaming import StreamSettings
 
     settings = StreamSettings(zenoh_connect=[endpoint], result_timeout_s=120)
     results = {}
+    offline_times: list[float] = []
+    aside = 0.0  # seconds spent on offline steps and waits, taken out of the streamed wall time
     with VehicleClient(vehicle, camera, settings, send_size=send_size) as client:
         client.wait_for_worker(120)
         started = time.perf_counter()
         if rate is None:
-            for frame in frames:
+            for i, frame in enumerate(frames):
+                if offline is not None and i > 0:
+                    t0 = time.perf_counter()
+                    time.sleep(0.01 + 1.5e-3 * (offline_times[-1] if offline_times else 100.0))
+                    offline_times.append(timed_step(offline, camera, frames[i - 1], frame))
+                    aside += time.perf_counter() - t0
                 result = client.request(frame.left, frame.right)
                 results[result.seq] = result
         else:
@@ -161,12 +159,13 @@ def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, veh
                     results[seq] = client.result(seq, timeout=120)
                 except ResultTimeout:
                     pass
-        wall = time.perf_counter() - started
+        wall = time.perf_counter() - started - aside
     ordered = [results[s] for s in sorted(results)]
     answered = ordered[1:]
     latencies = [r.latency_s * 1e3 for r in answered if r.latency_s is not None and r.status in ("ok", "no_estimate")]
+    ratios = [r.latency_s * 1e3 / t for r, t in zip(answered, offline_times) if r.latency_s is not None]
     return {
-        "pair_latency_ms": [None if r.latency_s is None else r.latency_s * 1e3 for r in answered],
+        "offline_ms": percentiles(offline_times), "e2e_over_offline_p50": float(np.median(ratios)) if ratios else None,
         "frames": len(frames), "wall_s": wall, "frames_per_s": len(frames) / wall,
         "estimated": sum(r.status in ("ok", "no_estimate") for r in answered),
         "skipped": sum(r.status == "skipped" for r in answered), "errors": sum(r.status == "error" for r in answered),
@@ -186,11 +185,7 @@ def bench_mode(mode: str, endpoint: str, camera, frames, args) -> dict:
     worker = start_worker(endpoint, size, args)
     try:
         warm_up(endpoint, camera, frames, send_size)
-        before = offline_pass(estimator, camera, frames)
-        lockstep = stream_run(endpoint, camera, frames, send_size, None, f"bench-{mode}-lockstep")
-        after = offline_pass(estimator, camera, frames)
-        # per pair, the mean of the passes just before and just after the streamed one
-        add_offline(lockstep, [(a + b) / 2 for a, b in zip(before, after)])
+        lockstep = stream_run(endpoint, camera, frames, send_size, None, f"bench-{mode}-lockstep", estimator)
         paced = stream_run(endpoint, camera, frames, send_size, args.rate, f"bench-{mode}-paced")
     finally:
         worker.terminate()
