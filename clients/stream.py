@@ -164,8 +164,7 @@ class FramePublisher(_SessionOwner):
         super().__init__(settings, session)
         self.key = keys.frames_key(self.vehicle_id)
         # BLOCK: a frame is never dropped by a full local queue; a slow worker skips frames instead (and says so).
-        self._publisher = self.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                         express=True)
+        self._publisher = self.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._token = self.session.liveliness().declare_token(keys.vehicle_token_key(self.vehicle_id))
         self._seq = 0
         self._lock = threading.Lock()

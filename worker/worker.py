@@ -457,8 +457,7 @@ class Worker:
         pair = self._publishers.get(vehicle)
         if pair is None:
             # BLOCK: a result is never dropped by a full queue (results are small; the vehicle paces frames).
-            pair = tuple(self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                         express=True)
+            pair = tuple(self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                          for key in (keys.motion_key(vehicle), keys.errors_key(vehicle)))
             self._publishers[vehicle] = pair
         return pair
