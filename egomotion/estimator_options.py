@@ -50,7 +50,25 @@ def check_device(value: str) -> str:
     return value
 
 
-class EstimatorOptions(BaseModel):
+class StageThreads(BaseModel):
+    """How many threads torch, OpenCV and BLAS may use: set by ``EstimatorOptions.build()`` (process-wide).
+
+    One each by default: a sequence runs decoding, the front end and the geometry on three threads at once
+    (``egomotion.pipeline.estimate_sequence``), and on 2 cores single-threaded stages measured fastest (448x128:
+    33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md); in the worker, torch's and numpy's
+    OpenBLAS threads otherwise kept spinning after each op on the core the zenoh and codec threads need (numpy's
+    BLAS at native size: 0.4 of a core, CPU a frame 351 -> 224 ms). ``WorkerSettings`` has the same fields.
+    """
+
+    torch_threads: int | None = Field(default=1, ge=1,
+                                      description="torch intra-op threads, set when building (None: torch's default)")
+    opencv_threads: int | None = Field(default=1, ge=0,
+                                       description="OpenCV threads, set when building (None: OpenCV's default)")
+    blas_threads: int | None = Field(default=1, ge=1,
+                                     description="BLAS (OpenBLAS/MKL) threads, set when building (None: the library's default)")
+
+
+class EstimatorOptions(StageThreads):
     """Front end, processing size, RANSAC and refinement settings, and where the networks run."""
 
     model_config = ConfigDict(extra="forbid")
@@ -63,17 +81,6 @@ class EstimatorOptions(BaseModel):
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
-    # One thread per library (torch, OpenCV, BLAS): a sequence runs decoding, the front end and the geometry on three threads at once
-    # (egomotion.pipeline.estimate_sequence), and on 2 cores single-threaded stages measured fastest (448x128:
-    # 33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md). Both are process-wide settings.
-    torch_threads: int | None = Field(default=1, ge=1,
-                                      description="torch intra-op threads, set when building (None: torch's default)")
-    opencv_threads: int | None = Field(default=1, ge=0,
-                                       description="OpenCV threads, set when building (None: OpenCV's default)")
-    # numpy's OpenBLAS threads spin after each matmul of the exact refinement: at native size they burned 0.4 of
-    # a core (CPU a frame 351 -> 224 ms with one thread, same motions)
-    blas_threads: int | None = Field(default=1, ge=1,
-                                     description="BLAS (OpenBLAS/MKL) threads, set when building (None: the library's default)")
 
     @field_validator("size")
     @classmethod

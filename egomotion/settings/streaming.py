@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from ..estimator_options import DEVICE_HELP, check_device, parse_size
+from ..estimator_options import DEVICE_HELP, StageThreads, check_device, parse_size
 from ..protocol.keys import ID_PATTERN
 from . import ZenohSettings
 
@@ -37,7 +37,7 @@ class StreamingZenohSettings(ZenohSettings):
                                   description="keep retrying to reach the router this long at start (0: fail at once)")
 
 
-class WorkerSettings(StreamingZenohSettings):
+class WorkerSettings(StreamingZenohSettings, StageThreads):
     """``egomotion worker``: which estimator to serve and how to treat slow or bad input."""
 
     worker_id: str | None = Field(default=None, description="unique id (default: host-pid-random)")
@@ -49,14 +49,6 @@ class WorkerSettings(StreamingZenohSettings):
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int = Field(default=0, description="RANSAC seed")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
-    # One thread each, as EstimatorOptions: with torch's default (all cores) its OpenMP threads keep spinning
-    # after every op, on the core that the zenoh and codec threads need (docs/streaming.md).
-    torch_threads: int | None = Field(default=1, ge=1,
-                                      description="torch intra-op threads of the worker (unset: torch's default)")
-    opencv_threads: int | None = Field(default=1, ge=0,
-                                       description="OpenCV threads of the worker (unset: OpenCV's default)")
-    blas_threads: int | None = Field(default=1, ge=1,
-                                     description="BLAS threads of the worker's numpy (unset: the library's default)")
     behind_policy: Literal["newest", "queue"] = Field(
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
