@@ -102,6 +102,14 @@ class Estimator:
             image = resize(image, *self.config.size)
         return image
 
+    def _prepare_right(self, right: np.ndarray | None, camera: Camera) -> np.ndarray | None:
+        """``right_t`` prepared, or None when the front end ignores it (then it is not resized and may be None)."""
+        if not self.uses_right_image:
+            return None
+        if right is None:
+            raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
+        return self._prepare(right, "right_t", camera)
+
     def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
              prepared: PreparedFrame | None = None) -> Motion:
         """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``: see
@@ -120,10 +128,7 @@ class Estimator:
         the next frame's step skips that work (``step(..., prepared=...)``; the motion is identical)."""
         started = time.perf_counter()
         cam = self.processing_camera(camera)
-        if right is None and self.uses_right_image:
-            raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
-        images = (self._prepare(left, "left_t", camera),
-                  self._prepare(right, "right_t", camera) if self.uses_right_image else None)
+        images = (self._prepare(left, "left_t", camera), self._prepare_right(right, camera))
         prepare = getattr(self.frontend, "prepare", None)
         state = prepare(images[0], images[1], cam) if prepare is not None else None
         return PreparedFrame(left, right, camera, images, state, (time.perf_counter() - started) * 1e3)
@@ -141,8 +146,6 @@ class Estimator:
         cam = self.processing_camera(camera)
         if prepared is not None and not prepared.belongs_to(left_t, right_t, camera):
             prepared = None
-        if right_t is None and self.uses_right_image:
-            raise ImageError(f"right_t: the {self.frontend.name} front end needs the right image")
         cached = self._last_left_t1
         if prepared is not None:
             prepared_left_t, prepared_right_t = prepared.images
@@ -152,8 +155,7 @@ class Estimator:
                 prepared_left_t = cached[2]
             else:
                 prepared_left_t = self._prepare(left_t, "left_t", camera)
-            # a right image the front end ignores is not resized (it may be None)
-            prepared_right_t = self._prepare(right_t, "right_t", camera) if self.uses_right_image else None
+            prepared_right_t = self._prepare_right(right_t, camera)
         images = [prepared_left_t, prepared_right_t, self._prepare(left_t1, "left_t1", camera)]
         self._last_left_t1 = None
         if isinstance(left_t1, np.ndarray) and not np.shares_memory(images[2], left_t1):  # a resized copy
