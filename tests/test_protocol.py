@@ -382,3 +382,18 @@ def test_pairing_rules():
     s.observe(3)
     assert "estimator failed" in s.reset_reason(3, cam)
 
+
+
+def test_a_depth_encoded_ahead_gives_the_same_result_message():
+    """The worker encodes the depth map while the geometry runs (encode_depth_blob): the message is the same."""
+    from egomotion.protocol import encode_depth_blob
+
+    rng = np.random.default_rng(3)
+    depth = (rng.random((24, 40)) * 80).astype(np.float32)
+    mask = rng.random((24, 40)) > 0.5
+    header = ResultHeader(vehicle_id="car-1", seq=4, prev_seq=3, status="ok", worker_id="w-1")
+    for encoding in ("f16-zlib", "f32-zlib"):
+        inline = encode_result(header, mask, depth, encoding)
+        ahead = encode_result(header, mask, encode_depth_blob(depth, encoding), "f16-zlib")
+        assert ahead == inline
+        np.testing.assert_array_equal(decode_result(ahead).depth, decode_result(inline).depth)

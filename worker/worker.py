@@ -26,7 +26,8 @@ import numpy as np
 import zenoh
 
 from egomotion.camera import Camera
-from egomotion.estimator import Estimator
+from egomotion.concurrency import concurrently
+from egomotion.estimator import Estimator, Measurement
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.images import ImageError
 from egomotion.protocol import (
@@ -35,7 +36,9 @@ from egomotion.protocol import (
     ProtocolError,
     ResultHeader,
     decode_frame,
+    EncodedDepth,
     decode_frame_header,
+    encode_depth_blob,
     encode_result,
     keys,
     pose_list,
@@ -418,7 +421,11 @@ class Worker:
             return
         previous = state.previous
         try:
-            motion = self.estimator.step(previous.left, previous.right, frame.left, camera, prepared=previous.prepared)
+            measurement = self.estimator.measure(previous.left, previous.right, frame.left, camera,
+                                                 prepared=previous.prepared)
+            # the depth map is known once the front end is done: encode it while the geometry runs
+            depth, motion = concurrently(lambda: self._encoded_depth(measurement),
+                                         lambda: self.estimator.solve(measurement))
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self._publish_error(vehicle, header, item, "wrong_shape", str(exc))
@@ -437,8 +444,7 @@ class Worker:
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
             inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started), **base,
         )
-        self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None,
-                      motion.depth if self.settings.send_depth else None)
+        self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth)
 
     @staticmethod
     def _finish(timings: dict[str, float], started: float) -> dict[str, float]:
@@ -456,8 +462,15 @@ class Worker:
             self._publishers[vehicle] = pair
         return pair
 
+    def _encoded_depth(self, measurement: Measurement) -> EncodedDepth | None:
+        """The step's depth map in the result's encoding (the same map ``Motion.depth`` holds), if sent."""
+        if not self.settings.send_depth:
+            return None
+        depth = measurement.camera.depth_from_disparity(measurement.output.disparity)
+        return encode_depth_blob(depth, self.settings.depth_encoding)
+
     def _publish(self, vehicle: str, header: ResultHeader, mask: np.ndarray | None = None,
-                 depth: np.ndarray | None = None) -> None:
+                 depth: np.ndarray | EncodedDepth | None = None) -> None:
         header = header.model_copy(update={"published_time": time.time()})
         payload = encode_result(header, mask, depth, self.settings.depth_encoding)
         motion_pub, errors_pub = self._publishers_for(vehicle)

@@ -10,6 +10,7 @@ from .errors import ERROR_CODES, ProtocolError
 from .messages import (
     ArrayInfo,
     CameraModel,
+    EncodedDepth,
     Frame,
     FrameHeader,
     FrameLimits,
@@ -19,6 +20,7 @@ from .messages import (
     decode_frame,
     decode_frame_header,
     decode_result,
+    encode_depth_blob,
     encode_frame,
     encode_result,
     pose_list,
@@ -27,7 +29,7 @@ from .messages import (
 PROTOCOL_VERSION = VERSION
 
 __all__ = [
-    "ArrayInfo", "CameraModel", "ERROR_CODES", "Frame", "FrameHeader", "FrameLimits", "ImageInfo", "MAGIC",
+    "ArrayInfo", "CameraModel", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits", "ImageInfo", "MAGIC",
     "PROTOCOL_VERSION", "ProtocolError", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
-    "decode_frame_header", "decode_result", "encode_frame", "encode_result", "keys", "pose_list",
+    "decode_frame_header", "decode_result", "encode_depth_blob", "encode_frame", "encode_result", "keys", "pose_list",
 ]

@@ -300,13 +300,31 @@ def pose_list(pose: np.ndarray | None) -> list[list[float]] | None:
     return None if pose is None else [[float(x) for x in row] for row in np.asarray(pose, dtype=np.float64)]
 
 
+@dataclass(frozen=True)
+class EncodedDepth:
+    """A depth map already encoded for a result (``encode_depth_blob``): the worker encodes it while the geometry of
+    the same step still runs (the depth is known once the front end is done)."""
+
+    data: bytes
+    encoding: str
+    width: int
+    height: int
+
+
+def encode_depth_blob(depth: np.ndarray, encoding: str = "f16-zlib") -> EncodedDepth:
+    """``depth`` (H, W metres, 0 = invalid) in a result's depth encoding, for ``encode_result(depth=...)``."""
+    height, width = depth.shape
+    return EncodedDepth(codecs.encode_depth(depth, encoding), encoding, width, height)
+
+
 def encode_result(
     header: ResultHeader,
     inlier_mask: np.ndarray | None = None,
-    depth: np.ndarray | None = None,
+    depth: np.ndarray | EncodedDepth | None = None,
     depth_encoding: str = "f16-zlib",
 ) -> bytes:
-    """Encode a result; the mask and depth (if given) are added as blobs and described in the header."""
+    """Encode a result; the mask and depth (if given; the depth possibly encoded already, then its own encoding
+    holds) are added as blobs and described in the header."""
     blobs: dict[str, bytes] = {}
     update: dict[str, Any] = {}
     if inlier_mask is not None:
@@ -314,9 +332,10 @@ def encode_result(
         blobs["inlier_mask"] = codecs.encode_mask(inlier_mask)
         update["inlier_mask"] = ArrayInfo(encoding="bits-zlib", width=w, height=h, blob="inlier_mask")
     if depth is not None:
-        h, w = depth.shape
-        blobs["depth"] = codecs.encode_depth(depth, depth_encoding)
-        update["depth"] = ArrayInfo(encoding=depth_encoding, width=w, height=h, blob="depth")
+        encoded = depth if isinstance(depth, EncodedDepth) else encode_depth_blob(depth, depth_encoding)
+        blobs["depth"] = encoded.data
+        update["depth"] = ArrayInfo(encoding=encoded.encoding, width=encoded.width, height=encoded.height,
+                                    blob="depth")
     if update:
         header = header.model_copy(update=update)
     return envelope.pack(header.model_dump(mode="json"), blobs)
