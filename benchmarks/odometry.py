@@ -3,7 +3,8 @@ textbook OpenCV stereo VO, on every KITTI stereo extract with ground truth under
 
     python -m benchmarks.odometry [--sizes 448x128,native] [--max-frames N] [--json OUT] [--data DIR]
 
-Prints, per clip and processing size: t_rel (%, devkit segments of 10-50 m), r_rel (deg/100 m),
+Prints, per clip and processing size: t_rel (%, devkit segments of 10-50 m), r_rel (deg/100 m), CPU ms a frame
+(all threads of the process, user + system),
 ATE RMSE (m), throughput (frames/s end to end, images read from disk included) and the mean time per
 stage (ms); then ours (exact) against the peer side by side with the ratio. Everything runs through
 ``egomotion.pipeline.run_sequence`` and ``egomotion.evaluation.odometry`` exactly as ``egomotion run`` does.
@@ -27,7 +28,7 @@ TARGETS = {("06", "native"): 0.8, ("00", "native"): 2.5, ("06", "448x128"): 2.0,
 MIN_FPS = {"448x128": 40.0, "native": 8.0}
 
 
-def build(method: str, size: str):
+def build(method: str, size: str, blas_threads: int | None = 1):
     """The estimator for a method, built exactly as the CLI builds it (same defaults)."""
     if method == "peer":
         from egomotion.baselines import OpenCVStereoVO, OpenCVVOConfig
@@ -36,18 +37,21 @@ def build(method: str, size: str):
         return OpenCVStereoVO(OpenCVVOConfig(size=parse_size(size)))
     from egomotion.estimator_options import EstimatorOptions
 
-    return EstimatorOptions(frontend="classical", size=size, linear_only=method == "linear").build()
+    return EstimatorOptions(frontend="classical", size=size, linear_only=method == "linear",
+                            blas_threads=blas_threads).build()
 
 
-def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None) -> dict:
+def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1) -> dict:
     """One method on one clip at one size: metrics, throughput and stage times."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
 
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
-    estimator = build(method, size)
+    estimator = build(method, size, blas_threads)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
+        cpu_before = _process_cpu_s()
         result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False)
+        cpu_s = _process_cpu_s() - cpu_before  # all threads: what the overlapped stages cost on the cores
     metrics = result.metrics or {}
     stages = stage_means(m.timings_ms for m in result.motions)
     return {
@@ -56,8 +60,17 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None) ->
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
         "no_estimate_frames": metrics.get("no_estimate_frames"),
         "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None,
+        "cpu_ms_per_frame": 1e3 * cpu_s / len(result.motions),
         "stage_ms": stages, "model_id": getattr(estimator.frontend, "model_id", ""),
     }
+
+
+def _process_cpu_s() -> float:
+    """CPU seconds this process has used, user + system, all threads."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _stage_text(stages: dict[str, float]) -> str:
@@ -67,8 +80,9 @@ def _stage_text(stages: dict[str, float]) -> str:
 
 def summary_tables(results: list[dict]) -> str:
     rows = [[r["clip"], r["size"], r["method"], r["t_rel_percent"], r["r_rel_deg_per_100m"], r["ate_rmse_m"],
-             r["frames_per_second"], r["stage_ms"].get("total"), _stage_text(r["stage_ms"])] for r in results]
-    main = format_table(["clip", "size", "method", "t_rel %", "r_rel deg/100m", "ATE m", "frames/s",
+             r["frames_per_second"], r["cpu_ms_per_frame"], r["stage_ms"].get("total"), _stage_text(r["stage_ms"])]
+            for r in results]
+    main = format_table(["clip", "size", "method", "t_rel %", "r_rel deg/100m", "ATE m", "frames/s", "CPU ms/frame",
                          "ms/frame", "ms per stage"], rows)
     by_key = {(r["clip"], r["size"], r["method"]): r for r in results}
     compare = []
@@ -97,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clips", default=None, help="only clips whose folder name contains one of these (comma-separated)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each clip")
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")
+    parser.add_argument("--blas-threads", type=int, default=1,
+                        help="numpy BLAS threads of our pipeline (default 1, as EstimatorOptions; 0: the library's own)")
     args = parser.parse_args(argv)
 
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
@@ -118,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     for clip in clips:
         for size in sizes:
             for method in methods:
-                result = run_one(clip, size, method, args.max_frames)
+                result = run_one(clip, size, method, args.max_frames, args.blas_threads or None)
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)

@@ -57,7 +57,8 @@ class StageThreads(BaseModel):
     (``egomotion.pipeline.estimate_sequence``), and on 2 cores single-threaded stages measured fastest (448x128:
     33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md); in the worker, torch's and numpy's
     OpenBLAS threads otherwise kept spinning after each op on the core the zenoh and codec threads need (numpy's
-    BLAS at native size: 0.4 of a core, CPU a frame 351 -> 224 ms). ``WorkerSettings`` has the same fields.
+    BLAS at native size: CPU a frame 260-292 -> 191-201 ms, ``benchmarks.odometry --blas-threads``). ``WorkerSettings``
+    has the same fields.
     """
 
     torch_threads: int | None = Field(default=1, ge=1,
