@@ -74,3 +74,32 @@ def test_export_onnx_command_writes_models_with_metadata(networks, tmp_path, cap
         assert [i.name for i in model.graph.input] == inputs
         meta = {p.key: p.value for p in model.metadata_props}
         assert meta["model_id"] == model_id and json.loads(meta["network"])["image_channels"] == 3
+
+
+def test_padded_heads_compute_the_same_outputs(networks):
+    """The export's zero-padded heads change no output (float64: exact up to summation order)."""
+    from egomotion.models.networks import SlicedHeads
+
+    for name, net in (("flow", networks.flow.net), ("disparity", networks.disparity.net)):
+        padded = net.padded_heads()
+        assert padded is not net and padded.predict4.out_channels == 16, name
+        assert net.predict4.out_channels == 2  # the original is left as it was
+        x = torch.rand(2, net.conv1[0].in_channels, 64, 96, dtype=torch.float64)
+        with torch.no_grad():
+            ours = SlicedHeads(padded.double(), 2)(x)
+            reference = [p for p in net.double()(x)]
+            net.float()
+        for a, b in zip(ours, reference):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_exported_convolutions_have_block_sized_inputs(networks):
+    """Every exported convolution but the first reads a multiple of 16 channels (onnxruntime's NCHWc kernels)."""
+    for name, blob in export_onnx(networks).items():
+        graph = onnx.load_from_string(blob).graph
+        weights = {init.name: init.dims for init in graph.initializer}
+        convs = [node for node in graph.node if node.op_type == "Conv"]
+        inputs = [weights[node.input[1]][1] for node in convs]  # weight dims: (out, in, kh, kw)
+        assert len(convs) == 11, name
+        assert inputs[0] in (3, 6) and all(c % 16 == 0 for c in inputs[1:]), (name, inputs)

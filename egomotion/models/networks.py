@@ -22,6 +22,7 @@ disparity (channel 1, ``right[y,x] <-> left[y,x+d]``), as Monodepth does.
 """
 from __future__ import annotations
 
+from copy import deepcopy
 from dataclasses import dataclass, field
 
 import torch
@@ -121,6 +122,30 @@ class FlowNetMini(nn.Module):
         c4 = self.conv4_1(self.conv4(c3))
         return c2, c3, c4
 
+    def padded_heads(self, block: int = 16) -> "FlowNetMini":
+        """An equivalent copy whose prediction heads have extra all-zero output channels, so that every
+        decoder concatenation (up-convolution + skip + upsampled prediction) has a multiple of ``block``
+        channels; :class:`SlicedHeads` of it gives this network's outputs exactly (the extra weights are 0).
+
+        Why: onnxruntime's blocked-layout (NCHWc) convolution kernels take only channel counts that are
+        multiples of the SIMD block (16 floats with AVX-512). With 2-channel heads the concatenations have
+        194 and 98 channels and the decoder's largest convolution falls back to the plain kernel: 19.4 ->
+        16.2 ms per network at 448x128 on one core (``python -m benchmarks.learned``, docs/benchmarks.md).
+        Returns ``self`` when no head size up to ``out_channels + 4 * block`` pads both concatenations."""
+        k = self.predict4.out_channels
+        skip3 = self.predict3.in_channels - k  # up-convolution + encoder skip channels at stride 8
+        skip2 = self.predict2.in_channels - k  # ... at stride 4
+        padded = next((n for n in range(k, k + 4 * block + 1) if (skip3 + n) % block == 0
+                       and (skip2 + n) % block == 0), None)
+        if padded is None or padded == k:
+            return self
+        copy = deepcopy(self)
+        copy.predict4 = _padded_conv(self.predict4, padded, self.predict4.in_channels)
+        copy.predict3 = _padded_conv(self.predict3, padded, skip3 + padded)
+        copy.upconv2.conv[0] = _padded_conv(self.upconv2.conv[0], self.upconv2.conv[0].out_channels, skip3 + padded)
+        copy.predict2 = _padded_conv(self.predict2, padded, skip2 + padded)
+        return copy
+
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         c2, c3, c4 = self.encode(x)
         p4 = self.predict4(c4)
@@ -129,6 +154,28 @@ class FlowNetMini(nn.Module):
         d2 = torch.cat((self.upconv2(d3), c2, _up2(p3)), dim=1)
         p2 = self.predict2(d2)
         return [p2, p3, p4]
+
+
+def _padded_conv(conv: nn.Conv2d, out_channels: int, in_channels: int) -> nn.Conv2d:
+    """``conv`` with zero weights (and biases) appended for the extra output and input channels."""
+    padded = nn.Conv2d(in_channels, out_channels, conv.kernel_size, conv.stride, conv.padding)
+    with torch.no_grad():
+        padded.weight.zero_()
+        padded.bias.zero_()
+        padded.weight[: conv.out_channels, : conv.in_channels] = conv.weight
+        padded.bias[: conv.out_channels] = conv.bias
+    return padded.to(conv.weight.device, conv.weight.dtype)
+
+
+class SlicedHeads(nn.Module):
+    """A :meth:`FlowNetMini.padded_heads` network that returns only the first ``channels`` of each head."""
+
+    def __init__(self, net: FlowNetMini, channels: int) -> None:
+        super().__init__()
+        self.net, self.channels = net, channels
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        return [p[:, : self.channels] for p in self.net(x)]
 
 
 class FlowNetwork(nn.Module):

@@ -4,10 +4,13 @@ Graphs: ``flow``: inputs ``image0``, ``image1`` (N, C, H, W) float in [0, 1] -> 
 pixels; ``disparity``: input ``image`` -> ``disparity`` (N, 2, H, W) pixels (left, right). The batch axis
 is dynamic; H x W is the network's ``input_size``. Each model carries ``model_id`` and the network
 config in its metadata. The TorchScript-based exporter is used (``dynamo=False``): it needs no
-``onnxscript`` and handles these plain convolutional graphs exactly.
+``onnxscript`` and handles these plain convolutional graphs exactly. The exported decoder has zero-padded
+prediction heads (:meth:`~egomotion.models.networks.FlowNetMini.padded_heads`): the same outputs, faster
+kernels in onnxruntime.
 """
 from __future__ import annotations
 
+import copy
 import io
 import json
 import warnings
@@ -16,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .networks import DisparityNetwork, FlowNetwork, Networks
+from .networks import DisparityNetwork, FlowNetwork, Networks, SlicedHeads
 
 OPSET = 17
 
@@ -43,6 +46,17 @@ class DisparityInference(nn.Module):
         return self.net(image)[0]
 
 
+def _blocked(network: FlowNetwork | DisparityNetwork) -> FlowNetwork | DisparityNetwork:
+    """A copy of ``network`` computing the same outputs with SIMD-block-sized decoder channels
+    (:meth:`FlowNetMini.padded_heads`: onnxruntime's fastest convolution kernels need them)."""
+    padded = network.net.padded_heads()
+    if padded is network.net:
+        return network
+    blocked = copy.deepcopy(network)  # the caller's network stays as it is
+    blocked.net = SlicedHeads(padded, network.net.predict4.out_channels)
+    return blocked
+
+
 def _export(module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str], output: str,
             metadata: dict[str, str]) -> bytes:
     import onnx
@@ -66,8 +80,8 @@ def export_onnx(networks: Networks, model_id: str = "") -> dict[str, bytes]:
     width, height = config.input_size
     c = config.image_channels
     meta = {"model_id": model_id, "network": json.dumps(config.to_dict())}
-    flow = FlowInference(networks.flow).to("cpu").eval()
-    disp = DisparityInference(networks.disparity).to("cpu").eval()
+    flow = FlowInference(_blocked(networks.flow)).to("cpu").eval()
+    disp = DisparityInference(_blocked(networks.disparity)).to("cpu").eval()
     image = torch.rand(1, c, height, width)
     with torch.no_grad():
         return {
