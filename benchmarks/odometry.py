@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from egomotion.parallel import default_processes
+
 from .common import SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description, stage_means
 
 LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
@@ -41,8 +43,10 @@ def build(method: str, size: str, blas_threads: int | None = 1):
                             blas_threads=blas_threads).build()
 
 
-def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1) -> dict:
-    """One method on one clip at one size: metrics, throughput and stage times."""
+def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1,
+            processes: int = 1) -> dict:
+    """One method on one clip at one size (its pairs shared by ``processes`` processes, as ``egomotion run
+    --processes``): metrics, throughput and stage times."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
 
@@ -50,8 +54,9 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
     estimator = build(method, size, blas_threads)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
         cpu_before = _process_cpu_s()
-        result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False)
-        cpu_s = _process_cpu_s() - cpu_before  # all threads: what the overlapped stages cost on the cores
+        result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False,
+                              processes=processes)
+        cpu_s = _process_cpu_s() - cpu_before  # all threads and processes: what the stages cost on the cores
     metrics = result.metrics or {}
     stages = stage_means(m.timings_ms for m in result.motions)
     return {
@@ -66,11 +71,11 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
 
 
 def _process_cpu_s() -> float:
-    """CPU seconds this process has used, user + system, all threads."""
+    """CPU seconds this process and its ended child processes have used, user + system, all threads."""
     import resource
 
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    return sum(usage.ru_utime + usage.ru_stime
+               for usage in (resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def _stage_text(stages: dict[str, float]) -> str:
@@ -113,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")
     parser.add_argument("--blas-threads", type=int, default=1,
                         help="numpy BLAS threads of our pipeline (default 1, as EstimatorOptions; 0: the library's own)")
+    parser.add_argument("--processes", type=int, default=default_processes(),
+                        help="processes sharing each run's frame pairs, ours and the peer's alike, as `egomotion run "
+                             "--processes` (default: one per core, here %(default)s; 1: threads only)")
     args = parser.parse_args(argv)
 
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
@@ -134,11 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     for clip in clips:
         for size in sizes:
             for method in methods:
-                result = run_one(clip, size, method, args.max_frames, args.blas_threads or None)
+                result = run_one(clip, size, method, args.max_frames, args.blas_threads or None, args.processes)
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)
-    machine = machine_description()  # after the builds, which set the thread counts
+    machine = f"{machine_description()}, {args.processes} process(es) a run"  # after the builds (thread counts)
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:

@@ -61,14 +61,23 @@ def estimate_sequence(
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,
     overlap: bool = True,
+    processes: int = 1,
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
+
+    ``processes`` > 1: the pairs are split over that many forked processes (``egomotion.parallel``; batch runs
+    with a fork-safe front end only, else one process), which give the same motions.
 
     Three stages run at once, each on its own thread: decoding frame i+3 (PNG decoding releases the GIL;
     ~8 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
     GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). The motions
     are exactly those of calling ``estimator.step`` pair by pair; ``overlap=False`` does just that (one
     pair at a time, decoding still ahead). An error in any pair is raised in sequence order."""
+    from .parallel import estimate_in_processes, usable_processes
+
+    count = usable_processes(estimator, processes, len(sequence) - 1)
+    if count > 1:
+        return estimate_in_processes(sequence, estimator, count, progress, should_cancel)
     motions: list[Motion] = []
     total = len(sequence) - 1
 
@@ -188,10 +197,12 @@ def run_sequence(
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,
     plots: bool = True,
+    processes: int = 1,
 ) -> SequenceResult:
-    """The main job: estimate every frame pair of ``sequence``, then :func:`write_results`."""
+    """The main job: estimate every frame pair of ``sequence`` (on ``processes`` processes where the front end
+    allows: :func:`estimate_sequence`), then :func:`write_results`."""
     started = time.perf_counter()
-    motions = estimate_sequence(sequence, estimator, progress, should_cancel)
+    motions = estimate_sequence(sequence, estimator, progress, should_cancel, processes=processes)
     wall = time.perf_counter() - started
     return write_results(sequence, motions, out_dir, config=estimator.config.describe(),
                          frontend=estimator.frontend.name, wall_s=wall, lengths=lengths,

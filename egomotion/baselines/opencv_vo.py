@@ -58,6 +58,7 @@ class OpenCVStereoVO:
 
     name = "opencv-vo"
     uses_right_image = True
+    fork_safe = True  # plain OpenCV state: a forked process may go on using it (egomotion.parallel)
 
     def __init__(self, config: OpenCVVOConfig | None = None) -> None:
         self.config = config or OpenCVVOConfig()

@@ -38,6 +38,25 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
                             help=f"BLAS threads of numpy (default {default['blas_threads']})")
 
 
+def add_processes_option(parser: argparse.ArgumentParser) -> None:
+    """``--processes``: how many processes share a batch run's frame pairs (``egomotion.parallel``)."""
+    from ..parallel import default_processes
+
+    parser.add_argument("--processes", type=_positive_int, default=default_processes(),
+                        help="processes that share the frame pairs, for fork-safe front ends (classical); "
+                             "the learned one runs in one (default: one per core, here %(default)s)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
+    return value
+
+
 def parse_lengths(text: str) -> list[float]:
     try:
         lengths = [float(v) for v in text.split(",") if v.strip()]
@@ -71,7 +90,8 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
         bar.set_postfix(inliers=f"{motion.inlier_ratio:.2f}", status=motion.status, refresh=False)
 
     try:
-        result = run_sequence(sequence, estimator, args.out, lengths=parse_lengths(args.lengths), progress=progress)
+        result = run_sequence(sequence, estimator, args.out, lengths=parse_lengths(args.lengths), progress=progress,
+                              processes=args.processes)
     finally:
         bar.close()
     for index, problem in sorted(sequence.unreadable.items()):
@@ -120,11 +140,13 @@ def register(parsers: CommandParsers) -> None:
     run.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     run.add_argument("--lengths", default="10,20,30,40,50", help="t_rel segment lengths in metres")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_processes_option(run)
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 
     demo = parsers.root.add_parser("demo", help="the main job on the bundled KITTI sample, no arguments needed")
     demo.add_argument("--out", type=output_folder, default="out/demo", help="output folder (default out/demo)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_processes_option(demo)
     # no estimator flags: EstimatorOptions.from_args gives the defaults
     demo.set_defaults(func=cmd_demo, max_frames=None, lengths="10,20,30,40,50")

@@ -116,11 +116,18 @@ class KittiSequence:
             return self
         if max_frames < 2:
             raise DatasetError(f"max_frames must be at least 2, got {max_frames}")
-        n = max_frames
+        return self.window(0, max_frames)
+
+    def window(self, start: int, stop: int) -> "KittiSequence":
+        """Frames ``start .. stop-1`` (positions) as a sequence of their own, with the same settings; its
+        ``unreadable`` starts empty."""
+        if not 0 <= start < stop <= len(self):
+            raise DatasetError(f"window {start}..{stop} is not inside the sequence's {len(self)} frames")
+        part = slice(start, stop)
         return KittiSequence(
-            self.root, self.sequence, self.left_paths[:n], self.right_paths[:n], self.frame_indices[:n],
-            self.camera, self.timestamps[:n] if self.timestamps else None,
-            None if self.gt_poses is None else self.gt_poses[:n], self.cameras, dict(self.meta),
+            self.root, self.sequence, self.left_paths[part], self.right_paths[part], self.frame_indices[part],
+            self.camera, self.timestamps[part] if self.timestamps else None,
+            None if self.gt_poses is None else self.gt_poses[part], self.cameras, dict(self.meta),
             self.skip_unreadable,
         )
 

@@ -96,6 +96,7 @@ class ClassicalFrontend:
 
     name = "classical"
     uses_right_image = True
+    fork_safe = True  # plain OpenCV state: a forked process may go on using it (egomotion.parallel)
 
     def __init__(self, config: ClassicalConfig | None = None, **overrides) -> None:
         base = config or ClassicalConfig()

@@ -1,0 +1,42 @@
+"""Contiguous chunks of a sequence's frames, for running its frame pairs in parallel: the local processes
+of ``egomotion.parallel`` and the Ray actors of the batch service share this plan."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Frames ``start .. stop-1`` (positions in the sequence); pairs ``start .. stop-2``."""
+
+    start: int
+    stop: int
+
+
+def plan_chunks(num_frames: int, chunk_frames: int, overlap: int) -> list[Chunk]:
+    """Chunks of ``chunk_frames`` frames, neighbours sharing ``overlap`` frames (the last may be shorter)."""
+    if num_frames < 2:
+        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
+    if not 1 <= overlap < chunk_frames - 1:
+        raise ValueError(f"overlap must be in 1..chunk_frames-2, got overlap {overlap}, chunk {chunk_frames}")
+    chunks, start = [], 0
+    while True:
+        stop = min(start + chunk_frames, num_frames)
+        chunks.append(Chunk(start, stop))
+        if stop == num_frames:
+            return chunks
+        start = stop - overlap
+
+
+def pair_owners(chunks: Sequence[Chunk]) -> list[int]:
+    """For each frame pair, the chunk whose motion the stitched trajectory uses (split mid-overlap)."""
+    def split(k: int) -> int:  # first pair chunk k+1 owns: the middle of the overlap of chunks k and k+1
+        return chunks[k + 1].start + (chunks[k].stop - chunks[k + 1].start) // 2
+
+    owners = []
+    for k, chunk in enumerate(chunks):
+        first = chunk.start if k == 0 else split(k - 1)
+        end = chunk.stop - 1 if k == len(chunks) - 1 else split(k)  # exclusive
+        owners.extend([k] * (end - first))
+    return owners

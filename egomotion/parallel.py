@@ -1,0 +1,156 @@
+"""A sequence's frame pairs estimated by several processes at once: batch runs on a multi-core machine.
+
+Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
+boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
+the parent's Estimator (each with the usual overlapped stages of ``estimate_sequence``) and send every motion
+back through a pipe as it is done. The result is the list a single process gives, in sequence order.
+
+Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
+process hinder each other; two processes on two cores at 448x128 ran 42 against 36 frames/s (KITTI 00,
+``python -m benchmarks.odometry --processes 1`` against the default, docs/benchmarks.md).
+
+Only front ends that survive a fork take part (``fork_safe = True``: plain OpenCV state, the classical front end
+and the OpenCV peer). onnxruntime's thread pools and CUDA contexts do not, so the learned front end runs in one
+process, as it does wherever fork is not available.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+from multiprocessing.connection import Connection, wait
+from typing import TYPE_CHECKING, Callable
+
+from .chunks import Chunk, plan_chunks
+
+if TYPE_CHECKING:
+    from .data.kitti import KittiSequence
+    from .estimator import Estimator
+    from .motion import Motion
+
+ProgressCallback = Callable[[int, int, "Motion"], None]
+
+
+def default_processes() -> int:
+    """The processes a batch run uses when not told: one per core the process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
+    """How many processes a run of ``pairs`` frame pairs really uses when ``requested`` are asked for: 1 unless
+    the front end is fork-safe and fork exists here, and never fewer than 2 pairs a process."""
+    fork_safe = getattr(estimator.frontend, "fork_safe", False)
+    if requested <= 1 or not fork_safe or "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    return max(1, min(requested, pairs // 2))
+
+
+def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", processes: int,
+                          progress: ProgressCallback | None = None,
+                          should_cancel: Callable[[], bool] | None = None) -> list["Motion"]:
+    """``estimate_sequence(sequence, estimator)`` on ``processes`` forked processes (see the module doc).
+
+    ``progress(done, total, motion)`` is called as motions arrive (chunks interleave); ``should_cancel`` is
+    polled while waiting and stops every child. An error is raised as a single process would raise it: the
+    first in sequence order, once every chunk before it is done. Frames found unreadable are added to
+    ``sequence.unreadable``."""
+    from .pipeline import Cancelled
+
+    total = len(sequence) - 1
+    chunks = plan_chunks(len(sequence), -(-total // processes) + 1, overlap=1)
+    context = multiprocessing.get_context("fork")
+    children = []
+    for k, chunk in enumerate(chunks):
+        receive, send = context.Pipe(duplex=False)
+        child = context.Process(target=_estimate_chunk, args=(send, sequence, estimator, chunk),
+                                name=f"egomotion-frames-{chunk.start}-{chunk.stop - 1}", daemon=True)
+        child.start()
+        send.close()  # the child holds the sending end: its exit ends the pipe
+        children.append((child, receive))
+    results: list[list[Motion]] = [[] for _ in chunks]
+    errors: dict[int, BaseException] = {}
+    waiting = {receive: k for k, (_, receive) in enumerate(children)}
+    done = 0
+    try:
+        while waiting:
+            if should_cancel is not None and should_cancel():
+                raise Cancelled()
+            for connection in wait(list(waiting), timeout=0.2):
+                k = waiting[connection]
+                try:
+                    kind, payload = connection.recv()
+                except EOFError:  # ended without a word: killed, or out of memory
+                    children[k][0].join()
+                    kind, payload = "error", RuntimeError(
+                        f"the process estimating frames {chunks[k].start}-{chunks[k].stop - 1} ended unexpectedly "
+                        f"(exit code {children[k][0].exitcode})")
+                if kind == "motion":
+                    results[k].append(payload)
+                    done += 1
+                    if progress is not None:
+                        progress(done, total, payload)
+                    continue
+                del waiting[connection]
+                if kind == "done":
+                    sequence.unreadable.update(payload)
+                else:
+                    errors[k] = payload
+            if errors and all(k not in waiting.values() for k in range(min(errors))):
+                break  # every chunk before the first error is done: nothing can come before it
+    finally:
+        for child, receive in children:
+            if child.is_alive():
+                child.terminate()
+            child.join()
+            receive.close()
+    if errors:
+        raise errors[min(errors)]
+    return [motion for chunk_motions in results for motion in chunk_motions]
+
+
+def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk) -> None:
+    """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
+    from .pipeline import estimate_sequence
+
+    try:
+        start = chunk.start
+        if sequence.skip_unreadable:
+            # a single run pairs the chunk's first pair with the last readable frame before it: so does this one
+            while start > 0 and not _readable(sequence, start, estimator.uses_right_image):
+                start -= 1
+        window = sequence.window(start, chunk.stop)
+        earlier = chunk.start - start  # pairs before the chunk's own: the previous chunk's, not sent
+
+        def send(done: int, total: int, motion: "Motion") -> None:
+            if done > earlier:
+                connection.send(("motion", motion))
+
+        # one pair at a time (frames still decoded ahead): the other processes keep the other cores busy
+        estimate_sequence(window, estimator, progress=send, overlap=False)
+        connection.send(("done", window.unreadable))
+    except BaseException as error:  # noqa: BLE001 - everything goes to the parent, which raises it in order
+        connection.send(("error", _picklable(error)))
+    finally:
+        connection.close()
+
+
+def _readable(sequence: "KittiSequence", position: int, right: bool) -> bool:
+    from .images import ImageError
+
+    try:
+        sequence.frame(position, right)
+        return True
+    except ImageError:
+        return False
+
+
+def _picklable(error: BaseException) -> BaseException:
+    """``error`` itself when it survives pickling (ImageError, ValueError, ...), else a RuntimeError naming it."""
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(error).__name__}: {error}")

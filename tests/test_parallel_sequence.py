@@ -1,0 +1,112 @@
+"""A sequence's pairs on several forked processes (``egomotion.parallel``): the same motions as one process,
+errors in sequence order, unreadable frames bridged across a chunk boundary, cancellation, fallbacks."""
+from __future__ import annotations
+
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+from egomotion.data.kitti import open_kitti_sequence
+from egomotion.estimator_options import EstimatorOptions
+from egomotion.images import ImageError
+from egomotion.parallel import usable_processes
+from egomotion.pipeline import Cancelled, estimate_sequence
+
+
+def _copy(sample_root, tmp_path, frames: int):
+    seq_dir = tmp_path / "sequences" / "06"
+    for cam in ("image_0", "image_1"):
+        (seq_dir / cam).mkdir(parents=True)
+        for i in range(frames):
+            shutil.copy(sample_root / "sequences/06" / cam / f"{i:06d}.png", seq_dir / cam / f"{i:06d}.png")
+    shutil.copy(sample_root / "sequences/06/calib.txt", seq_dir / "calib.txt")
+    return seq_dir
+
+
+def _same_motions(a, b) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert (x.status, x.reason) == (y.status, y.reason)
+        np.testing.assert_array_equal(x.pose, y.pose)
+        np.testing.assert_array_equal(x.inlier_mask, y.inlier_mask)
+        np.testing.assert_array_equal(x.depth, y.depth)
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    return EstimatorOptions().build()
+
+
+def test_processes_give_the_motions_of_one_process_in_order(sample_root, estimator):
+    sequence = open_kitti_sequence(sample_root, "06").truncated(10)
+    seen: list[int] = []
+    split = estimate_sequence(sequence, estimator, progress=lambda done, total, m: seen.append(done), processes=3)
+    _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
+    assert seen == list(range(1, 10))  # one call a motion, counted across the processes
+
+
+def test_an_unreadable_frame_raises_the_first_error_in_sequence_order(sample_root, tmp_path, estimator):
+    """Two bad frames in different chunks: the earlier one is raised, naming its file, as one process would."""
+    seq_dir = _copy(sample_root, tmp_path, frames=9)
+    (seq_dir / "image_1" / "000002.png").write_bytes(b"not a png")
+    (seq_dir / "image_0" / "000007.png").write_bytes(b"not a png")
+    with pytest.raises(ImageError, match="image_1/000002.png"):
+        estimate_sequence(open_kitti_sequence(tmp_path, "06"), estimator, processes=2)
+
+
+def test_skipped_frame_at_a_chunk_boundary_is_bridged_as_in_one_process(sample_root, tmp_path, estimator):
+    """Frames 0-8 in two chunks (0-4, 4-8); frame 4, the shared one, and 5 unreadable: the second chunk pairs
+    frame 6 with frame 3 from the first chunk's range, exactly as a single process does."""
+    seq_dir = _copy(sample_root, tmp_path, frames=9)
+    for index in (4, 5):
+        path = seq_dir / "image_0" / f"{index:06d}.png"
+        path.write_bytes(path.read_bytes()[:1000])
+
+    def run(processes: int):
+        sequence = open_kitti_sequence(tmp_path, "06")
+        sequence.skip_unreadable = True
+        return sequence, estimate_sequence(sequence, estimator, processes=processes)
+
+    split_sequence, split = run(2)
+    single_sequence, single = run(1)
+    _same_motions(split, single)
+    assert [m.status for m in split] == ["ok"] * 3 + ["no_estimate"] * 2 + ["ok"] * 3
+    assert sorted(split_sequence.unreadable) == sorted(single_sequence.unreadable) == [4, 5]
+    assert "image_0/000004.png" in split[3].reason
+
+
+def test_cancel_stops_the_processes(sample_root, estimator):
+    sequence = open_kitti_sequence(sample_root, "06")
+    started = time.perf_counter()
+    calls = []
+
+    def cancel() -> bool:
+        calls.append(1)
+        return len(calls) > 1
+
+    with pytest.raises(Cancelled):
+        estimate_sequence(sequence, estimator, should_cancel=cancel, processes=2)
+    assert time.perf_counter() - started < 10.0
+
+
+def test_only_fork_safe_front_ends_are_split(tmp_path, estimator):
+    from egomotion.models import NetworkConfig, Networks, save_checkpoint
+
+    checkpoint = tmp_path / "m.ckpt"
+    save_checkpoint(checkpoint, Networks.build(NetworkConfig(image_channels=1)))
+    learned = EstimatorOptions(frontend="learned", checkpoint=str(checkpoint)).build()
+    assert usable_processes(learned, 4, pairs=100) == 1  # onnxruntime's thread pools do not survive a fork
+    assert usable_processes(estimator, 4, pairs=100) == 4
+    assert usable_processes(estimator, 4, pairs=5) == 2  # at least two pairs a process
+    assert usable_processes(estimator, 1, pairs=100) == 1
+
+
+def test_cli_rejects_a_bad_process_count(sample_root, tmp_path, capsys):
+    from egomotion.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--data", str(sample_root), "--sequence", "06", "--out", str(tmp_path / "o"), "--processes", "0"])
+    assert exit_info.value.code == 2
+    assert "--processes: must be a whole number >= 1, got '0'" in capsys.readouterr().err
