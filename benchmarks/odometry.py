@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from egomotion.parallel import default_processes
+from egomotion.concurrency import available_cores
 
 from .common import SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description, stage_means
 
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")
     parser.add_argument("--blas-threads", type=int, default=1,
                         help="numpy BLAS threads of our pipeline (default 1, as EstimatorOptions; 0: the library's own)")
-    parser.add_argument("--processes", type=int, default=default_processes(),
+    parser.add_argument("--processes", type=int, default=available_cores(),
                         help="processes sharing each run's frame pairs, ours and the peer's alike, as `egomotion run "
                              "--processes` (default: one per core, here %(default)s; 1: threads only)")
     args = parser.parse_args(argv)

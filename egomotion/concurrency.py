@@ -20,6 +20,14 @@ _pool: tuple[int, ThreadPoolExecutor] | None = None  # (pid that made it, pool)
 _pool_lock = threading.Lock()
 
 
+def available_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the OS has one, else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def _helper_pool() -> ThreadPoolExecutor:
     global _pool
     with _pool_lock:

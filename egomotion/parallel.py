@@ -9,14 +9,15 @@ Why processes and not more threads: the geometry is numpy-heavy Python and holds
 process hinder each other; two processes on two cores at 448x128 ran 42 against 36 frames/s (KITTI 00,
 ``python -m benchmarks.odometry --processes 1`` against the default, docs/benchmarks.md).
 
-Only front ends that survive a fork take part (``fork_safe = True``: plain OpenCV state, the classical front end
-and the OpenCV peer). onnxruntime's thread pools and CUDA contexts do not, so the learned front end runs in one
-process, as it does wherever fork is not available.
+Only front ends that survive a fork take part (``fork_safe = True``): the classical front end and the OpenCV
+peer (plain OpenCV state), and the learned one on onnxruntime, whose ``after_fork(processes)`` opens new
+sessions in each child (the parent's thread pools do not exist there) with the cores divided between the
+processes. On torch (CUDA contexts, OpenMP pools) it runs in one process, as everything does where fork is
+not available.
 """
 from __future__ import annotations
 
 import multiprocessing
-import os
 import pickle
 from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING, Callable
@@ -29,14 +30,6 @@ if TYPE_CHECKING:
     from .motion import Motion
 
 ProgressCallback = Callable[[int, int, "Motion"], None]
-
-
-def default_processes() -> int:
-    """The processes a batch run uses when not told: one per core the process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
@@ -65,7 +58,7 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     children = []
     for k, chunk in enumerate(chunks):
         receive, send = context.Pipe(duplex=False)
-        child = context.Process(target=_estimate_chunk, args=(send, sequence, estimator, chunk),
+        child = context.Process(target=_estimate_chunk, args=(send, sequence, estimator, chunk, len(chunks)),
                                 name=f"egomotion-frames-{chunk.start}-{chunk.stop - 1}", daemon=True)
         child.start()
         send.close()  # the child holds the sending end: its exit ends the pipe
@@ -111,11 +104,15 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     return [motion for chunk_motions in results for motion in chunk_motions]
 
 
-def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk) -> None:
+def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk,
+                    processes: int) -> None:
     """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
     from .pipeline import estimate_sequence
 
     try:
+        after_fork = getattr(estimator.frontend, "after_fork", None)
+        if after_fork is not None:
+            after_fork(processes)
         start = chunk.start
         if sequence.skip_unreadable:
             # a single run pairs the chunk's first pair with the last readable frame before it: so does this one

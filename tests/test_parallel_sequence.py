@@ -91,13 +91,36 @@ def test_cancel_stops_the_processes(sample_root, estimator):
     assert time.perf_counter() - started < 10.0
 
 
-def test_only_fork_safe_front_ends_are_split(tmp_path, estimator):
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    import torch
+
     from egomotion.models import NetworkConfig, Networks, save_checkpoint
 
-    checkpoint = tmp_path / "m.ckpt"
-    save_checkpoint(checkpoint, Networks.build(NetworkConfig(image_channels=1)))
+    path = tmp_path_factory.mktemp("learned") / "m.ckpt"
+    torch.manual_seed(0)
+    save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
+    return path
+
+
+def test_learned_front_end_on_onnxruntime_is_split_with_new_sessions(sample_root, checkpoint):
+    """Each child opens its own onnxruntime sessions (the parent's thread pools are not in the child)."""
     learned = EstimatorOptions(frontend="learned", checkpoint=str(checkpoint)).build()
-    assert usable_processes(learned, 4, pairs=100) == 1  # onnxruntime's thread pools do not survive a fork
+    sequence = open_kitti_sequence(sample_root, "06").truncated(7)
+    assert usable_processes(learned, 2, pairs=6) == 2
+    split = estimate_sequence(sequence, learned, processes=2)
+    single = estimate_sequence(sequence, learned, processes=1)
+    assert [m.status for m in split] == ["ok"] * 6
+    for a, b in zip(split, single):  # one onnxruntime thread a child against two: the same float32 rounding here
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
+
+
+def test_only_fork_safe_front_ends_are_split(checkpoint, estimator):
+    from egomotion.estimator import Estimator
+    from egomotion.frontends.learned import LearnedFrontend
+
+    on_torch = Estimator(LearnedFrontend(checkpoint, runtime="torch"))
+    assert usable_processes(on_torch, 4, pairs=100) == 1  # CUDA contexts and OpenMP pools do not survive a fork
     assert usable_processes(estimator, 4, pairs=100) == 4
     assert usable_processes(estimator, 4, pairs=5) == 2  # at least two pairs a process
     assert usable_processes(estimator, 1, pairs=100) == 1

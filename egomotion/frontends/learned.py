@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..concurrency import available_cores
 from ..images import ImageError, to_gray
 from .base import FrontendOutput
 
@@ -43,6 +44,9 @@ class LearnedFrontend:
         self.model_id = ckpt.model_id
         self.config = ckpt.networks.config
         self.runtime = runtime
+        # onnxruntime on the CPU may go on in a forked process, with new sessions from after_fork(); torch
+        # (CUDA contexts, OpenMP pools) may not (egomotion.parallel)
+        self.fork_safe = runtime == "onnx"
         self._onnx = None
         self._networks = None
         if runtime == "onnx":
@@ -58,6 +62,12 @@ class LearnedFrontend:
             self._networks = ckpt.networks.eval().to(self.device)
             for module in self._networks.modules().values():
                 module.to(memory_format=self._memory_format)
+
+    def after_fork(self, processes: int) -> None:
+        """In a forked process, one of ``processes`` that share the cores (``egomotion.parallel``): new
+        onnxruntime sessions with the cores divided between the processes."""
+        if self._onnx is not None:
+            self._onnx.reopen(max(1, available_cores() // processes))
 
     @property
     def input_size(self) -> tuple[int, int]:

@@ -1,10 +1,11 @@
 """Run the exported networks with onnxruntime on the CPU."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
+
+from ..concurrency import available_cores
 
 
 def _session(model: bytes | str | Path, threads: int | None):
@@ -12,13 +13,18 @@ def _session(model: bytes | str | Path, threads: int | None):
 
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads or min(os.cpu_count() or 1, 8)
+    options.intra_op_num_threads = threads or min(available_cores(), 8)
     options.inter_op_num_threads = 1
     # No spin-waiting between runs: the spinning threads took the cores that the geometry, the frame reader
     # and the other network need (both networks at 448x128 on 2 cores: 40 ms spinning, 21 ms not).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     source = model if isinstance(model, bytes) else str(model)
     return ort.InferenceSession(source, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+# Sessions a forked process replaced (OnnxNetworks.reopen): their thread pools' threads exist only in the parent,
+# so destroying them in the child could wait on threads that are not there. Kept until the process ends.
+_left_by_the_parent: list = []
 
 
 class OnnxNetworks:
@@ -32,8 +38,17 @@ class OnnxNetworks:
         missing = {"flow", "disparity"} - set(models)
         if missing:
             raise ValueError(f"ONNX models missing: {sorted(missing)}")
-        self._flow = _session(models["flow"], threads)
-        self._disparity = _session(models["disparity"], threads)
+        self._models = {name: models[name] for name in ("flow", "disparity")}  # kept for reopen()
+        self._flow = _session(self._models["flow"], threads)
+        self._disparity = _session(self._models["disparity"], threads)
+
+    def reopen(self, threads: int | None) -> None:
+        """New sessions with ``threads`` intra-op threads, for a forked process: the parent's sessions queue work
+        for thread-pool threads that exist only in the parent (onnxruntime takes it back and runs it on the
+        caller, measured here, but that is not a documented guarantee) and have the parent's thread count."""
+        _left_by_the_parent.extend((self._flow, self._disparity))
+        self._flow = _session(self._models["flow"], threads)
+        self._disparity = _session(self._models["disparity"], threads)
 
     def flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:
         return self._flow.run(["flow"], {"image0": np.ascontiguousarray(image0, np.float32),
