@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import SHARED_DATA, machine_description
+from egomotion.concurrency import available_cores
 
 
 def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -118,9 +119,9 @@ def bench_inference(repeats: int) -> None:
     _row(f"disparity, onnxruntime ({torch.get_num_threads()} threads)", _time(lambda: runner.disparity(a), repeats))
 
 
-def bench_pipeline(data: Path, frames: int) -> None:
-    """Frames/s of ``egomotion run --frontend learned`` (estimate_sequence: frames read from disk, stages
-    overlapped), with untrained weights: the networks cost the same, the geometry's time depends on what they
+def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
+    """Frames/s of ``egomotion run --frontend learned --processes N`` (estimate_sequence: frames read from disk,
+    stages overlapped, the pairs shared by ``processes`` processes), with untrained weights: the networks cost the same, the geometry's time depends on what they
     predict (a trained model's flow has more structure; rerun with a checkpoint when there is one)."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.estimator_options import EstimatorOptions
@@ -128,7 +129,8 @@ def bench_pipeline(data: Path, frames: int) -> None:
     from egomotion.pipeline import estimate_sequence
 
     sequence = open_kitti_sequence(data, "06").truncated(frames + 1)
-    print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk)")
+    print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk, "
+          f"{processes} process(es))")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.ckpt"
         torch.manual_seed(0)  # the same untrained weights every run: the geometry's time depends on their output
@@ -138,7 +140,7 @@ def bench_pipeline(data: Path, frames: int) -> None:
             estimate_sequence(sequence.truncated(3), estimator)  # warm-up
             stages: dict[str, list[float]] = {}
             start = time.perf_counter()
-            motions = estimate_sequence(sequence, estimator)
+            motions = estimate_sequence(sequence, estimator, processes=processes)
             fps = len(motions) / (time.perf_counter() - start)
             for motion in motions:
                 for k, v in motion.timings_ms.items():
@@ -156,6 +158,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=30, help="frame pairs for the end-to-end figure")
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--data-root", default=str(SHARED_DATA))
+    parser.add_argument("--processes", type=int, default=available_cores(),
+                        help="processes sharing the pipeline's pairs, as `egomotion run --processes` (default: one "
+                             "per core, here %(default)s)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -164,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
     bench_inference(args.repeats)
     if not args.skip_train:  # before the pipeline, whose EstimatorOptions set one thread per stage
         bench_training(data, max(3, args.repeats // 2))
-    bench_pipeline(data, args.frames)
+    bench_pipeline(data, args.frames, args.processes)
 
 
 if __name__ == "__main__":
