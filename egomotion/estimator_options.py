@@ -58,7 +58,7 @@ class StageThreads(BaseModel):
     33-36 against 22-25 frames/s with 2 threads each; docs/benchmarks.md); in the worker, torch's and numpy's
     OpenBLAS threads otherwise kept spinning after each op on the core the zenoh and codec threads need (numpy's
     BLAS at native size: CPU a frame 260-292 -> 191-201 ms, ``benchmarks.odometry --blas-threads``). ``WorkerSettings``
-    has the same fields.
+    has them too (through ``EstimatorFields``).
     """
 
     torch_threads: int | None = Field(default=1, ge=1,
@@ -69,10 +69,10 @@ class StageThreads(BaseModel):
                                      description="BLAS (OpenBLAS/MKL) threads, set when building (None: the library's default)")
 
 
-class EstimatorOptions(StageThreads):
-    """Front end, processing size, RANSAC and refinement settings, and where the networks run."""
-
-    model_config = ConfigDict(extra="forbid")
+class EstimatorFields(StageThreads):
+    """The fields an Estimator is made of, checked one by one: ``EstimatorOptions`` and the worker's settings
+    (``egomotion.settings.streaming.WorkerSettings``, which adds environment variables and a config file) both
+    have them, from this one definition."""
 
     frontend: Literal["classical", "learned"] = Field(default="classical", description="front end")
     checkpoint: str | None = Field(default=None, description="learned front end weights (file path)")
@@ -92,7 +92,13 @@ class EstimatorOptions(StageThreads):
     @field_validator("device")
     @classmethod
     def _valid_device(cls, value: str) -> str:
-        return check_device(value)
+        return check_device(value)  # availability is checked by build()
+
+
+class EstimatorOptions(EstimatorFields):
+    """Front end, processing size, RANSAC and refinement settings, and where the networks run."""
+
+    model_config = ConfigDict(extra="forbid")
 
     @model_validator(mode="after")
     def _learned_needs_checkpoint(self) -> "EstimatorOptions":

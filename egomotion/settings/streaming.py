@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from ..estimator_options import DEVICE_HELP, StageThreads, check_device, parse_size
+from ..estimator_options import EstimatorFields, parse_size
 from ..protocol.keys import ID_PATTERN
 from . import ZenohSettings
 
@@ -37,18 +37,13 @@ class StreamingZenohSettings(ZenohSettings):
                                   description="keep retrying to reach the router this long at start (0: fail at once)")
 
 
-class WorkerSettings(StreamingZenohSettings, StageThreads):
-    """``egomotion worker``: which estimator to serve and how to treat slow or bad input."""
+class WorkerSettings(StreamingZenohSettings, EstimatorFields):
+    """``egomotion worker``: which estimator to serve and how to treat slow or bad input.
+
+    The estimator's fields (front end, size, RANSAC, device, threads) are ``EstimatorFields``, shared with
+    ``EstimatorOptions``."""
 
     worker_id: str | None = Field(default=None, description="unique id (default: host-pid-random)")
-    frontend: Literal["classical", "learned"] = Field(default="classical", description="front end to serve")
-    checkpoint: str | None = Field(default=None, description="learned front end weights")
-    size: str = Field(default="448x128", description="processing size WIDTHxHEIGHT or native")
-    linear_only: bool = Field(default=False, description="first-order motion field only (no exact refinement)")
-    hypotheses: int = Field(default=100, gt=0, description="RANSAC hypotheses")
-    threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
-    seed: int = Field(default=0, description="RANSAC seed")
-    device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
     behind_policy: Literal["newest", "queue"] = Field(
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
@@ -71,11 +66,6 @@ class WorkerSettings(StreamingZenohSettings, StageThreads):
         if value is not None and not re.match(ID_PATTERN, value):
             raise ValueError("use 1-64 characters of A-Z a-z 0-9 _ . - starting with a letter or digit")
         return value
-
-    @field_validator("device")
-    @classmethod
-    def _valid_device(cls, value: str) -> str:
-        return check_device(value)  # availability is checked when the worker builds its Estimator
 
 
 class StreamSettings(StreamingZenohSettings):
