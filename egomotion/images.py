@@ -6,6 +6,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .fast_png import decode_png
+
 
 class ImageError(ValueError):
     """An image is unreadable, of the wrong type or shape, or holds non-finite values."""
@@ -16,7 +18,14 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"image not found: {path}")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = path.read_bytes()
+    image = decode_png(data)  # the common PNGs at about twice OpenCV's speed; None: OpenCV decodes it
+    if image is not None:
+        return normalize_image(image, str(path))  # RGB already
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error:  # an empty file
+        image = None
     if image is None:
         raise ImageError(f"unreadable image (corrupt or not an image): {path}")
     return normalize_image(image, str(path), bgr=True)

@@ -13,6 +13,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from ..fast_png import decode_png
 from .errors import ProtocolError
 
 ImageEncoding = Literal["png", "jpeg", "raw"]
@@ -72,15 +73,17 @@ def decode_image(data: bytes, encoding: str, width: int, height: int, channels: 
             raise ProtocolError("wrong_shape", f"{name}: PNG is {size[0]}x{size[1]}, the header declares {width}x{height}")
     elif encoding != "jpeg":
         raise ProtocolError("malformed", f"{name}: unknown image encoding {encoding!r}")
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    image = decode_png(data) if encoding == "png" else None  # RGB already; None: OpenCV decodes it
     if image is None:
-        raise ProtocolError("corrupt", f"{name}: {encoding.upper()} data could not be decoded")
-    if image.dtype != np.uint8:
-        raise ProtocolError("corrupt", f"{name}: expected 8-bit pixels, the {encoding.upper()} holds {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[:, :, :3]
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise ProtocolError("corrupt", f"{name}: {encoding.upper()} data could not be decoded")
+        if image.dtype != np.uint8:
+            raise ProtocolError("corrupt", f"{name}: expected 8-bit pixels, the {encoding.upper()} holds {image.dtype}")
+        if image.ndim == 3 and image.shape[2] == 4:
+            image = image[:, :, :3]
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if image.shape != shape:
         raise ProtocolError("wrong_shape", f"{name}: decoded image is {_describe(image.shape)}, "
                                            f"the header declares {_describe(shape)}")
