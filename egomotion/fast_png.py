@@ -25,6 +25,7 @@ except ImportError:  # pragma: no cover - isal ships wheels for the platforms we
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _CHANNELS = {0: 1, 2: 3}  # PNG colour type -> channels: grey, RGB (palette, alpha and 16-bit: OpenCV)
 _NONE, _SUB, _UP = 0, 1, 2
+MAX_BYTES = 1 << 30  # larger images are left to OpenCV and its own limit (CV_IO_MAX_IMAGE_PIXELS)
 
 
 def decode_png(data: bytes) -> np.ndarray | None:
@@ -35,16 +36,19 @@ def decode_png(data: bytes) -> np.ndarray | None:
     header, compressed = _chunks(data)
     if header is None:
         return None
-    width, height, bit_depth, colour, _compression, _filter, interlace = struct.unpack(">IIBBBBB", header)
+    width, height, bit_depth, colour, compression, filter_method, interlace = struct.unpack(">IIBBBBB", header)
     channels = _CHANNELS.get(colour)
-    if channels is None or bit_depth != 8 or interlace != 0 or width == 0 or height == 0:
+    if (channels is None or bit_depth != 8 or (compression, filter_method, interlace) != (0, 0, 0)
+            or not 0 < width * height * channels <= MAX_BYTES):
         return None
     row_bytes = width * channels
-    try:
-        raw = isal_zlib.decompress(compressed)  # checks the stream's Adler-32
-    except (isal_zlib.error, ValueError):
+    expected = height * (row_bytes + 1)
+    inflater = isal_zlib.decompressobj()
+    try:  # at most the image's size (a stream that inflates further is no sound PNG); checks the Adler-32
+        raw = inflater.decompress(compressed, expected + 1)
+    except Exception:  # noqa: BLE001 - isal's error types vary by version; any failure means OpenCV decides
         return None
-    if len(raw) != height * (row_bytes + 1):
+    if len(raw) != expected or not inflater.eof:
         return None
     rows = np.frombuffer(raw, dtype=np.uint8).reshape(height, row_bytes + 1)
     filters = rows[:, 0]
@@ -59,7 +63,8 @@ def decode_png(data: bytes) -> np.ndarray | None:
 
 
 def _chunks(data: bytes) -> tuple[bytes | None, bytes]:
-    """(IHDR payload, the IDAT payloads joined), or (None, b"") for a truncated file or a bad CRC."""
+    """(IHDR payload, the IDAT payloads joined), or (None, b"") for a truncated file, a bad CRC or a
+    transparency chunk."""
     header, idat, position = None, [], len(SIGNATURE)
     while position + 12 <= len(data):
         length, kind = struct.unpack(">I4s", data[position:position + 8])
@@ -71,6 +76,8 @@ def _chunks(data: bytes) -> tuple[bytes | None, bytes]:
             return None, b""
         if kind == b"IHDR":
             header = payload if length == 13 else None
+        elif kind == b"tRNS":  # a transparent colour: OpenCV adds an alpha channel for it
+            return None, b""
         elif kind == b"IDAT":
             idat.append(payload)
         elif kind == b"IEND":

@@ -76,6 +76,20 @@ def test_other_pngs_are_left_to_opencv(texture):
     assert decode_png(_encode(grey.astype(np.uint16) * 200, cv2.IMWRITE_PNG_FILTER_SUB)) is None  # 16-bit
     assert decode_png(_encode(cv2.cvtColor(texture, cv2.COLOR_BGR2BGRA), cv2.IMWRITE_PNG_FILTER_SUB)) is None
     assert decode_png(cv2.imencode(".jpg", texture)[1].tobytes()) is None
+    sub = _encode(grey, cv2.IMWRITE_PNG_FILTER_SUB)
+    iend = sub.rindex(b"IEND") - 4
+    trns = b"tRNS" + b"\x00\x07"  # grey value 7 is transparent: OpenCV would add an alpha channel
+    with_trns = sub[:iend] + struct.pack(">I", 2) + trns + struct.pack(">I", zlib.crc32(trns)) + sub[iend:]
+    assert decode_png(with_trns) is None
+    ihdr = sub.index(b"IHDR")
+    big = bytearray(sub)  # an IHDR twice as tall as the pixels: the stream inflates short
+    big[ihdr + 8:ihdr + 12] = struct.pack(">I", grey.shape[0] * 2)
+    big[ihdr + 17:ihdr + 21] = struct.pack(">I", zlib.crc32(bytes(big[ihdr:ihdr + 17])))
+    assert decode_png(bytes(big)) is None
+    short = bytearray(sub)  # half as tall: the stream would inflate further than the image
+    short[ihdr + 8:ihdr + 12] = struct.pack(">I", grey.shape[0] // 2)
+    short[ihdr + 17:ihdr + 21] = struct.pack(">I", zlib.crc32(bytes(short[ihdr:ihdr + 17])))
+    assert decode_png(bytes(short)) is None
 
 
 def test_unsound_bytes_give_none_and_read_image_names_the_file(texture, tmp_path):
