@@ -2,12 +2,13 @@
 
 Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
 boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
-the parent's Estimator (each with the usual overlapped stages of ``estimate_sequence``) and send every motion
+the parent's Estimator (``estimate_sequence`` one pair at a time, frames decoded ahead) and send every motion
 back through a pipe as it is done. The result is the list a single process gives, in sequence order.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
-process hinder each other; two processes on two cores at 448x128 ran 42 against 36 frames/s (KITTI 00,
-``python -m benchmarks.odometry --processes 1`` against the default, docs/benchmarks.md).
+process hinder each other. At 448x128 on two cores the threaded pipeline spent 54-59 ms of CPU a frame, two
+processes 48-52 (34.5-36.9 against 30.9-32.3 frames/s median in alternated runs on KITTI 00; docs/benchmarks.md,
+"Speed: processes for batch runs").
 
 Only front ends that survive a fork take part (``fork_safe = True``): the classical front end and the OpenCV
 peer (plain OpenCV state), and the learned one on onnxruntime, whose ``after_fork(processes)`` opens new
