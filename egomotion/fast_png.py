@@ -28,10 +28,10 @@ _NONE, _SUB, _UP = 0, 1, 2
 MAX_BYTES = 1 << 30  # larger images are left to OpenCV and its own limit (CV_IO_MAX_IMAGE_PIXELS)
 
 
-def decode_png(data: bytes) -> np.ndarray | None:
+def decode_png(data: bytes | bytearray | memoryview) -> np.ndarray | None:
     """``uint8`` HxW (grey) or HxWx3 (RGB) from PNG bytes, or None where this fast path does not apply or the
     bytes are not a sound PNG (the caller then decodes with OpenCV, which names the problem)."""
-    if isal_zlib is None or not data.startswith(SIGNATURE):
+    if isal_zlib is None or bytes(data[:8]) != SIGNATURE:  # bytes, bytearray or memoryview
         return None
     header, compressed = _chunks(data)
     if header is None:
