@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import SHARED_DATA, machine_description
-from egomotion.concurrency import available_cores
+from egomotion.parallel import default_processes
 
 
 def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -158,9 +158,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=30, help="frame pairs for the end-to-end figure")
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--data-root", default=str(SHARED_DATA))
-    parser.add_argument("--processes", type=int, default=available_cores(),
+    parser.add_argument("--processes", type=int, default=default_processes(),
                         help="processes sharing the pipeline's pairs, as `egomotion run --processes` (default: one "
-                             "per core, here %(default)s)")
+                             "per core up to 8, here %(default)s)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)

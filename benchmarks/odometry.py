@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from egomotion.concurrency import available_cores
+from egomotion.parallel import default_processes
 
 from .common import SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description, stage_means
 
@@ -118,9 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")
     parser.add_argument("--blas-threads", type=int, default=1,
                         help="numpy BLAS threads of our pipeline (default 1, as EstimatorOptions; 0: the library's own)")
-    parser.add_argument("--processes", type=int, default=available_cores(),
+    parser.add_argument("--processes", type=int, default=default_processes(),
                         help="processes sharing each run's frame pairs, ours and the peer's alike, as `egomotion run "
-                             "--processes` (default: one per core, here %(default)s; 1: threads only)")
+                             "--processes` (default: one per core up to 8, here %(default)s; 1: threads only)")
     args = parser.parse_args(argv)
 
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]

@@ -24,6 +24,7 @@ from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING, Callable
 
 from .chunks import Chunk, plan_chunks
+from .concurrency import available_cores
 
 if TYPE_CHECKING:
     from .data.kitti import KittiSequence
@@ -31,6 +32,14 @@ if TYPE_CHECKING:
     from .motion import Motion
 
 ProgressCallback = Callable[[int, int, "Motion"], None]
+
+
+MAX_DEFAULT_PROCESSES = 8  # a many-core machine: more children cost memory and start-up for little gain
+
+
+def default_processes() -> int:
+    """The processes a batch run uses when not told: one per core, at most ``MAX_DEFAULT_PROCESSES``."""
+    return max(1, min(available_cores(), MAX_DEFAULT_PROCESSES))
 
 
 def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:

@@ -126,6 +126,15 @@ def test_only_fork_safe_front_ends_are_split(checkpoint, estimator):
     assert usable_processes(estimator, 1, pairs=100) == 1
 
 
+def test_default_is_one_process_per_core_up_to_a_cap(monkeypatch):
+    import egomotion.parallel as parallel
+
+    monkeypatch.setattr(parallel, "available_cores", lambda: 2)
+    assert parallel.default_processes() == 2
+    monkeypatch.setattr(parallel, "available_cores", lambda: 64)
+    assert parallel.default_processes() == parallel.MAX_DEFAULT_PROCESSES == 8
+
+
 def test_cli_rejects_a_bad_process_count(sample_root, tmp_path, capsys):
     from egomotion.cli import main
 

@@ -40,11 +40,11 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
 
 def add_processes_option(parser: argparse.ArgumentParser) -> None:
     """``--processes``: how many processes share a batch run's frame pairs (``egomotion.parallel``)."""
-    from ..concurrency import available_cores
+    from ..parallel import default_processes
 
-    parser.add_argument("--processes", type=_positive_int, default=available_cores(),
+    parser.add_argument("--processes", type=_positive_int, default=default_processes(),
                         help="processes that share the frame pairs (the learned front end on --device cuda runs "
-                             "in one; default: one per core, here %(default)s)")
+                             "in one; default: one per core up to 8, here %(default)s)")
 
 
 def _positive_int(text: str) -> int:
