@@ -2,7 +2,7 @@
 
 Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
 boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
-the parent's Estimator (``estimate_sequence`` one pair at a time, frames decoded ahead) and send every motion
+the parent's Estimator (``estimate_sequence`` one pair at a time on one thread) and send every motion
 back through a pipe as it is done. The result is the list a single process gives, in sequence order.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
@@ -135,8 +135,10 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
             if done > earlier:
                 connection.send(("motion", motion))
 
-        # one pair at a time (frames still decoded ahead): the other processes keep the other cores busy
-        estimate_sequence(window, estimator, progress=send, overlap=False)
+        # one pair at a time and the frames read in turn, on this one thread: the other processes keep the other
+        # cores busy, and threads of its own only competed with them (448x128 CPU a frame, three alternated runs:
+        # median 49.5 against 53.8 ms with a frame-reading thread)
+        estimate_sequence(window, estimator, progress=send, overlap=False, read_ahead=False)
         connection.send(("done", window.unreadable))
     except BaseException as error:  # noqa: BLE001 - everything goes to the parent, which raises it in order
         connection.send(("error", _picklable(error)))

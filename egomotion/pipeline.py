@@ -62,6 +62,7 @@ def estimate_sequence(
     should_cancel: Callable[[], bool] | None = None,
     overlap: bool = True,
     processes: int = 1,
+    read_ahead: bool = True,
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
 
@@ -69,10 +70,11 @@ def estimate_sequence(
     with a fork-safe front end only, else one process), which give the same motions.
 
     Three stages run at once, each on its own thread: decoding frame i+3 (PNG decoding releases the GIL;
-    ~8 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
+    ~6 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
     GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). The motions
     are exactly those of calling ``estimator.step`` pair by pair; ``overlap=False`` does just that (one
-    pair at a time, decoding still ahead). An error in any pair is raised in sequence order."""
+    pair at a time, decoding still ahead unless ``read_ahead=False``). An error in any pair is raised in
+    sequence order."""
     from .parallel import estimate_in_processes, usable_processes
 
     count = usable_processes(estimator, processes, len(sequence) - 1)
@@ -92,7 +94,8 @@ def estimate_sequence(
     with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
 
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") as reader, \
+    reading = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") if read_ahead else _InPlace()
+    with reading as reader, \
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="frontend") as frontend:
         upcoming = reader.submit(sequence.frame, 0, with_right)
         previous = None
@@ -129,6 +132,24 @@ def estimate_sequence(
         if measuring is not None:
             finish(measuring.result())
     return motions
+
+
+class _InPlace:
+    """An executor that runs what it is given at once, on the calling thread (``read_ahead=False``)."""
+
+    def __enter__(self) -> "_InPlace":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def submit(self, fn, *args, **kwargs) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as error:  # noqa: BLE001 - handed to whoever asks for the result
+            future.set_exception(error)
+        return future
 
 
 def write_results(
