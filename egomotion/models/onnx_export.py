@@ -5,8 +5,9 @@ pixels; ``disparity``: input ``image`` -> ``disparity`` (N, 2, H, W) pixels (lef
 is dynamic; H x W is the network's ``input_size``. Each model carries ``model_id`` and the network
 config in its metadata. The TorchScript-based exporter is used (``dynamo=False``): it needs no
 ``onnxscript`` and handles these plain convolutional graphs exactly. The exported decoder has zero-padded
-prediction heads (:meth:`~egomotion.models.networks.FlowNetMini.padded_heads`): the same outputs, faster
-kernels in onnxruntime.
+prediction heads (:meth:`~egomotion.models.networks.FlowNetMini.padded_heads`) and up-convolutions computed at
+the low resolution (:meth:`~egomotion.models.networks.FlowNetMini.phase_upconvs`): the same outputs, faster in
+onnxruntime.
 """
 from __future__ import annotations
 
@@ -46,15 +47,13 @@ class DisparityInference(nn.Module):
         return self.net(image)[0]
 
 
-def _blocked(network: FlowNetwork | DisparityNetwork) -> FlowNetwork | DisparityNetwork:
-    """A copy of ``network`` computing the same outputs with SIMD-block-sized decoder channels
-    (:meth:`FlowNetMini.padded_heads`: onnxruntime's fastest convolution kernels need them)."""
-    padded = network.net.padded_heads()
-    if padded is network.net:
-        return network
-    blocked = copy.deepcopy(network)  # the caller's network stays as it is
-    blocked.net = SlicedHeads(padded, network.net.predict4.out_channels)
-    return blocked
+def _for_onnxruntime(network: FlowNetwork | DisparityNetwork) -> FlowNetwork | DisparityNetwork:
+    """A copy of ``network`` computing the same outputs faster in onnxruntime: SIMD-block-sized decoder channels
+    (:meth:`FlowNetMini.padded_heads`: its fastest convolution kernels need them) and up-convolutions at the low
+    resolution (:meth:`FlowNetMini.phase_upconvs`)."""
+    fast = copy.deepcopy(network)  # the caller's network stays as it is
+    fast.net = SlicedHeads(network.net.padded_heads().phase_upconvs(), network.net.predict4.out_channels)
+    return fast
 
 
 def _export(module: nn.Module, args: tuple[torch.Tensor, ...], inputs: list[str], output: str,
@@ -80,8 +79,8 @@ def export_onnx(networks: Networks, model_id: str = "") -> dict[str, bytes]:
     width, height = config.input_size
     c = config.image_channels
     meta = {"model_id": model_id, "network": json.dumps(config.to_dict())}
-    flow = FlowInference(_blocked(networks.flow)).to("cpu").eval()
-    disp = DisparityInference(_blocked(networks.disparity)).to("cpu").eval()
+    flow = FlowInference(_for_onnxruntime(networks.flow)).to("cpu").eval()
+    disp = DisparityInference(_for_onnxruntime(networks.disparity)).to("cpu").eval()
     image = torch.rand(1, c, height, width)
     with torch.no_grad():
         return {
