@@ -91,3 +91,20 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="not an egomotion checkpoint"):
         load_checkpoint(other)
     assert main(["model-info", "--checkpoint", str(junk)]) == 2
+
+
+def test_upconv_at_low_resolution_equals_upsample_then_convolve():
+    """_Upconv's phase-decomposed computation against its definition, values and gradients (float64)."""
+    from egomotion.models.networks import _Upconv
+
+    torch.manual_seed(5)
+    layer = _Upconv(6, 5, 0.1).double()
+    x = torch.rand(2, 6, 7, 9, dtype=torch.float64, requires_grad=True)
+    ours, reference = layer(x), layer.reference(x)
+    assert ours.shape == reference.shape == (2, 5, 14, 18)
+    torch.testing.assert_close(ours, reference, rtol=1e-12, atol=1e-12)
+    weights = torch.rand_like(ours)
+    grads = torch.autograd.grad((ours * weights).sum(), (x, layer.conv[0].weight, layer.conv[0].bias))
+    reference_grads = torch.autograd.grad((reference * weights).sum(), (x, layer.conv[0].weight, layer.conv[0].bias))
+    for a, b in zip(grads, reference_grads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

@@ -77,27 +77,21 @@ def test_export_onnx_command_writes_models_with_metadata(networks, tmp_path, cap
         assert meta["model_id"] == model_id and json.loads(meta["network"])["image_channels"] == 3
 
 
-def test_inference_rewrites_compute_the_same_outputs(networks):
-    """The export's zero-padded heads and low-resolution up-convolutions change no output (float64: exact up to
-    summation order), alone and together."""
-    from egomotion.models.networks import PhaseUpconv, SlicedHeads
+def test_padded_heads_compute_the_same_outputs(networks):
+    """The export's zero-padded heads change no output (float64: exact up to summation order)."""
+    from egomotion.models.networks import SlicedHeads
 
     for name, original in (("flow", networks.flow.net), ("disparity", networks.disparity.net)):
-        net = copy.deepcopy(original).double()  # rewritten in float64 too: the summed taps are not rounded to float32
+        net = copy.deepcopy(original).double()
         padded = net.padded_heads()
         assert padded is not net and padded.predict4.out_channels == 16, name
-        phased = net.phase_upconvs()
-        assert isinstance(phased.upconv2, PhaseUpconv) and isinstance(phased.upconv3, PhaseUpconv), name
-        both = padded.phase_upconvs()
-        assert net.predict4.out_channels == 2 and not isinstance(net.upconv2, PhaseUpconv)  # the original stays
+        assert net.predict4.out_channels == 2  # the original is left as it was
         x = torch.rand(2, net.conv1[0].in_channels, 64, 96, dtype=torch.float64)
         with torch.no_grad():
-            reference = net(x)
-            rewritten = [SlicedHeads(padded, 2)(x), phased(x), SlicedHeads(both, 2)(x)]
-        for outputs in rewritten:
-            for a, b in zip(outputs, reference):
-                assert a.shape == b.shape
-                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+            ours, reference = SlicedHeads(padded, 2)(x), net(x)
+        for a, b in zip(ours, reference):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_exported_convolutions_have_block_sized_inputs(networks):

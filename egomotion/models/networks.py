@@ -75,55 +75,59 @@ def _conv(cin: int, cout: int, kernel: int, stride: int, slope: float) -> nn.Seq
     return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2), nn.LeakyReLU(slope, inplace=True))
 
 
+# For an output row of parity a (0: even, 1: odd), which rows of the 3x3 kernel read each of the two low-resolution
+# rows under it (offsets -1, 0 for even rows; 0, +1 for odd rows): nearest x2 repeats every input row twice.
+_PHASE_TAPS = {0: ([0], [1, 2]), 1: ([0, 1], [2])}
+_PHASES = ((0, 0), (0, 1), (1, 0), (1, 1))  # (row, column) parity, in pixel_shuffle's channel order
+
+
+def _phase_kernels(weight: torch.Tensor) -> torch.Tensor:
+    """(4C, Cin, 2, 2): for each output phase, the 3x3 kernel's taps summed onto the 2x2 input pixels it reads."""
+    kernels = []
+    for a, b in _PHASES:
+        rows = [weight[:, :, taps].sum(dim=2) for taps in _PHASE_TAPS[a]]  # (C, Cin, 3) each
+        kernels.append(torch.stack([torch.stack([row[:, :, taps].sum(dim=2) for taps in _PHASE_TAPS[b]], dim=-1)
+                                    for row in rows], dim=-2))
+    return torch.cat(kernels)
+
+
 class _Upconv(nn.Module):
-    """Nearest-neighbour x2 then 3x3 conv + LeakyReLU (the decoder's up-convolution)."""
+    """Nearest-neighbour x2 then 3x3 conv + LeakyReLU (the decoder's up-convolution).
+
+    Computed at the low resolution: nearest x2 repeats each input pixel 2x2, so each of the four output phases
+    (row and column parity) of the 3x3 convolution is a 2x2 convolution of the input with summed taps. One 2x2
+    convolution with 4x the channels, the phases cut out and interleaved (pixel shuffle), gives the same numbers
+    (summation order aside; tests/test_models.py) for 2.25x fewer multiply-adds, and no nearest-upsampling pass in
+    the backward: forward + backward of the 194 -> 32 layer at batch 16, 2 threads, 171-256 -> 63-78 ms; in
+    onnxruntime (one core, 208 -> 32 at 16x56) 3.9 -> 1.7 ms. The parameters stay the 3x3 convolution's.
+    """
 
     def __init__(self, cin: int, cout: int, slope: float) -> None:
         super().__init__()
         self.conv = _conv(cin, cout, 3, 1, slope)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
-
-
-# For an output row of parity a (0: even, 1: odd), which rows of the 3x3 kernel read each of the two low-resolution
-# rows under it (offsets -1, 0 for even rows; 0, +1 for odd rows): nearest x2 repeats every input row twice.
-_PHASE_TAPS = {0: ([0], [1, 2]), 1: ([0, 1], [2])}
-
-
-class PhaseUpconv(nn.Module):
-    """An ``_Upconv`` (nearest x2, 3x3 conv, LeakyReLU) computed at the low resolution, for inference.
-
-    Nearest x2 repeats each input pixel 2x2, so each of the four output phases (row and column parity) of the 3x3
-    convolution is a 2x2 convolution of the input with summed taps: one 2x2 convolution with 4x the channels, the
-    phases cut out of it and interleaved (pixel shuffle). The same numbers (summation order aside) for 2.25x fewer
-    multiply-adds: onnxruntime, one core, 208 -> 32 channels at 16x56: 3.9 -> 1.7 ms."""
-
-    def __init__(self, upconv: _Upconv) -> None:
-        super().__init__()
-        conv, self.act = upconv.conv[0], upconv.conv[1]
-        self.channels = conv.out_channels
-        kernels = []
+    def frozen(self) -> "_Upconv":
+        """A copy whose phase kernels are computed once, for export: the graph then holds them as constants
+        (onnxruntime prepacks constant weights for its fastest kernels)."""
+        copy = deepcopy(self)
         with torch.no_grad():
-            for a in (0, 1):
-                for b in (0, 1):
-                    kernel = conv.weight.new_zeros(conv.out_channels, conv.in_channels, 2, 2)
-                    for r, rows in enumerate(_PHASE_TAPS[a]):
-                        for c, cols in enumerate(_PHASE_TAPS[b]):
-                            kernel[:, :, r, c] = conv.weight[:, :, rows][:, :, :, cols].sum(dim=(2, 3))
-                    kernels.append(kernel)
-            self.conv = nn.Conv2d(conv.in_channels, 4 * conv.out_channels, 2, 1, 1).to(conv.weight)
-            self.conv.weight.copy_(torch.cat(kernels))
-            self.conv.bias.copy_(conv.bias.repeat(4))
+            copy.register_buffer("frozen_kernel", _phase_kernels(self.conv[0].weight).clone())
+        return copy
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, activation = self.conv[0], self.conv[1]
         n, _, height, width = x.shape
-        out = self.act(self.conv(x))  # (N, 4C, H+1, W+1): phase (a, b) is the window starting at (a, b)
-        c = self.channels
-        phases = [out[:, k * c:(k + 1) * c, a:a + height, b:b + width]
-                  for k, (a, b) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1)))]
-        # channel c * 4 + (2a + b) is what pixel_shuffle places at output pixel (2i + a, 2j + b)
+        c = conv.out_channels
+        kernel = getattr(self, "frozen_kernel", None)
+        kernel = _phase_kernels(conv.weight) if kernel is None else kernel
+        out = activation(F.conv2d(x, kernel, conv.bias.repeat(4), padding=1))
+        # (N, 4C, H+1, W+1): phase (a, b) is the H x W window starting at (a, b)
+        phases = [out[:, k * c:(k + 1) * c, a:a + height, b:b + width] for k, (a, b) in enumerate(_PHASES)]
         return F.pixel_shuffle(torch.stack(phases, dim=2).reshape(n, 4 * c, height, width), 2)
+
+    def reference(self, x: torch.Tensor) -> torch.Tensor:
+        """The definition, for tests: upsample, then the 3x3 convolution."""
+        return self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
 
 
 def _up2(x: torch.Tensor) -> torch.Tensor:
@@ -184,13 +188,6 @@ class FlowNetMini(nn.Module):
         copy.predict3 = _padded_conv(self.predict3, padded, skip3 + padded)
         copy.upconv2.conv[0] = _padded_conv(self.upconv2.conv[0], self.upconv2.conv[0].out_channels, skip3 + padded)
         copy.predict2 = _padded_conv(self.predict2, padded, skip2 + padded)
-        return copy
-
-    def phase_upconvs(self) -> "FlowNetMini":
-        """A copy computing the same outputs with :class:`PhaseUpconv` up-convolutions (for inference: the
-        decoder's two up-convolutions were about a third of a network's time in onnxruntime)."""
-        copy = deepcopy(self)
-        copy.upconv3, copy.upconv2 = PhaseUpconv(self.upconv3), PhaseUpconv(self.upconv2)
         return copy
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:

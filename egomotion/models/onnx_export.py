@@ -5,9 +5,8 @@ pixels; ``disparity``: input ``image`` -> ``disparity`` (N, 2, H, W) pixels (lef
 is dynamic; H x W is the network's ``input_size``. Each model carries ``model_id`` and the network
 config in its metadata. The TorchScript-based exporter is used (``dynamo=False``): it needs no
 ``onnxscript`` and handles these plain convolutional graphs exactly. The exported decoder has zero-padded
-prediction heads (:meth:`~egomotion.models.networks.FlowNetMini.padded_heads`) and up-convolutions computed at
-the low resolution (:meth:`~egomotion.models.networks.FlowNetMini.phase_upconvs`): the same outputs, faster in
-onnxruntime.
+prediction heads (:meth:`~egomotion.models.networks.FlowNetMini.padded_heads`): the same outputs, faster in
+onnxruntime. (Its up-convolutions run at the low resolution in torch as well: ``networks._Upconv``.)
 """
 from __future__ import annotations
 
@@ -49,10 +48,12 @@ class DisparityInference(nn.Module):
 
 def _for_onnxruntime(network: FlowNetwork | DisparityNetwork) -> FlowNetwork | DisparityNetwork:
     """A copy of ``network`` computing the same outputs faster in onnxruntime: SIMD-block-sized decoder channels
-    (:meth:`FlowNetMini.padded_heads`: its fastest convolution kernels need them) and up-convolutions at the low
-    resolution (:meth:`FlowNetMini.phase_upconvs`)."""
+    (:meth:`FlowNetMini.padded_heads`: its fastest convolution kernels need them) and the up-convolutions' kernels
+    as constants (``_Upconv.frozen``)."""
     fast = copy.deepcopy(network)  # the caller's network stays as it is
-    fast.net = SlicedHeads(network.net.padded_heads().phase_upconvs(), network.net.predict4.out_channels)
+    net = fast.net.padded_heads()
+    net.upconv3, net.upconv2 = net.upconv3.frozen(), net.upconv2.frozen()
+    fast.net = SlicedHeads(net, network.net.predict4.out_channels)
     return fast
 
 
