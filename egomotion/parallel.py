@@ -30,8 +30,7 @@ if TYPE_CHECKING:
     from .data.kitti import KittiSequence
     from .estimator import Estimator
     from .motion import Motion
-
-ProgressCallback = Callable[[int, int, "Motion"], None]
+    from .pipeline import ProgressCallback
 
 
 MAX_DEFAULT_PROCESSES = 8  # a many-core machine: more children cost memory and start-up for little gain
@@ -52,7 +51,7 @@ def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
 
 
 def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", processes: int,
-                          progress: ProgressCallback | None = None,
+                          progress: "ProgressCallback | None" = None,
                           should_cancel: Callable[[], bool] | None = None) -> list["Motion"]:
     """``estimate_sequence(sequence, estimator)`` on ``processes`` forked processes (see the module doc).
 
