@@ -54,7 +54,8 @@ def bench_training(data: Path, repeats: int) -> None:
     from egomotion.train.config import TrainConfig
     from egomotion.train.trainer import Trainer
 
-    print("training step at 448x128 (real KITTI 06 pairs, refinement on)")
+    print("training step at 448x128 (real KITTI 06 pairs, refinement on; bf16 autocast of the networks where the "
+          "trainer uses it)")
     with tempfile.TemporaryDirectory() as out:
         for batch_size in (4, 1):
             trainer = Trainer(TrainConfig(data=[str(data)], out=out, batch_size=batch_size, steps=10 ** 6,
@@ -70,8 +71,9 @@ def bench_training(data: Path, repeats: int) -> None:
             fmt = trainer.memory_format  # as the trainer feeds them
 
             def networks_only():
-                flows = nets.flow(pairs.flow_inputs().contiguous(memory_format=fmt))
-                disps = nets.disparity(pairs.disparity_inputs().contiguous(memory_format=fmt))
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=trainer.amp):  # as train_step runs them
+                    flows = nets.flow(pairs.flow_inputs().contiguous(memory_format=fmt))
+                    disps = nets.disparity(pairs.disparity_inputs().contiguous(memory_format=fmt))
                 (flows[0].mean() + disps[0].mean() + sum(f.mean() for f in flows[1:] + disps[1:])).backward()
 
             _row(f"  networks forward + backward alone, batch {batch_size}", _time(networks_only, repeats, 1))

@@ -139,7 +139,7 @@ def register(parsers: CommandParsers) -> None:
     train.add_argument("--no-augment", action="store_true", help="no photometric augmentation")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda, cuda:N")
-    train.add_argument("--amp", default="auto", choices=["auto", "on", "off"], help="bf16 autocast on CUDA (auto: on)")
+    train.add_argument("--amp", default="auto", choices=["auto", "on", "off"], help="bf16 autocast of the networks (auto: on CUDA and on CPUs with AVX512-BF16 / AMX)")
     train.add_argument("--workers", type=int, default=None, help="data loader workers (default 0 on CPU, 8 on CUDA)")
     train.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     train.add_argument("--log-every", type=int, default=10, help="steps per train_log.jsonl line")

@@ -46,7 +46,7 @@ class TrainConfig(DictConfig):
     augment: bool = True
     seed: int = 0
     device: str = "auto"
-    amp: str = "auto"  # auto (bf16 on CUDA), on, off
+    amp: str = "auto"  # bf16 autocast of the networks: auto (on CUDA and on CPUs with AVX512-BF16 / AMX), on, off
     channels_last: bool = True  # NHWC convolutions: 1.4x faster forward + backward on the CPU here, and on CUDA
     workers: int | None = None  # None: 0 on CPU, min(8, cores) on CUDA
     threads: int | None = None  # torch CPU threads (None: torch's default)
