@@ -241,3 +241,23 @@ def test_phases_and_schedule_follow_the_paper(tmp_path, shared_data):
     assert by_epochs.steps_per_epoch == 4 and by_epochs.total_steps == 40 and by_epochs.refine_start == 32
     ablation = Trainer(tiny_config(root, tmp_path / "c", refinement=False))
     assert not ablation.refining(10 ** 9)
+
+
+def test_bf16_autocast_where_the_cpu_computes_it(tmp_path, shared_data):
+    """--amp auto: bf16 for the networks on a CPU with bf16 hardware (this machine's AMX), float32 elsewhere;
+    the networks then really run in bf16 and the weights stay float32."""
+    from egomotion.train.trainer import cpu_computes_bf16
+
+    root = few_frames_root(tmp_path, shared_data, range(0, 3))
+    auto = Trainer(tiny_config(root, tmp_path / "auto", device="cpu"))
+    assert auto.amp == cpu_computes_bf16()
+    assert not Trainer(tiny_config(root, tmp_path / "off", device="cpu", amp="off")).amp
+    forced = Trainer(tiny_config(root, tmp_path / "on", device="cpu", amp="on"))
+    batch = next(iter(forced.loader()))
+    seen = []
+    hook = forced.flow_model.register_forward_hook(lambda module, inputs, outputs: seen.append(outputs[0].dtype))
+    loss, _, extras = forced.compute_loss(batch, refine=True)
+    hook.remove()
+    assert seen == [torch.bfloat16]  # the network ran under autocast
+    assert extras["flow"].dtype == torch.float32 and torch.isfinite(loss)  # the losses in float32
+    assert all(p.dtype == torch.float32 for p in forced.flow_model.parameters())
