@@ -13,13 +13,13 @@ processes 48-52 (34.5-36.9 against 30.9-32.3 frames/s median in alternated runs 
 Only front ends that survive a fork take part (``fork_safe = True``): the classical front end and the OpenCV
 peer (plain OpenCV state), and the learned one on onnxruntime, whose ``after_fork(processes)`` opens new
 sessions in each child (the parent's thread pools do not exist there) with the cores divided between the
-processes. On torch (CUDA contexts, OpenMP pools) it runs in one process, as everything does where fork is
-not available.
+processes. On torch (CUDA contexts, OpenMP pools) it runs in one process, as everything does outside Linux.
 """
 from __future__ import annotations
 
 import multiprocessing
 import pickle
+import sys
 from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING, Callable
 
@@ -43,9 +43,11 @@ def default_processes() -> int:
 
 def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
     """How many processes a run of ``pairs`` frame pairs really uses when ``requested`` are asked for: 1 unless
-    the front end is fork-safe and fork exists here, and never fewer than 2 pairs a process."""
+    the front end is fork-safe and this is Linux, and never fewer than 2 pairs a process."""
     fork_safe = getattr(estimator.frontend, "fork_safe", False)
-    if requested <= 1 or not fork_safe or "fork" not in multiprocessing.get_all_start_methods():
+    # Linux only: macOS has fork, but its system frameworks are not safe in a forked child (CPython's own default
+    # there is spawn for that reason); Windows has no fork
+    if requested <= 1 or not fork_safe or not sys.platform.startswith("linux"):
         return 1
     return max(1, min(requested, pairs // 2))
 
