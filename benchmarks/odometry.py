@@ -4,7 +4,7 @@ textbook OpenCV stereo VO, on every KITTI stereo extract with ground truth under
     python -m benchmarks.odometry [--sizes 448x128,native] [--max-frames N] [--json OUT] [--data DIR]
 
 Prints, per clip and processing size: t_rel (%, devkit segments of 10-50 m), r_rel (deg/100 m), CPU ms a frame
-(all threads of the process, user + system),
+(user + system, all threads of the process and of the child processes that share its pairs),
 ATE RMSE (m), throughput (frames/s end to end, images read from disk included) and the mean time per
 stage (ms); then ours (exact) against the peer side by side with the ratio. Everything runs through
 ``egomotion.pipeline.run_sequence`` and ``egomotion.evaluation.odometry`` exactly as ``egomotion run`` does.
@@ -18,11 +18,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 from egomotion.parallel import default_processes
 
 from .common import SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description, stage_means
 
-LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
+LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 METHODS = ("linear", "exact", "peer")
 
 # The targets for classical + exact (t_rel %, by KITTI sequence and size): reported, never tuned on.

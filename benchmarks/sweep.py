@@ -20,9 +20,11 @@ from dataclasses import fields, replace
 
 import numpy as np
 
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS
+
 from .common import SHARED_DATA, discover_stereo_clips, format_table, machine_description
 
-LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
+LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
 
 

@@ -26,8 +26,9 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import SHARED_DATA, discover_stereo_clips, format_table, machine_description
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
-LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
+LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
