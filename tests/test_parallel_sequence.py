@@ -142,3 +142,19 @@ def test_cli_rejects_a_bad_process_count(sample_root, tmp_path, capsys):
         main(["run", "--data", str(sample_root), "--sequence", "06", "--out", str(tmp_path / "o"), "--processes", "0"])
     assert exit_info.value.code == 2
     assert "--processes: must be a whole number >= 1, got '0'" in capsys.readouterr().err
+
+
+def test_a_child_that_dies_is_reported_naming_its_frames(sample_root):
+    """A child killed mid-chunk (here it exits at once) gives an error naming its frames and exit code."""
+    import os
+
+    from egomotion.estimator import Estimator
+    from egomotion.frontends.classical import ClassicalFrontend
+
+    class DyingFrontend(ClassicalFrontend):
+        def predict(self, *args, **kwargs):
+            os._exit(7)
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(7)
+    with pytest.raises(RuntimeError, match=r"frames 0-3 ended unexpectedly \(exit code 7\)"):
+        estimate_sequence(sequence, Estimator(DyingFrontend()), processes=2)
