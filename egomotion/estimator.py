@@ -19,6 +19,9 @@ from .motion import Motion
 from .estimator_options import MAX_SIZE_SIDE, parse_size  # noqa: F401  (re-exported: callers import it from here)
 
 PAPER_SIZE = (448, 128)  # (width, height), the paper's processing size
+# A motion prior beyond these is no guess worth warping by (KITTI's fastest frames: ~3 m and ~0.1 rad).
+MAX_PRIOR_TRANSLATION_M = 10.0
+MAX_PRIOR_ROTATION_RAD = 0.5
 
 
 @dataclass
@@ -38,6 +41,21 @@ class EstimatorConfig:
     # 5000: t_rel on KITTI 06 / 00 at 448x128 0.889 / 2.786 -> 0.888 / 2.787 %, RANSAC 7.1 -> 5.5 ms
     # (docs/benchmarks.md). None scores all of them; the final inlier mask always covers every valid pixel.
     search_points_before_exact: int | None = 5000
+    # A sequence's previous motion as the flow guess of the next pair (front ends that take one: the classical
+    # DIS then runs on the pre-warped next image). Pooled over KITTI 06 + 00 at 448x128 t_rel 2.16 -> 1.99 % for
+    # pairs 1 frame apart, 4.05 -> 2.68 % for pairs 4 apart; on synthetic scenes with exact ground truth the
+    # per-pair translation error drops by 25-50 % and DIS's 0.3-1 % shortfall in scale by half
+    # (docs/benchmarks.md, "Motion prior"). False: every pair on its own, as in the paper.
+    motion_prior: bool = True
+    # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a
+    # sequence split into chunks at those frames (processes, Ray actors) gives one process's motions exactly, on
+    # any number of cores. 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of
+    # two processes stay within 4 pairs of each other.
+    motion_prior_block: int = 8
+
+    def __post_init__(self) -> None:
+        if self.motion_prior_block < 1:
+            raise ValueError(f"motion_prior_block must be >= 1, got {self.motion_prior_block}")
 
     def describe(self) -> dict:
         """A JSON-able summary, recorded with every result."""
@@ -48,6 +66,8 @@ class EstimatorConfig:
             "linear_only": self.linear_only,
             "refit_before_exact": self.refit_before_exact,
             "search_points_before_exact": self.search_points_before_exact,
+            "motion_prior": self.motion_prior,
+            "motion_prior_block": self.motion_prior_block,
         }
 
 
@@ -111,10 +131,38 @@ class Estimator:
         return self._prepare(right, "right_t", camera)
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
-             prepared: PreparedFrame | None = None) -> Motion:
+             prepared: PreparedFrame | None = None, prior: np.ndarray | None = None) -> Motion:
         """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``: see
-        :meth:`prepare`)."""
-        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared))
+        :meth:`prepare`; ``prior``: see :meth:`measure`)."""
+        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared, prior))
+
+    @property
+    def uses_motion_prior(self) -> bool:
+        """Whether :meth:`motion_prior` ever gives a prior: configured so, and the front end takes one."""
+        return self.config.motion_prior and bool(getattr(self.frontend, "uses_motion_prior", False))
+
+    def motion_prior(self, previous: Motion | np.ndarray | None, start_index: int | None = None) -> np.ndarray | None:
+        """The ``prior`` for the step that follows ``previous`` (the Motion, or the 4x4 pose of an estimated one,
+        of the pair ending at this step's ``left_t``, whose frame index or sequence number is ``start_index``):
+        its pose, or None when priors are off, the front end takes none, ``start_index`` is a multiple of
+        ``config.motion_prior_block`` (where the chain restarts), or ``previous`` is missing, no estimate, or
+        implausible (more than ``MAX_PRIOR_TRANSLATION_M`` or ``MAX_PRIOR_ROTATION_RAD`` a frame: a bad guess
+        would only mislead the flow)."""
+        if previous is None or not self.uses_motion_prior:
+            return None
+        if start_index is not None and start_index % self.config.motion_prior_block == 0:
+            return None
+        if isinstance(previous, Motion):
+            if not previous.ok:
+                return None
+            previous = previous.pose
+        pose = np.asarray(previous, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            return None
+        cos_angle = (np.trace(pose[:3, :3]) - 1.0) / 2.0
+        if np.linalg.norm(pose[:3, 3]) > MAX_PRIOR_TRANSLATION_M or cos_angle < np.cos(MAX_PRIOR_ROTATION_RAD):
+            return None
+        return pose
 
     @property
     def uses_right_image(self) -> bool:
@@ -134,11 +182,14 @@ class Estimator:
         return PreparedFrame(left, right, camera, images, state, (time.perf_counter() - started) * 1e3)
 
     def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                camera: Camera, prepared: PreparedFrame | None = None) -> Measurement:
+                camera: Camera, prepared: PreparedFrame | None = None,
+                prior: np.ndarray | None = None) -> Measurement:
         """The first half of :meth:`step`: validate and resize the images, run the front end.
 
         ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (by identity; any other
-        prepared frame is ignored), whose work is then not repeated. Calls must come in sequence order from
+        prepared frame is ignored), whose work is then not repeated. ``prior``: a guess of ``T(t->t+1)``
+        (:meth:`motion_prior` of the previous pair's motion) for front ends that take one (ignored by the
+        others and when ``config.motion_prior`` is off). Calls must come in sequence order from
         one thread at a time (the resize cache and the front end's buffers are per estimator); :meth:`solve`
         may run on another thread meanwhile, which is how :func:`egomotion.pipeline.estimate_sequence`
         overlaps the front end of one pair with the geometry of the previous one."""
@@ -162,10 +213,12 @@ class Estimator:
             self._last_left_t1 = (left_t1.copy(), camera, images[2])
         timings = {"preprocess": (time.perf_counter() - started) * 1e3}
 
+        options: dict[str, Any] = {}
         if prepared is not None and prepared.frontend_state is not None:
-            out = self.frontend.predict(*images, cam, prepared=prepared.frontend_state)
-        else:
-            out = self.frontend.predict(*images, cam)
+            options["prepared"] = prepared.frontend_state
+        if prior is not None and self.uses_motion_prior:
+            options["motion_prior"] = prior
+        out = self.frontend.predict(*images, cam, **options)
         timings.update(out.timings_ms)
         if prepared is not None:
             timings["prepared_ahead"] = prepared.prepare_ms  # spent before this step, not in its total

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..concurrency import concurrently
+from ..geometry.rigid_flow import rigid_flow
 from ..images import ImageError, normalize_image, to_gray
 from .base import FrontendOutput
 
@@ -96,6 +97,7 @@ class ClassicalFrontend:
 
     name = "classical"
     uses_right_image = True
+    uses_motion_prior = True  # predict() takes motion_prior (the Estimator passes it when configured to)
     fork_safe = True  # plain OpenCV state: a forked process may go on using it (egomotion.parallel)
 
     def __init__(self, config: ClassicalConfig | None = None, **overrides) -> None:
@@ -165,20 +167,29 @@ class ClassicalFrontend:
         disparity[~valid] = 0.0
         return disparity, valid
 
-    def flow(self, left_t: np.ndarray, left_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def flow(self, left_t: np.ndarray, left_t1: np.ndarray,
+             prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """DIS flow t->t+1 (float32 HxWx2, px) and its validity mask: the flow stays inside the image and,
-        unless ``fb_threshold`` is 0, the backward flow at the target brings it back within the threshold."""
+        unless ``fb_threshold`` is 0, the backward flow at the target brings it back within the threshold.
+
+        ``prior``: a flow guess (HxWx2, e.g. :func:`egomotion.geometry.rigid_flow` of the previous motion).
+        ``left_t1`` is then warped by it onto ``left_t`` and DIS (both passes, and the check) estimates only
+        what the guess got wrong: the returned flow is that residual composed with the guess."""
         height, width = left_t.shape
+        grid_x, grid_y = self._grid(height, width)
+        target = left_t1
+        if prior is not None:
+            guess_x, guess_y = grid_x + prior[..., 0], grid_y + prior[..., 1]
+            target = cv2.remap(left_t1, guess_x, guess_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         forward_engine = self._flow_engine(width, "forward")
         check = self.config.fb_threshold > 0
         if check and self.config.concurrent:  # the backward pass on a helper thread while the forward runs here
             backward_engine = self._flow_engine(width, "backward")
-            backward, forward = concurrently(lambda: backward_engine.calc(left_t1, left_t, None),
-                                             lambda: forward_engine.calc(left_t, left_t1, None))
+            backward, forward = concurrently(lambda: backward_engine.calc(target, left_t, None),
+                                             lambda: forward_engine.calc(left_t, target, None))
         else:
-            forward = forward_engine.calc(left_t, left_t1, None)
-            backward = self._flow_engine(width, "backward").calc(left_t1, left_t, None) if check else None
-        grid_x, grid_y = self._grid(height, width)
+            forward = forward_engine.calc(left_t, target, None)
+            backward = self._flow_engine(width, "backward").calc(target, left_t, None) if check else None
         map_x, map_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
         valid = (map_x >= 0) & (map_x <= width - 1) & (map_y >= 0) & (map_y <= height - 1)
         if backward is not None:
@@ -186,7 +197,26 @@ class ClassicalFrontend:
             error = cv2.magnitude(forward[..., 0] + back_at[..., 0], forward[..., 1] + back_at[..., 1])
             # the bound never drops below 0.25 px: DIS's own precision at small sizes
             valid &= error <= max(self.config.fb_threshold * self._scale(width), 0.25)
+        if prior is None:
+            return forward, valid
+        # x moves by the residual to x + r in the warped image, which is left_t1 at x + r + prior(x + r)
+        forward += cv2.remap(prior, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        end_x, end_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
+        # inside left_t1 itself: the warp replicated its border, where the residual matched nothing real
+        valid &= (end_x >= 0) & (end_x <= width - 1) & (end_y >= 0) & (end_y <= height - 1)
         return forward, valid
+
+    def prior_flow(self, disparity: np.ndarray, valid: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
+        """The flow that ``pose`` (T(t->t+1)) gives the static scene at this disparity, for :meth:`flow`'s
+        ``prior``. Holes in the disparity take the mean of the valid disparity around them (a box of ~1/40 of
+        the width), or none (infinitely far: rotation only) where there is none: the guess only has to bring
+        DIS close, and it stays smooth across the holes instead of jumping to infinity."""
+        height, width = disparity.shape
+        box = max(3, (width // 40) | 1)
+        weight = cv2.blur(valid.astype(np.float32), (box, box))
+        mean = cv2.blur(np.where(valid, disparity, np.float32(0.0)), (box, box))
+        filled = np.where(valid, disparity, np.where(weight > 0.05, mean / np.maximum(weight, 1e-6), 0.0))
+        return rigid_flow(filled.astype(np.float32, copy=False), camera, pose)
 
     def border_mask(self, height: int, width: int) -> np.ndarray:
         """True away from the image border (``border`` px at the reference width, scaled)."""
@@ -216,12 +246,17 @@ class ClassicalFrontend:
         return PreparedDisparity(left_t, right_t, grey_left, disparity, valid, (time.perf_counter() - started) * 1e3)
 
     def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray,
-                camera: Camera, prepared: PreparedDisparity | None = None) -> FrontendOutput:
+                camera: Camera, prepared: PreparedDisparity | None = None,
+                motion_prior: np.ndarray | None = None) -> FrontendOutput:
         """Flow t->t+1 and left disparity at t for uint8 grey or RGB images at the camera's size.
 
         ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (else ignored), whose
-        disparity is used instead of computing it again. Raises ``ImageError`` for an unusable image (wrong
-        shape or dtype, NaN), images of different sizes, or images that do not match the camera.
+        disparity is used instead of computing it again. ``motion_prior``: a guess of ``T(t->t+1)`` (4x4; a
+        sequence passes the previous pair's motion): DIS then runs on ``left_t1`` pre-warped by the flow that
+        the guess and the disparity predict (:meth:`prior_flow`), so it measures small residuals instead of the
+        large, depth-dependent flow of the road near the car, which its translation-only patches follow badly
+        (docs/classical-frontend.md). Raises ``ImageError`` for an unusable image (wrong shape or dtype, NaN),
+        images of different sizes, or images that do not match the camera.
         """
         started = time.perf_counter()
         if prepared is not None and not (prepared.left is left_t and prepared.right is right_t):
@@ -240,14 +275,20 @@ class ClassicalFrontend:
             timings["disparity"] = (time.perf_counter() - t0) * 1e3
             return result
 
-        def timed_flow() -> tuple[np.ndarray, np.ndarray]:
+        def timed_flow(prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
             t0 = time.perf_counter()
-            flow, valid = self.flow(grey[0], grey[2])
+            flow, valid = self.flow(grey[0], grey[2], prior)
             valid &= self.border_mask(height, width)
             timings["flow"] = (time.perf_counter() - t0) * 1e3
             return flow, valid
 
-        if prepared is not None:
+        if motion_prior is not None:  # the flow's guess needs the disparity first
+            disparity, disparity_valid = (prepared.disparity, prepared.valid) if prepared else timed_disparity()
+            t0 = time.perf_counter()
+            prior = self.prior_flow(disparity, disparity_valid, camera, motion_prior)
+            timings["flow_prior"] = (time.perf_counter() - t0) * 1e3
+            flow, flow_valid = timed_flow(prior)
+        elif prepared is not None:
             (disparity, disparity_valid), (flow, flow_valid) = (prepared.disparity, prepared.valid), timed_flow()
         elif self.config.concurrent:
             # SGBM on a helper thread while DIS (itself two threads) runs here: at native size the front end

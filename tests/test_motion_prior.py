@@ -1,0 +1,138 @@
+"""The motion prior: the flow a rigid motion predicts from disparity (``egomotion.geometry.rigid_flow``), the
+classical front end's DIS on the next image pre-warped by it, and the Estimator's rules for when a sequence's
+previous motion guides the next pair. Bounds come from measurements on the synthetic street (noted inline)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from egomotion.data.synthetic import render_sequence
+from egomotion.estimator import MAX_PRIOR_TRANSLATION_M, Estimator, EstimatorConfig
+from egomotion.estimator_options import EstimatorOptions
+from egomotion.frontends.classical import ClassicalFrontend
+from egomotion.geometry import rigid_flow, so3_exp
+from egomotion.motion import Motion
+
+import torch
+
+
+@pytest.fixture(scope="module")
+def street():
+    """Nine frames of the synthetic street at 448x128 (exact disparity, flow and poses)."""
+    return render_sequence(9, 448, 128, seed=0)
+
+
+def _gt_disparity(frame) -> np.ndarray:
+    return np.where(frame.disparity_valid, frame.disparity, 0.0).astype(np.float32)
+
+
+def test_rigid_flow_is_the_flow_of_the_static_scene(street):
+    frame = street[0]
+    flow = rigid_flow(_gt_disparity(frame), frame.camera, frame.pose)
+    static = frame.flow_valid & frame.disparity_valid & ~frame.moving_mask
+    assert np.abs(flow - frame.flow)[static].max() < 1e-3  # measured 6.5e-5 px (float32)
+
+
+def test_rigid_flow_at_zero_disparity_is_the_rotation_alone(street):
+    camera = street[0].camera
+    pose = np.eye(4)
+    pose[:3, :3] = so3_exp(torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64)).numpy()
+    pose[:3, 3] = [0.3, -0.1, 1.5]  # translation moves no point at infinity
+    far = rigid_flow(np.zeros((camera.height, camera.width), np.float32), camera, pose)
+    rotation_only = pose.copy()
+    rotation_only[:3, 3] = 0.0
+    near = rigid_flow(np.full((camera.height, camera.width), 5.0, np.float32), camera, rotation_only)
+    np.testing.assert_allclose(far, near, atol=1e-3)
+    assert np.abs(far).max() > 5.0
+
+
+def test_rigid_flow_sends_points_behind_the_next_camera_out_of_the_image(street):
+    camera = street[0].camera
+    pose = np.eye(4)
+    pose[2, 3] = 30.0  # 30 m forward: every point nearer than that ends up behind camera t+1
+    near = rigid_flow(np.full((camera.height, camera.width), camera.fx * camera.baseline / 10.0, np.float32),
+                      camera, pose)
+    assert np.abs(near).min() > max(camera.width, camera.height)
+
+
+def test_rigid_flow_rejects_a_wrong_size_or_pose(street):
+    camera = street[0].camera
+    with pytest.raises(ValueError, match="disparity is 10x10"):
+        rigid_flow(np.zeros((10, 10), np.float32), camera, np.eye(4))
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="finite 4x4"):
+        rigid_flow(np.zeros((camera.height, camera.width), np.float32), camera, bad)
+
+
+def test_an_identity_prior_gives_the_unguided_flow_exactly(street):
+    frontend = ClassicalFrontend()
+    a, b = street[0], street[1]
+    unguided = frontend.predict(a.left, a.right, b.left, a.camera)
+    guided = frontend.predict(a.left, a.right, b.left, a.camera, motion_prior=np.eye(4))
+    np.testing.assert_array_equal(guided.flow, unguided.flow)
+    np.testing.assert_array_equal(guided.flow_valid, unguided.flow_valid)
+    assert "flow_prior" in guided.timings_ms and "flow_prior" not in unguided.timings_ms
+
+
+def test_a_good_prior_gives_more_and_better_flow_on_a_large_motion(street):
+    """Frames two apart (~2 m): the road near the car flows by tens of pixels with a strong gradient, which DIS's
+    translation-only patches follow badly; pre-warped by the true motion, DIS measures only small residuals.
+    Measured: valid static pixels 15.6 -> 35.2 %, median error 0.59 -> 0.53 px, 90th percentile 1.71 -> 1.31 px."""
+    frontend = ClassicalFrontend()
+    a, c = street[0], street[2]
+    motion = street[0].pose @ street[1].pose
+    truth = rigid_flow(_gt_disparity(a), a.camera, motion)
+    static = a.disparity_valid & ~a.moving_mask
+
+    def score(out):
+        ok = out.flow_valid & static
+        error = np.linalg.norm(out.flow - truth, axis=2)[ok]
+        return ok.sum() / static.sum(), np.median(error), np.percentile(error, 90)
+
+    unguided = score(frontend.predict(a.left, a.right, c.left, a.camera))
+    guided = score(frontend.predict(a.left, a.right, c.left, a.camera, motion_prior=motion))
+    assert guided[0] > 1.8 * unguided[0]
+    assert guided[1] < unguided[1] and guided[2] < 0.9 * unguided[2]
+
+
+def test_the_previous_motion_guides_the_next_pair_by_these_rules():
+    estimator = EstimatorOptions().build()
+    shape = (128, 448)
+    pose = np.eye(4)
+    pose[2, 3] = 1.1
+    moved = Motion(status="ok", pose=pose, v=pose[:3, 3], w=np.zeros(3), inlier_mask=np.ones(shape, bool),
+                   depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
+    np.testing.assert_array_equal(estimator.motion_prior(moved, 3), pose)
+    np.testing.assert_array_equal(estimator.motion_prior(pose), pose)  # a pose will do too
+    assert estimator.motion_prior(None) is None
+    assert estimator.motion_prior(Motion.no_estimate("no", shape)) is None
+    assert estimator.motion_prior(moved, 8) is None and estimator.motion_prior(moved, 16) is None  # chain restarts
+    fast = pose.copy()
+    fast[2, 3] = MAX_PRIOR_TRANSLATION_M + 1.0
+    assert estimator.motion_prior(fast) is None
+    spun = np.eye(4)
+    spun[:3, :3] = so3_exp(torch.tensor([0.0, 0.8, 0.0], dtype=torch.float64)).numpy()
+    assert estimator.motion_prior(spun) is None
+    off = EstimatorOptions(motion_prior=False).build()
+    assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None
+    with pytest.raises(ValueError, match="motion_prior_block"):
+        EstimatorConfig(motion_prior_block=0)
+
+
+def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
+    """Pairs two frames apart (~2 m a pair) through the whole estimator, each guided by the pair before (the
+    first has none): measured translation error of the three guided pairs 2.53 / 1.64 / 3.21 cm unguided against
+    2.01 / 1.19 / 1.54 cm guided (means 2.46 and 1.58)."""
+    errors = {}
+    for use_prior in (False, True):
+        estimator = Estimator(ClassicalFrontend(), EstimatorConfig(size=None, motion_prior=use_prior))
+        previous, gaps = None, []
+        for k in range(0, 8, 2):
+            a, c = street[k], street[k + 2]
+            truth = street[k].pose @ street[k + 1].pose
+            motion = estimator.step(a.left, a.right, c.left, a.camera, prior=estimator.motion_prior(previous))
+            gaps.append(np.linalg.norm(motion.pose[:3, 3] - truth[:3, 3]))
+            previous = motion
+        errors[use_prior] = float(np.mean(gaps[1:]))
+    assert errors[True] < 0.8 * errors[False], errors
