@@ -29,6 +29,25 @@ def plan_chunks(num_frames: int, chunk_frames: int, overlap: int) -> list[Chunk]
         start = stop - overlap
 
 
+def plan_split(num_frames: int, parts: int, cuts: Sequence[int]) -> list[Chunk]:
+    """At most ``parts`` chunks of nearly equal length sharing their boundary frame, each boundary one of ``cuts``
+    (frame positions): the one nearest to each even split point. Fewer chunks when cuts are too sparse."""
+    if num_frames < 2:
+        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
+    inner = sorted({c for c in cuts if 0 < c < num_frames - 1})
+    bounds = [0]
+    for k in range(1, parts):
+        ideal = k * (num_frames - 1) / parts
+        later = [c for c in inner if c > bounds[-1]]
+        if not later:
+            break
+        best = min(later, key=lambda c: abs(c - ideal))
+        if best not in bounds:
+            bounds.append(best)
+    bounds.append(num_frames - 1)
+    return [Chunk(a, b + 1) for a, b in zip(bounds, bounds[1:])]
+
+
 def pair_owners(chunks: Sequence[Chunk]) -> list[int]:
     """For each frame pair, the chunk whose motion the stitched trajectory uses (split mid-overlap)."""
     def split(k: int) -> int:  # first pair chunk k+1 owns: the middle of the overlap of chunks k and k+1

@@ -78,6 +78,8 @@ class EstimatorFields(StageThreads):
     checkpoint: str | None = Field(default=None, description="learned front end weights (file path)")
     size: str = Field(default="448x128", description="processing size WIDTHxHEIGHT or 'native'")
     linear_only: bool = Field(default=False, description="first-order motion field only (no exact refinement)")
+    motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
+                                                         "(classical front end; false: every pair on its own)")
     hypotheses: int = Field(default=100, ge=1, description="RANSAC hypotheses")
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
@@ -181,6 +183,7 @@ class EstimatorOptions(EstimatorFields):
             size=parse_size(self.size),
             ransac=RansacConfig(hypotheses=self.hypotheses, threshold_px=self.threshold, seed=self.seed),
             linear_only=self.linear_only,
+            motion_prior=self.motion_prior,
         )
         frontend = make_frontend(self.frontend, checkpoint=self.checkpoint, **self.frontend_options(device))
         return Estimator(frontend, config)

@@ -3,7 +3,9 @@
 Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
 boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
 the parent's Estimator (``estimate_sequence`` one pair at a time on one thread) and send every motion
-back through a pipe as it is done. The result is the list a single process gives, in sequence order.
+back through a pipe as it is done. The result is the list a single process gives, in sequence order. With a
+motion prior (``Estimator.uses_motion_prior``: each pair's flow guided by the pair before) the chunks start where
+the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
 process hinder each other. At 448x128 on two cores the threaded pipeline spent 54-59 ms of CPU a frame, two
@@ -23,7 +25,7 @@ import sys
 from multiprocessing.connection import Connection, wait
 from typing import TYPE_CHECKING, Callable
 
-from .chunks import Chunk, plan_chunks
+from .chunks import Chunk, plan_chunks, plan_split
 from .concurrency import available_cores
 
 if TYPE_CHECKING:
@@ -64,7 +66,16 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     from .pipeline import Cancelled
 
     total = len(sequence) - 1
-    chunks = plan_chunks(len(sequence), -(-total // processes) + 1, overlap=1)
+    if estimator.uses_motion_prior:  # cut only where the chain of priors restarts: the motions of one process
+        block = estimator.config.motion_prior_block
+        chunks = plan_split(len(sequence), processes, [p for p, index in enumerate(sequence.frame_indices)
+                                                       if index % block == 0])
+    else:
+        chunks = plan_chunks(len(sequence), -(-total // processes) + 1, overlap=1)
+    if len(chunks) == 1:  # too short to cut where the prior chain restarts: nothing to share
+        from .pipeline import estimate_sequence
+
+        return estimate_sequence(sequence, estimator, progress, should_cancel, processes=1)
     context = multiprocessing.get_context("fork")
     children = []
     for k, chunk in enumerate(chunks):

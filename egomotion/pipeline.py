@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .data.kitti import KittiSequence
-from .estimator import Estimator, Measurement
+from .estimator import Estimator, Measurement, PreparedFrame
 from .images import ImageError
 from .motion import Motion
 from .poses import accumulate, write_kitti_poses
@@ -69,12 +69,18 @@ def estimate_sequence(
     ``processes`` > 1: the pairs are split over that many forked processes (``egomotion.parallel``; batch runs
     with a fork-safe front end only, else one process), which give the same motions.
 
+    Each pair gets the motion of the pair before it as its ``prior`` (``Estimator.motion_prior``: the classical
+    front end's flow guess) when the estimator uses one, except where the chain restarts (the first pair, after a
+    skipped frame, and every ``config.motion_prior_block`` frames by frame index).
+
     Three stages run at once, each on its own thread: decoding frame i+3 (PNG decoding releases the GIL;
     ~6 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
-    GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). The motions
-    are exactly those of calling ``estimator.step`` pair by pair; ``overlap=False`` does just that (one
-    pair at a time, decoding still ahead unless ``read_ahead=False``). An error in any pair is raised in
-    sequence order."""
+    GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). With a motion
+    prior the front end of a pair must wait for the motion before it, so the front-end thread does the next
+    frame's own work instead (``Estimator.prepare``: resize, SGBM) while this pair's flow and geometry run.
+    The motions are exactly those of calling ``estimator.step`` pair by pair (with the prior); ``overlap=False``
+    does just that (one pair at a time, decoding still ahead unless ``read_ahead=False``). An error in any pair
+    is raised in sequence order."""
     from .parallel import estimate_in_processes, usable_processes
 
     count = usable_processes(estimator, processes, len(sequence) - 1)
@@ -93,6 +99,22 @@ def estimate_sequence(
 
     with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
+    camera = sequence.camera
+    with_prior = estimator.uses_motion_prior
+    prepare_ahead = overlap and with_prior  # else overlap runs the next pair's front end during this geometry
+    preparing: tuple[object, Future] | None = None  # (the frame, Estimator.prepare of it) done ahead
+
+    def prior(start) -> np.ndarray | None:  # the motion of the pair ending at frame ``start``, where the next begins
+        return estimator.motion_prior(motions[-1], start.index) if with_prior and motions else None
+
+    def prepared_for(frame) -> PreparedFrame | None:
+        """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
+        if preparing is None or preparing[0] is not frame:
+            return None
+        try:
+            return preparing[1].result()
+        except Exception:  # noqa: BLE001 - measure() meets the same problem and raises it for its pair
+            return None
 
     reading = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-reader") if read_ahead else _InPlace()
     with reading as reader, \
@@ -120,11 +142,18 @@ def estimate_sequence(
                     measuring = None
                 add(Motion.no_estimate(sequence.skipped_pair_reason(i), skipped_shape))
             elif previous is not None:  # previous is older than i-1 after a skip: this pair bridges the gap
-                if not overlap:
-                    finish(estimator.measure(previous.left, previous.right, frame.left, sequence.camera))
+                if prepare_ahead:
+                    # previous's own work: done ahead, or now (never beside the next frame's: one SGBM at a time)
+                    ready = prepared_for(previous) or estimator.prepare(previous.left, previous.right, camera)
+                    preparing = None
+                    if i + 1 < len(sequence):
+                        preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
+                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready, prior(previous)))
+                elif not overlap:
+                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, prior=prior(previous)))
                 else:
                     ready, measuring = measuring, frontend.submit(
-                        estimator.measure, previous.left, previous.right, frame.left, sequence.camera)
+                        estimator.measure, previous.left, previous.right, frame.left, camera)
                     if ready is not None:
                         finish(ready.result())
             if frame is not None:

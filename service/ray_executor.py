@@ -147,7 +147,9 @@ def _actor():
                 previous, motions = seq.frame(start), []
                 for i in range(start + 1, stop):
                     frame = seq.frame(i)
-                    motions.append(self.estimator.step(previous.left, previous.right, frame.left, seq.camera))
+                    prior = self.estimator.motion_prior(motions[-1] if motions else None, previous.index)
+                    motions.append(self.estimator.step(previous.left, previous.right, frame.left, seq.camera,
+                                                       prior=prior))
                     previous = frame
                 return motions
 

@@ -36,7 +36,8 @@ def _same_motions(a, b) -> None:
 
 @pytest.fixture(scope="module")
 def estimator():
-    return EstimatorOptions().build()
+    """Every pair on its own (no motion prior): then a split run gives exactly one process's motions."""
+    return EstimatorOptions(motion_prior=False).build()
 
 
 def test_processes_give_the_motions_of_one_process_in_order(sample_root, estimator):
@@ -45,6 +46,21 @@ def test_processes_give_the_motions_of_one_process_in_order(sample_root, estimat
     split = estimate_sequence(sequence, estimator, progress=lambda done, total, m: seen.append(done), processes=3)
     _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
     assert seen == list(range(1, 10))  # one call a motion, counted across the processes
+
+
+def test_with_a_motion_prior_the_chunks_start_where_the_prior_chain_restarts(sample_root):
+    """With the default motion prior (each pair's flow guided by the pair before), the chunks are cut where the
+    chain restarts anyway (every ``motion_prior_block`` frames), so the motions are exactly one process's."""
+    sequence = open_kitti_sequence(sample_root, "06").truncated(20)
+    estimator = EstimatorOptions().build()
+    assert estimator.uses_motion_prior and estimator.config.motion_prior_block == 8
+    split = estimate_sequence(sequence, estimator, processes=2)  # chunks 0-8 and 8-19
+    _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
+    frames = [sequence.frame(i) for i in (7, 8, 9)]
+    guided = estimator.step(frames[1].left, frames[1].right, frames[2].left, sequence.camera,
+                            prior=estimator.motion_prior(split[7], 7))
+    assert not np.array_equal(guided.pose, split[8].pose)  # pair 8 starts a block: it had no prior
+    assert estimator.motion_prior(split[7], 8) is None and estimator.motion_prior(split[7], 7) is not None
 
 
 def test_an_unreadable_frame_raises_the_first_error_in_sequence_order(sample_root, tmp_path, estimator):
@@ -155,6 +171,6 @@ def test_a_child_that_dies_is_reported_naming_its_frames(sample_root):
         def predict(self, *args, **kwargs):
             os._exit(7)
 
-    sequence = open_kitti_sequence(sample_root, "06").truncated(7)
-    with pytest.raises(RuntimeError, match=r"frames 0-3 ended unexpectedly \(exit code 7\)"):
+    sequence = open_kitti_sequence(sample_root, "06").truncated(17)  # chunks 0-8 and 8-16 (motion prior blocks)
+    with pytest.raises(RuntimeError, match=r"frames 0-8 ended unexpectedly \(exit code 7\)"):
         estimate_sequence(sequence, Estimator(DyingFrontend()), processes=2)

@@ -57,19 +57,24 @@ def test_overlapped_stages_give_the_motions_of_step_by_step(sample_root):
     from egomotion.estimator_options import EstimatorOptions
     from egomotion.pipeline import estimate_sequence
 
-    sequence = open_kitti_sequence(sample_root, "06").truncated(8)
+    sequence = open_kitti_sequence(sample_root, "06").truncated(11)
     seen: list[int] = []
-    overlapped = estimate_sequence(sequence, EstimatorOptions().build(),
+    overlapped = estimate_sequence(sequence, EstimatorOptions().build(), processes=1,
                                    progress=lambda done, total, motion: seen.append(done))
     estimator = EstimatorOptions().build()
     frames = [sequence.frame(i) for i in range(len(sequence))]
-    stepped = [estimator.step(a.left, a.right, b.left, sequence.camera) for a, b in zip(frames, frames[1:])]
+    stepped = []
+    for a, b in zip(frames, frames[1:]):  # each pair guided by the one before, the chain restarting at frame 8
+        prior = estimator.motion_prior(stepped[-1] if stepped else None, a.index)
+        stepped.append(estimator.step(a.left, a.right, b.left, sequence.camera, prior=prior))
     assert seen == list(range(1, len(sequence)))
-    assert len(overlapped) == len(stepped) == 7
+    assert len(overlapped) == len(stepped) == 10
     for a, b in zip(overlapped, stepped):
         np.testing.assert_array_equal(a.pose, b.pose)
         np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
-    assert {"preprocess", "disparity", "flow", "ransac", "exact", "total"} <= set(overlapped[0].timings_ms)
+    assert {"preprocess", "flow", "flow_prior", "ransac", "exact", "total"} <= set(overlapped[1].timings_ms)
+    # the disparity of each frame was prepared on the front-end thread while the pair before it was solved
+    assert all("prepared_ahead" in m.timings_ms and "disparity" not in m.timings_ms for m in overlapped)
 
 
 def test_overlapped_stages_raise_a_bad_frame_in_sequence_order(sample_root, tmp_path):

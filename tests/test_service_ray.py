@@ -46,7 +46,9 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     from egomotion.settings.service import ServiceSettings
     from service.ray_executor import disconnect, run_sequence_on_ray
 
-    options = EstimatorOptions(size="224x64", hypotheses=30)
+    # every pair on its own: with the motion prior, a chunk that starts mid-block begins its own chain of priors
+    # and its first pairs differ from the local run's by millimetres (docs/service.md, "Ray")
+    options = EstimatorOptions(size="224x64", hypotheses=30, motion_prior=False)
     sequence = open_kitti_sequence(sample_root, "06").truncated(11)
     local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False)
 

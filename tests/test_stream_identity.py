@@ -58,7 +58,10 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
     sequence = open_kitti_sequence(sample_root, "06").truncated(3)
     offline = estimator_from_settings(WorkerSettings(**WORKER))
     frames = [sequence.frame(i) for i in range(3)]
-    expected = [offline.step(a.left, a.right, b.left, sequence.camera) for a, b in zip(frames, frames[1:])]
+    expected = []
+    for a, b in zip(frames, frames[1:]):  # the worker guides each pair by the vehicle's previous motion, so does this
+        prior = offline.motion_prior(expected[-1] if expected else None, a.index)
+        expected.append(offline.step(a.left, a.right, b.left, sequence.camera, prior=prior))
 
     with VehicleClient("car-identity", sequence.camera, StreamSettings(zenoh_connect=[endpoint])) as client:
         client.wait_for_worker(10)

@@ -23,6 +23,14 @@ class PreviousFrame:
     right: np.ndarray
     camera: Camera
     prepared: Any = None  # Estimator.prepare() of this frame, done while waiting for the next one
+    # The pose estimated for the pair that ended at this frame and how many frames it spanned: the next pair's
+    # motion prior (Estimator.motion_prior) when it spans as many (skipped frames change the motion to guess).
+    arrived_by: np.ndarray | None = None
+    arrival_span: int = 0
+
+    def prior_source(self, seq: int) -> np.ndarray | None:
+        """The pose to guess the pair (this frame, ``seq``) from, or None."""
+        return self.arrived_by if self.arrived_by is not None and seq - self.seq == self.arrival_span else None
 
 
 @dataclass
@@ -74,10 +82,14 @@ class VehicleState:
         self.origin_seq = seq
         self.pending_reset = None
 
-    def advance(self, seq: int, left: np.ndarray, right: np.ndarray, camera: Camera, pose: np.ndarray) -> None:
-        """Chain ``T(previous -> seq)`` onto the accumulated pose (same product as ``egomotion.poses.accumulate``)."""
+    def advance(self, seq: int, left: np.ndarray, right: np.ndarray, camera: Camera, pose: np.ndarray,
+                estimated: bool = True) -> None:
+        """Chain ``T(previous -> seq)`` onto the accumulated pose (same product as ``egomotion.poses.accumulate``);
+        an ``estimated`` pose (not a no-estimate's identity) is the next pair's prior source."""
         self.accumulated = self.accumulated @ np.asarray(pose, dtype=np.float64)
-        self.previous = PreviousFrame(seq, left, right, camera)
+        span = seq - self.previous.seq if self.previous is not None else 0
+        self.previous = PreviousFrame(seq, left, right, camera, arrived_by=np.array(pose, dtype=np.float64)
+                                      if estimated else None, arrival_span=span)
         self.pending_reset = None
 
     def fail(self, reason: str) -> None:

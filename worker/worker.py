@@ -421,8 +421,9 @@ class Worker:
             return
         previous = state.previous
         try:
-            measurement = self.estimator.measure(previous.left, previous.right, frame.left, camera,
-                                                 prepared=previous.prepared)
+            measurement = self.estimator.measure(
+                previous.left, previous.right, frame.left, camera, prepared=previous.prepared,
+                prior=self.estimator.motion_prior(previous.prior_source(header.seq), previous.seq))
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
                                          lambda: self.estimator.solve(measurement))
@@ -435,7 +436,7 @@ class Worker:
             state.fail("the estimator failed on the previous frame")
             self._publish_error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
             return
-        state.advance(header.seq, frame.left, frame.right, camera, motion.pose)
+        state.advance(header.seq, frame.left, frame.right, camera, motion.pose, motion.ok)
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(

@@ -22,6 +22,9 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
                         help=f"processing size WIDTHxHEIGHT or 'native' (default {default['size']})")
     parser.add_argument("--linear-only", action="store_true",
                         help="the paper's first-order motion field only (no exact SE(3) refinement)")
+    parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
+                        help="estimate every frame pair on its own (by default the classical front end's flow is "
+                             "guided by the previous pair's motion)")
     parser.add_argument("--hypotheses", type=int, default=default["hypotheses"],
                         help=f"RANSAC hypotheses (default {default['hypotheses']})")
     parser.add_argument("--threshold", type=float, default=default["threshold"],

@@ -64,8 +64,8 @@ class RecordingFrontend:
         self.last: tuple[np.ndarray, Any] | None = None
         self.kept: dict[int, tuple[np.ndarray, Any]] = {}
 
-    def predict(self, left_t, right_t, left_t1, camera):
-        out = self.inner.predict(left_t, right_t, left_t1, camera)
+    def predict(self, left_t, right_t, left_t1, camera, **options):  # options: prepared, motion_prior
+        out = self.inner.predict(left_t, right_t, left_t1, camera, **options)
         self.last = (left_t, out)
         if self.calls in self.keep:
             self.kept[self.calls] = (np.array(left_t, copy=True), out)
