@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 from egomotion.parallel import default_processes
 
@@ -45,13 +47,17 @@ def build(method: str, size: str, blas_threads: int | None = 1):
 
 
 def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1,
-            processes: int = 1) -> dict:
+            processes: int = 1, frame_step: int = 1) -> dict:
     """One method on one clip at one size (its pairs shared by ``processes`` processes, as ``egomotion run
-    --processes``): metrics, throughput and stage times."""
+    --processes``; pairs ``frame_step`` frames apart): metrics, throughput and stage times."""
     from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.evaluation.odometry import evaluate_odometry
     from egomotion.pipeline import run_sequence
 
+    from .sweep import segment_step
+
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
+    sequence = sequence.window(0, len(sequence), frame_step)
     estimator = build(method, size, blas_threads)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
         cpu_before = _process_cpu_s()
@@ -59,6 +65,9 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
                               processes=processes)
         cpu_s = _process_cpu_s() - cpu_before  # all threads and processes: what the stages cost on the cores
     metrics = result.metrics or {}
+    if frame_step > 1 and sequence.gt_poses is not None:  # segments start every 10 frames of the drive
+        gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
+        metrics = evaluate_odometry(gt, result.poses, lengths=LENGTHS, step=segment_step(frame_step)).to_dict()
     stages = stage_means(m.timings_ms for m in result.motions)
     return {
         "clip": clip.name, "sequence": clip.sequence, "size": size, "method": method,
@@ -100,7 +109,7 @@ def summary_tables(results: list[dict]) -> str:
         ratio = ours / theirs if ours is not None and theirs else None
         target = TARGETS.get((r["sequence"], size))
         fps_target = MIN_FPS.get(size)
-        compare.append([clip, size, ours, theirs, ratio, "yes" if ratio is not None and ratio < 1 else "no",
+        compare.append([clip, size, ours, theirs, ratio, "-" if ratio is None else ("yes" if ratio < 1 else "no"),
                         target, "-" if target is None or ours is None else ("met" if ours <= target else "missed"),
                         r["frames_per_second"], peer and peer["frames_per_second"],
                         "-" if fps_target is None else ("met" if (r["frames_per_second"] or 0) >= fps_target else "missed")])
@@ -122,7 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--processes", type=int, default=default_processes(),
                         help="processes sharing each run's frame pairs, ours and the peer's alike, as `egomotion run "
                              "--processes` (default: one per core up to 8, here %(default)s; 1: threads only)")
+    parser.add_argument("--frame-step", type=int, default=1,
+                        help="pair every K-th frame (K times the motion a pair: a faster drive, for robustness)")
     args = parser.parse_args(argv)
+    if args.frame_step < 1:
+        parser.error("--frame-step must be >= 1")
 
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -143,11 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     for clip in clips:
         for size in sizes:
             for method in methods:
-                result = run_one(clip, size, method, args.max_frames, args.blas_threads or None, args.processes)
+                result = run_one(clip, size, method, args.max_frames, args.blas_threads or None, args.processes,
+                                 args.frame_step)
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)
-    machine = f"{machine_description()}, {args.processes} process(es) a run"  # after the builds (thread counts)
+    machine = (f"{machine_description()}, {args.processes} process(es) a run, pairs {args.frame_step} frame(s) "
+               "apart")  # after the builds (thread counts)
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:

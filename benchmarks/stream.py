@@ -93,10 +93,11 @@ def offline_estimator(camera, frames, size: str, args):
     return estimator
 
 
-def timed_step(estimator, camera, a, b) -> float:
+def timed_step(estimator, camera, a, b, previous=None):
+    """ms of one offline ``Estimator.step`` with the motion prior the worker would use, and its Motion."""
     started = time.perf_counter()
-    estimator.step(a.left, a.right, b.left, camera)
-    return (time.perf_counter() - started) * 1e3
+    motion = estimator.step(a.left, a.right, b.left, camera, prior=estimator.motion_prior(previous, a.index))
+    return (time.perf_counter() - started) * 1e3, motion
 
 
 def start_worker(endpoint: str, size: str, args) -> subprocess.Popen:
@@ -134,6 +135,7 @@ def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, veh
     settings = StreamSettings(zenoh_connect=[endpoint], result_timeout_s=120)
     results = {}
     offline_times: list[float] = []
+    offline_motion = None  # the last offline step's Motion: the next one's prior, as in the worker
     aside = 0.0  # seconds spent on offline steps and waits, taken out of the streamed wall time
     with VehicleClient(vehicle, camera, settings, send_size=send_size) as client:
         client.wait_for_worker(120)
@@ -143,7 +145,8 @@ def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, veh
                 if offline is not None and i > 0:
                     t0 = time.perf_counter()
                     time.sleep(0.01 + 1.5e-3 * (offline_times[-1] if offline_times else 100.0))
-                    offline_times.append(timed_step(offline, camera, frames[i - 1], frame))
+                    step_ms, offline_motion = timed_step(offline, camera, frames[i - 1], frame, offline_motion)
+                    offline_times.append(step_ms)
                     aside += time.perf_counter() - t0
                 result = client.request(frame.left, frame.right)
                 results[result.seq] = result

@@ -20,12 +20,17 @@ from dataclasses import fields, replace
 
 import numpy as np
 
-from egomotion.evaluation.odometry import DEFAULT_LENGTHS
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS, DEFAULT_STEP
 
 from .common import SHARED_DATA, discover_stereo_clips, format_table, machine_description
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
+
+
+def segment_step(frame_step: int) -> int:
+    """Devkit segment starts, in pairs, for pairs ``frame_step`` frames apart: every 10 frames of the drive."""
+    return max(1, DEFAULT_STEP // frame_step)
 
 
 def parse_setting(text: str) -> tuple[str, str, list]:
@@ -75,7 +80,10 @@ def run_clip(estimator, sequence, frames) -> tuple[np.ndarray, dict[str, float]]
     """Poses (first = identity) and the median time per stage over the clip."""
     from egomotion.poses import accumulate
 
-    motions = [estimator.step(a.left, a.right, b.left, sequence.camera) for a, b in zip(frames, frames[1:])]
+    motions = []
+    for a, b in zip(frames, frames[1:]):  # each pair guided by the one before, as egomotion run does
+        prior = estimator.motion_prior(motions[-1] if motions else None, a.index)
+        motions.append(estimator.step(a.left, a.right, b.left, sequence.camera, prior=prior))
     stages = sorted({k for m in motions for k in m.timings_ms})
     medians = {k: float(np.median([m.timings_ms[k] for m in motions if k in m.timings_ms])) for k in stages}
     return accumulate([m.pose for m in motions]), medians
@@ -88,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="GROUP.FIELD=V1,V2",
                         help="values to sweep (repeatable; every combination runs)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each clip")
+    parser.add_argument("--frame-step", type=int, default=1,
+                        help="pair every K-th frame (K times the motion a pair: a faster drive; segments start "
+                             "every 10/K pairs)")
     args = parser.parse_args(argv)
 
     from egomotion.data.kitti import open_kitti_sequence
@@ -104,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     loaded = []
     for clip in clips:
         sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(args.max_frames)
+        sequence = sequence.window(0, len(sequence), args.frame_step)
         gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
         loaded.append((clip, sequence, [sequence.frame(i) for i in range(len(sequence))], gt))
 
@@ -119,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         per_clip, stage_rows = {}, []
         for clip, sequence, frames, gt in loaded:
             poses, stages = run_clip(estimator, sequence, frames)
-            per_clip[clip.name] = evaluate_odometry(gt, poses, lengths=LENGTHS)
+            per_clip[clip.name] = evaluate_odometry(gt, poses, lengths=LENGTHS, step=segment_step(args.frame_step))
             stage_rows.append(stages)
         pooled = pool_sequences(per_clip)
         label = ", ".join(f"{g}.{f}={v!r}" for (g, f), v in overrides.items()) or "defaults"
@@ -130,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {label}: pooled t_rel {pooled.t_rel_percent:.3f} %", file=sys.stderr, flush=True)
     header = ["setting", *(f"{c.sequence} t_rel %" for c, *_ in loaded), "pooled t_rel %", "pooled r_rel",
               "flow ms", "ransac ms", "exact ms", "total ms"]
-    print(f"sweep at {args.size} on {machine_description()}; segments {', '.join(f'{v:g}' for v in LENGTHS)} m")
+    print(f"sweep at {args.size}, pairs {args.frame_step} frame(s) apart, on {machine_description()}; segments "
+          f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
     print(format_table(header, rows))
     return 0
 

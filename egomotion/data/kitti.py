@@ -118,12 +118,15 @@ class KittiSequence:
             raise DatasetError(f"max_frames must be at least 2, got {max_frames}")
         return self.window(0, max_frames)
 
-    def window(self, start: int, stop: int) -> "KittiSequence":
-        """Frames ``start .. stop-1`` (positions) as a sequence of their own, with the same settings; its
-        ``unreadable`` starts empty."""
+    def window(self, start: int, stop: int, step: int = 1) -> "KittiSequence":
+        """Frames ``start .. stop-1`` (positions; every ``step``-th: pairs ``step`` frames apart, a faster drive
+        for robustness benchmarks) as a sequence of their own, with the same settings; its ``unreadable`` starts
+        empty."""
         if not 0 <= start < stop <= len(self):
             raise DatasetError(f"window {start}..{stop} is not inside the sequence's {len(self)} frames")
-        part = slice(start, stop)
+        if step < 1 or len(range(start, stop, step)) < 2:
+            raise DatasetError(f"window {start}..{stop} every {step} frames leaves fewer than 2 frames")
+        part = slice(start, stop, step)
         return KittiSequence(
             self.root, self.sequence, self.left_paths[part], self.right_paths[part], self.frame_indices[part],
             self.camera, self.timestamps[part] if self.timestamps else None,
