@@ -33,8 +33,9 @@ TARGETS = {("06", "native"): 0.8, ("00", "native"): 2.5, ("06", "448x128"): 2.0,
 MIN_FPS = {"448x128": 40.0, "native": 8.0}
 
 
-def build(method: str, size: str, blas_threads: int | None = 1):
-    """The estimator for a method, built exactly as the CLI builds it (same defaults)."""
+def build(method: str, size: str, blas_threads: int | None = 1, motion_prior: bool = True):
+    """The estimator for a method, built exactly as the CLI builds it (same defaults; ``motion_prior=False`` as
+    ``--no-motion-prior``)."""
     if method == "peer":
         from egomotion.baselines import OpenCVStereoVO, OpenCVVOConfig
         from egomotion.estimator import parse_size
@@ -43,11 +44,11 @@ def build(method: str, size: str, blas_threads: int | None = 1):
     from egomotion.estimator_options import EstimatorOptions
 
     return EstimatorOptions(frontend="classical", size=size, linear_only=method == "linear",
-                            blas_threads=blas_threads).build()
+                            blas_threads=blas_threads, motion_prior=motion_prior).build()
 
 
 def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1,
-            processes: int = 1, frame_step: int = 1) -> dict:
+            processes: int = 1, frame_step: int = 1, motion_prior: bool = True) -> dict:
     """One method on one clip at one size (its pairs shared by ``processes`` processes, as ``egomotion run
     --processes``; pairs ``frame_step`` frames apart): metrics, throughput and stage times."""
     from egomotion.data.kitti import open_kitti_sequence
@@ -58,7 +59,7 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
 
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
     sequence = sequence.window(0, len(sequence), frame_step)
-    estimator = build(method, size, blas_threads)
+    estimator = build(method, size, blas_threads, motion_prior)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
         cpu_before = _process_cpu_s()
         result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False,
@@ -133,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
                              "--processes` (default: one per core up to 8, here %(default)s; 1: threads only)")
     parser.add_argument("--frame-step", type=int, default=1,
                         help="pair every K-th frame (K times the motion a pair: a faster drive, for robustness)")
+    parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
+                        help="ours without the motion prior (every pair on its own), as `egomotion run --no-motion-prior`")
     args = parser.parse_args(argv)
     if args.frame_step < 1:
         parser.error("--frame-step must be >= 1")
@@ -157,12 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         for size in sizes:
             for method in methods:
                 result = run_one(clip, size, method, args.max_frames, args.blas_threads or None, args.processes,
-                                 args.frame_step)
+                                 args.frame_step, args.motion_prior)
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)
     machine = (f"{machine_description()}, {args.processes} process(es) a run, pairs {args.frame_step} frame(s) "
-               "apart")  # after the builds (thread counts)
+               f"apart, motion prior {'on' if args.motion_prior else 'off'}")  # after the builds (thread counts)
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:

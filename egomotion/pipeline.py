@@ -100,7 +100,7 @@ def estimate_sequence(
     with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
     camera = sequence.camera
-    with_prior = estimator.uses_motion_prior
+    with_prior = getattr(estimator, "uses_motion_prior", False)  # duck-typed estimators (the OpenCV peer) take none
     prepare_ahead = overlap and with_prior  # else overlap runs the next pair's front end during this geometry
     preparing: tuple[object, Future] | None = None  # (the frame, Estimator.prepare of it) done ahead
 
@@ -150,7 +150,8 @@ def estimate_sequence(
                         preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready, prior(previous)))
                 elif not overlap:
-                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, prior=prior(previous)))
+                    guide = {"prior": prior(previous)} if with_prior else {}  # duck-typed estimators take no prior
+                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, **guide))
                 else:
                     ready, measuring = measuring, frontend.submit(
                         estimator.measure, previous.left, previous.right, frame.left, camera)

@@ -213,10 +213,12 @@ class ClassicalFrontend:
         DIS close, and it stays smooth across the holes instead of jumping to infinity."""
         height, width = disparity.shape
         box = max(3, (width // 40) | 1)
-        weight = cv2.blur(valid.astype(np.float32), (box, box))
-        mean = cv2.blur(np.where(valid, disparity, np.float32(0.0)), (box, box))
-        filled = np.where(valid, disparity, np.where(weight > 0.05, mean / np.maximum(weight, 1e-6), 0.0))
-        return rigid_flow(filled.astype(np.float32, copy=False), camera, pose)
+        weight = valid.astype(np.float32)
+        # the valid disparity and its weight blurred in one pass (a 2-channel image)
+        around = cv2.blur(cv2.merge((disparity.astype(np.float32, copy=False) * weight, weight)), (box, box))
+        mean = around[..., 0] / np.maximum(around[..., 1], np.float32(0.05))  # no valid pixel around: ~0, far
+        filled = np.where(valid, disparity, mean).astype(np.float32, copy=False)
+        return rigid_flow(filled, camera, pose)
 
     def border_mask(self, height: int, width: int) -> np.ndarray:
         """True away from the image border (``border`` px at the reference width, scaled)."""

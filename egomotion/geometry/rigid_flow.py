@@ -8,6 +8,7 @@ sky) is a point at infinity, whose flow is the rotation's alone.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..camera import Camera
@@ -31,16 +32,24 @@ def rigid_flow(disparity: np.ndarray, camera: Camera, pose: np.ndarray) -> np.nd
     q = disparity.astype(np.float32, copy=False) * np.float32(1.0 / (camera.fx * camera.baseline))
     f32 = np.float32
 
-    def row(k: int) -> np.ndarray:  # (R^T r - q R^T t)_k, (H, W)
-        return (f32(rt[k, 0]) * xn + f32(rt[k, 1]) * yn + f32(rt[k, 2])) - f32(c[k]) * q
+    def row(k: int) -> np.ndarray:  # (R^T r - q R^T t)_k, (H, W); the q-free part is a sum of a row and a column
+        out = q * f32(-c[k])
+        out += f32(rt[k, 0]) * xn + f32(rt[k, 2])
+        out += f32(rt[k, 1]) * yn
+        return out
 
     z = row(2)
     behind = z <= 1e-6
     z[behind] = 1e-6  # projects far outside the image: the warp then marks it invalid
-    inverse = 1.0 / z
-    flow = np.empty((height, width, 2), dtype=np.float32)
-    flow[..., 0] = f32(camera.fx) * row(0) * inverse - f32(camera.fx) * xn
-    flow[..., 1] = f32(camera.fy) * row(1) * inverse - f32(camera.fy) * yn
+    np.divide(f32(1.0), z, out=z)
+    u, v = row(0), row(1)
+    u *= z
+    u -= xn
+    u *= f32(camera.fx)
+    v *= z
+    v -= yn
+    v *= f32(camera.fy)
+    flow = cv2.merge((u, v))
     flow[behind] = np.float32(4.0 * max(width, height))
     return flow
 
