@@ -65,12 +65,14 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
         result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False,
                               processes=processes)
         cpu_s = _process_cpu_s() - cpu_before  # all threads and processes: what the stages cost on the cores
-    metrics = result.metrics or {}
-    if frame_step > 1 and sequence.gt_poses is not None:  # segments start every 10 frames of the drive
+    metrics, odometry = result.metrics or {}, None
+    if sequence.gt_poses is not None:  # segments start every 10 frames of the drive (every 10/K pairs)
         gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
-        metrics = evaluate_odometry(gt, result.poses, lengths=LENGTHS, step=segment_step(frame_step)).to_dict()
+        odometry = evaluate_odometry(gt, result.poses, lengths=LENGTHS, step=segment_step(frame_step))
+        metrics = {**metrics, **odometry.to_dict()}
     stages = stage_means(m.timings_ms for m in result.motions)
     return {
+        "odometry": odometry,  # for pooling the clips; not written to --json
         "clip": clip.name, "sequence": clip.sequence, "size": size, "method": method,
         "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"),
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
@@ -116,7 +118,22 @@ def summary_tables(results: list[dict]) -> str:
                         "-" if fps_target is None else ("met" if (r["frames_per_second"] or 0) >= fps_target else "missed")])
     side = format_table(["clip", "size", "ours exact t_rel %", "peer t_rel %", "ours/peer", "beats peer",
                          "target %", "accuracy", "ours frames/s", "peer frames/s", "speed"], compare)
-    return main + "\n\n" + side
+    return main + "\n\n" + side + "\n\n" + pooled_table(results)
+
+
+def pooled_table(results: list[dict]) -> str:
+    """t_rel / r_rel of every size and method over all clips pooled the devkit's way (all segments in one mean)."""
+    from egomotion.evaluation.odometry import pool_sequences
+
+    groups: dict[tuple[str, str], dict] = {}
+    for r in results:
+        if r.get("odometry") is not None:
+            groups.setdefault((r["size"], r["method"]), {})[r["clip"]] = r["odometry"]
+    rows = []
+    for (size, method), per_clip in groups.items():
+        pooled = pool_sequences(per_clip)
+        rows.append([size, method, len(per_clip), pooled.t_rel_percent, pooled.r_rel_deg_per_100m])
+    return format_table(["size", "method", "clips pooled", "t_rel %", "r_rel deg/100m"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,8 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:
+        written = [{k: v for k, v in r.items() if k != "odometry"} for r in results]
         Path(args.json).write_text(json.dumps({"machine": machine, "lengths_m": list(LENGTHS),
-                                               "results": results}, indent=2) + "\n")
+                                               "results": written}, indent=2) + "\n")
     return 0
 
 

@@ -138,8 +138,11 @@ class Estimator:
 
     @property
     def uses_motion_prior(self) -> bool:
-        """Whether :meth:`motion_prior` ever gives a prior: configured so, and the front end takes one."""
-        return self.config.motion_prior and bool(getattr(self.frontend, "uses_motion_prior", False))
+        """Whether :meth:`motion_prior` ever gives a prior: configured so, not ``linear_only`` (the paper's
+        pipeline, every pair on its own; its first-order motions are also too biased to guide the flow: KITTI 06
+        at 448x128 10.3 -> 12.9 % t_rel with them), and the front end takes one."""
+        return (self.config.motion_prior and not self.config.linear_only
+                and bool(getattr(self.frontend, "uses_motion_prior", False)))
 
     def motion_prior(self, previous: Motion | np.ndarray | None, start_index: int | None = None) -> np.ndarray | None:
         """The ``prior`` for the step that follows ``previous`` (the Motion, or the 4x4 pose of an estimated one,

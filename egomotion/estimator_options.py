@@ -77,7 +77,8 @@ class EstimatorFields(StageThreads):
     frontend: Literal["classical", "learned"] = Field(default="classical", description="front end")
     checkpoint: str | None = Field(default=None, description="learned front end weights (file path)")
     size: str = Field(default="448x128", description="processing size WIDTHxHEIGHT or 'native'")
-    linear_only: bool = Field(default=False, description="first-order motion field only (no exact refinement)")
+    linear_only: bool = Field(default=False, description="the paper's pipeline: first-order motion field only (no "
+                                                        "exact refinement, no motion prior)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
                                                          "(classical front end; false: every pair on its own)")
     hypotheses: int = Field(default=100, ge=1, description="RANSAC hypotheses")

@@ -116,6 +116,7 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
     assert estimator.motion_prior(spun) is None
     off = EstimatorOptions(motion_prior=False).build()
     assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None
+    assert not EstimatorOptions(linear_only=True).build().uses_motion_prior  # the paper's pipeline: pairs alone
     with pytest.raises(ValueError, match="motion_prior_block"):
         EstimatorConfig(motion_prior_block=0)
 

@@ -21,7 +21,8 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
     parser.add_argument("--size", default=default["size"],
                         help=f"processing size WIDTHxHEIGHT or 'native' (default {default['size']})")
     parser.add_argument("--linear-only", action="store_true",
-                        help="the paper's first-order motion field only (no exact SE(3) refinement)")
+                        help="the paper's first-order motion field only (no exact SE(3) refinement; every pair on its "
+                             "own, without the motion prior)")
     parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
                         help="estimate every frame pair on its own (by default the classical front end's flow is "
                              "guided by the previous pair's motion)")

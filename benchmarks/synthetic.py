@@ -1,0 +1,80 @@
+"""Odometry on synthetic streets with exact calibration and ground truth: ours (with and without the motion
+prior) against the OpenCV KLT+PnP peer.
+
+    python -m benchmarks.synthetic [--seeds 0,1,2] [--frames 31] [--frame-steps 1,2] [--size 448x128]
+
+KITTI's t_rel mixes the estimator's errors with each sequence's calibration and ground-truth scale (docs/benchmarks.md,
+"What limits the accuracy"); on the renders of ``egomotion.data.synthetic`` (a KITTI-like street, ~1 m a frame, a
+moving van) the camera is exactly known, so a scale bias here is the estimator's own. Printed per seed and frame
+step: t_rel (%) and r_rel (deg/100 m) over 5-20 m segments, and the median ratio of estimated to true step length.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from egomotion.data.synthetic import render_sequence
+from egomotion.evaluation.odometry import evaluate_odometry
+from egomotion.poses import accumulate
+
+from .common import format_table, machine_description
+
+LENGTHS = (5.0, 10.0, 15.0, 20.0)  # the renders are ~30 m long
+
+
+def estimators(size: str) -> dict:
+    from egomotion.estimator_options import EstimatorOptions
+
+    from .odometry import build
+
+    return {"ours": EstimatorOptions(size=size).build(),
+            "ours, no motion prior": EstimatorOptions(size=size, motion_prior=False).build(),
+            "peer": build("peer", size)}
+
+
+def run(estimator, frames, camera, step: int) -> list:
+    """Motions of pairs ``step`` frames apart, each guided by the previous one where the estimator takes a prior."""
+    motions = []
+    uses_prior = getattr(estimator, "uses_motion_prior", False)
+    for i, (a, b) in enumerate(zip(frames, frames[1:])):
+        if uses_prior:
+            prior = estimator.motion_prior(motions[-1] if motions else None, i * step)
+            motions.append(estimator.step(a.left, a.right, b.left, camera, prior=prior))
+        else:
+            motions.append(estimator.step(a.left, a.right, b.left, camera))
+    return motions
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", default="0,1,2", help="scene seeds (comma-separated)")
+    parser.add_argument("--frames", type=int, default=31, help="frames rendered per scene")
+    parser.add_argument("--frame-steps", default="1,2", help="pair every K-th frame (comma-separated Ks)")
+    parser.add_argument("--size", default="448x128", help="render and processing size WIDTHxHEIGHT")
+    args = parser.parse_args(argv)
+    width, height = (int(v) for v in args.size.split("x"))
+    methods = estimators("native")  # the renders are made at the processing size
+    rows = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        rendered = render_sequence(args.frames, width, height, seed=seed)
+        camera = rendered[0].camera
+        truth = accumulate([f.pose for f in rendered[:-1]])
+        for step in (int(k) for k in args.frame_steps.split(",")):
+            frames, gt = rendered[::step], truth[::step]
+            for name, estimator in methods.items():
+                motions = run(estimator, frames, camera, step)
+                steps = [np.linalg.norm(m.pose[:3, 3]) / np.linalg.norm((np.linalg.inv(gt[i]) @ gt[i + 1])[:3, 3])
+                         for i, m in enumerate(motions)]
+                metrics = evaluate_odometry(gt, accumulate([m.pose for m in motions]), lengths=LENGTHS,
+                                            step=max(1, 5 // step))
+                rows.append([seed, step, name, metrics.t_rel_percent, metrics.r_rel_deg_per_100m,
+                             float(np.median(steps))])
+    print(f"synthetic streets at {args.size} on {machine_description()}; segments "
+          f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
+    print(format_table(["seed", "frame step", "method", "t_rel %", "r_rel deg/100m", "step length / true"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
