@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frame-step", type=int, default=1,
                         help="pair every K-th frame (K times the motion a pair: a faster drive, for robustness)")
     parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
-                        help="ours without the motion prior (every pair on its own), as `egomotion run --no-motion-prior`")
+                        help="ours without the motion prior (every pair on its own; egomotion run --no-motion-prior)")
     args = parser.parse_args(argv)
     if args.frame_step < 1:
         parser.error("--frame-step must be >= 1")

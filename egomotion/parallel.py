@@ -66,7 +66,7 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     from .pipeline import Cancelled
 
     total = len(sequence) - 1
-    if getattr(estimator, "uses_motion_prior", False):  # cut only where the chain of priors restarts: the motions of one process
+    if getattr(estimator, "uses_motion_prior", False):  # cut only where the prior chain restarts: one process's motions
         block = estimator.config.motion_prior_block
         chunks = plan_split(len(sequence), processes, [p for p, index in enumerate(sequence.frame_indices)
                                                        if index % block == 0])
