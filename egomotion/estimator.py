@@ -42,9 +42,9 @@ class EstimatorConfig:
     # (docs/benchmarks.md). None scores all of them; the final inlier mask always covers every valid pixel.
     search_points_before_exact: int | None = 5000
     # A sequence's previous motion as the flow guess of the next pair (front ends that take one: the classical
-    # DIS then runs on the pre-warped next image). Pooled over KITTI 06 + 00 at 448x128 t_rel 2.16 -> 2.03 % for
-    # pairs 1 frame apart, 4.05 -> 3.22 % for pairs 4 apart (06 alone 0.89 -> 1.16 % and 1.75 -> 1.50 %); on
-    # synthetic streets with exact calibration t_rel 0.39-1.21 -> 0.32-0.81 % and DIS's 0.3-1 % shortfall in
+    # DIS then runs on the pre-warped next image). Pooled over KITTI 06 + 00 at 448x128 t_rel 2.16 -> 2.01 % for
+    # pairs 1 frame apart, 3.97 -> 3.09 % for pairs 4 apart (06 alone 0.87 -> 1.10 % and 1.76 -> 1.43 %); on
+    # synthetic streets with exact calibration t_rel 0.39-1.11 -> 0.33-0.79 % and DIS's 0.3-0.7 % shortfall in
     # scale about halved (docs/benchmarks.md, "Motion prior"). False: every pair on its own, as in the paper.
     motion_prior: bool = True
     # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a

@@ -1,7 +1,7 @@
 """``egomotion run`` on the bundled KITTI 06 sample (frames 0-50) at 448x128, classical front end.
 
-The t_rel bound comes from the odometry benchmark (docs/benchmarks.md: 1.16 % on these frames at 448x128 with
-the defaults, 0.89 % with --no-motion-prior), with margin for other platforms' OpenCV builds.
+The t_rel bound comes from the odometry benchmark (docs/benchmarks.md: 1.10 % on these frames at 448x128 with
+the defaults, 0.87 % with --no-motion-prior), with margin for other platforms' OpenCV builds.
 """
 from __future__ import annotations
 
