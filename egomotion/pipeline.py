@@ -104,8 +104,15 @@ def estimate_sequence(
     prepare_ahead = overlap and with_prior  # else overlap runs the next pair's front end during this geometry
     preparing: tuple[object, Future] | None = None  # (the frame, Estimator.prepare of it) done ahead
 
-    def prior(start) -> np.ndarray | None:  # the motion of the pair ending at frame ``start``, where the next begins
-        return estimator.motion_prior(motions[-1], start.index) if with_prior and motions else None
+    last_pair: tuple[int, int] | None = None  # frame indices of the last pair estimated
+
+    def prior(start, end) -> np.ndarray | None:
+        """The motion of the pair that ended at ``start``, if it spanned as many frames as (start, end): after a
+        skipped frame the bridging pair's motion covers two frames and is no guess for one (the worker's rule)."""
+        if not (with_prior and motions and last_pair is not None and last_pair[1] == start.index
+                and last_pair[1] - last_pair[0] == end.index - start.index):
+            return None
+        return estimator.motion_prior(motions[-1], start.index)
 
     def prepared_for(frame) -> PreparedFrame | None:
         """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
@@ -148,10 +155,13 @@ def estimate_sequence(
                     preparing = None
                     if i + 1 < len(sequence):
                         preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
-                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready, prior(previous)))
+                    finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready,
+                                             prior(previous, frame)))
+                    last_pair = (previous.index, frame.index)
                 elif not overlap:
-                    guide = {"prior": prior(previous)} if with_prior else {}  # duck-typed estimators take no prior
+                    guide = {"prior": prior(previous, frame)} if with_prior else {}  # duck-typed ones take none
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, **guide))
+                    last_pair = (previous.index, frame.index)
                 else:
                     ready, measuring = measuring, frontend.submit(
                         estimator.measure, previous.left, previous.right, frame.left, camera)

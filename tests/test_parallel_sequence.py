@@ -63,6 +63,25 @@ def test_with_a_motion_prior_the_chunks_start_where_the_prior_chain_restarts(sam
     assert estimator.motion_prior(split[7], 8) is None and estimator.motion_prior(split[7], 7) is not None
 
 
+def test_after_a_skipped_frame_the_bridging_motion_guides_nothing(sample_root, tmp_path):
+    """Frame 4 unreadable: pair (3, 5) bridges it, and its two-frame motion is no guess for the one-frame pair
+    (5, 6), which is estimated on its own; pair (6, 7) is guided by (5, 6) again."""
+    seq_dir = _copy(sample_root, tmp_path, frames=8)
+    path = seq_dir / "image_0" / "000004.png"
+    path.write_bytes(path.read_bytes()[:1000])
+    sequence = open_kitti_sequence(tmp_path, "06")
+    sequence.skip_unreadable = True
+    estimator = EstimatorOptions().build()
+    motions = estimate_sequence(sequence, estimator, processes=1)
+    assert [m.status for m in motions] == ["ok"] * 3 + ["no_estimate"] + ["ok"] * 3
+    frames = {i: sequence.frame(i) for i in (5, 6, 7)}
+    alone = estimator.step(frames[5].left, frames[5].right, frames[6].left, sequence.camera)
+    np.testing.assert_array_equal(motions[5].pose, alone.pose)
+    guided = estimator.step(frames[6].left, frames[6].right, frames[7].left, sequence.camera,
+                            prior=estimator.motion_prior(alone, 6))
+    np.testing.assert_array_equal(motions[6].pose, guided.pose)
+
+
 def test_an_unreadable_frame_raises_the_first_error_in_sequence_order(sample_root, tmp_path, estimator):
     """Two bad frames in different chunks: the earlier one is raised, naming its file, as one process would."""
     seq_dir = _copy(sample_root, tmp_path, frames=9)
