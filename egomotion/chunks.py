@@ -48,9 +48,32 @@ def plan_split(num_frames: int, parts: int, cuts: Sequence[int]) -> list[Chunk]:
     return [Chunk(a, b + 1) for a, b in zip(bounds, bounds[1:])]
 
 
-def pair_owners(chunks: Sequence[Chunk]) -> list[int]:
-    """For each frame pair, the chunk whose motion the stitched trajectory uses (split mid-overlap)."""
+def plan_chunks_at(num_frames: int, chunk_frames: int, overlap: int, cuts: Sequence[int]) -> list[Chunk]:
+    """Chunks of at most about ``chunk_frames`` frames that start only at ``cuts`` (frame positions; the first at 0),
+    each reaching ``overlap`` frames past the next one's start (where a chain of motion priors restarts, a chunk
+    can start without losing a guide; its pairs before the next start are its own: ``pair_owners(..., at_start)``)."""
+    if num_frames < 2:
+        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
+    if overlap < 1 or chunk_frames - overlap < 1:
+        raise ValueError(f"need 1 <= overlap < chunk_frames, got overlap {overlap}, chunk {chunk_frames}")
+    allowed = sorted({c for c in cuts if 0 < c < num_frames - 1})
+    starts = [0]
+    while True:
+        later = [c for c in allowed if c > starts[-1]]
+        if not later:
+            break
+        within = [c for c in later if c <= starts[-1] + chunk_frames - overlap]
+        starts.append(within[-1] if within else later[0])
+    stops = [min(num_frames, following + overlap) for following in starts[1:]] + [num_frames]
+    return [Chunk(a, b) for a, b in zip(starts, stops)]
+
+
+def pair_owners(chunks: Sequence[Chunk], at_start: bool = False) -> list[int]:
+    """For each frame pair, the chunk whose motion the stitched trajectory uses: split mid-overlap, or
+    (``at_start``) where the next chunk starts."""
     def split(k: int) -> int:  # first pair chunk k+1 owns: the middle of the overlap of chunks k and k+1
+        if at_start:
+            return chunks[k + 1].start
         return chunks[k + 1].start + (chunks[k].stop - chunks[k + 1].start) // 2
 
     owners = []

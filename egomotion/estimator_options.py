@@ -161,6 +161,12 @@ class EstimatorOptions(EstimatorFields):
             return {"runtime": "torch", "device": device}  # onnxruntime here is CPU-only
         return {"runtime": "onnx"}
 
+    @property
+    def uses_motion_prior(self) -> bool:
+        """What ``build().uses_motion_prior`` will say, without building: the classical front end takes the prior,
+        unless it is off or ``linear_only`` (tests/test_motion_prior.py checks the two agree)."""
+        return self.motion_prior and not self.linear_only and self.frontend == "classical"
+
     def build(self) -> "Estimator":
         """The Estimator these options describe."""
         import torch

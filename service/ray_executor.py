@@ -3,7 +3,8 @@ Estimator, and the chunk trajectories stitched into one.
 
 Chunks share ``overlap`` frames. Every frame pair inside an overlap is estimated by both neighbours; the
 stitched trajectory takes the earlier chunk's motion before the middle of the overlap and the later chunk's
-after it, then chains the relative motions, which is the same as aligning each chunk's trajectory to the
+after it (with the motion prior, chunks start where its chain restarts, every 8 frames, and each chunk's motions
+are used up to the next chunk's start: then they are a local run's), then chains the relative motions, which is the same as aligning each chunk's trajectory to the
 previous one at a shared frame. The pipeline then writes the files exactly as ``egomotion run`` does (the
 stitched motions are written by ``egomotion.pipeline.write_results``, as a local run's are).
 
@@ -20,7 +21,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
-from egomotion.chunks import Chunk, pair_owners, plan_chunks  # noqa: F401  (Chunk: re-exported)
+from egomotion.chunks import Chunk, pair_owners, plan_chunks, plan_chunks_at  # noqa: F401  (Chunk: re-exported)
 from egomotion.settings.service import ServiceSettings
 
 if TYPE_CHECKING:
@@ -167,8 +168,16 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
 
     from egomotion.pipeline import Cancelled
 
-    chunks = plan_chunks(len(sequence), chunk_frames, overlap)
-    owners = pair_owners(chunks)
+    aligned = estimator_options.uses_motion_prior
+    if aligned:  # chunks start where the chain of motion priors restarts: a local run's motions, exactly
+        from egomotion.estimator import EstimatorConfig
+
+        block = EstimatorConfig.motion_prior_block
+        cuts = [p for p, index in enumerate(sequence.frame_indices) if index % block == 0]
+        chunks = plan_chunks_at(len(sequence), chunk_frames, overlap, cuts)
+    else:
+        chunks = plan_chunks(len(sequence), chunk_frames, overlap)
+    owners = pair_owners(chunks, at_start=aligned)
     total = len(sequence) - 1
     pool = [_actor().remote(estimator_options.model_dump()) for _ in range(min(actors, len(chunks)))]
     results: dict[int, list] = {}

@@ -117,6 +117,8 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
     off = EstimatorOptions(motion_prior=False).build()
     assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None
     assert not EstimatorOptions(linear_only=True).build().uses_motion_prior  # the paper's pipeline: pairs alone
+    for options in (EstimatorOptions(), EstimatorOptions(linear_only=True), EstimatorOptions(motion_prior=False)):
+        assert options.uses_motion_prior == options.build().uses_motion_prior  # known without building
     with pytest.raises(ValueError, match="motion_prior_block"):
         EstimatorConfig(motion_prior_block=0)
 

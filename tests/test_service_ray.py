@@ -29,6 +29,23 @@ def test_chunks_cover_every_pair_once(frames: int, chunk: int, overlap: int) -> 
     assert owners == sorted(owners)
 
 
+@pytest.mark.parametrize("frames, chunk, overlap", [(11, 5, 2), (51, 20, 2), (100, 40, 2), (9, 40, 2), (30, 3, 1)])
+def test_chunks_for_the_motion_prior_start_where_its_chain_restarts(frames: int, chunk: int, overlap: int) -> None:
+    from egomotion.chunks import plan_chunks_at
+
+    cuts = list(range(0, frames, 8))
+    chunks = plan_chunks_at(frames, chunk, overlap, cuts)
+    assert chunks[0].start == 0 and chunks[-1].stop == frames
+    assert all(c.start in cuts for c in chunks)
+    for a, b in zip(chunks, chunks[1:]):
+        assert a.stop == b.start + overlap  # each reaches `overlap` frames past the next start
+    owners = pair_owners(chunks, at_start=True)
+    assert len(owners) == frames - 1 and owners == sorted(owners)
+    for pair, k in enumerate(owners):  # a chunk's own pairs run from its start to the next chunk's start
+        assert chunks[k].start <= pair and pair + 1 < chunks[k].stop
+        assert k + 1 == len(chunks) or pair < chunks[k + 1].start
+
+
 def test_bad_chunk_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="overlap"):
         plan_chunks(10, 3, 2)
@@ -46,8 +63,7 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     from egomotion.settings.service import ServiceSettings
     from service.ray_executor import disconnect, run_sequence_on_ray
 
-    # every pair on its own: with the motion prior, a chunk that starts mid-block begins its own chain of priors
-    # and its first pairs differ from the local run's by millimetres (docs/service.md, "Ray")
+    # every pair on its own: chunks where the settings put them (the motion prior moves them: the test below)
     options = EstimatorOptions(size="224x64", hypotheses=30, motion_prior=False)
     sequence = open_kitti_sequence(sample_root, "06").truncated(11)
     local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False)
@@ -68,3 +84,29 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     assert remote.metrics["ray"]["chunks"] == [[0, 5], [3, 8], [6, 11]]
     assert remote.metrics["ray"]["overlap_max_translation_gap_m"] <= TRANSLATION_TOL_M  # chunks agree
     assert {"poses.txt", "motion.csv", "metrics.json", "trajectory.png"} <= set(remote.files)
+
+
+@pytest.mark.slow
+def test_local_ray_matches_the_local_executor_with_the_motion_prior(tmp_path: Path, sample_root: Path) -> None:
+    """With the motion prior (the default), chunks start where its chain restarts (every 8 frames), so the
+    stitched trajectory is still the local run's."""
+    pytest.importorskip("ray")
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.estimator_options import EstimatorOptions
+    from egomotion.pipeline import run_sequence
+    from egomotion.settings.service import ServiceSettings
+    from service.ray_executor import disconnect, run_sequence_on_ray
+
+    options = EstimatorOptions(size="224x64", hypotheses=30)
+    assert options.uses_motion_prior and options.build().uses_motion_prior
+    sequence = open_kitti_sequence(sample_root, "06").truncated(19)
+    local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False, processes=1)
+    settings = ServiceSettings(ray_actors=2, ray_chunk_frames=8, ray_overlap_frames=2, state_dir=tmp_path)
+    try:
+        remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings)
+    finally:
+        disconnect()
+    assert remote.metrics["ray"]["chunks"] == [[0, 10], [8, 18], [16, 19]]
+    assert np.abs(remote.poses[:, :3, 3] - local.poses[:, :3, 3]).max() <= TRANSLATION_TOL_M
+    assert np.abs(remote.poses[:, :3, :3] - local.poses[:, :3, :3]).max() <= ROTATION_TOL
+    assert remote.metrics["ray"]["overlap_max_translation_gap_m"] <= TRANSLATION_TOL_M
