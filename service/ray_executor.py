@@ -3,9 +3,9 @@ Estimator, and the chunk trajectories stitched into one.
 
 Chunks share ``overlap`` frames. Every frame pair inside an overlap is estimated by both neighbours; the
 stitched trajectory takes the earlier chunk's motion before the middle of the overlap and the later chunk's
-after it (with the motion prior, chunks start where its chain restarts, every 8 frames, and each chunk's motions
-are used up to the next chunk's start: then they are a local run's), then chains the relative motions, which is the same as aligning each chunk's trajectory to the
-previous one at a shared frame. The pipeline then writes the files exactly as ``egomotion run`` does (the
+after it (with the motion prior, chunks start where its chain restarts, every 8 frames, and each chunk's
+motions are used up to the next chunk's start: then they are a local run's), then chains the relative
+motions, which is the same as aligning each chunk's trajectory to the previous one at a shared frame. The pipeline then writes the files exactly as ``egomotion run`` does (the
 stitched motions are written by ``egomotion.pipeline.write_results``, as a local run's are).
 
 Actors read the frames themselves, so the data (upload folder or data root) must be visible at the same path
