@@ -131,6 +131,17 @@ def test_a_frame_prepared_ahead_skips_the_disparity_network(checkpoint, frames):
     assert "disparity" in plain.timings_ms
 
 
+def test_prepare_and_predict_refuse_a_camera_of_another_size(checkpoint, frames):
+    _, _, seq = frames
+    frontend = make_frontend("learned", checkpoint=str(checkpoint[0]))
+    image = resize(seq.frame(0).left, 448, 128)
+    other = seq.camera.scaled(224, 64)
+    with pytest.raises(ImageError, match="camera is 224x64 but the images are 448x128"):
+        frontend.prepare(image, None, other)
+    with pytest.raises(ImageError, match="camera is 224x64 but the images are 448x128"):
+        frontend.predict(image, None, image, other)
+
+
 def test_errors_are_clear(checkpoint, frames, tmp_path):
     images, cam, _ = frames
     with pytest.raises(ValueError, match="runtime"):

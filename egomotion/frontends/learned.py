@@ -112,9 +112,7 @@ class LearnedFrontend:
         """The disparity network on a left image ahead of time, for ``predict(..., prepared=...)`` once the
         next left image exists (``Estimator.prepare`` calls it between frames of a stream)."""
         started = time.perf_counter()
-        if camera.size != (left_t.shape[1], left_t.shape[0]):
-            raise ImageError(f"camera is {camera.width}x{camera.height} but the images are "
-                             f"{left_t.shape[1]}x{left_t.shape[0]}")
+        _check_camera(camera, left_t.shape[1], left_t.shape[0])
         tensor = self._tensor(left_t, "left_t")
         return PreparedLeft(left_t, tensor, self._disparity(tensor), (time.perf_counter() - started) * 1e3)
 
@@ -127,8 +125,7 @@ class LearnedFrontend:
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
             if image is not None and image.shape[:2] != (height, width):
                 raise ImageError(f"{name}: size {image.shape[1]}x{image.shape[0]} differs from left_t's {width}x{height}")
-        if camera.size != (width, height):
-            raise ImageError(f"camera is {camera.width}x{camera.height} but the images are {width}x{height}")
+        _check_camera(camera, width, height)
         if prepared is not None and prepared.left is not left_t:
             prepared = None
         t0 = time.perf_counter()
@@ -170,3 +167,9 @@ class PreparedLeft:
     tensor: np.ndarray
     disparity: np.ndarray
     prepare_ms: float
+
+
+def _check_camera(camera: Camera, width: int, height: int) -> None:
+    """``ImageError`` unless the camera has the images' size (prepare and predict share the rule)."""
+    if camera.size != (width, height):
+        raise ImageError(f"camera is {camera.width}x{camera.height} but the images are {width}x{height}")
