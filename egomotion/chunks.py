@@ -41,9 +41,7 @@ def plan_split(num_frames: int, parts: int, cuts: Sequence[int]) -> list[Chunk]:
         later = [c for c in inner if c > bounds[-1]]
         if not later:
             break
-        best = min(later, key=lambda c: abs(c - ideal))
-        if best not in bounds:
-            bounds.append(best)
+        bounds.append(min(later, key=lambda c: abs(c - ideal)))
     bounds.append(num_frames - 1)
     return [Chunk(a, b + 1) for a, b in zip(bounds, bounds[1:])]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -69,6 +69,18 @@ class EstimatorConfig:
             "motion_prior": self.motion_prior,
             "motion_prior_block": self.motion_prior_block,
         }
+
+
+def starts_prior_chain(index: int, block: int = EstimatorConfig.motion_prior_block) -> bool:
+    """Whether the pair starting at frame ``index`` (frame index or sequence number) begins a new chain of motion
+    priors, i.e. gets none (``Estimator.motion_prior``): where a sequence may be cut without losing a guide."""
+    return index % block == 0
+
+
+def prior_chain_starts(frame_indices: Sequence[int], block: int = EstimatorConfig.motion_prior_block) -> list[int]:
+    """Positions in ``frame_indices`` where the chain of motion priors restarts: the cuts for splitting a
+    sequence into chunks (processes, Ray actors) that give one process's motions."""
+    return [position for position, index in enumerate(frame_indices) if starts_prior_chain(index, block)]
 
 
 @dataclass
@@ -153,7 +165,7 @@ class Estimator:
         would only mislead the flow)."""
         if previous is None or not self.uses_motion_prior:
             return None
-        if start_index is not None and start_index % self.config.motion_prior_block == 0:
+        if start_index is not None and starts_prior_chain(start_index, self.config.motion_prior_block):
             return None
         if isinstance(previous, Motion):
             if not previous.ok:

@@ -67,9 +67,10 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
 
     total = len(sequence) - 1
     if getattr(estimator, "uses_motion_prior", False):  # cut only where the prior chain restarts: one process's motions
-        block = estimator.config.motion_prior_block
-        chunks = plan_split(len(sequence), processes, [p for p, index in enumerate(sequence.frame_indices)
-                                                       if index % block == 0])
+        from .estimator import prior_chain_starts
+
+        cuts = prior_chain_starts(sequence.frame_indices, estimator.config.motion_prior_block)
+        chunks = plan_split(len(sequence), processes, cuts)
     else:
         chunks = plan_chunks(len(sequence), -(-total // processes) + 1, overlap=1)
     if len(chunks) == 1:  # too short to cut where the prior chain restarts: nothing to share

@@ -143,16 +143,11 @@ def _actor():
 
             def run_chunk(self, root: str, sequence: str, cameras: str, start: int, stop: int) -> list:
                 from egomotion.data.kitti import open_kitti_sequence
+                from egomotion.pipeline import estimate_sequence
 
-                seq = open_kitti_sequence(root, sequence, cameras)
-                previous, motions = seq.frame(start), []
-                for i in range(start + 1, stop):
-                    frame = seq.frame(i)
-                    prior = self.estimator.motion_prior(motions[-1] if motions else None, previous.index)
-                    motions.append(self.estimator.step(previous.left, previous.right, frame.left, seq.camera,
-                                                       prior=prior))
-                    previous = frame
-                return motions
+                window = open_kitti_sequence(root, sequence, cameras).window(start, stop)
+                # one pair at a time on the actor's one CPU, motion priors as in a local run
+                return estimate_sequence(window, self.estimator, overlap=False, read_ahead=False)
 
         _actor_class = EstimatorActor
     return _actor_class
@@ -170,11 +165,9 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
 
     aligned = estimator_options.uses_motion_prior
     if aligned:  # chunks start where the chain of motion priors restarts: a local run's motions, exactly
-        from egomotion.estimator import EstimatorConfig
+        from egomotion.estimator import prior_chain_starts
 
-        block = EstimatorConfig.motion_prior_block
-        cuts = [p for p, index in enumerate(sequence.frame_indices) if index % block == 0]
-        chunks = plan_chunks_at(len(sequence), chunk_frames, overlap, cuts)
+        chunks = plan_chunks_at(len(sequence), chunk_frames, overlap, prior_chain_starts(sequence.frame_indices))
     else:
         chunks = plan_chunks(len(sequence), chunk_frames, overlap)
     owners = pair_owners(chunks, at_start=aligned)
