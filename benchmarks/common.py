@@ -42,6 +42,13 @@ def discover_stereo_clips(data_root: str | Path = SHARED_DATA) -> list[StereoCli
     return clips
 
 
+def segment_step(frame_step: int) -> int:
+    """Devkit segment starts, in pairs, for pairs ``frame_step`` frames apart: every 10 frames of the drive."""
+    from egomotion.evaluation.odometry import DEFAULT_STEP
+
+    return max(1, DEFAULT_STEP // frame_step)
+
+
 def stage_means(timings: Iterable[dict[str, float]]) -> dict[str, float]:
     """Mean time per stage (ms) over frames; a stage missing in a frame counts as absent, not as 0."""
     sums: dict[str, list[float]] = {}

@@ -23,7 +23,8 @@ import numpy as np
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 from egomotion.parallel import default_processes
 
-from .common import SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description, stage_means
+from .common import (SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description,
+                     segment_step, stage_means)
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 METHODS = ("linear", "exact", "peer")
@@ -54,8 +55,6 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry
     from egomotion.pipeline import run_sequence
-
-    from .sweep import segment_step
 
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
     sequence = sequence.window(0, len(sequence), frame_step)

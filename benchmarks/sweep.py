@@ -20,17 +20,12 @@ from dataclasses import fields, replace
 
 import numpy as np
 
-from egomotion.evaluation.odometry import DEFAULT_LENGTHS, DEFAULT_STEP
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
-from .common import SHARED_DATA, discover_stereo_clips, format_table, machine_description
+from .common import SHARED_DATA, discover_stereo_clips, format_table, machine_description, segment_step
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
-
-
-def segment_step(frame_step: int) -> int:
-    """Devkit segment starts, in pairs, for pairs ``frame_step`` frames apart: every 10 frames of the drive."""
-    return max(1, DEFAULT_STEP // frame_step)
 
 
 def parse_setting(text: str) -> tuple[str, str, list]:
