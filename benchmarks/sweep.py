@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="pair every K-th frame (K times the motion a pair: a faster drive; segments start "
                              "every 10/K pairs)")
     args = parser.parse_args(argv)
+    if args.frame_step < 1:
+        parser.error("--frame-step must be >= 1")
 
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry, pool_sequences

@@ -97,3 +97,16 @@ def test_a_corrupt_first_frame_does_not_stop_opening(sample_root, tmp_path):
         (tmp_path / f"sequences/06/image_0/00000{i}.png").write_bytes(b"")
     with pytest.raises(ImageError, match="000000.png, and no other left image"):
         open_kitti_sequence(tmp_path, "06")
+
+
+def test_a_window_every_k_frames_keeps_indices_and_ground_truth(sample_root):
+    """``window(start, stop, step)``: pairs ``step`` frames apart (the benchmarks' faster drive)."""
+    sequence = open_kitti_sequence(sample_root, "06")
+    every = sequence.window(0, 9, 4)
+    assert every.frame_indices == [0, 4, 8] and len(every) == 3
+    np.testing.assert_array_equal(every.gt_poses, sequence.gt_poses[[0, 4, 8]])
+    assert every.left_paths[1] == sequence.left_paths[4]
+    with pytest.raises(DatasetError, match="every 0 frames"):
+        sequence.window(0, 9, 0)
+    with pytest.raises(DatasetError, match="fewer than 2 frames"):
+        sequence.window(0, 3, 5)
