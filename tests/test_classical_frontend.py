@@ -42,8 +42,9 @@ def test_it_is_a_frontend(frontend):
 
 def test_model_id_encodes_the_parameters():
     ids = {ClassicalFrontend().model_id, ClassicalFrontend(block_size=7).model_id,
-           ClassicalFrontend(fb_threshold=0).model_id, ClassicalFrontend(dis_preset="fast").model_id}
-    assert len(ids) == 4
+           ClassicalFrontend(fb_threshold=0).model_id, ClassicalFrontend(dis_preset="fast").model_id,
+           ClassicalFrontend(fb_patch_stride=None).model_id}
+    assert len(ids) == 5
 
 
 def test_bad_parameters_are_rejected():
@@ -51,6 +52,8 @@ def test_bad_parameters_are_rejected():
         ClassicalConfig(block_size=4)
     with pytest.raises(ValueError, match="preset"):
         ClassicalConfig(dis_preset="slowest")
+    with pytest.raises(ValueError, match="fb_patch_stride"):
+        ClassicalConfig(fb_patch_stride=0)
 
 
 def test_motorcycle_disparity_against_ground_truth(shared_data, frontend):
@@ -141,6 +144,21 @@ def test_concurrent_stages_give_the_sequential_result(sample_root):
     for name in ("flow", "disparity", "flow_valid", "disparity_valid"):
         np.testing.assert_array_equal(getattr(concurrent, name), getattr(sequential, name))
 
+
+
+def test_backward_patch_stride_changes_only_the_check(sample_root):
+    """``fb_patch_stride`` sets the backward DIS pass alone: the flow is the preset's, and only the
+    forward-backward check (the validity) may differ, for a similar share of valid pixels."""
+    left = resize(read_image(sample_root / "sequences/06/image_0/000000.png"), 448, 128)
+    right = resize(read_image(sample_root / "sequences/06/image_1/000000.png"), 448, 128)
+    nxt = resize(read_image(sample_root / "sequences/06/image_0/000001.png"), 448, 128)
+    camera = dummy_camera(448, 128)
+    strided = ClassicalFrontend(fb_patch_stride=6).predict(left, right, nxt, camera)
+    preset = ClassicalFrontend(fb_patch_stride=None).predict(left, right, nxt, camera)
+    np.testing.assert_array_equal(strided.flow, preset.flow)
+    np.testing.assert_array_equal(strided.disparity, preset.disparity)
+    assert bool((strided.flow_valid != preset.flow_valid).any())  # the stride took effect
+    assert abs(float(strided.flow_valid.mean()) - float(preset.flow_valid.mean())) < 0.05
 
 def test_bad_input_raises_a_clear_image_error(frontend):
     camera = dummy_camera(64, 48)

@@ -45,7 +45,9 @@ class ClassicalConfig:
     most ``dis_finest_width`` px wide (the presets stop 4x below full resolution, which smooths and shrinks
     large flows: at 448x128 the full-resolution level halves the error against KLT tracks and removes a 1-2 %
     under-estimate of large flows). ``fb_threshold`` is the forward-backward consistency bound in px at the
-    reference width (0 disables the check, which costs a second DIS pass).
+    reference width (0 disables the check, which costs a second DIS pass). ``fb_patch_stride`` is the backward
+    pass's patch stride (None: the preset's, 4 for ULTRAFAST): the check needs less precision than the flow
+    itself, and stride 5 costs ~30 % less of that pass for the same t_rel (docs/benchmarks.md, session 5).
 
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
@@ -66,6 +68,7 @@ class ClassicalConfig:
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
+    fb_patch_stride: int | None = 5
     border: float = 60.0
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
@@ -82,10 +85,14 @@ class ClassicalConfig:
             raise ValueError(f"max_disparity must be positive, got {self.max_disparity}")
         if self.fb_threshold < 0 or self.border < 0:
             raise ValueError("fb_threshold and border must be >= 0")
+        if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
+            raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
     def model_id(self) -> str:
         """A short identifier that changes with every parameter."""
         fb = f"fb{self.fb_threshold:g}" if self.fb_threshold > 0 else "nofb"
+        if self.fb_threshold > 0 and self.fb_patch_stride is not None:
+            fb += f"s{self.fb_patch_stride}"
         return (f"sgbm-{self.sgbm_mode}-d{self.max_disparity:g}-b{self.block_size}-p{self.p1_factor}/{self.p2_factor}"
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
                 f"-c{self.pre_filter_cap}+dis-{self.dis_preset}-w{self.dis_finest_width}"
@@ -141,6 +148,8 @@ class ClassicalFrontend:
         if key not in self._dis:
             engine = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.dis_preset])
             engine.setFinestScale(key[0])
+            if direction == "backward" and self.config.fb_patch_stride is not None:
+                engine.setPatchStride(self.config.fb_patch_stride)
             self._dis[key] = engine
         return self._dis[key]
 

@@ -226,14 +226,18 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
             break
         dR = _so3_exp_np(delta[3:])
         R_new, t_new = dR @ Rp, dR @ tp + delta[:3]
+        if float(np.linalg.norm(delta)) < config.tolerance:
+            # Converged: a step this small is taken without testing it. Its cost change is rounding noise, and
+            # testing it used to reject such steps over and over (up to 7 more iterations in a third of the
+            # rounds on KITTI) for a pose change below the tolerance.
+            Rp, tp = R_new, t_new
+            break
         candidate = evaluate(R_new, t_new)
         rebuild = candidate[0] <= cost
         if rebuild:  # accepted: move, trust the quadratic model more
             Rp, tp = R_new, t_new
             cost, ru, rv, xn, yn, iz, front, norm = candidate
             lam = max(lam / 3.0, 1e-9)
-            if float(np.linalg.norm(delta)) < config.tolerance:
-                break
         else:  # rejected: damp more and retry from the same linearisation
             lam *= 4.0
             if lam > 1e8:
