@@ -43,8 +43,8 @@ def test_it_is_a_frontend(frontend):
 def test_model_id_encodes_the_parameters():
     ids = {ClassicalFrontend().model_id, ClassicalFrontend(block_size=7).model_id,
            ClassicalFrontend(fb_threshold=0).model_id, ClassicalFrontend(dis_preset="fast").model_id,
-           ClassicalFrontend(fb_patch_stride=None).model_id}
-    assert len(ids) == 5
+           ClassicalFrontend(fb_patch_stride=None).model_id, ClassicalFrontend(guided_flow_margin=None).model_id}
+    assert len(ids) == 6
 
 
 def test_bad_parameters_are_rejected():
@@ -54,6 +54,8 @@ def test_bad_parameters_are_rejected():
         ClassicalConfig(dis_preset="slowest")
     with pytest.raises(ValueError, match="fb_patch_stride"):
         ClassicalConfig(fb_patch_stride=0)
+    with pytest.raises(ValueError, match="guided_flow_margin"):
+        ClassicalConfig(guided_flow_margin=-1)
 
 
 def test_motorcycle_disparity_against_ground_truth(shared_data, frontend):

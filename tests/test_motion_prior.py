@@ -66,13 +66,42 @@ def test_rigid_flow_rejects_a_wrong_size_or_pose(street):
 
 
 def test_an_identity_prior_gives_the_unguided_flow_exactly(street):
-    frontend = ClassicalFrontend()
+    frontend = ClassicalFrontend(guided_flow_margin=None)  # DIS on the whole image, guided or not
     a, b = street[0], street[1]
     unguided = frontend.predict(a.left, a.right, b.left, a.camera)
     guided = frontend.predict(a.left, a.right, b.left, a.camera, motion_prior=np.eye(4))
     np.testing.assert_array_equal(guided.flow, unguided.flow)
     np.testing.assert_array_equal(guided.flow_valid, unguided.flow_valid)
     assert "flow_prior" in guided.timings_ms and "flow_prior" not in unguided.timings_ms
+
+
+def test_guided_flow_is_measured_on_the_kept_region_only(street):
+    """Guided, DIS sees what the border keeps plus ``guided_flow_margin``: outside that the flow is 0 and invalid;
+    inside the border it is as good as the whole image's (measured on the synthetic street, static pixels: valid
+    69.4 against 70.1 %, median error 0.291 against 0.296 px, 90th percentile 0.70 against 0.71 px), and unguided
+    pairs are not cropped at all."""
+    cropped, whole = ClassicalFrontend(), ClassicalFrontend(guided_flow_margin=None)
+    a, b = street[0], street[1]
+    height, width = a.left.shape[:2]
+    rows, cols = cropped.flow_region(height, width, guided=True)
+    assert (rows.start, rows.stop, cols.start, cols.stop) == (10, height - 10, 10, width - 10)  # 22 px border - 12
+    assert cropped.flow_region(height, width, guided=False) == (slice(0, height), slice(0, width))
+    guided = cropped.predict(a.left, a.right, b.left, a.camera, motion_prior=a.pose)
+    outside = np.ones((height, width), bool)
+    outside[rows, cols] = False
+    assert not guided.flow_valid[outside].any() and not guided.flow[outside].any()
+    static = a.flow_valid & ~a.moving_mask & cropped.border_mask(height, width)
+
+    def score(out):
+        ok = out.flow_valid & static
+        error = np.linalg.norm(out.flow - a.flow, axis=2)[ok]
+        return ok.sum() / static.sum(), np.median(error), np.percentile(error, 90)
+
+    share, median, p90 = score(guided)
+    whole_share, whole_median, whole_p90 = score(whole.predict(a.left, a.right, b.left, a.camera, motion_prior=a.pose))
+    assert share > whole_share - 0.03 and median < 1.1 * whole_median and p90 < 1.1 * whole_p90
+    unguided = cropped.predict(a.left, a.right, b.left, a.camera)
+    np.testing.assert_array_equal(unguided.flow, whole.predict(a.left, a.right, b.left, a.camera).flow)
 
 
 def test_a_good_prior_gives_more_and_better_flow_on_a_large_motion(street):

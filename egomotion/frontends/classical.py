@@ -49,6 +49,12 @@ class ClassicalConfig:
     pass's patch stride (None: the preset's, 4 for ULTRAFAST): the check needs less precision than the flow
     itself, and stride 5 costs ~30 % less of that pass for the same t_rel (docs/benchmarks.md, session 5).
 
+    ``guided_flow_margin``: with a motion prior (``flow(..., prior=...)``) DIS runs only on the part of the image
+    that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
+    support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
+    same at 448x128 for pairs 1 and 4 frames apart and at native, for ~25 % less DIS time (docs/benchmarks.md,
+    session 5). Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
+
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
     (the KITTI stereo pairs here are up to 0.5 px out of vertical alignment at the image sides). Pooled over
@@ -70,6 +76,7 @@ class ClassicalConfig:
     fb_threshold: float = 1.0
     fb_patch_stride: int | None = 5
     border: float = 60.0
+    guided_flow_margin: float | None = 32.0
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
@@ -85,6 +92,8 @@ class ClassicalConfig:
             raise ValueError(f"max_disparity must be positive, got {self.max_disparity}")
         if self.fb_threshold < 0 or self.border < 0:
             raise ValueError("fb_threshold and border must be >= 0")
+        if self.guided_flow_margin is not None and self.guided_flow_margin < 0:
+            raise ValueError(f"guided_flow_margin must be >= 0 or None, got {self.guided_flow_margin}")
         if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
             raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
@@ -96,7 +105,8 @@ class ClassicalConfig:
         return (f"sgbm-{self.sgbm_mode}-d{self.max_disparity:g}-b{self.block_size}-p{self.p1_factor}/{self.p2_factor}"
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
                 f"-c{self.pre_filter_cap}+dis-{self.dis_preset}-w{self.dis_finest_width}"
-                f"-{fb}-m{self.border:g}")
+                f"-{fb}-m{self.border:g}"
+                + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else ""))
 
 
 class ClassicalFrontend:
@@ -183,37 +193,61 @@ class ClassicalFrontend:
 
         ``prior``: a flow guess (HxWx2, e.g. :func:`egomotion.geometry.rigid_flow` of the previous motion).
         ``left_t1`` is then warped by it onto ``left_t`` and DIS (both passes, and the check) estimates only
-        what the guess got wrong: the returned flow is that residual composed with the guess."""
+        what the guess got wrong: the returned flow is that residual composed with the guess. Guided, DIS sees
+        only :meth:`flow_region` (outside it the flow is 0 and invalid)."""
         height, width = left_t.shape
+        rows, cols = self.flow_region(height, width, guided=prior is not None)
+        whole = (rows.stop - rows.start, cols.stop - cols.start) == (height, width)
         grid_x, grid_y = self._grid(height, width)
-        target = left_t1
+        if not whole:
+            grid_x, grid_y = grid_x[rows, cols], grid_y[rows, cols]
+        source = left_t if whole else np.ascontiguousarray(left_t[rows, cols])
         if prior is not None:
-            guess_x, guess_y = grid_x + prior[..., 0], grid_y + prior[..., 1]
-            target = cv2.remap(left_t1, guess_x, guess_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            guess = prior if whole else prior[rows, cols]
+            target = cv2.remap(left_t1, grid_x + guess[..., 0], grid_y + guess[..., 1], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+        else:
+            target = left_t1 if whole else np.ascontiguousarray(left_t1[rows, cols])
         forward_engine = self._flow_engine(width, "forward")
         check = self.config.fb_threshold > 0
         if check and self.config.concurrent:  # the backward pass on a helper thread while the forward runs here
             backward_engine = self._flow_engine(width, "backward")
-            backward, forward = concurrently(lambda: backward_engine.calc(target, left_t, None),
-                                             lambda: forward_engine.calc(left_t, target, None))
+            backward, forward = concurrently(lambda: backward_engine.calc(target, source, None),
+                                             lambda: forward_engine.calc(source, target, None))
         else:
-            forward = forward_engine.calc(left_t, target, None)
-            backward = self._flow_engine(width, "backward").calc(target, left_t, None) if check else None
-        map_x, map_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
-        valid = (map_x >= 0) & (map_x <= width - 1) & (map_y >= 0) & (map_y <= height - 1)
+            forward = forward_engine.calc(source, target, None)
+            backward = self._flow_engine(width, "backward").calc(target, source, None) if check else None
+        # where each pixel lands in the images DIS saw (the region's own coordinates)
+        map_x, map_y = grid_x + (forward[..., 0] - cols.start), grid_y + (forward[..., 1] - rows.start)
+        seen_height, seen_width = source.shape
+        valid = (map_x >= 0) & (map_x <= seen_width - 1) & (map_y >= 0) & (map_y <= seen_height - 1)
         if backward is not None:
             back_at = cv2.remap(backward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             error = cv2.magnitude(forward[..., 0] + back_at[..., 0], forward[..., 1] + back_at[..., 1])
             # the bound never drops below 0.25 px: DIS's own precision at small sizes
             valid &= error <= max(self.config.fb_threshold * self._scale(width), 0.25)
-        if prior is None:
+        if prior is not None:
+            # x moves by the residual to x + r in the warped image, which is left_t1 at x + r + prior(x + r)
+            forward += cv2.remap(prior, map_x + cols.start, map_y + rows.start, cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE)
+            end_x, end_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
+            # inside left_t1 itself: the warp replicated its border, where the residual matched nothing real
+            valid &= (end_x >= 0) & (end_x <= width - 1) & (end_y >= 0) & (end_y <= height - 1)
+        if whole:
             return forward, valid
-        # x moves by the residual to x + r in the warped image, which is left_t1 at x + r + prior(x + r)
-        forward += cv2.remap(prior, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        end_x, end_y = grid_x + forward[..., 0], grid_y + forward[..., 1]
-        # inside left_t1 itself: the warp replicated its border, where the residual matched nothing real
-        valid &= (end_x >= 0) & (end_x <= width - 1) & (end_y >= 0) & (end_y <= height - 1)
-        return forward, valid
+        full_flow = np.zeros((height, width, 2), dtype=np.float32)
+        full_valid = np.zeros((height, width), dtype=bool)
+        full_flow[rows, cols], full_valid[rows, cols] = forward, valid
+        return full_flow, full_valid
+
+    def flow_region(self, height: int, width: int, guided: bool) -> tuple[slice, slice]:
+        """(rows, columns) that DIS sees: the whole image, or for a guided pair with ``guided_flow_margin`` set,
+        what the border keeps widened by that margin (scaled with the width)."""
+        margin = self._border_px(width)
+        if not guided or self.config.guided_flow_margin is None or 2 * margin >= min(height, width):
+            return slice(0, height), slice(0, width)
+        inner = max(0, margin - int(round(self.config.guided_flow_margin * self._scale(width))))
+        return slice(inner, height - inner), slice(inner, width - inner)
 
     def prior_flow(self, disparity: np.ndarray, valid: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
         """The flow that ``pose`` (T(t->t+1)) gives the static scene at this disparity, for :meth:`flow`'s
@@ -229,9 +263,13 @@ class ClassicalFrontend:
         filled = np.where(valid, disparity, mean).astype(np.float32, copy=False)
         return rigid_flow(filled, camera, pose)
 
+    def _border_px(self, width: int) -> int:
+        """``border`` in pixels at this width."""
+        return int(round(self.config.border * self._scale(width)))
+
     def border_mask(self, height: int, width: int) -> np.ndarray:
         """True away from the image border (``border`` px at the reference width, scaled)."""
-        margin = int(round(self.config.border * self._scale(width)))
+        margin = self._border_px(width)
         inside = np.zeros((height, width), dtype=bool)
         if 2 * margin < min(height, width):
             inside[margin:height - margin, margin:width - margin] = True
