@@ -162,6 +162,25 @@ def test_backward_patch_stride_changes_only_the_check(sample_root):
     assert bool((strided.flow_valid != preset.flow_valid).any())  # the stride took effect
     assert abs(float(strided.flow_valid.mean()) - float(preset.flow_valid.mean())) < 0.05
 
+
+def test_native_size_keeps_the_preset_backward_pass_and_the_whole_image(sample_root):
+    """At native size DIS's finest level is halved: ``fb_patch_stride`` and the guided crop do not apply there."""
+    left = read_image(sample_root / "sequences/06/image_0/000000.png")
+    right = read_image(sample_root / "sequences/06/image_1/000000.png")
+    nxt = read_image(sample_root / "sequences/06/image_0/000001.png")
+    height, width = left.shape[:2]
+    camera = dummy_camera(width, height)
+    default, preset = ClassicalFrontend(), ClassicalFrontend(fb_patch_stride=None, guided_flow_margin=None)
+    assert default.dis_finest_scale(width) == 1
+    assert default.flow_region(height, width, guided=True) == (slice(0, height), slice(0, width))
+    prior = np.eye(4)
+    prior[2, 3] = 0.8
+    for guide in (None, prior):
+        ours = default.predict(left, right, nxt, camera, motion_prior=guide)
+        theirs = preset.predict(left, right, nxt, camera, motion_prior=guide)
+        np.testing.assert_array_equal(ours.flow, theirs.flow)
+        np.testing.assert_array_equal(ours.flow_valid, theirs.flow_valid)
+
 def test_bad_input_raises_a_clear_image_error(frontend):
     camera = dummy_camera(64, 48)
     good = np.random.default_rng(0).integers(0, 255, (48, 64), dtype=np.uint8)

@@ -47,13 +47,18 @@ class ClassicalConfig:
     under-estimate of large flows). ``fb_threshold`` is the forward-backward consistency bound in px at the
     reference width (0 disables the check, which costs a second DIS pass). ``fb_patch_stride`` is the backward
     pass's patch stride (None: the preset's, 4 for ULTRAFAST): the check needs less precision than the flow
-    itself, and stride 5 costs ~30 % less of that pass for the same t_rel (docs/benchmarks.md, session 5).
+    itself, and stride 5 costs ~30 % less of that pass for the same t_rel at 448x128 (docs/benchmarks.md,
+    session 5).
 
     ``guided_flow_margin``: with a motion prior (``flow(..., prior=...)``) DIS runs only on the part of the image
     that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
     support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
-    same at 448x128 for pairs 1 and 4 frames apart and at native, for ~25 % less DIS time (docs/benchmarks.md,
-    session 5). Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
+    same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, session 5).
+    Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
+
+    ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
+    not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
+    cost 3-4 % pooled t_rel at native with pairs 4 frames apart, where native has speed to spare.
 
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
@@ -158,7 +163,7 @@ class ClassicalFrontend:
         if key not in self._dis:
             engine = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.dis_preset])
             engine.setFinestScale(key[0])
-            if direction == "backward" and self.config.fb_patch_stride is not None:
+            if direction == "backward" and self.config.fb_patch_stride is not None and key[0] == 0:
                 engine.setPatchStride(self.config.fb_patch_stride)
             self._dis[key] = engine
         return self._dis[key]
@@ -241,10 +246,12 @@ class ClassicalFrontend:
         return full_flow, full_valid
 
     def flow_region(self, height: int, width: int, guided: bool) -> tuple[slice, slice]:
-        """(rows, columns) that DIS sees: the whole image, or for a guided pair with ``guided_flow_margin`` set,
-        what the border keeps widened by that margin (scaled with the width)."""
+        """(rows, columns) that DIS sees: the whole image, or for a guided pair with ``guided_flow_margin`` set
+        and DIS's finest level at full resolution, what the border keeps widened by that margin (scaled with the
+        width)."""
         margin = self._border_px(width)
-        if not guided or self.config.guided_flow_margin is None or 2 * margin >= min(height, width):
+        if (not guided or self.config.guided_flow_margin is None or self.dis_finest_scale(width) > 0
+                or 2 * margin >= min(height, width)):
             return slice(0, height), slice(0, width)
         inner = max(0, margin - int(round(self.config.guided_flow_margin * self._scale(width))))
         return slice(inner, height - inner), slice(inner, width - inner)
