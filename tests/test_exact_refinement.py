@@ -74,6 +74,23 @@ def test_exact_refinement_is_robust_to_gross_outliers_and_noise(frames):
         assert float((exact.inlier_mask & corrupt).sum()) < 0.01 * float(corrupt.sum())
 
 
+
+def test_levenberg_marquardt_stops_once_converged(frames):
+    """At the optimum the cost change of a step is rounding noise; LM takes a step below the tolerance and stops
+    instead of rejecting such steps again and again. Measured on these noisy frames: 16 iterations for the five
+    rounds (first refinement + 4 re-selections) of each frame, against 27 and 18 when those steps were tested."""
+    config = ExactRefinementConfig()
+    for frame in frames:
+        flow, disparity, valid = _tensors(frame)
+        flow = flow + 0.2 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0))
+        linear = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
+        exact = refine_pose_exact(flow, disparity, linear.inlier_mask, frame.camera, so3_exp(linear.w), linear.v,
+                                  config, valid=valid)
+        assert exact.ok, exact.reason
+        assert exact.iterations <= 4 * (1 + config.reselect_rounds), exact.iterations
+        t_err, r_err = _errors(exact.rotation, exact.translation, frame)
+        assert t_err < 5e-3 and r_err < 2e-4, (t_err, r_err)
+
 def test_degenerate_input_keeps_the_initial_pose_with_a_reason(frames):
     frame = frames[0]
     flow, disparity, valid = _tensors(frame)
