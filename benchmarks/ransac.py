@@ -50,7 +50,7 @@ def _time(fn: Callable[[], object], repeats: int) -> tuple[float, float, float]:
 
 
 def _row(name: str, figures: tuple[float, float, float], note: str = "") -> None:
-    print(f"  {name:<50s} median {figures[0]:7.2f} ms  min {figures[1]:7.2f} ms  cpu {figures[2]:7.2f} ms  {note}")
+    print(f"  {name:<54s} median {figures[0]:7.2f} ms  min {figures[1]:7.2f} ms  cpu {figures[2]:7.2f} ms  {note}")
 
 
 def _tensors(frame):
@@ -204,11 +204,16 @@ def main(argv: list[str] | None = None) -> None:
     linear = ransac_motion_field(flow, disparity, cam, valid=valid)
     R0, t0 = so3_exp(linear.w), linear.v
     n_in = int(linear.inlier_mask.sum())
-    for name, config in (("default (3k points, 1 re-selection)", ExactRefinementConfig()),
-                         ("10k points, 1 re-selection", ExactRefinementConfig(max_points=10000)),
-                         ("3k points, no re-selection", ExactRefinementConfig(reselect_threshold_px=None)),
-                         ("10k points, no re-selection", ExactRefinementConfig(reselect_threshold_px=None,
-                                                                              max_points=10000))):
+    default = ExactRefinementConfig()
+
+    def label(config: ExactRefinementConfig) -> str:  # from the values, so the rows stay true to the defaults
+        selection = (f"{config.reselect_rounds} re-selection rounds" if config.reselect_threshold_px is not None
+                     else "no re-selection")
+        return f"{'defaults: ' if config == default else ''}{config.max_points or 'all'} points a round, {selection}"
+
+    for config in (default, ExactRefinementConfig(max_points=10000), ExactRefinementConfig(reselect_threshold_px=None),
+                   ExactRefinementConfig(reselect_threshold_px=None, max_points=10000)):
+        name = label(config)
         result = refine_pose_exact(flow, disparity, linear.inlier_mask, cam, R0, t0, config, valid=valid)
         err = float((result.translation - torch.from_numpy(frame.pose[:3, 3])).norm())
         _row(name, _time(lambda: refine_pose_exact(flow, disparity, linear.inlier_mask, cam, R0, t0, config,
