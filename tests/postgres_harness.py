@@ -68,14 +68,20 @@ class PostgresServer:
 
     def __enter__(self) -> str:
         # trust on loopback, no fsync: a test database, thrown away afterwards
-        self._run("initdb", "-D", str(self.data), "-A", "trust", "-U", USER, "-E", "UTF8", "--no-sync")
-        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.folder / "server.log"), "-w", "-t", "60",
-                  "-o", f"-h 127.0.0.1 -p {self.port} -k {self.folder} -F", "start")
+        try:
+            self._run("initdb", "-D", str(self.data), "-A", "trust", "-U", USER, "-E", "UTF8", "--no-sync")
+            self._run("pg_ctl", "-D", str(self.data), "-l", str(self.folder / "server.log"), "-w", "-t", "60",
+                      "-o", f"-h 127.0.0.1 -p {self.port} -k {self.folder} -F", "start")
+        except Exception as error:  # __exit__ does not run when __enter__ fails: stop and clean up here
+            log = self.log_tail()
+            self.__exit__(None, None, None)
+            raise RuntimeError(f"{error}\nserver log:\n{log}") from error
         return self.url
 
     def __exit__(self, *exc) -> None:
         try:
-            self._run("pg_ctl", "-D", str(self.data), "-m", "immediate", "-w", "stop")
+            if (self.data / "postmaster.pid").exists():  # running (or left by a start that failed half-way)
+                self._run("pg_ctl", "-D", str(self.data), "-m", "immediate", "-w", "stop")
         finally:
             shutil.rmtree(self.folder, ignore_errors=True)
 
