@@ -7,6 +7,11 @@ from pathlib import Path
 import numpy as np
 
 
+# KITTI odometry's native image width: size-dependent pixel settings (front end, sparse PnP) are given at it
+# and scaled with the processing width
+REFERENCE_WIDTH = 1241
+
+
 class CalibrationError(ValueError):
     """A calibration file is missing, malformed, or lacks a needed projection matrix."""
 

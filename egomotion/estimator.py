@@ -52,6 +52,14 @@ class EstimatorConfig:
     # any number of cores. 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of
     # two processes stay within 4 pairs of each other.
     motion_prior_block: int = 8
+    # A pair that gets no prior although the estimator uses priors (a chain's first pair, the first after a skipped
+    # frame, a single step) is guided by a sparse estimate of its own motion instead (the front end's
+    # ``sparse_motion``: KLT on 500 corners + PnP on this pair's disparity). Pooled t_rel over KITTI 00 + 06 at
+    # 448x128 2.02 -> 1.98 % (pairs 1 frame apart), 2.12 -> 2.04 % and 2.56 -> 2.48 % (2 and 4 apart, the chain
+    # restarting every 8 pairs as on a real fast drive); native 1.96 -> 1.94, 2.08 -> 2.03, 2.43 -> 2.38 %; for
+    # ~0.5 ms more CPU a pair on average (docs/benchmarks.md, session 5). It uses the pair's own frames only, so
+    # split runs still give one process's motions.
+    sparse_guided_restarts: bool = True
 
     def __post_init__(self) -> None:
         if self.motion_prior_block < 1:
@@ -68,6 +76,7 @@ class EstimatorConfig:
             "search_points_before_exact": self.search_points_before_exact,
             "motion_prior": self.motion_prior,
             "motion_prior_block": self.motion_prior_block,
+            "sparse_guided_restarts": self.sparse_guided_restarts,
         }
 
 
@@ -204,10 +213,48 @@ class Estimator:
         ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (by identity; any other
         prepared frame is ignored), whose work is then not repeated. ``prior``: a guess of ``T(t->t+1)``
         (:meth:`motion_prior` of the previous pair's motion) for front ends that take one (ignored by the
-        others and when ``config.motion_prior`` is off). Calls must come in sequence order from
-        one thread at a time (the resize cache and the front end's buffers are per estimator); :meth:`solve`
-        may run on another thread meanwhile, which is how :func:`egomotion.pipeline.estimate_sequence`
-        overlaps the front end of one pair with the geometry of the previous one."""
+        others and when ``config.motion_prior`` is off). Without one, an estimator that uses priors guides the
+        pair by a sparse estimate of its own motion (:attr:`sparse_guides`; timing ``sparse_guide``). Calls must
+        come in sequence order from one thread at a time (the resize cache and the front end's buffers are per
+        estimator); :meth:`solve` may run on another thread meanwhile, which is how
+        :func:`egomotion.pipeline.estimate_sequence` overlaps the front end of one pair with the geometry of the
+        previous one."""
+        if prior is None and self.sparse_guides:
+            return self._sparse_guided_measure(left_t, right_t, left_t1, camera, prepared)
+        return self._measure(left_t, right_t, left_t1, camera, prepared, prior)
+
+    @property
+    def sparse_guides(self) -> bool:
+        """Whether a pair without a prior is guided by the front end's sparse estimate of its motion
+        (``config.sparse_guided_restarts``, for estimators that use priors)."""
+        return (self.config.sparse_guided_restarts and self.uses_motion_prior
+                and hasattr(self.frontend, "sparse_motion") and hasattr(self.frontend, "prepare"))
+
+    def _sparse_guided_measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
+                               camera: Camera, prepared: PreparedFrame | None) -> Measurement:
+        """The pair's disparity (prepared ahead, or here), a sparse estimate of its motion on it, then the front
+        end guided by that estimate when it is plausible (:meth:`motion_prior`'s rules), else unguided."""
+        started = time.perf_counter()
+        made_here = prepared is None or not prepared.belongs_to(left_t, right_t, camera)
+        if made_here:
+            prepared = self.prepare(left_t, right_t, camera)
+        guiding = time.perf_counter()
+        cam = self.processing_camera(camera)
+        guess = self.frontend.sparse_motion(prepared.frontend_state, self._prepare(left_t1, "left_t1", camera), cam)
+        prior = self.motion_prior(guess)  # None: no estimate, or an implausible one
+        guide_ms = (time.perf_counter() - guiding) * 1e3
+        measurement = self._measure(left_t, right_t, left_t1, camera, prepared, prior)
+        timings = measurement.timings_ms
+        timings["sparse_guide"] = guide_ms
+        if made_here:  # the disparity was this step's own work, not done ahead
+            timings.pop("prepared_ahead", None)
+            timings["disparity"] = getattr(prepared.frontend_state, "prepare_ms", prepared.prepare_ms)
+        measurement.measure_ms = (time.perf_counter() - started) * 1e3
+        return measurement
+
+    def _measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
+                 prepared: PreparedFrame | None, prior: np.ndarray | None) -> Measurement:
+        """:meth:`measure` for one front-end pass with the given prior (or none)."""
         started = time.perf_counter()
         cam = self.processing_camera(camera)
         if prepared is not None and not prepared.belongs_to(left_t, right_t, camera):

@@ -125,6 +125,29 @@ def test_a_good_prior_gives_more_and_better_flow_on_a_large_motion(street):
     assert guided[1] < unguided[1] and guided[2] < 0.9 * unguided[2]
 
 
+
+def test_a_pair_without_a_prior_is_guided_by_its_own_sparse_estimate(street):
+    """A chain's first pair (no previous motion) is guided by KLT + PnP on its own frames
+    (``sparse_guided_restarts``). Frames two apart (~2 m): measured mean translation error 1.67 cm unguided,
+    1.10 cm guided so, over six pairs."""
+    errors = {}
+    for flag in (False, True):
+        estimator = Estimator(ClassicalFrontend(), EstimatorConfig(size=None, sparse_guided_restarts=flag))
+        assert estimator.sparse_guides is flag
+        found = []
+        for i in range(6):
+            a, c = street[i], street[i + 2]
+            motion = estimator.step(a.left, a.right, c.left, a.camera)
+            assert ("sparse_guide" in motion.timings_ms) is flag
+            found.append(np.linalg.norm(motion.pose[:3, 3] - (a.pose @ street[i + 1].pose)[:3, 3]))
+        errors[flag] = float(np.mean(found))
+    assert errors[True] < 0.8 * errors[False], errors
+    # a pair that has a prior uses it and makes no sparse estimate of its own
+    a, c = street[0], street[2]
+    guided = Estimator(ClassicalFrontend(), EstimatorConfig(size=None)).step(
+        a.left, a.right, c.left, a.camera, prior=a.pose @ street[1].pose)
+    assert "sparse_guide" not in guided.timings_ms and "flow_prior" in guided.timings_ms
+
 def test_the_previous_motion_guides_the_next_pair_by_these_rules():
     estimator = EstimatorOptions().build()
     shape = (128, 448)

@@ -21,28 +21,18 @@ import numpy as np
 
 from ..camera import Camera
 from ..estimator import PAPER_SIZE
-from ..frontends.classical import REFERENCE_WIDTH, ClassicalConfig, ClassicalFrontend
+from ..frontends.classical import ClassicalConfig, ClassicalFrontend
+from ..geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from ..images import ImageError, normalize_image, resize, to_gray
 from ..motion import Motion
 
 
 @dataclass
-class OpenCVVOConfig:
-    """Settings of the peer VO; pixel lengths at ``REFERENCE_WIDTH`` (1241 px), scaled with the width."""
+class OpenCVVOConfig(SparsePnPConfig):
+    """Settings of the peer VO: the sparse step's (corners, KLT, PnP; pixel lengths at ``REFERENCE_WIDTH``, 1241 px,
+    scaled with the width), the processing size and the stereo matcher."""
 
     size: tuple[int, int] | None = PAPER_SIZE  # processing (width, height); None = native
-    max_corners: int = 2000
-    corner_quality: float = 0.01
-    corner_min_distance: float = 10.0
-    klt_window: float = 21.0
-    klt_levels: int = 3
-    klt_fb_threshold: float = 1.0  # forward-backward KLT check (px at the reference width)
-    pnp_iterations: int = 200
-    pnp_threshold: float = 1.0  # RANSAC reprojection threshold (px at the reference width)
-    pnp_confidence: float = 0.999
-    refine: bool = True  # LM refinement on the RANSAC inliers
-    min_inliers: int = 8
-    seed: int = 0
     stereo: ClassicalConfig = field(default_factory=ClassicalConfig)
 
     def describe(self) -> dict:
@@ -95,7 +85,6 @@ class OpenCVStereoVO:
         cam = self.processing_camera(camera)
         left, right, nxt = (self._prepare(img, name, camera) for img, name in
                             ((left_t, "left_t"), (right_t, "right_t"), (left_t1, "left_t1")))
-        scale = cam.width / REFERENCE_WIDTH
         timings = {"preprocess": (time.perf_counter() - started) * 1e3}
         ident = {"frontend": self.name, "model_id": self.model_id}
 
@@ -104,65 +93,17 @@ class OpenCVStereoVO:
         depth = cam.depth_from_disparity(disparity)
         timings["disparity"] = (time.perf_counter() - t0) * 1e3
 
-        def give_up(reason: str) -> Motion:
-            timings["total"] = (time.perf_counter() - started) * 1e3
-            return Motion.no_estimate(reason, left.shape, depth, timings, **ident)
-
-        t0 = time.perf_counter()
-        corners = cv2.goodFeaturesToTrack(
-            left, maxCorners=c.max_corners, qualityLevel=c.corner_quality,
-            minDistance=max(1.0, c.corner_min_distance * scale), mask=disparity_valid.astype(np.uint8))
-        timings["corners"] = (time.perf_counter() - t0) * 1e3
-        if corners is None or len(corners) < c.min_inliers:
-            return give_up("too few corners with valid disparity")
-
-        t0 = time.perf_counter()
-        window = max(5, int(round(c.klt_window * scale)) | 1)
-        lk = dict(winSize=(window, window), maxLevel=c.klt_levels,
-                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-        tracked, status, _ = cv2.calcOpticalFlowPyrLK(left, nxt, corners, None, **lk)
-        back, status_back, _ = cv2.calcOpticalFlowPyrLK(nxt, left, tracked, None, **lk)
-        fb_error = np.linalg.norm((back - corners).reshape(-1, 2), axis=1)
-        keep = (status.ravel() == 1) & (status_back.ravel() == 1) & (fb_error <= max(0.25, c.klt_fb_threshold * scale))
-        p0, p1 = corners.reshape(-1, 2)[keep], tracked.reshape(-1, 2)[keep]
-        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= cam.width - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= cam.height - 1)
-        p0, p1 = p0[inside], p1[inside]
-        timings["klt"] = (time.perf_counter() - t0) * 1e3
-        if len(p0) < c.min_inliers:
-            return give_up(f"only {len(p0)} corners tracked into the next frame")
-
-        t0 = time.perf_counter()
-        cols = np.clip(np.round(p0[:, 0]).astype(int), 0, cam.width - 1)
-        rows = np.clip(np.round(p0[:, 1]).astype(int), 0, cam.height - 1)
-        z = depth[rows, cols].astype(np.float64)
-        good = z > 0
-        p0, p1, z, rows, cols = p0[good], p1[good], z[good], rows[good], cols[good]
-        points = np.stack([(p0[:, 0] - cam.cx) / cam.fx * z, (p0[:, 1] - cam.cy) / cam.fy * z, z], axis=1)
-        image_points = p1.astype(np.float64)
-        cv2.setRNGSeed(c.seed)
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-            points, image_points, cam.K, None, iterationsCount=c.pnp_iterations,
-            reprojectionError=max(0.25, c.pnp_threshold * scale), confidence=c.pnp_confidence,
-            flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inliers is None or len(inliers) < c.min_inliers:
-            timings["pnp"] = (time.perf_counter() - t0) * 1e3
-            return give_up("PnP RANSAC found no consistent motion")
-        inliers = inliers.ravel()
-        if c.refine:
-            rvec, tvec = cv2.solvePnPRefineLM(points[inliers], image_points[inliers], cam.K, None, rvec, tvec)
-        timings["pnp"] = (time.perf_counter() - t0) * 1e3
-
-        # PnP maps points of camera t into camera t+1 (X1 = R X0 + t); T(t->t+1) is its inverse.
-        rotation_01 = cv2.Rodrigues(rvec)[0]
-        pose = np.eye(4)
-        pose[:3, :3] = rotation_01.T
-        pose[:3, 3] = -rotation_01.T @ tvec.ravel()
+        sparse = sparse_pnp_motion(left, nxt, depth, disparity_valid, cam, c)
+        timings.update(sparse.timings_ms)
+        timings["total"] = (time.perf_counter() - started) * 1e3
+        if sparse.pose is None:
+            return Motion.no_estimate(sparse.reason, left.shape, depth, timings, **ident)
+        pose = sparse.pose
         w = cv2.Rodrigues(pose[:3, :3])[0].ravel()
         mask = np.zeros(left.shape, dtype=bool)
-        mask[rows[inliers], cols[inliers]] = True
-        timings["total"] = (time.perf_counter() - started) * 1e3
+        mask[sparse.inlier_rows, sparse.inlier_cols] = True
         return Motion(status="ok", pose=pose, v=pose[:3, 3].copy(), w=w, inlier_mask=mask, depth=depth,
-                      inlier_ratio=len(inliers) / max(len(points), 1), timings_ms=timings, **ident)
+                      inlier_ratio=len(sparse.inlier_rows) / max(sparse.matches, 1), timings_ms=timings, **ident)
 
 
 __all__ = ["OpenCVStereoVO", "OpenCVVOConfig"]

@@ -15,13 +15,17 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..camera import REFERENCE_WIDTH, Camera  # the size-dependent defaults below are for it
 from ..concurrency import concurrently
 from ..geometry.rigid_flow import rigid_flow
+from ..geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from ..images import ImageError, normalize_image, to_gray
 from .base import FrontendOutput
 
-REFERENCE_WIDTH = 1241  # KITTI odometry native width; the size-dependent defaults below are for it
+
+# The sparse estimate that guides a pair without a previous motion only has to bring DIS close: a quarter of the
+# peer's corners, whose KLT cost goes with them (500 and 250 gave the pooled t_rel of 2000; docs/benchmarks.md)
+GUIDE_PNP = SparsePnPConfig(max_corners=500)
 
 SGBM_MODES = {"sgbm": cv2.StereoSGBM_MODE_SGBM, "3way": cv2.StereoSGBM_MODE_SGBM_3WAY,
               "hh": cv2.StereoSGBM_MODE_HH, "hh4": cv2.StereoSGBM_MODE_HH4}
@@ -269,6 +273,14 @@ class ClassicalFrontend:
         mean = around[..., 0] / np.maximum(around[..., 1], np.float32(0.05))  # no valid pixel around: ~0, far
         filled = np.where(valid, disparity, mean).astype(np.float32, copy=False)
         return rigid_flow(filled, camera, pose)
+
+    def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera) -> np.ndarray | None:
+        """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` (KLT, then PnP on this
+        disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step), or None: the
+        guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
+        following = self._grey((left_t1,), ("left_t1",), camera)[0]
+        return sparse_pnp_motion(prepared.grey_left, following, camera.depth_from_disparity(prepared.disparity),
+                                 prepared.valid, camera, GUIDE_PNP).pose
 
     def _border_px(self, width: int) -> int:
         """``border`` in pixels at this width."""

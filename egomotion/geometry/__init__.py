@@ -10,9 +10,11 @@ from .ransac import RansacConfig, RansacResult, ransac_motion_field
 from .refit import motion_rows, refit_motion
 from .rigid_flow import rigid_flow
 from .so3 import hat, so3_exp, so3_log
+from .sparse_pnp import SparseMotion, SparsePnPConfig, sparse_pnp_motion
 
 __all__ = [
     "ExactRefinementConfig", "ExactResult", "RansacConfig", "RansacResult", "disparity_from_flow",
     "flow_from_disparity", "hat", "intrinsics_tensor", "motion_rows", "normalized_grid", "ransac_motion_field",
-    "refine_pose_exact", "refit_motion", "rigid_flow", "so3_exp", "so3_log",
+    "refine_pose_exact", "refit_motion", "rigid_flow", "so3_exp", "so3_log", "SparseMotion", "SparsePnPConfig",
+    "sparse_pnp_motion",
 ]
