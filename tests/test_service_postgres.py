@@ -101,6 +101,11 @@ def test_a_replica_takes_over_only_jobs_whose_lease_expired(store, database_url)
         other.close()
 
 
+# The paper's size, not the tests' usual 224x64: the 50 pairs must still be running when the replica is killed
+# (about 2 s of work here; 224x64 would leave a fast machine ~0.5 s to notice the job and kill it)
+OPTIONS = {**FAST, "size": "448x128"}
+
+
 def test_a_killed_replica_s_job_is_finished_by_another_sharing_the_database(tmp_path: Path, database_url) -> None:
     store = JobStore(database_url)
     with store.engine.begin() as conn:
@@ -112,7 +117,7 @@ def test_a_killed_replica_s_job_is_finished_by_another_sharing_the_database(tmp_
         for replica in replicas:
             replica.start()
         with replicas[0].client() as client:
-            response = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": FAST})
+            response = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": OPTIONS})
             assert response.status_code == 202, response.text
             job_id = response.json()["id"]
             wait_for(lambda: client.get(f"/v1/jobs/{job_id}").json()["frames_done"] >= 2, 120,
@@ -136,6 +141,6 @@ def test_a_killed_replica_s_job_is_finished_by_another_sharing_the_database(tmp_
         store.close()
     out = tmp_path / "cli"
     assert egomotion_main(["run", "--data", str(SAMPLE_DATA_ROOT / "kitti"), "--sequence", "06",
-                           "--out", str(out), "--size", FAST["size"], "--hypotheses", str(FAST["hypotheses"]),
+                           "--out", str(out), "--size", OPTIONS["size"], "--hypotheses", str(OPTIONS["hypotheses"]),
                            "--quiet"]) == 0
     assert poses == (out / "poses.txt").read_text()  # the taken-over run is the same run
