@@ -240,10 +240,11 @@ class Estimator:
             prepared = self.prepare(left_t, right_t, camera)
         guiding = time.perf_counter()
         cam = self.processing_camera(camera)
-        guess = self.frontend.sparse_motion(prepared.frontend_state, self._prepare(left_t1, "left_t1", camera), cam)
+        following = self._prepare(left_t1, "left_t1", camera)  # resized once, for the guess and the front end
+        guess = self.frontend.sparse_motion(prepared.frontend_state, following, cam)
         prior = self.motion_prior(guess)  # None: no estimate, or an implausible one
         guide_ms = (time.perf_counter() - guiding) * 1e3
-        measurement = self._measure(left_t, right_t, left_t1, camera, prepared, prior)
+        measurement = self._measure(left_t, right_t, left_t1, camera, prepared, prior, following)
         timings = measurement.timings_ms
         timings["sparse_guide"] = guide_ms
         if made_here:  # the disparity was this step's own work, not done ahead
@@ -253,8 +254,10 @@ class Estimator:
         return measurement
 
     def _measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
-                 prepared: PreparedFrame | None, prior: np.ndarray | None) -> Measurement:
-        """:meth:`measure` for one front-end pass with the given prior (or none)."""
+                 prepared: PreparedFrame | None, prior: np.ndarray | None,
+                 prepared_left_t1: np.ndarray | None = None) -> Measurement:
+        """:meth:`measure` for one front-end pass with the given prior (or none); ``prepared_left_t1``: ``left_t1``
+        already validated and resized by the caller."""
         started = time.perf_counter()
         cam = self.processing_camera(camera)
         if prepared is not None and not prepared.belongs_to(left_t, right_t, camera):
@@ -269,7 +272,9 @@ class Estimator:
             else:
                 prepared_left_t = self._prepare(left_t, "left_t", camera)
             prepared_right_t = self._prepare_right(right_t, camera)
-        images = [prepared_left_t, prepared_right_t, self._prepare(left_t1, "left_t1", camera)]
+        if prepared_left_t1 is None:
+            prepared_left_t1 = self._prepare(left_t1, "left_t1", camera)
+        images = [prepared_left_t, prepared_right_t, prepared_left_t1]
         self._last_left_t1 = None
         if isinstance(left_t1, np.ndarray) and not np.shares_memory(images[2], left_t1):  # a resized copy
             self._last_left_t1 = (left_t1.copy(), camera, images[2])
