@@ -29,12 +29,17 @@ def plan_chunks(num_frames: int, chunk_frames: int, overlap: int) -> list[Chunk]
         start = stop - overlap
 
 
+def _inner_cuts(num_frames: int, cuts: Sequence[int]) -> list[int]:
+    """The cut positions strictly inside a sequence of ``num_frames`` frames (at least 2), sorted, each once."""
+    if num_frames < 2:
+        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
+    return sorted({c for c in cuts if 0 < c < num_frames - 1})
+
+
 def plan_split(num_frames: int, parts: int, cuts: Sequence[int]) -> list[Chunk]:
     """At most ``parts`` chunks of nearly equal length sharing their boundary frame, each boundary one of ``cuts``
     (frame positions): the one nearest to each even split point. Fewer chunks when cuts are too sparse."""
-    if num_frames < 2:
-        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
-    inner = sorted({c for c in cuts if 0 < c < num_frames - 1})
+    inner = _inner_cuts(num_frames, cuts)
     bounds = [0]
     for k in range(1, parts):
         ideal = k * (num_frames - 1) / parts
@@ -50,11 +55,9 @@ def plan_chunks_at(num_frames: int, chunk_frames: int, overlap: int, cuts: Seque
     """Chunks of at most about ``chunk_frames`` frames that start only at ``cuts`` (frame positions; the first at 0),
     each reaching ``overlap`` frames past the next one's start (where a chain of motion priors restarts, a chunk
     can start without losing a guide; its pairs before the next start are its own: ``pair_owners(..., at_start)``)."""
-    if num_frames < 2:
-        raise ValueError(f"a sequence needs at least 2 frames, got {num_frames}")
+    allowed = _inner_cuts(num_frames, cuts)
     if overlap < 1 or chunk_frames - overlap < 1:
         raise ValueError(f"need 1 <= overlap < chunk_frames, got overlap {overlap}, chunk {chunk_frames}")
-    allowed = sorted({c for c in cuts if 0 < c < num_frames - 1})
     starts = [0]
     while True:
         later = [c for c in allowed if c > starts[-1]]
