@@ -42,6 +42,21 @@ def discover_stereo_clips(data_root: str | Path = SHARED_DATA) -> list[StereoCli
     return clips
 
 
+def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) -> list:
+    """``estimator.step`` on each consecutive pair of ``frames`` (frame indices ``indices``), each pair guided by the
+    motion of the one before where the estimator takes a prior (``Estimator.motion_prior``), as ``egomotion run``
+    does; estimators without priors (the OpenCV peer) step every pair on its own."""
+    uses_prior = getattr(estimator, "uses_motion_prior", False)
+    motions: list = []
+    for (a, b), index in zip(zip(frames, frames[1:]), indices):
+        if uses_prior:
+            prior = estimator.motion_prior(motions[-1] if motions else None, index)
+            motions.append(estimator.step(a.left, a.right, b.left, camera, prior=prior))
+        else:
+            motions.append(estimator.step(a.left, a.right, b.left, camera))
+    return motions
+
+
 def segment_step(frame_step: int) -> int:
     """Devkit segment starts, in pairs, for pairs ``frame_step`` frames apart: every 10 frames of the drive."""
     from egomotion.evaluation.odometry import DEFAULT_STEP

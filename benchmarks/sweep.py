@@ -22,7 +22,7 @@ import numpy as np
 
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
-from .common import SHARED_DATA, discover_stereo_clips, format_table, machine_description, segment_step
+from .common import SHARED_DATA, discover_stereo_clips, format_table, guided_motions, machine_description, segment_step
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
@@ -75,10 +75,7 @@ def run_clip(estimator, sequence, frames) -> tuple[np.ndarray, dict[str, float]]
     """Poses (first = identity) and the median time per stage over the clip."""
     from egomotion.poses import accumulate
 
-    motions = []
-    for a, b in zip(frames, frames[1:]):  # each pair guided by the one before, as egomotion run does
-        prior = estimator.motion_prior(motions[-1] if motions else None, a.index)
-        motions.append(estimator.step(a.left, a.right, b.left, sequence.camera, prior=prior))
+    motions = guided_motions(estimator, frames, sequence.camera, [frame.index for frame in frames])
     stages = sorted({k for m in motions for k in m.timings_ms})
     medians = {k: float(np.median([m.timings_ms[k] for m in motions if k in m.timings_ms])) for k in stages}
     return accumulate([m.pose for m in motions]), medians

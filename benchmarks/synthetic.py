@@ -18,7 +18,7 @@ from egomotion.data.synthetic import render_sequence
 from egomotion.evaluation.odometry import evaluate_odometry
 from egomotion.poses import accumulate
 
-from .common import format_table, machine_description
+from .common import format_table, guided_motions, machine_description
 
 LENGTHS = (5.0, 10.0, 15.0, 20.0)  # the renders are ~30 m long
 
@@ -31,19 +31,6 @@ def estimators(size: str) -> dict:
     return {"ours": EstimatorOptions(size=size).build(),
             "ours, no motion prior": EstimatorOptions(size=size, motion_prior=False).build(),
             "peer": build("peer", size)}
-
-
-def run(estimator, frames, camera, step: int) -> list:
-    """Motions of pairs ``step`` frames apart, each guided by the previous one where the estimator takes a prior."""
-    motions = []
-    uses_prior = getattr(estimator, "uses_motion_prior", False)
-    for i, (a, b) in enumerate(zip(frames, frames[1:])):
-        if uses_prior:
-            prior = estimator.motion_prior(motions[-1] if motions else None, i * step)
-            motions.append(estimator.step(a.left, a.right, b.left, camera, prior=prior))
-        else:
-            motions.append(estimator.step(a.left, a.right, b.left, camera))
-    return motions
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         for step in (int(k) for k in args.frame_steps.split(",")):
             frames, gt = rendered[::step], truth[::step]
             for name, estimator in methods.items():
-                motions = run(estimator, frames, camera, step)
+                motions = guided_motions(estimator, frames, camera, range(0, step * len(frames), step))
                 steps = [np.linalg.norm(m.pose[:3, 3]) / np.linalg.norm((np.linalg.inv(gt[i]) @ gt[i + 1])[:3, 3])
                          for i, m in enumerate(motions)]
                 metrics = evaluate_odometry(gt, accumulate([m.pose for m in motions]), lengths=LENGTHS,
