@@ -71,11 +71,11 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
         metrics = {**metrics, **odometry.to_dict()}
     stages = stage_means(m.timings_ms for m in result.motions)
     return {
-        "odometry": odometry,  # for pooling the clips; not written to --json
+        "odometry": odometry, "poses": result.poses,  # for pooling the clips and benchmarks.scale; not in --json
         "clip": clip.name, "sequence": clip.sequence, "size": size, "method": method,
         "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"),
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
-        "no_estimate_frames": metrics.get("no_estimate_frames"),
+        "path_length_ratio": metrics.get("path_length_ratio"), "no_estimate_frames": metrics.get("no_estimate_frames"),
         "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None,
         "cpu_ms_per_frame": 1e3 * cpu_s / len(result.motions),
         "stage_ms": stages, "model_id": getattr(estimator.frontend, "model_id", ""),
@@ -97,10 +97,10 @@ def _stage_text(stages: dict[str, float]) -> str:
 
 def summary_tables(results: list[dict]) -> str:
     rows = [[r["clip"], r["size"], r["method"], r["t_rel_percent"], r["r_rel_deg_per_100m"], r["ate_rmse_m"],
-             r["frames_per_second"], r["cpu_ms_per_frame"], r["stage_ms"].get("total"), _stage_text(r["stage_ms"])]
+             r["path_length_ratio"], r["frames_per_second"], r["cpu_ms_per_frame"], r["stage_ms"].get("total"), _stage_text(r["stage_ms"])]
             for r in results]
-    main = format_table(["clip", "size", "method", "t_rel %", "r_rel deg/100m", "ATE m", "frames/s", "CPU ms/frame",
-                         "ms/frame", "ms per stage"], rows)
+    main = format_table(["clip", "size", "method", "t_rel %", "r_rel deg/100m", "ATE m", "length ratio",
+                         "frames/s", "CPU ms/frame", "ms/frame", "ms per stage"], rows)
     by_key = {(r["clip"], r["size"], r["method"]): r for r in results}
     compare = []
     for (clip, size, method), r in by_key.items():
@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_tables(results))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:
-        written = [{k: v for k, v in r.items() if k != "odometry"} for r in results]
+        written = [{k: v for k, v in r.items() if k not in ("odometry", "poses")} for r in results]
         Path(args.json).write_text(json.dumps({"machine": machine, "lengths_m": list(LENGTHS),
                                                "results": written}, indent=2) + "\n")
     return 0

@@ -35,6 +35,7 @@ def test_prints_metrics_json(pose_files, capsys):
     # 2 % of each segment's chord, which overshoots the nominal length by under one frame (~1 m)
     assert 2.0 <= out["t_rel_percent"] <= 2.0 * (1 + 1.2 / 10)
     assert out["num_segments"] > 0 and out["est"] == str(est_path)
+    assert out["path_length_ratio"] == pytest.approx(1.02, rel=1e-9)
     for key in ("r_rel_deg_per_100m", "per_length", "ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg",
                 "end_point_drift_m", "end_point_drift_percent", "path_length_m"):
         assert key in out

@@ -195,6 +195,7 @@ def test_identity_estimate_on_straight_gt_misses_all_motion():
     assert m.end_point_drift_m == pytest.approx(100 * spacing)
     assert m.end_point_drift_percent == pytest.approx(100.0)
     assert m.path_length_m == pytest.approx(100 * spacing)
+    assert m.path_length_ratio == pytest.approx(0.0, abs=1e-12)  # an estimate that never moved
 
 
 def test_constant_one_percent_scale_error_gives_one_percent():
@@ -215,9 +216,17 @@ def test_constant_one_percent_scale_error_gives_one_percent():
     chords = np.linalg.norm(gt[m.segments.last_frame, :3, 3] - gt[m.segments.first_frame, :3, 3], axis=1)
     assert m.t_rel_percent == pytest.approx(np.mean(chords / m.segments.length), rel=1e-9)
     assert m.r_rel_deg_per_100m == pytest.approx(0.0, abs=1e-6)
+    assert m.path_length_ratio == pytest.approx(1.01, rel=1e-9)
+    assert m.to_dict()["path_length_ratio"] == m.path_length_ratio
+    # with frames missing from the estimate both paths are measured over the frames present (on this curving
+    # path the chords over the gaps are shorter than the ground truth's full path)
+    present = np.arange(0, 300, 3)
+    part = evaluate_odometry(gt, est[present], lengths=(10, 20, 40), est_frames=present)
+    assert part.path_length_ratio == pytest.approx(1.01, rel=1e-9)
     # a similarity alignment removes the scale error and reports it
     aligned = evaluate_odometry(gt, est, lengths=(10, 20, 40), align="sim3")
     assert aligned.align_scale == pytest.approx(1 / 1.01, rel=1e-9)
+    assert aligned.path_length_ratio == pytest.approx(1.0, rel=1e-9)
     assert aligned.t_rel_percent == pytest.approx(0.0, abs=1e-7)
     assert aligned.ate_rmse_m == pytest.approx(0.0, abs=1e-9)
 

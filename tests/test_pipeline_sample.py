@@ -44,6 +44,7 @@ def test_run_on_the_bundled_sample(sample_root, tmp_path, capsys):
     assert metrics["t_rel_percent"] == printed["t_rel_percent"]
     assert metrics["t_rel_percent"] < T_REL_BOUND_PERCENT
     assert metrics["r_rel_deg_per_100m"] < R_REL_BOUND_DEG_PER_100M
+    assert abs(metrics["path_length_ratio"] - 1.0) < 0.02  # metric scale from the stereo baseline (1.006 measured)
 
     png = (out / "trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000

@@ -115,8 +115,8 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
 def cmd_run(args: argparse.Namespace) -> int:
     metrics = _run(args, Path(args.data), args.sequence)
     if metrics is not None:
-        print(json.dumps({k: metrics[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m")
-                          if k in metrics}))
+        print(json.dumps({k: metrics[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m",
+                                                  "path_length_ratio") if k in metrics}))
     return 0
 
 
@@ -129,7 +129,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print("KITTI odometry 06, frames 0-50 (bundled sample), classical front end, exact refinement")
     if metrics:
         print(f"  t_rel {metrics['t_rel_percent']:.2f} %   r_rel {metrics['r_rel_deg_per_100m']:.2f} deg/100 m   "
-              f"ATE {metrics['ate_rmse_m']:.3f} m   (segments {', '.join(str(int(v)) for v in metrics['lengths'])} m)")
+              f"ATE {metrics['ate_rmse_m']:.3f} m   path x{metrics['path_length_ratio']:.3f} of the ground truth's   "
+              f"(segments {', '.join(str(int(v)) for v in metrics['lengths'])} m)")
     print(f"  trajectory plot: {out / 'trajectory.png'}")
     print(f"  inlier overlays: {', '.join(sorted(p.name for p in out.glob('inliers_*.png')))}")
     print(f"  poses: {out / 'poses.txt'}   metrics: {out / 'metrics.json'}")

@@ -287,6 +287,7 @@ class OdometryMetrics:
     path_length_m: float
     num_poses: int
     reason: str | None = None
+    path_length_ratio: float | None = None
     segments: SegmentErrors | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
@@ -300,7 +301,7 @@ class OdometryMetrics:
             "rpe_trans_mean_m": self.rpe_trans_mean_m, "rpe_rot_mean_deg": self.rpe_rot_mean_deg,
             "rpe_pairs": self.rpe_pairs, "end_point_drift_m": self.end_point_drift_m,
             "end_point_drift_percent": self.end_point_drift_percent, "path_length_m": self.path_length_m,
-            "num_poses": self.num_poses, "reason": self.reason,
+            "path_length_ratio": self.path_length_ratio, "num_poses": self.num_poses, "reason": self.reason,
         }
 
 
@@ -345,6 +346,11 @@ def evaluate_odometry(gt, est, lengths: Sequence[float] = DEFAULT_LENGTHS, step:
     t_rel, r_rel, per_length = _drift_summary(segments, lengths)
     dist = trajectory_distances(gt)
     path_length = float(dist[frames[-1]] - dist[frames[0]])
+    # The estimate's scale in one number: a stereo rig's scale error (baseline, focal length, a disparity bias)
+    # shows here directly, where t_rel mixes it with the rotation's drift. Both paths over the evaluated frames
+    # only, so that frames missing from the estimate shorten both alike.
+    gt_eval_length = float(trajectory_distances(gt_eval)[-1])
+    length_ratio = float(trajectory_distances(est_aligned)[-1]) / gt_eval_length if gt_eval_length > 0 else None
     reason = None
     if len(segments) == 0:
         reason = (f"no segment fits: the ground-truth path over the evaluated frames is {path_length:.1f} m, "
@@ -367,7 +373,8 @@ def evaluate_odometry(gt, est, lengths: Sequence[float] = DEFAULT_LENGTHS, step:
         rpe_rot_mean_deg=rpe_r_stats.mean if rpe_r_stats else None,
         rpe_pairs=int(consecutive.size), end_point_drift_m=drift,
         end_point_drift_percent=100.0 * drift / path_length if path_length > 0 else None,
-        path_length_m=path_length, num_poses=int(frames.size), reason=reason, segments=segments,
+        path_length_m=path_length, num_poses=int(frames.size), reason=reason,
+        path_length_ratio=length_ratio, segments=segments,
     )
 
 
