@@ -24,12 +24,6 @@ from .odometry import LENGTHS, TARGETS, run_one
 DEFAULT_FACTORS = "0.985,0.99,0.993,0.995,0.997,1,1.003,1.005"
 
 
-def length_ratio(gt: np.ndarray, est: np.ndarray, first: int = 0) -> float:
-    """The estimate's path length over the ground truth's from frame ``first`` on (both frame-aligned)."""
-    steps = lambda poses: np.linalg.norm(np.diff(poses[first:, :3, 3], axis=0), axis=1).sum()  # noqa: E731
-    return float(steps(est) / steps(gt))
-
-
 def scaled_steps(poses: np.ndarray, factor: float) -> np.ndarray:
     """``poses`` (absolute, first = identity) with every relative step's translation times ``factor``."""
     from egomotion.poses import accumulate, relative_poses
@@ -74,8 +68,11 @@ def main(argv: list[str] | None = None) -> int:
             gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
             for method in ("peer", "exact"):
                 result = run_one(clip, size, method, None, processes=processes)
+                later = np.arange(args.skip_first, len(gt))  # the same metric over the frames from skip_first on
+                later_ratio = evaluate_odometry(gt, result["poses"][later], lengths=LENGTHS,
+                                                est_frames=later).path_length_ratio
                 ratio_rows.append([clip.name, size, "ours" if method == "exact" else "peer", result["t_rel_percent"],
-                                   result["path_length_ratio"], length_ratio(gt, result["poses"], args.skip_first)])
+                                   result["path_length_ratio"], later_ratio])
                 if method == "peer":
                     peer_t_rel[clip.name] = result["t_rel_percent"]
                     continue
