@@ -308,7 +308,8 @@ class Estimator:
         t0 = time.perf_counter()
         flow = torch.from_numpy(np.ascontiguousarray(out.flow.transpose(2, 0, 1)))
         disparity = torch.from_numpy(np.ascontiguousarray(out.disparity))
-        valid = torch.from_numpy(out.valid_mask())
+        valid_np = out.valid_mask()
+        valid = torch.from_numpy(valid_np)
         ransac_config = self.config.ransac
         if not (self.config.linear_only or self.config.refit_before_exact):
             ransac_config = replace(ransac_config, refit_iterations=0)
@@ -322,7 +323,8 @@ class Estimator:
         timings["ransac"] = (time.perf_counter() - t0) * 1e3
         if not result.ok:
             timings["total"] = total()
-            return Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings, **ident)
+            return Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings, **ident,
+                                      valid_mask=valid_np)
 
         rotation = so3_exp(result.w.double()).numpy()
         translation = result.v.double().numpy()
@@ -347,5 +349,5 @@ class Estimator:
         return Motion(
             status="ok", pose=pose, v=result.v.double().numpy(), w=result.w.double().numpy(),
             inlier_mask=mask_np, depth=depth, inlier_ratio=float(mask_np.sum()) / n_valid,
-            timings_ms=timings, **ident,
+            timings_ms=timings, valid_mask=valid_np, **ident,
         )

@@ -18,6 +18,11 @@ class Motion:
     rotation (metres, radians over one frame). ``inlier_mask`` (bool) and ``depth`` (float32
     metres, 0 = invalid) are at the processing resolution. When ``status`` is ``no_estimate``,
     ``pose`` is the identity, ``reason`` says why, and the mask is all False.
+
+    ``valid_mask`` (bool, same size) holds the pixels the geometry judged: valid flow and disparity inside
+    the front end's border. The inliers are among them; ``valid_mask & ~inlier_mask`` are the pixels it
+    rejected (moving objects, bad predictions), and pixels outside it were never judged. ``inlier_ratio``
+    is inliers over valid pixels. None where the estimator does not say (the OpenCV peer).
     """
 
     status: Status
@@ -31,6 +36,7 @@ class Motion:
     reason: str | None = None
     frontend: str = ""
     model_id: str = ""
+    valid_mask: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -39,12 +45,17 @@ class Motion:
     @classmethod
     def no_estimate(cls, reason: str, shape: tuple[int, int], depth: np.ndarray | None = None,
                     timings_ms: dict[str, float] | None = None, frontend: str = "",
-                    model_id: str = "") -> "Motion":
+                    model_id: str = "", valid_mask: np.ndarray | None = None) -> "Motion":
         """An explicit "no estimate" result (never NaN): identity pose, empty mask."""
         return cls(
             status="no_estimate", pose=np.eye(4), v=np.zeros(3), w=np.zeros(3),
             inlier_mask=np.zeros(shape, dtype=bool),
             depth=np.zeros(shape, dtype=np.float32) if depth is None else depth,
             inlier_ratio=0.0, timings_ms=dict(timings_ms or {}), reason=reason,
-            frontend=frontend, model_id=model_id,
+            frontend=frontend, model_id=model_id, valid_mask=valid_mask,
         )
+
+    def judged_mask(self) -> np.ndarray:
+        """The pixels to draw as judged (inlier or rejected): ``valid_mask``, or where it is unknown every pixel
+        with a depth."""
+        return self.valid_mask if self.valid_mask is not None else self.depth > 0

@@ -244,7 +244,7 @@ def write_results(
                 continue  # a skipped frame: no image to draw on
             name = f"inliers_{sequence.frame_indices[k]:06d}.png"
             save_inlier_overlay(out / name, sequence.frame(k).left, motions[k].inlier_mask,
-                                valid=motions[k].depth > 0)
+                                valid=motions[k].judged_mask())
             files[name] = str(out / name)
     return SequenceResult(list(motions), poses, metrics, files, wall_s)
 

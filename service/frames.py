@@ -1,9 +1,10 @@
 """Every frame's inlier mask and depth, kept compactly so the API can serve any frame after the run.
 
 Per frame t (the left image the mask and depth lie on): ``mask_TTTTTT.png``, a 1-bit PNG (a few hundred
-bytes), and ``depth_TTTTTT.png``, 16-bit PNG in the KITTI depth convention (metres x 256, 0 = invalid,
-saturating at 255.99 m), both at the processing resolution. Overlays are drawn on request by the same
-``save_inlier_overlay`` as ``egomotion run`` and cached beside them.
+bytes), ``valid_TTTTTT.png``, the same for the pixels the geometry judged (``Motion.valid_mask``; absent
+where the estimator does not say), and ``depth_TTTTTT.png``, 16-bit PNG in the KITTI depth convention
+(metres x 256, 0 = invalid, saturating at 255.99 m), all at the processing resolution. Overlays are drawn
+on request by the same ``save_inlier_overlay`` as ``egomotion run`` and cached beside them.
 """
 from __future__ import annotations
 
@@ -32,16 +33,22 @@ class FrameStore:
     def overlay_path(self, frame: int) -> Path:
         return self.folder / f"inliers_{frame:06d}.png"
 
-    def save(self, frame: int, inlier_mask: np.ndarray, depth: np.ndarray) -> None:
-        """Write frame ``frame``'s mask (bool HxW) and depth (float metres HxW, 0 = invalid)."""
+    def valid_path(self, frame: int) -> Path:
+        return self.folder / f"valid_{frame:06d}.png"
+
+    def save(self, frame: int, inlier_mask: np.ndarray, depth: np.ndarray,
+             valid_mask: np.ndarray | None = None) -> None:
+        """Write frame ``frame``'s mask (bool HxW), depth (float metres HxW, 0 = invalid) and, if given, the
+        mask of the pixels that were judged (bool HxW)."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        mask = np.where(np.asarray(inlier_mask, dtype=bool), 255, 0).astype(np.uint8)
-        if not cv2.imwrite(str(self.mask_path(frame)), mask, [cv2.IMWRITE_PNG_BILEVEL, 1]):
-            raise OSError(f"could not write {self.mask_path(frame)}")
+        if valid_mask is not None:
+            _write_bilevel(self.valid_path(frame), valid_mask)
         d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         encoded = np.clip(np.rint(d * DEPTH_SCALE), 0, 65535).astype(np.uint16)
         if not cv2.imwrite(str(self.depth_path(frame)), encoded, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
             raise OSError(f"could not write {self.depth_path(frame)}")
+        # the inlier mask last: frames() lists a frame by it, so a listed frame has all its files
+        _write_bilevel(self.mask_path(frame), inlier_mask)
 
     def frames(self) -> list[int]:
         """Frame indices with a saved mask, ascending."""
@@ -51,6 +58,13 @@ class FrameStore:
 
     def load_mask(self, frame: int) -> np.ndarray | None:
         image = cv2.imread(str(self.mask_path(frame)), cv2.IMREAD_GRAYSCALE)
+        return None if image is None else image > 127
+
+    def load_valid(self, frame: int) -> np.ndarray | None:
+        """The pixels judged in frame ``frame`` (None when not saved)."""
+        if not self.valid_path(frame).is_file():
+            return None
+        image = cv2.imread(str(self.valid_path(frame)), cv2.IMREAD_GRAYSCALE)
         return None if image is None else image > 127
 
     def load_depth(self, frame: int) -> np.ndarray | None:
@@ -67,10 +81,20 @@ class FrameStore:
             mask = self.load_mask(frame)
             if mask is None:
                 raise FileNotFoundError(f"no inlier mask for frame {frame}")
+            valid = self.load_valid(frame)
+            if valid is None:  # as Motion.judged_mask: every pixel with a depth
+                depth = self.load_depth(frame)
+                valid = None if depth is None else depth > 0
             tmp = path.with_name(path.stem + ".tmp.png")
-            save_inlier_overlay(tmp, left_image, mask)
+            save_inlier_overlay(tmp, left_image, mask, valid)
             tmp.replace(path)  # concurrent requests never serve a half-written file
         return path
 
     def size_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.folder.iterdir()) if self.folder.is_dir() else 0
+
+
+def _write_bilevel(path: Path, mask: np.ndarray) -> None:
+    image = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
+    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_BILEVEL, 1]):
+        raise OSError(f"could not write {path}")

@@ -85,7 +85,7 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
 
     def save_frame(done: int, total: int, motion) -> None:
         if settings.save_frames:
-            frames.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth)
+            frames.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
 
     def on_frame(done: int, total: int, motion) -> None:
         save_frame(done, total, motion)

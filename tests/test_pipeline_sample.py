@@ -99,3 +99,30 @@ def test_overlapped_stages_raise_a_bad_frame_in_sequence_order(sample_root, tmp_
         estimate_sequence(open_kitti_sequence(tmp_path, "06"), EstimatorOptions().build(),
                           progress=lambda n, total, motion: done.append(n))
     assert done == [1, 2, 3]  # pairs (0,1), (1,2), (2,3) were solved; (3,4) needs the bad frame
+
+
+def test_motions_say_which_pixels_were_judged_and_overlays_tint_only_those(sample_root, tmp_path):
+    """The border and the pixels without valid flow or disparity were never judged: the overlay leaves them as
+    they are (they used to be drawn red, as if RANSAC had rejected them), and tints the rest green or red."""
+    import cv2
+
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.estimator_options import EstimatorOptions
+    from egomotion.evaluation.plots import inlier_overlay
+    from egomotion.pipeline import run_sequence
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(4)
+    result = run_sequence(sequence, EstimatorOptions().build(), tmp_path / "run", overlays=1, plots=True)
+    motion = result.motions[0]
+    valid, inliers = motion.valid_mask, motion.inlier_mask
+    assert valid.dtype == bool and valid.shape == inliers.shape == motion.depth.shape == (128, 448)
+    assert not (inliers & ~valid).any()  # every inlier was judged
+    assert motion.inlier_ratio == pytest.approx(inliers.sum() / valid.sum())
+    assert not valid[:, :8].any() and not valid[:8, :].any()  # the border is never judged...
+    assert ((motion.depth > 0) & ~valid).mean() > 0.2  # ...nor many pixels that have a depth
+    assert (valid & ~inliers).any()  # and some judged pixels are rejected
+
+    left = sequence.frame(0).left
+    drawn = cv2.cvtColor(cv2.imread(str(tmp_path / "run" / "inliers_000000.png")), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(drawn, inlier_overlay(left, inliers, valid))
+    np.testing.assert_array_equal(drawn[:20, :20], np.repeat(left[:20, :20, None], 3, axis=2))  # untinted

@@ -82,6 +82,9 @@ def test_sample_job_matches_egomotion_run(server, client, tmp_path: Path) -> Non
         for frame in job.results.frames:
             png = cv2.imdecode(np.frombuffer(sdk.inliers_png(job.id, frame), np.uint8), cv2.IMREAD_COLOR)
             assert png is not None and png.shape[:2] == (370, 1226)
+            # the border was never judged: untinted grey, in the run's overlays and the service's own alike
+            corner = png[:20, :20].astype(int)
+            assert (corner[..., 0] == corner[..., 1]).all() and (corner[..., 1] == corner[..., 2]).all()
             depth = sdk.depth(job.id, frame)
             assert depth.shape == (128, 448) and (depth > 0).mean() > 0.5 and np.median(depth[depth > 0]) < 100
         missing = client.get(f"/v1/jobs/{job.id}/depth/4.png")
