@@ -1,7 +1,7 @@
 """The result of one estimator step: how the camera moved and which pixels were trusted."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -23,14 +23,17 @@ class Motion:
     the front end's border. The inliers are among them; ``valid_mask & ~inlier_mask`` are the pixels it
     rejected (moving objects, bad predictions), and pixels outside it were never judged. ``inlier_ratio``
     is inliers over valid pixels. None where the estimator does not say (the OpenCV peer).
+
+    A long run keeps the per-pixel maps (``inlier_mask``, ``depth``, ``valid_mask``) only of the motions it
+    still needs them of (:meth:`without_maps`, ``estimate_sequence(keep_maps=...)``): elsewhere they are None.
     """
 
     status: Status
     pose: np.ndarray
     v: np.ndarray
     w: np.ndarray
-    inlier_mask: np.ndarray
-    depth: np.ndarray
+    inlier_mask: np.ndarray | None
+    depth: np.ndarray | None
     inlier_ratio: float
     timings_ms: dict[str, float] = field(default_factory=dict)
     reason: str | None = None
@@ -54,6 +57,11 @@ class Motion:
             inlier_ratio=0.0, timings_ms=dict(timings_ms or {}), reason=reason,
             frontend=frontend, model_id=model_id, valid_mask=valid_mask,
         )
+
+    def without_maps(self) -> "Motion":
+        """This motion without its per-pixel maps (None): what a run keeps of a pair whose maps it has handed on
+        (~3 MB a pair at KITTI's native size, so a whole sequence's would not fit in memory)."""
+        return replace(self, inlier_mask=None, depth=None, valid_mask=None)
 
     def judged_mask(self) -> np.ndarray:
         """The pixels to draw as judged (inlier or rejected): ``valid_mask``, or where it is unknown every pixel

@@ -56,7 +56,8 @@ def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
 
 def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", processes: int,
                           progress: "ProgressCallback | None" = None,
-                          should_cancel: Callable[[], bool] | None = None) -> list["Motion"]:
+                          should_cancel: Callable[[], bool] | None = None,
+                          keep_maps: Callable[[int], bool] | None = None) -> list["Motion"]:
     """``estimate_sequence(sequence, estimator)`` on ``processes`` forked processes (see the module doc).
 
     ``progress(done, total, motion)`` is called as motions arrive (chunks interleave); ``should_cancel`` is
@@ -76,7 +77,7 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     if len(chunks) == 1:  # too short to cut where the prior chain restarts: nothing to share
         from .pipeline import estimate_sequence
 
-        return estimate_sequence(sequence, estimator, progress, should_cancel, processes=1)
+        return estimate_sequence(sequence, estimator, progress, should_cancel, processes=1, keep_maps=keep_maps)
     context = multiprocessing.get_context("fork")
     children = []
     for k, chunk in enumerate(chunks):
@@ -104,10 +105,12 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
                         f"the process estimating frames {chunks[k].start}-{chunks[k].stop - 1} ended unexpectedly "
                         f"(exit code {children[k][0].exitcode})")
                 if kind == "motion":
-                    results[k].append(payload)
                     done += 1
                     if progress is not None:
                         progress(done, total, payload)
+                    position = chunks[k].start + len(results[k])  # this motion's place in the whole run
+                    keep = keep_maps is None or keep_maps(position)
+                    results[k].append(payload if keep else payload.without_maps())
                     continue
                 del waiting[connection]
                 if kind == "done":
@@ -151,7 +154,9 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
         # one pair at a time and the frames read in turn, on this one thread: the other processes keep the other
         # cores busy, and threads of its own only competed with them (448x128 CPU a frame, three alternated runs:
         # median 49.5 against 53.8 ms with a frame-reading thread)
-        estimate_sequence(window, estimator, progress=send, overlap=False, read_ahead=False)
+        # each motion's maps go to the parent: this process keeps none (a long chunk's would fill the memory)
+        estimate_sequence(window, estimator, progress=send, overlap=False, read_ahead=False,
+                          keep_maps=lambda position: False)
         connection.send(("done", window.unreadable))
     except BaseException as error:  # noqa: BLE001 - everything goes to the parent, which raises it in order
         connection.send(("error", _picklable(error)))

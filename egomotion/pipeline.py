@@ -10,7 +10,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -31,7 +31,9 @@ class Cancelled(Exception):
 
 @dataclass
 class SequenceResult:
-    """What a sequence run produced: one Motion per consecutive pair, poses (first = identity)."""
+    """What a sequence run produced: one Motion per consecutive pair, poses (first = identity). The motions keep
+    their per-pixel maps only where the run was asked to (``run_sequence(keep_maps=...)``) and where it drew an
+    overlay."""
 
     motions: list[Motion]
     poses: np.ndarray
@@ -63,8 +65,12 @@ def estimate_sequence(
     overlap: bool = True,
     processes: int = 1,
     read_ahead: bool = True,
+    keep_maps: Callable[[int], bool] | None = None,
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
+
+    ``keep_maps(position)``: whether the motion at that position keeps its per-pixel maps once ``progress`` has
+    seen it (else :meth:`Motion.without_maps`, which bounds a long run's memory); None keeps them all.
 
     ``processes`` > 1: the pairs are split over that many forked processes (``egomotion.parallel``; batch runs
     with a fork-safe front end only, else one process), which give the same motions.
@@ -85,7 +91,7 @@ def estimate_sequence(
 
     count = usable_processes(estimator, processes, len(sequence) - 1)
     if count > 1:
-        return estimate_in_processes(sequence, estimator, count, progress, should_cancel)
+        return estimate_in_processes(sequence, estimator, count, progress, should_cancel, keep_maps)
     motions: list[Motion] = []
     total = len(sequence) - 1
 
@@ -96,6 +102,8 @@ def estimate_sequence(
         motions.append(motion)
         if progress is not None:
             progress(len(motions), total, motion)
+        if keep_maps is not None and not keep_maps(len(motions) - 1):
+            motions[-1] = motion.without_maps()  # the next pair's prior needs its pose only
 
     with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
@@ -238,8 +246,7 @@ def write_results(
     if plots:
         plot_trajectory(out / "trajectory.png", poses, gt, title=f"sequence {sequence.sequence}")
         files["trajectory.png"] = str(out / "trajectory.png")
-        count = min(overlays, len(motions))
-        for k in sorted(set(np.linspace(0, len(motions) - 1, num=count, dtype=int).tolist())) if count else []:
+        for k in overlay_positions(len(motions), overlays):
             if sequence.frame_indices[k] in sequence.unreadable:
                 continue  # a skipped frame: no image to draw on
             name = f"inliers_{sequence.frame_indices[k]:06d}.png"
@@ -247,6 +254,13 @@ def write_results(
                                 valid=motions[k].judged_mask())
             files[name] = str(out / name)
     return SequenceResult(list(motions), poses, metrics, files, wall_s)
+
+
+def overlay_positions(count: int, overlays: int) -> list[int]:
+    """The motion positions, out of ``count``, that :func:`write_results` draws ``overlays`` inlier overlays
+    of: spread evenly, the first and the last included."""
+    overlays = min(overlays, count)
+    return sorted(set(np.linspace(0, count - 1, num=overlays, dtype=int).tolist())) if overlays > 0 else []
 
 
 def run_sequence(
@@ -259,11 +273,17 @@ def run_sequence(
     should_cancel: Callable[[], bool] | None = None,
     plots: bool = True,
     processes: int = 1,
+    keep_maps: Iterable[int] = (),
 ) -> SequenceResult:
     """The main job: estimate every frame pair of ``sequence`` (on ``processes`` processes where the front end
-    allows: :func:`estimate_sequence`), then :func:`write_results`."""
+    allows: :func:`estimate_sequence`), then :func:`write_results`.
+
+    The motions returned keep their per-pixel maps at the positions in ``keep_maps`` and where an overlay is
+    drawn, no others: ``progress`` sees every motion whole (the service saves each frame's maps there)."""
     started = time.perf_counter()
-    motions = estimate_sequence(sequence, estimator, progress, should_cancel, processes=processes)
+    kept = set(keep_maps) | (set(overlay_positions(len(sequence) - 1, overlays)) if plots else set())
+    motions = estimate_sequence(sequence, estimator, progress, should_cancel, processes=processes,
+                                keep_maps=kept.__contains__)
     wall = time.perf_counter() - started
     return write_results(sequence, motions, out_dir, config=estimator.config.describe(),
                          frontend=estimator.frontend.name, wall_s=wall, lengths=lengths,

@@ -155,9 +155,15 @@ def _actor():
 
 def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: int, chunk_frames: int,
                     overlap: int, progress: Callable | None = None,
-                    should_cancel: Callable[[], bool] | None = None) -> tuple[list, dict]:
+                    should_cancel: Callable[[], bool] | None = None,
+                    on_motion: Callable | None = None, keep_maps: Callable[[int], bool] | None = None,
+                    ) -> tuple[list, dict]:
     """All frame-pair motions of ``sequence`` from Ray actors, stitched. Returns ``(motions, report)``;
-    the report gives the chunks and how far the two estimates of shared pairs differ (translation, m)."""
+    the report gives the chunks and how far the two estimates of shared pairs differ (translation, m).
+
+    ``on_motion(position, motion)`` sees each stitched motion whole once, as its chunk arrives (chunks finish in
+    any order); then the motion keeps its per-pixel maps only where ``keep_maps(position)`` (None: everywhere),
+    so the driver holds the maps of the chunks in flight, not of the whole sequence."""
     import numpy as np
     import ray
 
@@ -192,6 +198,12 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
                 k, actor = pending.pop(ref)
                 results[k] = ray.get(ref)
                 idle.append(actor)
+                for j, motion in enumerate(results[k]):
+                    position = chunks[k].start + j
+                    if on_motion is not None and owners[position] == k:
+                        on_motion(position, motion)
+                    if keep_maps is not None and not (owners[position] == k and keep_maps(position)):
+                        results[k][j] = motion.without_maps()  # its pose is all the stitching needs
                 owned = sum(1 for o in owners if o == k)
                 done_pairs += owned
                 if progress is not None and results[k]:
@@ -214,24 +226,28 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
 
 def run_sequence_on_ray(sequence, estimator_options: "EstimatorOptions", out_dir: str | Path, *,
                         lengths: Sequence[float], settings: ServiceSettings, progress: Callable | None = None,
-                        on_frame: Callable | None = None, should_cancel: Callable[[], bool] | None = None):
-    """The main job on Ray: like ``run_sequence`` (same files, same ``SequenceResult``), chunked over actors.
+                        on_frame: Callable | None = None, should_cancel: Callable[[], bool] | None = None,
+                        overlays: int = 3):
+    """The main job on Ray: like ``run_sequence`` (same files, same ``SequenceResult``, the maps kept where
+    the overlays are drawn), chunked over actors.
 
-    ``progress(done, total, motion)`` follows the chunks; ``on_frame`` sees every stitched motion in order."""
-    from egomotion.pipeline import write_results
+    ``progress(done, total, motion)`` follows the chunks; ``on_frame(position + 1, total, motion)`` sees every
+    stitched motion whole once, as its chunk arrives."""
+    from egomotion.pipeline import overlay_positions, write_results
 
     connect(settings)
     started = time.perf_counter()
     estimator = estimator_options.build()  # checks the options (and the checkpoint) before using the cluster
+    total = len(sequence) - 1
+    kept = set(overlay_positions(total, overlays))
+    on_motion = None if on_frame is None else (lambda position, motion: on_frame(position + 1, total, motion))
     motions, report = estimate_on_ray(sequence, estimator_options, actors=settings.ray_actors,
                                       chunk_frames=settings.ray_chunk_frames, overlap=settings.ray_overlap_frames,
-                                      progress=progress, should_cancel=should_cancel)
-    if on_frame is not None:
-        for done, motion in enumerate(motions, start=1):
-            on_frame(done, len(motions), motion)
+                                      progress=progress, should_cancel=should_cancel, on_motion=on_motion,
+                                      keep_maps=kept.__contains__)
     result = write_results(sequence, motions, out_dir, config=estimator.config.describe(),
                            frontend=estimator.frontend.name, wall_s=time.perf_counter() - started,
-                           lengths=lengths, extra_metrics={"ray": report})
+                           lengths=lengths, overlays=overlays, extra_metrics={"ray": report})
     log.info("Ray run of %d pairs in %d chunks, overlap gap %s m", len(motions), len(report["chunks"]),
              report["overlap_max_translation_gap_m"])
     return result

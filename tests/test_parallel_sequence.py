@@ -193,3 +193,37 @@ def test_a_child_that_dies_is_reported_naming_its_frames(sample_root):
     sequence = open_kitti_sequence(sample_root, "06").truncated(17)  # chunks 0-8 and 8-16 (motion prior blocks)
     with pytest.raises(RuntimeError, match=r"frames 0-8 ended unexpectedly \(exit code 7\)"):
         estimate_sequence(sequence, Estimator(DyingFrontend()), processes=2)
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_a_run_keeps_the_maps_only_where_asked_and_progress_sees_them_all(sample_root, tmp_path, processes):
+    """A whole KITTI sequence's maps (~3 MB a pair at native size) would not fit in memory: run_sequence keeps them
+    for its overlays and ``keep_maps`` only, after ``progress`` (where the service saves them) has seen each whole;
+    with the motion prior the poses are those of a run that keeps everything."""
+    from egomotion.pipeline import overlay_positions, run_sequence
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(18)
+    estimator = EstimatorOptions().build()
+    whole: dict[bytes, np.ndarray] = {}  # by pose: with processes the motions arrive as their chunks interleave
+
+    def progress(done, total, motion):
+        assert motion.inlier_mask is not None and motion.depth is not None and motion.valid_mask is not None
+        whole[motion.pose.tobytes()] = motion.inlier_mask.copy()
+
+    result = run_sequence(sequence, estimator, tmp_path / "run", overlays=2, keep_maps=[5], progress=progress,
+                          processes=processes)
+    kept = {0, 5, 16}
+    assert overlay_positions(17, 2) == [0, 16]
+    assert {k for k, m in enumerate(result.motions) if m.depth is not None} == kept
+    for k, motion in enumerate(result.motions):
+        maps = (motion.inlier_mask, motion.depth, motion.valid_mask)
+        assert all(m is not None for m in maps) if k in kept else all(m is None for m in maps)
+        if k in kept:
+            np.testing.assert_array_equal(motion.inlier_mask, whole[motion.pose.tobytes()])
+    assert len(whole) == 17
+    everything = estimate_sequence(sequence, estimator, processes=1)
+    assert all(m.depth is not None for m in everything)  # estimate_sequence keeps all unless told otherwise
+    for a, b in zip(result.motions, everything):
+        np.testing.assert_array_equal(a.pose, b.pose)
+    assert sorted(p.name for p in (tmp_path / "run").glob("inliers_*.png")) == ["inliers_000000.png",
+                                                                               "inliers_000016.png"]

@@ -66,13 +66,20 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     # every pair on its own: chunks where the settings put them (the motion prior moves them: the test below)
     options = EstimatorOptions(size="224x64", hypotheses=30, motion_prior=False)
     sequence = open_kitti_sequence(sample_root, "06").truncated(11)
-    local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False)
+    local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False,
+                         keep_maps=range(len(sequence) - 1))
 
     settings = ServiceSettings(ray_actors=2, ray_chunk_frames=5, ray_overlap_frames=2, state_dir=tmp_path)
     seen: list[int] = []
+    frames: dict[int, np.ndarray] = {}  # on_frame's masks by position: every stitched motion, whole, once
+
+    def on_frame(done, total, motion):
+        assert done not in frames and total == 10
+        frames[done] = motion.inlier_mask
+
     try:
         remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings,
-                                     progress=lambda done, total, motion: seen.append(done))
+                                     progress=lambda done, total, motion: seen.append(done), on_frame=on_frame)
     finally:
         disconnect()  # stops the local Ray instance and every process it started
     assert len(remote.motions) == len(local.motions) == 10
@@ -80,7 +87,10 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     assert np.abs(remote.poses[:, :3, 3] - local.poses[:, :3, 3]).max() <= TRANSLATION_TOL_M
     assert np.abs(remote.poses[:, :3, :3] - local.poses[:, :3, :3]).max() <= ROTATION_TOL
     assert [m.status for m in remote.motions] == [m.status for m in local.motions]
-    assert all(np.array_equal(a.inlier_mask, b.inlier_mask) for a, b in zip(remote.motions, local.motions))
+    assert sorted(frames) == list(range(1, 11))
+    assert all(np.array_equal(frames[k + 1], m.inlier_mask) for k, m in enumerate(local.motions))
+    # the driver keeps the maps of the overlays' pairs only (a long sequence's would not fit in memory)
+    assert [k for k, m in enumerate(remote.motions) if m.inlier_mask is not None] == [0, 4, 9]
     assert remote.metrics["ray"]["chunks"] == [[0, 5], [3, 8], [6, 11]]
     assert remote.metrics["ray"]["overlap_max_translation_gap_m"] <= TRANSLATION_TOL_M  # chunks agree
     assert {"poses.txt", "motion.csv", "metrics.json", "trajectory.png"} <= set(remote.files)

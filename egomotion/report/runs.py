@@ -83,9 +83,10 @@ def _progress(total: int, desc: str, quiet: bool):
 
 
 def _panel_indices(count: int, panels: int) -> set[int]:
-    if panels <= 0 or count <= 0:
-        return set()
-    return set(np.linspace(0, count - 1, num=min(panels, count), dtype=int).tolist())
+    """The positions, out of ``count``, of ``panels`` figure panels: spread as a run's overlays are."""
+    from ..pipeline import overlay_positions
+
+    return set(overlay_positions(count, panels))
 
 
 @dataclass
@@ -117,7 +118,7 @@ def run_odometry(variant: Variant, estimator, root: Path, names: list[str], out:
         estimator.frontend = recorder
         bar = _progress(len(sequence) - 1, f"{variant.key} odometry {name}", quiet)
         try:
-            result = run_sequence(sequence, estimator, seq_out, lengths=lengths, overlays=0,
+            result = run_sequence(sequence, estimator, seq_out, lengths=lengths, overlays=0, keep_maps=keep,
                                   progress=lambda done, total, motion: bar.update(1))
         finally:
             bar.close()
