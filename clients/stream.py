@@ -112,6 +112,11 @@ class StreamResult:
         return self.message.inlier_mask
 
     @property
+    def valid_mask(self) -> np.ndarray | None:
+        """The pixels the geometry judged (None unless the worker sends them: ``send_valid_mask``)."""
+        return self.message.valid_mask
+
+    @property
     def depth(self) -> np.ndarray | None:
         return self.message.depth
 

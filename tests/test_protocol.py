@@ -172,6 +172,24 @@ def test_result_round_trip_keeps_float64_poses_exactly():
     assert back.inlier_mask is None and back.depth is None
 
 
+def test_the_valid_mask_travels_only_when_sent_and_old_headers_stay_as_they_were():
+    """A worker set to ``send_valid_mask`` adds the judged pixels; otherwise the header has no such key at all,
+    so receivers that predate it (their schema forbids unknown fields) read every result as before."""
+    from egomotion.protocol import envelope
+
+    rng = np.random.default_rng(5)
+    valid = rng.random((16, 24)) > 0.3
+    inliers = valid & (rng.random((16, 24)) > 0.5)
+    header = ResultHeader(vehicle_id="v", seq=2, prev_seq=1, status="ok", worker_id="w")
+    plain = encode_result(header, inliers)
+    assert "valid_mask" not in envelope.unpack(plain).header
+    assert decode_result(plain).valid_mask is None
+    sent = decode_result(encode_result(header, inliers, valid_mask=valid))
+    np.testing.assert_array_equal(sent.valid_mask, valid)
+    np.testing.assert_array_equal(sent.inlier_mask, inliers)
+    assert sent.header.valid_mask.encoding == "bits-zlib" and (sent.header.valid_mask.width, sent.header.valid_mask.height) == (24, 16)
+
+
 # ------------------------------------------------------------------------------------------ bad messages
 
 

@@ -23,7 +23,8 @@ WORKER = dict(size="448x128", hypotheses=30, linear_only=True)  # the same setti
 def served():
     endpoint = free_endpoint()
     with start_router(endpoint) as router:
-        worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-identity", **WORKER)).start()
+        worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-identity", send_valid_mask=True,
+                                       **WORKER)).start()
         try:
             yield endpoint, worker
         finally:
@@ -78,6 +79,8 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
         np.testing.assert_array_equal(result.pose, motion.pose)
         np.testing.assert_array_equal(result.header.v, motion.v)
         np.testing.assert_array_equal(result.inlier_mask, motion.inlier_mask)
+        np.testing.assert_array_equal(result.valid_mask, motion.valid_mask)  # sent: send_valid_mask
+        assert result.valid_mask.sum() > result.inlier_mask.sum() > 0
         np.testing.assert_allclose(result.depth, motion.depth, rtol=1e-3)  # float16 on the wire
         assert (result.depth > 0).sum() == (motion.depth > 0).sum()
         assert result.header.inlier_ratio == motion.inlier_ratio

@@ -445,7 +445,8 @@ class Worker:
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
             inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started), **base,
         )
-        self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth)
+        self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
+                      motion.valid_mask if self.settings.send_valid_mask else None)
 
     @staticmethod
     def _finish(timings: dict[str, float], started: float) -> dict[str, float]:
@@ -471,9 +472,9 @@ class Worker:
         return encode_depth_blob(depth, self.settings.depth_encoding)
 
     def _publish(self, vehicle: str, header: ResultHeader, mask: np.ndarray | None = None,
-                 depth: np.ndarray | EncodedDepth | None = None) -> None:
+                 depth: np.ndarray | EncodedDepth | None = None, valid_mask: np.ndarray | None = None) -> None:
         header = header.model_copy(update={"published_time": time.time()})
-        payload = encode_result(header, mask, depth, self.settings.depth_encoding)
+        payload = encode_result(header, mask, depth, self.settings.depth_encoding, valid_mask)
         motion_pub, errors_pub = self._publishers_for(vehicle)
         (errors_pub if header.status == "error" else motion_pub).put(payload)
 

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, ValidationError, model_serializer,
+                      model_validator)
 
 from ..camera import CalibrationError, Camera
 from ..images import ImageError, normalize_image
@@ -121,6 +122,10 @@ class ResultHeader(_Model):
     origin_seq: Annotated[int, Field(ge=0)] | None = None
     inlier_ratio: float | None = None
     inlier_mask: ArrayInfo | None = None
+    # The pixels the geometry judged (``Motion.valid_mask``), only from a worker set to send it (``send_valid_mask``):
+    # absent from the header otherwise, so that receivers that predate it (their schema forbids unknown fields)
+    # still read every result.
+    valid_mask: ArrayInfo | None = None
     depth: ArrayInfo | None = None
     timings_ms: dict[str, float] = Field(default_factory=dict)
     worker_id: str
@@ -130,6 +135,13 @@ class ResultHeader(_Model):
     reset_reason: str | None = None
     received_time: float | None = None  # worker clock (UNIX seconds)
     published_time: float | None = None  # worker clock (UNIX seconds)
+
+    @model_serializer(mode="wrap")
+    def _without_unsent_valid_mask(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        if data.get("valid_mask", 0) is None:  # a header without it is exactly the one of before the field
+            del data["valid_mask"]
+        return data
 
 
 def _validate(model: type[_Model], data: dict, what: str) -> Any:
@@ -280,7 +292,7 @@ class ResultMessage:
         if name not in self._cache:
             if info.blob not in self.blobs:
                 raise ProtocolError("malformed", f"{name}: blob '{info.blob}' is not in the message")
-            decode = codecs.decode_mask if name == "inlier_mask" else codecs.decode_depth
+            decode = codecs.decode_mask if name in ("inlier_mask", "valid_mask") else codecs.decode_depth
             self._cache[name] = decode(self.blobs[info.blob], info.width, info.height, info.encoding)
         return self._cache[name]
 
@@ -288,6 +300,11 @@ class ResultMessage:
     def inlier_mask(self) -> np.ndarray | None:
         """bool HxW at the processing resolution (``None`` when not sent)."""
         return self._array("inlier_mask")
+
+    @property
+    def valid_mask(self) -> np.ndarray | None:
+        """bool HxW: the pixels the geometry judged; the inliers are among them (``None`` when not sent)."""
+        return self._array("valid_mask")
 
     @property
     def depth(self) -> np.ndarray | None:
@@ -322,15 +339,17 @@ def encode_result(
     inlier_mask: np.ndarray | None = None,
     depth: np.ndarray | EncodedDepth | None = None,
     depth_encoding: str = "f16-zlib",
+    valid_mask: np.ndarray | None = None,
 ) -> bytes:
-    """Encode a result; the mask and depth (if given; the depth possibly encoded already, then its own encoding
+    """Encode a result; the masks and depth (if given; the depth possibly encoded already, then its own encoding
     holds) are added as blobs and described in the header."""
     blobs: dict[str, bytes] = {}
     update: dict[str, Any] = {}
-    if inlier_mask is not None:
-        h, w = inlier_mask.shape
-        blobs["inlier_mask"] = codecs.encode_mask(inlier_mask)
-        update["inlier_mask"] = ArrayInfo(encoding="bits-zlib", width=w, height=h, blob="inlier_mask")
+    for name, mask in (("inlier_mask", inlier_mask), ("valid_mask", valid_mask)):
+        if mask is not None:
+            h, w = mask.shape
+            blobs[name] = codecs.encode_mask(mask)
+            update[name] = ArrayInfo(encoding="bits-zlib", width=w, height=h, blob=name)
     if depth is not None:
         encoded = depth if isinstance(depth, EncodedDepth) else encode_depth_blob(depth, depth_encoding)
         blobs["depth"] = encoded.data

@@ -53,6 +53,8 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     prepare_ahead: bool = Field(default=True, description="between frames, do the next step's per-frame work "
                                                         "(resize, SGBM disparity) on the last frame")
     send_mask: bool = Field(default=True, description="send the inlier mask with each result")
+    send_valid_mask: bool = Field(default=False, description="also send the mask of the pixels the geometry judged "
+                                                             "(clients from before this field reject such results)")
     send_depth: bool = Field(default=True, description="send the depth map with each result")
     depth_encoding: Literal["f16-zlib", "f32-zlib"] = Field(default="f16-zlib", description="depth map encoding")
     connect_wait_s: float = Field(default=30.0, ge=0.0, le=3600.0,
