@@ -66,4 +66,8 @@ class Motion:
     def judged_mask(self) -> np.ndarray:
         """The pixels to draw as judged (inlier or rejected): ``valid_mask``, or where it is unknown every pixel
         with a depth."""
-        return self.valid_mask if self.valid_mask is not None else self.depth > 0
+        if self.valid_mask is not None:
+            return self.valid_mask
+        if self.depth is None:
+            raise ValueError("this motion's per-pixel maps were dropped (Motion.without_maps): keep them to draw it")
+        return self.depth > 0

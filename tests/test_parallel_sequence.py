@@ -221,6 +221,8 @@ def test_a_run_keeps_the_maps_only_where_asked_and_progress_sees_them_all(sample
         if k in kept:
             np.testing.assert_array_equal(motion.inlier_mask, whole[motion.pose.tobytes()])
     assert len(whole) == 17
+    with pytest.raises(ValueError, match="maps were dropped"):
+        result.motions[1].judged_mask()
     everything = estimate_sequence(sequence, estimator, processes=1)
     assert all(m.depth is not None for m in everything)  # estimate_sequence keeps all unless told otherwise
     for a, b in zip(result.motions, everything):
