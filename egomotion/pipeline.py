@@ -208,7 +208,7 @@ def write_results(
     config: dict,
     frontend: str,
     wall_s: float,
-    lengths: Sequence[float] = (10, 20, 30, 40, 50),
+    lengths: Sequence[float] | str = "auto",
     overlays: int = 3,
     plots: bool = True,
     extra_metrics: dict | None = None,
@@ -218,7 +218,7 @@ def write_results(
 
     ``config`` and ``frontend`` describe the estimator (recorded in the metrics); ``wall_s`` is the
     time the motions took, for the frames/s figure."""
-    from .evaluation.odometry import evaluate_odometry
+    from .evaluation.odometry import evaluate_odometry, resolve_lengths
     from .evaluation.plots import plot_trajectory, save_inlier_overlay
 
     if len(motions) != len(sequence) - 1:
@@ -234,7 +234,7 @@ def write_results(
     gt = None if sequence.gt_poses is None else np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
     metrics = None
     if gt is not None:  # ground truth rebased so that its first frame is the identity, like ours
-        metrics = evaluate_odometry(gt, poses, lengths=lengths).to_dict()
+        metrics = evaluate_odometry(gt, poses, lengths=resolve_lengths(lengths, gt)).to_dict()
         metrics["frames"] = len(poses)
         metrics["no_estimate_frames"] = sum(not m.ok for m in motions)
         metrics["frames_per_second"] = len(motions) / wall_s if wall_s > 0 else None
@@ -267,7 +267,7 @@ def run_sequence(
     sequence: KittiSequence,
     estimator: Estimator,
     out_dir: str | Path,
-    lengths: Sequence[float] = (10, 20, 30, 40, 50),
+    lengths: Sequence[float] | str = "auto",
     overlays: int = 3,
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,

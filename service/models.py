@@ -5,7 +5,7 @@ Pure pydantic: ``clients.http`` imports this module without FastAPI or the store
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -30,13 +30,14 @@ class JobOptions(BaseModel):
     threshold: float = Field(default=1.0, gt=0, le=1000, description="RANSAC inlier threshold (px)")
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="RANSAC seed")
     max_frames: int | None = Field(default=None, ge=2, le=10_000_000, description="only the first N frames")
-    lengths: list[float] = Field(default=[10, 20, 30, 40, 50], min_length=1, max_length=32,
-                                 description="t_rel segment lengths (m)")
+    lengths: Annotated[list[float], Field(min_length=1, max_length=32)] | Literal["auto", "kitti", "ours"] = Field(
+        default="auto", description="t_rel segment lengths (m), or 'kitti' (100,...,800), 'ours' (10,...,50) or "
+                                    "'auto': kitti for a ground-truth path of 200 m or more, else ours (as egomotion run)")
 
     @field_validator("lengths")
     @classmethod
-    def _positive_lengths(cls, value: list[float]) -> list[float]:
-        if any(not (0 < v < 1e6) for v in value):
+    def _positive_lengths(cls, value: list[float] | str) -> list[float] | str:
+        if not isinstance(value, str) and any(not (0 < v < 1e6) for v in value):
             raise ValueError("every length must be a positive number of metres below 1e6")
         return value
 

@@ -99,3 +99,18 @@ def test_console_entry_point_runs(pose_files):
                            "--est", str(est_path)], capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["num_poses"] == len(np.loadtxt(gt_path))
+
+
+def test_default_lengths_follow_the_path(tmp_path, capsys):
+    """`auto`: the devkit's 100-800 m on a whole-sequence path, 10-50 m on an extract (as `egomotion run`)."""
+    gt = np.tile(np.eye(4), (301, 1, 1))
+    gt[:, 2, 3] = np.arange(301) * 1.0  # 300 m straight ahead
+    est = gt.copy()
+    est[:, 2, 3] *= 1.01
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    write_kitti_poses(tmp_path / "est.txt", est)
+    assert main(["eval", "odometry", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["lengths"] == [100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0]
+    assert out["t_rel_percent"] == pytest.approx(1.0, rel=0.02)  # 100 and 200 m segments fit
+

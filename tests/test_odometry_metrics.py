@@ -352,3 +352,19 @@ def test_sim3_of_a_motionless_estimate_is_refused():
     gt = _straight(21, 1.0)
     with pytest.raises(ValueError, match="do not move"):
         evaluate_odometry(gt, np.tile(np.eye(4), (21, 1, 1)), align="sim3")
+
+
+def test_auto_lengths_are_the_devkits_on_a_long_path_and_ours_on_an_extract():
+    from egomotion.evaluation.odometry import (AUTO_KITTI_MIN_PATH_M, DEFAULT_LENGTHS, KITTI_LENGTHS,
+                                               resolve_lengths)
+
+    long_path, extract = _straight(301, 1.0), _straight(61, 1.0)  # 300 m and 60 m
+    assert resolve_lengths("auto", long_path) == KITTI_LENGTHS
+    assert resolve_lengths("auto", extract) == DEFAULT_LENGTHS
+    assert resolve_lengths("auto", _straight(201, AUTO_KITTI_MIN_PATH_M / 200)) == KITTI_LENGTHS  # the bound counts
+    assert resolve_lengths(" KITTI ", extract) == KITTI_LENGTHS and resolve_lengths("ours", long_path) == DEFAULT_LENGTHS
+    assert resolve_lengths([5, 15], extract) == (5.0, 15.0)
+    with pytest.raises(ValueError, match="auto, kitti, ours"):
+        resolve_lengths("devkit", extract)
+    with pytest.raises(ValueError, match="positive"):
+        resolve_lengths([10, -1], extract)

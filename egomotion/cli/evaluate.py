@@ -12,15 +12,6 @@ from . import CommandParsers, UserError
 from .run import parse_lengths
 
 
-def _lengths(text: str) -> list[float]:
-    """``--lengths``: comma-separated metres, or ``kitti`` for the devkit's 100, 200, ..., 800."""
-    if text.strip().lower() == "kitti":
-        from ..evaluation.odometry import KITTI_LENGTHS
-
-        return list(KITTI_LENGTHS)
-    return parse_lengths(text)
-
-
 def load_pose_pair(gt_path: str | Path, est_path: str | Path):
     """Read GT and estimate; returns ``(gt, est, est_frames)``.
 
@@ -52,12 +43,12 @@ def load_pose_pair(gt_path: str | Path, est_path: str | Path):
 
 
 def cmd_eval_odometry(args: argparse.Namespace) -> int:
-    from ..evaluation.odometry import evaluate_odometry
+    from ..evaluation.odometry import evaluate_odometry, resolve_lengths
 
     gt, est, frames = load_pose_pair(args.gt, args.est)
     try:
-        metrics = evaluate_odometry(gt, est, lengths=_lengths(args.lengths), step=args.step, align=args.align,
-                                    est_frames=frames)
+        lengths = resolve_lengths(parse_lengths(args.lengths), gt)
+        metrics = evaluate_odometry(gt, est, lengths=lengths, step=args.step, align=args.align, est_frames=frames)
     except ValueError as exc:  # say which files the problem is in
         raise UserError(f"{args.est} against {args.gt}: {exc}") from None
     out = {"gt": str(args.gt), "est": str(args.est), **metrics.to_dict()}
@@ -74,9 +65,9 @@ def register(parsers: CommandParsers) -> None:
     odo.add_argument("--gt", required=True, help="ground-truth KITTI pose file (12 numbers a row)")
     odo.add_argument("--est", required=True,
                      help="estimated KITTI pose file (12 numbers a row, or a frame index + 12 numbers)")
-    odo.add_argument("--lengths", default="10,20,30,40,50",
-                     help="segment lengths in metres, comma-separated, or 'kitti' for 100,...,800 "
-                          "(default 10,20,30,40,50)")
+    odo.add_argument("--lengths", default="auto",
+                     help="segment lengths: metres, comma-separated, or 'kitti' (100,...,800), 'ours' (10,...,50) "
+                          "or 'auto' (default: kitti for a ground-truth path of 200 m or more, else ours)")
     odo.add_argument("--step", type=int, default=10, help="a segment starts every STEP frames (default 10)")
     odo.add_argument("--align", default="none", choices=["none", "se3", "sim3"],
                      help="Umeyama alignment before the metrics: none (metric stereo, default), se3, sim3")

@@ -61,7 +61,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def parse_lengths(text: str) -> list[float]:
+LENGTH_NAMES = ("auto", "kitti", "ours")  # egomotion.evaluation.odometry.resolve_lengths
+
+
+def parse_lengths(text: str) -> list[float] | str:
+    """``--lengths``: comma-separated metres, or one of ``LENGTH_NAMES`` (resolved against the ground truth)."""
+    if text.strip().lower() in LENGTH_NAMES:
+        return text.strip().lower()
     try:
         lengths = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -143,7 +149,9 @@ def register(parsers: CommandParsers) -> None:
     run.add_argument("--sequence", required=True, help="sequence name, e.g. 06")
     run.add_argument("--out", type=output_folder, required=True, help="output folder")
     run.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    run.add_argument("--lengths", default="10,20,30,40,50", help="t_rel segment lengths in metres")
+    run.add_argument("--lengths", default="auto",
+                     help="t_rel segment lengths: metres, comma-separated, or 'kitti' (100,...,800), 'ours' "
+                          "(10,...,50) or 'auto' (default: kitti for a ground-truth path of 200 m or more, else ours)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     add_processes_option(run)
     add_estimator_options(run)
@@ -154,4 +162,4 @@ def register(parsers: CommandParsers) -> None:
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     add_processes_option(demo)
     # no estimator flags: EstimatorOptions.from_args gives the defaults
-    demo.set_defaults(func=cmd_demo, max_frames=None, lengths="10,20,30,40,50")
+    demo.set_defaults(func=cmd_demo, max_frames=None, lengths="auto")

@@ -146,7 +146,7 @@ def register(parsers: CommandParsers) -> None:
     submit.add_argument("--server-path", action="store_true",
                         help="--data is a path under the server's data root: nothing is uploaded")
     submit.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    submit.add_argument("--lengths", default="10,20,30,40,50", help="t_rel segment lengths in metres")
+    submit.add_argument("--lengths", default="auto", help="t_rel segment lengths, as `egomotion run --lengths`")
     submit.add_argument("--idempotency-key", default=None, help="retry-safe key (default: a fresh one)")
     submit.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
     submit.add_argument("--http-timeout", type=float, default=300.0, help="seconds per HTTP request (uploads)")

@@ -29,6 +29,8 @@ from .alignment import align_trajectory, normalize_align_mode
 DEFAULT_LENGTHS: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0)  # our 28-84 m extracts
 KITTI_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)  # the devkit's
 DEFAULT_STEP = 10
+# "auto" lengths: the devkit's once the ground-truth path holds segments of at least two of them, else ours
+AUTO_KITTI_MIN_PATH_M = 200.0
 
 
 # --------------------------------------------------------------------------------------------- input
@@ -64,6 +66,23 @@ def _check_lengths(lengths: Iterable[float]) -> tuple[float, ...]:
     if not out or any(not math.isfinite(v) or v <= 0 for v in out):
         raise ValueError(f"lengths must be positive metres, got {list(out)}")
     return out
+
+
+def resolve_lengths(lengths: Sequence[float] | str, gt: np.ndarray) -> tuple[float, ...]:
+    """Segment lengths from a numbers list or a name: ``kitti`` (the devkit's 100, ..., 800 m), ``ours`` (10, ...,
+    50 m, for extracts of tens of metres) or ``auto``: ``kitti`` when the ground-truth path ``gt`` (absolute poses)
+    is at least ``AUTO_KITTI_MIN_PATH_M`` long, so that a whole KITTI sequence gives figures comparable with
+    published ones, else ``ours``."""
+    if isinstance(lengths, str):
+        name = lengths.strip().lower()
+        if name == "auto":
+            long = float(trajectory_distances(as_pose_array(gt, "gt"))[-1]) >= AUTO_KITTI_MIN_PATH_M
+            return KITTI_LENGTHS if long else DEFAULT_LENGTHS
+        named = {"kitti": KITTI_LENGTHS, "ours": DEFAULT_LENGTHS}
+        if name not in named:
+            raise ValueError(f"lengths must be metres or one of auto, kitti, ours; got {lengths!r}")
+        return named[name]
+    return _check_lengths(lengths)
 
 
 def _check_frames(est_frames, num_est: int, num_gt: int) -> np.ndarray:
