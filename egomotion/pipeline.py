@@ -217,7 +217,8 @@ def write_results(
     and ``overlays`` inlier-mask overlays for the motions of ``sequence`` into ``out_dir``.
 
     ``config`` and ``frontend`` describe the estimator (recorded in the metrics); ``wall_s`` is the
-    time the motions took, for the frames/s figure."""
+    time the motions took, for the frames/s figure. ``lengths``: t_rel segment lengths in metres, or ``auto`` /
+    ``kitti`` / ``ours`` (``egomotion.evaluation.odometry.resolve_lengths``)."""
     from .evaluation.odometry import evaluate_odometry, resolve_lengths
     from .evaluation.plots import plot_trajectory, save_inlier_overlay
 
