@@ -111,9 +111,15 @@ class JobExecutor:
         if not self._prepare():
             return
         sweep_every = min(self.settings.job_lease_s / 3, 5.0)
-        last_sweep = 0.0
+        retention = self.settings.job_retention_s
+        # expired jobs are looked for a few times per retention period, at most once a minute
+        retention_every = None if retention is None else min(60.0, max(0.5, retention / 4))
+        last_sweep = last_retention = 0.0
         while not self._stopping.is_set():
             try:
+                if retention_every is not None and time.monotonic() - last_retention >= retention_every:
+                    self._delete_expired(retention)
+                    last_retention = time.monotonic()
                 if time.monotonic() - last_sweep >= sweep_every:
                     self.store.heartbeat(self.running, self.runner_id)
                     if self.store.recover(all_running=False, lease_s=self.settings.job_lease_s):
@@ -132,6 +138,18 @@ class JobExecutor:
                 continue
             self._wake.wait(timeout=1.0)
             self._wake.clear()
+
+    def _delete_expired(self, retention_s: float) -> None:
+        """Finished jobs past the retention: their records first (the API then answers 404 for them), then their
+        folders (inputs, results, frames)."""
+        import shutil
+
+        from .runner import job_paths
+
+        for job_id in self.store.delete_expired(retention_s):
+            shutil.rmtree(job_paths(self.settings, job_id).root, ignore_errors=True)
+            log.info("job %s deleted: finished more than %g s ago (job_retention_s)", job_id, retention_s,
+                     extra={"job_id": job_id})
 
     # ---- one job -------------------------------------------------------------------------------
     def _run(self, job: JobRecord) -> None:

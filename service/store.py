@@ -11,12 +11,13 @@ from datetime import datetime, timedelta, timezone
 from typing import Any, Iterable
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, Integer, String, Text, UniqueConstraint, create_engine,
-                        event, func, select, text, update)
+                        delete, event, func, select, text, update)
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
 log = logging.getLogger(__name__)
+FINISHED_STATES = ("succeeded", "failed", "cancelled")  # a job in one of these never changes again
 
 
 def utcnow() -> datetime:
@@ -239,3 +240,24 @@ class JobStore:
                             "cancelled as asked" if job.cancel_requested else "queued to restart",
                             extra={"job_id": job.id})
         return recovered
+
+    def delete_expired(self, older_than_s: float, limit: int = 500) -> list[str]:
+        """Delete the records of up to ``limit`` finished jobs (succeeded, failed or cancelled) that finished more
+        than ``older_than_s`` ago, oldest first; returns their ids, for the caller to remove their folders. A job
+        that is not finished is never deleted, whatever its age."""
+        cutoff = utcnow() - timedelta(seconds=older_than_s)
+        with self._session() as s:  # compared here, not in SQL: SQLite keeps the times as text (as in recover)
+            rows = s.execute(select(JobRecord.id, JobRecord.finished_at)
+                             .where(JobRecord.state.in_(FINISHED_STATES), JobRecord.finished_at.is_not(None))
+                             .order_by(JobRecord.finished_at).limit(limit)).all()
+        deleted = []
+        for job_id, finished_at in rows:
+            if as_utc(finished_at) >= cutoff:
+                continue
+            with self._session() as s, s.begin():
+                gone = s.execute(delete(JobRecord).where(JobRecord.id == job_id,
+                                                         JobRecord.state.in_(FINISHED_STATES))).rowcount == 1
+            if gone:  # another replica may have deleted it first
+                deleted.append(job_id)
+        return deleted
+

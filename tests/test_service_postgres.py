@@ -15,6 +15,7 @@ from egomotion.cli import main as egomotion_main
 from postgres_harness import PostgresServer, server_binaries, unavailable_reason
 from service.store import IdempotencyConflict, JobRecord, JobStore, utcnow
 from service_harness import FAST, SAMPLE_DATA_ROOT, ServiceProcess, wait_for, wait_job
+from test_service_retention import check_delete_expired
 
 UNAVAILABLE = unavailable_reason()
 pytestmark = pytest.mark.skipif(UNAVAILABLE is not None, reason=UNAVAILABLE or "")
@@ -104,6 +105,10 @@ def test_a_replica_takes_over_only_jobs_whose_lease_expired(store, database_url)
 # The paper's size, not the tests' usual 224x64: the 50 pairs must still be running when the replica is killed
 # (about 2 s of work here; 224x64 would leave a fast machine ~0.5 s to notice the job and kill it)
 OPTIONS = {**FAST, "size": "448x128"}
+
+
+def test_retention_deletes_only_finished_jobs_past_it(store):
+    check_delete_expired(store)
 
 
 def test_a_killed_replica_s_job_is_finished_by_another_sharing_the_database(tmp_path: Path, database_url) -> None:

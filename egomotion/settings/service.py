@@ -57,6 +57,9 @@ class ServiceSettings(EgomotionSettings):
     max_queued: int = Field(default=1000, ge=1, description="queued jobs beyond which submissions get 503")
     job_lease_s: float = Field(default=60.0, gt=0,
                                description="a running job whose heartbeat is older than this is taken over")
+    job_retention_s: float | None = Field(default=None, gt=0,
+                                          description="delete a finished job (its record and its files) this long "
+                                                      "after it finished; None keeps every job")
 
     metrics_public: bool = Field(default=False, description="serve /metrics without an API key")
     save_frames: bool = Field(default=True, description="keep every frame's inlier mask and depth for the API")
