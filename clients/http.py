@@ -142,6 +142,10 @@ class _ops:
         return _Call("DELETE", f"/v1/jobs/{job_id}", _job)
 
     @staticmethod
+    def purge(job_id: str) -> _Call:
+        return _Call("DELETE", f"/v1/jobs/{job_id}", lambda r: None, params={"purge": "true"})
+
+    @staticmethod
     def motion(job_id: str) -> _Call:
         return _Call("GET", f"/v1/jobs/{job_id}/motion", lambda r: [MotionRow.model_validate(x) for x in r.json()],
                      params={"format": "json"})
@@ -326,6 +330,11 @@ class EgomotionClient(_Common):
     def cancel(self, job_id: str) -> Job:
         return self._call(_ops.cancel(job_id))
 
+    def purge(self, job_id: str) -> None:
+        """Delete a finished job with its inputs and results (``ApiError`` 409 while it is queued or running:
+        :meth:`cancel` it first)."""
+        self._call(_ops.purge(job_id))
+
     def events(self, job_id: str) -> Iterator[JobEvent]:
         """Progress events until the job is final or the server ends the stream."""
         parser = _SSE()
@@ -448,6 +457,10 @@ class AsyncEgomotionClient(_Common):
 
     async def cancel(self, job_id: str) -> Job:
         return await self._call(_ops.cancel(job_id))
+
+    async def purge(self, job_id: str) -> None:
+        """As :meth:`EgomotionClient.purge`."""
+        await self._call(_ops.purge(job_id))
 
     async def events(self, job_id: str):
         parser = _SSE()

@@ -142,12 +142,10 @@ class JobExecutor:
     def _delete_expired(self, retention_s: float) -> None:
         """Finished jobs past the retention: their records first (the API then answers 404 for them), then their
         folders (inputs, results, frames)."""
-        import shutil
-
-        from .runner import job_paths
+        from .runner import remove_job_files
 
         for job_id in self.store.delete_expired(retention_s):
-            shutil.rmtree(job_paths(self.settings, job_id).root, ignore_errors=True)
+            remove_job_files(self.settings, job_id)
             log.info("job %s deleted: finished more than %g s ago (job_retention_s)", job_id, retention_s,
                      extra={"job_id": job_id})
 

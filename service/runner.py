@@ -42,6 +42,11 @@ def job_paths(settings: ServiceSettings, job_id: str) -> JobPaths:
     return JobPaths(settings.resolved_results_dir / job_id)
 
 
+def remove_job_files(settings: ServiceSettings, job_id: str) -> None:
+    """Delete a job's folder (input, output, frames), once its record is gone (retention or purge)."""
+    shutil.rmtree(job_paths(settings, job_id).root, ignore_errors=True)
+
+
 def resolve_checkpoint(name: str | None, settings: ServiceSettings) -> str | None:
     """A job's checkpoint name -> a file inside ``models_dir`` (ValueError naming the problem otherwise)."""
     if name is None:

@@ -16,8 +16,9 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
+from .models import TERMINAL_STATES  # a job in one of these never changes again
+
 log = logging.getLogger(__name__)
-FINISHED_STATES = ("succeeded", "failed", "cancelled")  # a job in one of these never changes again
 
 
 def utcnow() -> datetime:
@@ -248,16 +249,14 @@ class JobStore:
         cutoff = utcnow() - timedelta(seconds=older_than_s)
         with self._session() as s:  # compared here, not in SQL: SQLite keeps the times as text (as in recover)
             rows = s.execute(select(JobRecord.id, JobRecord.finished_at)
-                             .where(JobRecord.state.in_(FINISHED_STATES), JobRecord.finished_at.is_not(None))
+                             .where(JobRecord.state.in_(TERMINAL_STATES), JobRecord.finished_at.is_not(None))
                              .order_by(JobRecord.finished_at).limit(limit)).all()
-        deleted = []
-        for job_id, finished_at in rows:
-            if as_utc(finished_at) >= cutoff:
-                continue
-            with self._session() as s, s.begin():
-                gone = s.execute(delete(JobRecord).where(JobRecord.id == job_id,
-                                                         JobRecord.state.in_(FINISHED_STATES))).rowcount == 1
-            if gone:  # another replica may have deleted it first
-                deleted.append(job_id)
-        return deleted
+        # another replica may have deleted one first: delete_finished then says False
+        return [job_id for job_id, finished_at in rows if as_utc(finished_at) < cutoff and self.delete_finished(job_id)]
+
+    def delete_finished(self, job_id: str) -> bool:
+        """Delete the record of a finished job; False when there is none, or the job is queued or running."""
+        with self._session() as s, s.begin():
+            return s.execute(delete(JobRecord).where(JobRecord.id == job_id,
+                                                     JobRecord.state.in_(TERMINAL_STATES))).rowcount == 1
 

@@ -134,6 +134,33 @@ def test_keys_are_required_and_jobs_are_private(server, client) -> None:
     wait_job(client, job["id"])
 
 
+def test_a_finished_job_is_purged_with_its_files_and_a_running_one_is_not(server, client) -> None:
+    from clients.http import ApiError
+
+    whole = _submit(client, FAST).json()  # all 51 frames: still queued or running when asked to purge
+    refused = client.delete(f"/v1/jobs/{whole['id']}", params={"purge": "true"})
+    assert refused.status_code == 409 and refused.json()["field"] == "job_id" and "cancel it first" in refused.text
+    assert client.delete(f"/v1/jobs/{whole['id']}").status_code == 202  # cancel, then purge once stopped
+    assert wait_job(client, whole["id"])["state"] == "cancelled"
+    assert client.delete(f"/v1/jobs/{whole['id']}", params={"purge": "true"}).status_code == 204
+
+    short = _submit(client, {**FAST, "max_frames": 3}).json()
+    assert wait_job(client, short["id"])["state"] == "succeeded"
+    folder = server.state_dir / "jobs" / short["id"]
+    assert (folder / "output" / "poses.txt").is_file()
+    with server.client(OTHER_KEY) as other:  # other users' jobs do not exist for them
+        assert other.delete(f"/v1/jobs/{short['id']}", params={"purge": "true"}).status_code == 404
+    with EgomotionClient(server.url, api_key=USER_KEY) as sdk:
+        sdk.purge(short["id"])
+        assert not folder.exists()
+        for job_id in (short["id"], whole["id"]):
+            assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+        with pytest.raises(ApiError) as gone:
+            sdk.purge(short["id"])
+        assert gone.value.status == 404
+    assert f"job {short['id']} purged" in server.log_tail(200000)
+
+
 def _upload(client, data: bytes, name: str = "seq.zip", **fields):
     return client.post("/v1/jobs", files={"archive": (name, data, "application/octet-stream")}, data=fields)
 

@@ -14,16 +14,17 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from ..errors import ProblemError, validation_problem
 from ..models import SEQUENCE_PATTERN, TERMINAL_STATES, Job, JobCreate, JobEvent, JobList, JobOptions, JobState, Problem
-from ..runner import job_paths, resolve_checkpoint
+from ..runner import job_paths, remove_job_files, resolve_checkpoint
 from ..security import Principal, require_principal
 from ..store import IdempotencyConflict, JobRecord
 from ..uploads import ExtractLimits, UploadError, extract_archive, locate_dataset
+from ..app import ServiceContext
 from .common import context, job_model, visible_job
 
 log = logging.getLogger(__name__)
@@ -377,18 +378,37 @@ async def job_events(job_id: str, request: Request,
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
-@router.delete("/jobs/{job_id}", response_model=Job, status_code=202, summary="Cancel a job",
-               responses={200: {"model": Job, "description": "already cancelled"}, **_PROBLEMS})
-def cancel_job(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> JSONResponse:
-    """A queued job is cancelled at once; a running one stops at its next frame (202, then ``cancelled``)."""
+@router.delete("/jobs/{job_id}", response_model=Job, status_code=202, summary="Cancel a job, or purge a finished one",
+               responses={200: {"model": Job, "description": "already cancelled"},
+                          204: {"description": "purged: the job and its files are gone"}, **_PROBLEMS})
+def cancel_job(job_id: str, request: Request, principal: Principal = Depends(require_principal),
+               purge: Annotated[bool, Query(description="delete a finished job with its inputs and results "
+                                                        "instead of cancelling")] = False) -> Response:
+    """A queued job is cancelled at once; a running one stops at its next frame (202, then ``cancelled``).
+    ``?purge=true`` deletes a finished (succeeded, failed or cancelled) job, its record and files (204); a job
+    still queued or running is cancelled first, then purged once it has stopped (409 until then)."""
     ctx = context(request)
     job = visible_job(ctx, job_id, principal)
+    if purge:
+        return _purge(ctx, job)
     if job.state in ("succeeded", "failed"):
-        raise ProblemError(409, f"job {job_id} already {job.state}; nothing to cancel", field="job_id",
-                           slug="job-finished", state=job.state)
+        raise ProblemError(409, f"job {job_id} already {job.state}; nothing to cancel (?purge=true deletes it)",
+                           field="job_id", slug="job-finished", state=job.state)
     if job.state == "cancelled":
         return JSONResponse(job_model(job).model_dump(mode="json"), status_code=200)
     updated = ctx.store.request_cancel(job_id)
     ctx.executor.cancel(job_id)
     log.info("job %s cancel requested", job_id, extra={"job_id": job_id})
     return JSONResponse(job_model(updated or job).model_dump(mode="json"), status_code=202)
+
+
+def _purge(ctx: ServiceContext, job: JobRecord) -> Response:
+    """The record first (the API then answers 404 for the job), then the folder: as the retention does."""
+    if job.state not in TERMINAL_STATES:
+        raise ProblemError(409, f"job {job.id} is {job.state}: cancel it first, then purge it once it has stopped",
+                           field="job_id", slug="job-not-finished", state=job.state)
+    if not ctx.store.delete_finished(job.id):  # deleted meanwhile (retention, another replica, a second purge)
+        raise ProblemError(404, f"no job {job.id!r}", field="job_id", slug="job-not-found")
+    remove_job_files(ctx.settings, job.id)
+    log.info("job %s purged", job.id, extra={"job_id": job.id})
+    return Response(status_code=204)
