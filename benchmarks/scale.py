@@ -66,9 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         for clip in clips:
             sequence = open_kitti_sequence(clip.root, clip.sequence)
             gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
+            later = np.arange(args.skip_first, len(gt))  # the same metric over the frames from skip_first on
             for method in ("peer", "exact"):
                 result = run_one(clip, size, method, None, processes=processes)
-                later = np.arange(args.skip_first, len(gt))  # the same metric over the frames from skip_first on
                 later_ratio = evaluate_odometry(gt, result["poses"][later], lengths=LENGTHS,
                                                 est_frames=later).path_length_ratio
                 ratio_rows.append([clip.name, size, "ours" if method == "exact" else "peer", result["t_rel_percent"],

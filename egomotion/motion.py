@@ -9,6 +9,14 @@ import numpy as np
 Status = Literal["ok", "no_estimate"]
 
 
+def judged_pixels(valid_mask: np.ndarray | None, depth: np.ndarray | None) -> np.ndarray | None:
+    """The pixels to draw as judged (inlier or rejected): ``valid_mask``, or where it is unknown (the OpenCV peer,
+    frames saved without it) every pixel with a depth; None when neither is known."""
+    if valid_mask is not None:
+        return valid_mask
+    return None if depth is None else depth > 0
+
+
 @dataclass
 class Motion:
     """Relative motion of the left camera from frame t to t+1.
@@ -64,10 +72,8 @@ class Motion:
         return replace(self, inlier_mask=None, depth=None, valid_mask=None)
 
     def judged_mask(self) -> np.ndarray:
-        """The pixels to draw as judged (inlier or rejected): ``valid_mask``, or where it is unknown every pixel
-        with a depth."""
-        if self.valid_mask is not None:
-            return self.valid_mask
-        if self.depth is None:
+        """:func:`judged_pixels` of this motion."""
+        judged = judged_pixels(self.valid_mask, self.depth)
+        if judged is None:
             raise ValueError("this motion's per-pixel maps were dropped (Motion.without_maps): keep them to draw it")
-        return self.depth > 0
+        return judged

@@ -57,15 +57,11 @@ class FrameStore:
         return sorted(int(m.group(1)) for p in self.folder.iterdir() if (m := _MASK.match(p.name)))
 
     def load_mask(self, frame: int) -> np.ndarray | None:
-        image = cv2.imread(str(self.mask_path(frame)), cv2.IMREAD_GRAYSCALE)
-        return None if image is None else image > 127
+        return _read_bilevel(self.mask_path(frame))
 
     def load_valid(self, frame: int) -> np.ndarray | None:
         """The pixels judged in frame ``frame`` (None when not saved)."""
-        if not self.valid_path(frame).is_file():
-            return None
-        image = cv2.imread(str(self.valid_path(frame)), cv2.IMREAD_GRAYSCALE)
-        return None if image is None else image > 127
+        return _read_bilevel(self.valid_path(frame))
 
     def load_depth(self, frame: int) -> np.ndarray | None:
         """Depth in metres (float32), 0 where invalid."""
@@ -75,6 +71,7 @@ class FrameStore:
     def overlay(self, frame: int, left_image: np.ndarray) -> Path:
         """The inlier overlay PNG of frame ``frame`` on its left image (drawn once, then cached)."""
         from egomotion.evaluation.plots import save_inlier_overlay
+        from egomotion.motion import judged_pixels
 
         path = self.overlay_path(frame)
         if not path.is_file():
@@ -82,11 +79,9 @@ class FrameStore:
             if mask is None:
                 raise FileNotFoundError(f"no inlier mask for frame {frame}")
             valid = self.load_valid(frame)
-            if valid is None:  # as Motion.judged_mask: every pixel with a depth
-                depth = self.load_depth(frame)
-                valid = None if depth is None else depth > 0
+            judged = judged_pixels(valid, self.load_depth(frame) if valid is None else None)
             tmp = path.with_name(path.stem + ".tmp.png")
-            save_inlier_overlay(tmp, left_image, mask, valid)
+            save_inlier_overlay(tmp, left_image, mask, judged)
             tmp.replace(path)  # concurrent requests never serve a half-written file
         return path
 
@@ -98,3 +93,11 @@ def _write_bilevel(path: Path, mask: np.ndarray) -> None:
     image = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
     if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_BILEVEL, 1]):
         raise OSError(f"could not write {path}")
+
+
+def _read_bilevel(path: Path) -> np.ndarray | None:
+    """A mask written by :func:`_write_bilevel`, or None when there is none (a missing file is not an error)."""
+    if not path.is_file():
+        return None
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    return None if image is None else image > 127

@@ -61,11 +61,11 @@ def _positive_int(text: str) -> int:
     return value
 
 
-LENGTH_NAMES = ("auto", "kitti", "ours")  # egomotion.evaluation.odometry.resolve_lengths
-
-
 def parse_lengths(text: str) -> list[float] | str:
-    """``--lengths``: comma-separated metres, or one of ``LENGTH_NAMES`` (resolved against the ground truth)."""
+    """``--lengths``: comma-separated metres, or one of ``LENGTH_NAMES`` (resolved against the ground truth by
+    ``egomotion.evaluation.odometry.resolve_lengths``)."""
+    from ..evaluation.odometry import LENGTH_NAMES
+
     if text.strip().lower() in LENGTH_NAMES:
         return text.strip().lower()
     try:

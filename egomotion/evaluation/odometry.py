@@ -31,6 +31,7 @@ KITTI_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 70
 DEFAULT_STEP = 10
 # "auto" lengths: the devkit's once the ground-truth path holds segments of at least two of them, else ours
 AUTO_KITTI_MIN_PATH_M = 200.0
+LENGTH_NAMES = ("auto", "kitti", "ours")  # what resolve_lengths takes besides metres
 
 
 # --------------------------------------------------------------------------------------------- input
@@ -80,7 +81,7 @@ def resolve_lengths(lengths: Sequence[float] | str, gt: np.ndarray) -> tuple[flo
             return KITTI_LENGTHS if long else DEFAULT_LENGTHS
         named = {"kitti": KITTI_LENGTHS, "ours": DEFAULT_LENGTHS}
         if name not in named:
-            raise ValueError(f"lengths must be metres or one of auto, kitti, ours; got {lengths!r}")
+            raise ValueError(f"lengths must be metres or one of {', '.join(LENGTH_NAMES)}; got {lengths!r}")
         return named[name]
     return _check_lengths(lengths)
 

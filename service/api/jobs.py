@@ -18,13 +18,13 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+from ..app import ServiceContext
 from ..errors import ProblemError, validation_problem
 from ..models import SEQUENCE_PATTERN, TERMINAL_STATES, Job, JobCreate, JobEvent, JobList, JobOptions, JobState, Problem
 from ..runner import job_paths, remove_job_files, resolve_checkpoint
 from ..security import Principal, require_principal
 from ..store import IdempotencyConflict, JobRecord
 from ..uploads import ExtractLimits, UploadError, extract_archive, locate_dataset
-from ..app import ServiceContext
 from .common import context, job_model, visible_job
 
 log = logging.getLogger(__name__)
