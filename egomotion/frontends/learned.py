@@ -31,7 +31,6 @@ class LearnedFrontend:
     """Dense flow (left t -> t+1) and left disparity at t from the trained networks."""
 
     name = "learned"
-    uses_right_image = False  # the disparity network sees the left image only (Monodepth-style)
 
     def __init__(self, checkpoint: str | Path, runtime: str = "onnx", threads: int | None = None,
                  device: str = "cpu", channels_last: bool = False) -> None:
@@ -43,6 +42,8 @@ class LearnedFrontend:
         self.checkpoint = Path(checkpoint)
         self.model_id = ckpt.model_id
         self.config = ckpt.networks.config
+        # the paper's disparity network sees the left image only (Monodepth-style); a stereo one both
+        self.uses_right_image = self.config.disparity_input == "stereo"
         self.runtime = runtime
         # onnxruntime on the CPU may go on in a forked process, with new sessions from after_fork(); torch
         # (CUDA contexts, OpenMP pools) may not (egomotion.parallel)
@@ -90,8 +91,16 @@ class LearnedFrontend:
             image = image[:, :, None]
         return (image.transpose(2, 0, 1)[None].astype(np.float32) / 255.0)
 
+    def _disparity_input(self, left: np.ndarray, right_t: np.ndarray | None) -> np.ndarray:
+        """The disparity network's input from the left tensor and, for a stereo network, the right image."""
+        if not self.uses_right_image:
+            return left
+        if right_t is None:
+            raise ImageError("right_t: this model's disparity network needs the right image (disparity_input stereo)")
+        return np.concatenate((left, self._tensor(right_t, "right_t")), axis=1)
+
     def _disparity(self, left: np.ndarray) -> np.ndarray:
-        """The disparity network on a (1, C, h, w) input: (1, 2, h, w), network pixels."""
+        """The disparity network on a (1, C, h, w) input (2C for a stereo network): (1, 2, h, w), network pixels."""
         if self._onnx is not None:
             return self._onnx.disparity(left)
         with torch.inference_mode():
@@ -114,12 +123,14 @@ class LearnedFrontend:
         started = time.perf_counter()
         _check_camera(camera, left_t.shape[1], left_t.shape[0])
         tensor = self._tensor(left_t, "left_t")
-        return PreparedLeft(left_t, tensor, self._disparity(tensor), (time.perf_counter() - started) * 1e3)
+        disparity = self._disparity(self._disparity_input(tensor, right_t))
+        return PreparedLeft(left_t, tensor, disparity, (time.perf_counter() - started) * 1e3)
 
     def predict(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
                 camera: Camera, prepared: PreparedLeft | None = None) -> FrontendOutput:
         """Flow and left disparity in pixels of the input (processing) size; ``right_t`` is not needed by the
-        Monodepth-style disparity network (it may be None) but, when given, is checked for consistency.
+        paper's Monodepth-style disparity network (it may be None then) but, when given, is checked for
+        consistency; a stereo disparity network (``uses_right_image``) needs it.
         ``prepared``: :meth:`prepare` of this very ``left_t`` array (else ignored), whose disparity is used."""
         height, width = left_t.shape[:2]
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
@@ -134,7 +145,7 @@ class LearnedFrontend:
         timings = {"network_preprocess": (time.perf_counter() - t0) * 1e3}
         if prepared is None:
             t0 = time.perf_counter()
-            disparity = self._disparity(left)
+            disparity = self._disparity(self._disparity_input(left, right_t))
             timings["disparity"] = (time.perf_counter() - t0) * 1e3
         else:
             disparity = prepared.disparity

@@ -65,8 +65,11 @@ class StereoPairs:
         b = torch.cat((self.left1, self.left0, self.right1, self.right0))
         return torch.cat((a, b), dim=1)
 
-    def disparity_inputs(self) -> torch.Tensor:
-        """(2B, C, H, W): the left images at t0 and t1."""
+    def disparity_inputs(self, stereo: bool = False) -> torch.Tensor:
+        """(2B, C, H, W): the left images at t0 and t1; ``stereo``: (2B, 2C, H, W), each left image with its
+        right image stacked on the channels (a ``disparity_input="stereo"`` network)."""
+        if stereo:
+            return torch.cat((torch.cat((self.left0, self.right0), dim=1), torch.cat((self.left1, self.right1), dim=1)))
         return torch.cat((self.left0, self.left1))
 
 

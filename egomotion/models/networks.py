@@ -33,6 +33,7 @@ from ..config_dict import DictConfig
 
 STRIDE = 16  # input sizes must be multiples of the bottleneck stride
 PAPER_PARAMS = 2_943_496  # both networks together, paper Table "Comparison of model size"
+DISPARITY_INPUTS = ("left", "stereo")
 
 
 @dataclass
@@ -46,6 +47,10 @@ class NetworkConfig(DictConfig):
     width (the head's bias starts there, about 5 px at 448, KITTI's median).
     ``flow_gain``: pixels per unit of the flow head (FlowNet scales its targets by 1/20).
     ``input_size``: (width, height) the networks were built/trained for.
+    ``disparity_input``: ``"left"``, the paper's monocular disparity network (Monodepth-style, the left image
+    only), or ``"stereo"``, the left and right images stacked on the channels (DispNet-style: a matching problem,
+    which a small network trained on a few hundred frames learns far better than depth from one image;
+    docs/training.md, ablation).
     """
 
     image_channels: int = 3
@@ -55,10 +60,13 @@ class NetworkConfig(DictConfig):
     flow_gain: float = 20.0
     input_size: tuple[int, int] = (448, 128)
     leaky_slope: float = 0.1
+    disparity_input: str = "left"
 
     def __post_init__(self) -> None:
         if self.image_channels not in (1, 3):
             raise ValueError(f"image_channels must be 1 or 3, got {self.image_channels}")
+        if self.disparity_input not in DISPARITY_INPUTS:
+            raise ValueError(f"disparity_input must be one of {', '.join(DISPARITY_INPUTS)}, got {self.disparity_input!r}")
         if not 0 < self.disparity_init < self.max_disparity <= 1:
             raise ValueError("need 0 < disparity_init < max_disparity <= 1")
         self.input_size = tuple(int(v) for v in self.input_size)  # type: ignore[assignment]
@@ -242,16 +250,18 @@ class FlowNetwork(nn.Module):
 
 
 class DisparityNetwork(nn.Module):
-    """Left and right disparities from the left image (``image_channels`` in), positive, in input pixels.
+    """Left and right disparities from the left image, or from the left and right images stacked on the channels
+    (``config.disparity_input``; ``in_channels`` in), positive, in input pixels.
 
-    ``forward(left)`` returns ``[full, stride 8, stride 16]``, each (N, 2, h, w): channel 0 the left
+    ``forward(image)`` returns ``[full, stride 8, stride 16]``, each (N, 2, h, w): channel 0 the left
     disparity, channel 1 the right disparity.
     """
 
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()
         self.config = config or NetworkConfig()
-        self.net = FlowNetMini(self.config.image_channels, 2, self.config.width, self.config.leaky_slope)
+        self.in_channels = self.config.image_channels * (2 if self.config.disparity_input == "stereo" else 1)
+        self.net = FlowNetMini(self.in_channels, 2, self.config.width, self.config.leaky_slope)
         fraction = self.config.disparity_init / self.config.max_disparity
         bias = float(torch.logit(torch.tensor(fraction)))
         for head in (self.net.predict4, self.net.predict3, self.net.predict2):

@@ -1,7 +1,8 @@
 """Export the two networks to ONNX (inference heads only: the full-resolution outputs).
 
 Graphs: ``flow``: inputs ``image0``, ``image1`` (N, C, H, W) float in [0, 1] -> ``flow`` (N, 2, H, W)
-pixels; ``disparity``: input ``image`` -> ``disparity`` (N, 2, H, W) pixels (left, right). The batch axis
+pixels; ``disparity``: input ``image`` (the left image, or left and right stacked on the channels for a
+``disparity_input="stereo"`` network) -> ``disparity`` (N, 2, H, W) pixels (left, right). The batch axis
 is dynamic; H x W is the network's ``input_size``. Each model carries ``model_id`` and the network
 config in its metadata. The TorchScript-based exporter is used (``dynamo=False``): it needs no
 ``onnxscript`` and handles these plain convolutional graphs exactly. The exported decoder has zero-padded
@@ -86,7 +87,8 @@ def export_onnx(networks: Networks, model_id: str = "") -> dict[str, bytes]:
     with torch.no_grad():
         return {
             "flow": _export(flow, (image, image.flip(-1)), ["image0", "image1"], "flow", meta),
-            "disparity": _export(disp, (image,), ["image"], "disparity", meta),
+            "disparity": _export(disp, (torch.rand(1, networks.disparity.in_channels, height, width),), ["image"],
+                                 "disparity", meta),
         }
 
 
