@@ -1,4 +1,4 @@
-"""``egomotion train``, ``egomotion model-info`` and ``egomotion export-onnx``."""
+"""``egomotion train``, ``train-recipe``, ``adapt``, ``ship-model``, ``model-info`` and ``export-onnx``."""
 from __future__ import annotations
 
 import argparse
@@ -37,17 +37,18 @@ def config_from_args(args: argparse.Namespace):
         device=args.device, amp=args.amp, workers=args.workers, threads=args.threads, log_every=args.log_every,
         image_every=args.image_every, checkpoint_every=args.checkpoint_every, resume=args.resume, init=args.init,
         tensorboard=not args.no_tensorboard, progress=not args.quiet, ransac_hypotheses=args.hypotheses,
-        ransac_threshold=args.threshold, loss=loss,
+        ransac_threshold=args.threshold, loss=loss, teacher=args.teacher, teacher_weight=args.teacher_weight,
+        photometric_from_step=args.photometric_from_step, disparity_input=args.disparity_input,
     )
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from ..data.kitti import DatasetError
-    from ..train.trainer import Trainer, close_distributed
+    from ..train.trainer import ResumeError, Trainer, close_distributed
 
     try:
         trainer = Trainer(config_from_args(args))
-    except DatasetError as exc:
+    except (DatasetError, ResumeError) as exc:
         raise UserError(str(exc)) from None
     try:
         if trainer.dist.main:
@@ -63,6 +64,64 @@ def cmd_train(args: argparse.Namespace) -> int:
         close_distributed()
     if trainer.dist.main:
         print(json.dumps({k: summary[k] for k in ("steps", "steps_per_s", "checkpoint", "model_id")}))
+    return 0
+
+
+def cmd_train_recipe(args: argparse.Namespace) -> int:
+    from ..data.kitti import DatasetError
+    from ..train.config import TrainConfig
+    from ..train.recipe import run_recipe
+    from ..train.splits import parse_sequences
+    from ..train.trainer import ResumeError
+
+    base = TrainConfig(data=list(args.data), out=args.out, sequences=parse_sequences(args.sequences), channels=1,
+                       disparity_input="stereo", seed=args.seed, threads=args.threads, tensorboard=False,
+                       progress=not args.quiet, log_every=50, checkpoint_every=250)
+    try:
+        result = run_recipe(base, time_limit_s=args.time_limit)
+    except (DatasetError, ResumeError) as exc:
+        raise UserError(str(exc)) from None
+    print(json.dumps(result))
+    if not result["finished"]:
+        print("time limit reached: run the same command again to continue", file=sys.stderr)
+    return 0
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    from ..data.kitti import DatasetError
+    from ..models.checkpoint import CheckpointError
+    from ..train.adapt import adapt
+
+    try:
+        result = adapt(args.data, args.sequence, args.out, args.minutes, init=args.init,
+                       teacher_weight=args.teacher_weight, threads=args.threads, seed=args.seed,
+                       progress=not args.quiet)
+    except (DatasetError, CheckpointError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    change = result.photometric_after / result.photometric_before - 1.0
+    print(f"photometric loss {result.photometric_before:.4f} -> {result.photometric_after:.4f} ({change:+.1%}) "
+          f"after {result.steps} steps in {result.seconds:.0f} s", file=sys.stderr)
+    print(f"wrote {result.checkpoint} (model_id {result.model_id}, from {result.initial_model_id}); "
+          f"use it with: egomotion run --frontend learned --checkpoint {result.checkpoint}", file=sys.stderr)
+    print(json.dumps(result.to_dict()))
+    return 0
+
+
+def cmd_ship_model(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from ..models.default_model import DEFAULT_MODEL_PATH
+
+    try:
+        ckpt = load_checkpoint(args.checkpoint, with_optimizer=False)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    out = args.out or DEFAULT_MODEL_PATH
+    record = {"shipped_from": ckpt.model_id, "source_step": ckpt.step, "recipe": ckpt.train.get("config", {})}
+    model_id = save_checkpoint(out, ckpt.networks, step=ckpt.step, train=record,
+                               dtype=None if args.fp32 else torch.float16)
+    print(json.dumps({"model_id": model_id, "path": str(out), "from": ckpt.model_id}))
     return 0
 
 
@@ -136,6 +195,14 @@ def register(parsers: CommandParsers) -> None:
     train.add_argument("--lambda2", type=float, default=0.05, help="smoothness weight (default 0.05)")
     train.add_argument("--hypotheses", type=int, default=100, help="RANSAC hypotheses per step (default 100)")
     train.add_argument("--threshold", type=float, default=1.0, help="RANSAC inlier threshold, px (default 1)")
+    train.add_argument("--teacher", action="store_true",
+                       help="also fit the classical front end's pseudo-labels (FB-checked DIS flow, SGBM disparity; "
+                            "no ground truth): the warm start that makes training converge on a CPU")
+    train.add_argument("--teacher-weight", type=float, default=1.0, help="weight of the pseudo-label loss (default 1)")
+    train.add_argument("--photometric-from-step", type=int, default=0,
+                       help="with --teacher: the pseudo-label loss alone before this step, then the paper's losses too")
+    train.add_argument("--disparity-input", default="left", choices=["left", "stereo"],
+                       help="a new model's disparity network sees the left image (the paper) or the stereo pair")
     train.add_argument("--no-augment", action="store_true", help="no photometric augmentation")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda, cuda:N")
@@ -151,6 +218,47 @@ def register(parsers: CommandParsers) -> None:
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--out", type=output_folder, required=True, help="output folder")
     train.set_defaults(func=cmd_train)
+
+    recipe = parsers.root.add_parser(
+        "train-recipe", help="train the default model's recipe (pseudo-label warm start, then the paper's losses)",
+        description="The stages that made the shipped model (egomotion/train/recipe.py, docs/training.md): "
+                    "OUT/<stage>/last.ckpt each; a rerun skips finished stages and resumes an unfinished one.")
+    recipe.add_argument("--data", action="append", required=True, metavar="ROOT", help="dataset root; repeatable")
+    recipe.add_argument("--sequences", default=None, help="comma-separated sequence names, or a file of names")
+    recipe.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="training time of this call at most; run again to continue")
+    recipe.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    recipe.add_argument("--seed", type=int, default=0)
+    recipe.add_argument("--quiet", action="store_true", help="no progress bar")
+    recipe.add_argument("--out", type=output_folder, required=True, help="output folder")
+    recipe.set_defaults(func=cmd_train_recipe)
+
+    adapt = parsers.root.add_parser(
+        "adapt", help="fine-tune the learned model on your own unlabelled stereo sequence (self-supervised)",
+        description="The paper's losses and RANSAC refinement losses on the sequence's own stereo pairs, from the "
+                    "shipped model (or --from), for --minutes of training; no ground truth is read. Writes "
+                    "OUT/model.ckpt (for egomotion run --checkpoint) and OUT/adapt.json, and prints the "
+                    "photometric loss before and after.")
+    adapt.add_argument("--data", required=True, metavar="ROOT", help="KITTI odometry layout root (ROOT/sequences/SS)")
+    adapt.add_argument("--sequence", required=True, help="the sequence to adapt to")
+    adapt.add_argument("--minutes", type=float, default=5.0, help="training minutes (default 5)")
+    adapt.add_argument("--from", dest="init", default=None, metavar="CKPT",
+                       help="the checkpoint to start from (default: the model shipped in the package)")
+    adapt.add_argument("--teacher-weight", type=float, default=0.1,
+                       help="weight of the classical front end's pseudo-labels beside the paper's losses "
+                            "(default 0.1, as the recipe's last stage; 0: the paper's losses alone)")
+    adapt.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    adapt.add_argument("--seed", type=int, default=0)
+    adapt.add_argument("--quiet", action="store_true", help="no progress bar")
+    adapt.add_argument("--out", type=output_folder, required=True, help="output folder")
+    adapt.set_defaults(func=cmd_adapt)
+
+    ship = parsers.root.add_parser(
+        "ship-model", help="write a checkpoint's weights (float16, no optimizer state) as the package's default model")
+    ship.add_argument("--checkpoint", required=True, help="the trained checkpoint (e.g. OUT/paper-448/last.ckpt)")
+    ship.add_argument("--out", default=None, help="where to write it (default: the package's default model file)")
+    ship.add_argument("--fp32", action="store_true", help="keep float32 weights")
+    ship.set_defaults(func=cmd_ship_model)
 
     info = parsers.root.add_parser("model-info", help="parameter counts and bottleneck of the networks (JSON)")
     info.add_argument("--checkpoint", default=None, help="describe this checkpoint's networks")

@@ -146,8 +146,10 @@ def _list_frames(folder: Path) -> dict[int, Path]:
     return frames
 
 
-def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto") -> KittiSequence:
-    """Open ``ROOT/sequences/SEQUENCE``; ``cameras`` is ``gray``, ``color`` or ``auto`` (gray if present)."""
+def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
+                        ground_truth: bool = True) -> KittiSequence:
+    """Open ``ROOT/sequences/SEQUENCE``; ``cameras`` is ``gray``, ``color`` or ``auto`` (gray if present).
+    ``ground_truth=False`` never opens the pose file (training and adaptation must not read it)."""
     root = Path(root)
     seq_dir = root / "sequences" / sequence
     if not seq_dir.is_dir():
@@ -180,7 +182,7 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto") 
         if all_times and indices[-1] < len(all_times):
             timestamps = [all_times[i] for i in indices]
 
-    gt = _ground_truth(root / "poses" / f"{sequence}.txt", indices)
+    gt = _ground_truth(root / "poses" / f"{sequence}.txt", indices) if ground_truth else None
     return KittiSequence(
         root, sequence, [left[i] for i in indices], [right[i] for i in indices], indices, camera,
         timestamps, gt, cameras,

@@ -18,8 +18,9 @@ the path through ``(v, w)`` (used by the tests to show that gradient exists).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 
 from ..camera import Camera
@@ -56,9 +57,21 @@ def camera_from_row(row: torch.Tensor, height: int, width: int) -> Camera:
     return Camera(fx, fy, cx, cy, b, width, height)
 
 
+def sample_seed(key: tuple[int, ...] | None, sample: int) -> int | None:
+    """The RANSAC seed of one sample: drawn from ``(*key, sample)``, e.g. ``(seed, step, rank)``, so each step
+    and sample gets its own subsample and triples, reproducibly; ``None`` keys give ``None`` (nondeterministic)."""
+    if key is None:
+        return None
+    return int(np.random.SeedSequence([*key, sample]).generate_state(1)[0])
+
+
 def ransac_inliers(flow: torch.Tensor, disparity: torch.Tensor, intrinsics: torch.Tensor,
-                   config: RansacConfig, min_inliers: int = MIN_INLIERS) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inlier masks (B, 1, H, W) bool and success flags (B,) from RANSAC on detached predictions."""
+                   config: RansacConfig, min_inliers: int = MIN_INLIERS,
+                   seed_key: tuple[int, ...] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inlier masks (B, 1, H, W) bool and success flags (B,) from RANSAC on detached predictions.
+
+    ``seed_key``: each sample's RANSAC seed comes from it and the sample's position (:func:`sample_seed`);
+    None keeps ``config.seed`` for every sample."""
     batch, _, height, width = flow.shape
     flow_cpu = flow.detach().float().cpu()
     disp_cpu = disparity.detach().float().cpu()
@@ -66,8 +79,9 @@ def ransac_inliers(flow: torch.Tensor, disparity: torch.Tensor, intrinsics: torc
     masks = torch.zeros(batch, 1, height, width, dtype=torch.bool)
     ok = torch.zeros(batch, dtype=torch.bool)
     for b in range(batch):
+        sample_config = config if seed_key is None else replace(config, seed=sample_seed(seed_key, b))
         result = ransac_motion_field(flow_cpu[b], disp_cpu[b, 0], camera_from_row(intrinsics[b], height, width),
-                                     valid=valid[b], config=config)
+                                     valid=valid[b], config=sample_config)
         if result.ok and int(result.num_inliers) >= min_inliers:
             masks[b, 0] = result.inlier_mask
             ok[b] = True
@@ -76,13 +90,15 @@ def ransac_inliers(flow: torch.Tensor, disparity: torch.Tensor, intrinsics: torc
 
 def refinement_loss(left0: torch.Tensor, right0: torch.Tensor, left1: torch.Tensor, flow: torch.Tensor,
                     disparity: torch.Tensor, intrinsics: torch.Tensor, ransac: RansacConfig,
-                    config: LossConfig, detach_refit: bool = False) -> RefinementOutput:
+                    config: LossConfig, detach_refit: bool = False,
+                    seed_key: tuple[int, ...] | None = None) -> RefinementOutput:
     """The two refinement losses for flow ``F_{0->1,l}`` (B, 2, H, W) and disparity ``D_{l,0}`` (B, 1, H, W).
 
     Images are (B, C, H, W) in [0, 1]; ``intrinsics`` (B, 5) ``[fx, fy, cx, cy, baseline]`` at H x W.
-    Samples where RANSAC fails contribute nothing (their mask is empty).
+    Samples where RANSAC fails contribute nothing (their mask is empty). ``seed_key``: see
+    :func:`ransac_inliers` (the trainer passes ``(seed, step, rank)``).
     """
-    inliers, ok = ransac_inliers(flow, disparity, intrinsics, ransac)
+    inliers, ok = ransac_inliers(flow, disparity, intrinsics, ransac, seed_key=seed_key)
     # The geometry runs in float32 even under autocast: the 6x6 solve and the motion field need it.
     with torch.autocast(device_type=flow.device.type, enabled=False):
         flow32, disp32, k = flow.float(), disparity.float(), intrinsics.float()

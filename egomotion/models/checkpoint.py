@@ -48,11 +48,15 @@ class Checkpoint:
     path: Path | None = None
 
 
-def _model_tensors(networks: Networks) -> dict[str, torch.Tensor]:
+def _model_tensors(networks: Networks, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+    """The networks' state tensors by checkpoint name; floating-point ones cast to ``dtype`` where given."""
     tensors = {}
     for prefix, module in networks.modules().items():
         for name, value in module.state_dict().items():
-            tensors[f"{prefix}.{name}"] = value.detach().to("cpu").contiguous()
+            value = value.detach().to("cpu")
+            if dtype is not None and value.is_floating_point():
+                value = value.to(dtype)
+            tensors[f"{prefix}.{name}"] = value.contiguous()
     return tensors
 
 
@@ -87,11 +91,15 @@ def _optimizer_tensors(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
 
 
 def save_checkpoint(path: str | Path, networks: Networks, *, step: int = 0, epoch: int = 0,
-                    optimizer: torch.optim.Optimizer | None = None, train: dict | None = None) -> str:
-    """Write a checkpoint atomically (temporary file then rename); returns its ``model_id``."""
+                    optimizer: torch.optim.Optimizer | None = None, train: dict | None = None,
+                    dtype: torch.dtype | None = None) -> str:
+    """Write a checkpoint atomically (temporary file then rename); returns its ``model_id``.
+
+    ``dtype`` (e.g. ``torch.float16``, for a shipped model half the size) stores the weights in that type; they
+    load back into float32 networks, and the ``model_id`` is that of the stored weights."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = _model_tensors(networks)
+    tensors = _model_tensors(networks, dtype)
     model_id = compute_model_id(tensors, networks.config)
     header = {"format": FORMAT, "model_id": model_id, "network": networks.config.to_dict(),
               "step": int(step), "epoch": int(epoch), "optimizer": None, "train": train or {}}

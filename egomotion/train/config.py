@@ -17,6 +17,10 @@ class TrainConfig(DictConfig):
     Length: ``steps`` if given, else ``epochs`` passes over the pairs. Phases: base losses only until
     ``refine_from_step`` (default: ``refine_from_epoch`` epochs, or the same 8/50 fraction of ``steps``),
     then base + refinement losses (unless ``refinement`` is False: the ablation).
+    Stages before the paper's (each off by default, each measured in docs/training.md): ``teacher`` adds a masked
+    loss towards the classical front end's pseudo-labels (:mod:`egomotion.train.teacher`; no ground truth), weighted
+    ``teacher_weight``; ``photometric_from_step`` trains on that loss alone before the paper's base losses start.
+    ``disparity_input`` builds a new model's disparity network on the left image (the paper) or on the stereo pair.
     Schedule: Adam at ``lr``, multiplied by ``lr_gamma`` at each fraction of the run in ``lr_decay_at``
     (Monodepth's halving at 30 and 40 of 50 epochs).
     """
@@ -60,4 +64,8 @@ class TrainConfig(DictConfig):
     ransac_hypotheses: int = 100
     ransac_threshold: float = 1.0
     ransac_max_points: int | None = 8192
+    teacher: bool = False
+    teacher_weight: float = 1.0
+    photometric_from_step: int = 0
+    disparity_input: str = "left"
     loss: LossConfig = field(default_factory=LossConfig)

@@ -61,10 +61,13 @@ class StereoPairDataset(Dataset):
     ``channels``: 3 (grey images replicated) or 1 (RGB converted to grey). ``resize``: ``"area"`` (the
     estimator's own resize when shrinking, so training sees what inference sees) or ``"bilinear"``
     (the paper's). Decoded, resized images are cached in memory up to ``cache_bytes`` (per process).
+    With ``teacher`` (:class:`~egomotion.train.teacher.TeacherLabels` of ``pairs``) each item also has the
+    classical front end's pseudo-labels (``teacher_flow``, ``teacher_flow_valid``, ``teacher_disparity``,
+    ``teacher_disparity_valid``).
     """
 
     def __init__(self, sources: list[StereoSource], pairs: list[Pair], size: tuple[int, int] = (448, 128),
-                 channels: int = 3, resize: str = "area", cache_bytes: int = 2 << 30) -> None:
+                 channels: int = 3, resize: str = "area", cache_bytes: int = 2 << 30, teacher=None) -> None:
         if not pairs:
             raise ValueError("no training pairs: every sequence is too short or excluded")
         if resize not in RESIZE_MODES:
@@ -72,6 +75,7 @@ class StereoPairDataset(Dataset):
         self.sources, self.pairs, self.size, self.channels = sources, pairs, tuple(size), channels
         self.interpolation = RESIZE_MODES[resize]
         self.cache_bytes = cache_bytes
+        self.teacher = teacher  # TeacherLabels of these pairs (egomotion.train.teacher), or None
         self._cache: dict[str, np.ndarray] = {}
         self._cached = 0
         width, height = self.size
@@ -111,12 +115,15 @@ class StereoPairDataset(Dataset):
         def tensor(path) -> torch.Tensor:
             return torch.from_numpy(self._image(path)).float().div_(255.0)
 
-        return {
+        item = {
             "left0": tensor(source.left[pair.i0]), "right0": tensor(source.right[pair.i0]),
             "left1": tensor(source.left[pair.i1]), "right1": tensor(source.right[pair.i1]),
             "intrinsics": self._intrinsics[pair.source].clone(),
             "index": torch.tensor([pair.source, source.frames[pair.i0], source.frames[pair.i1]]),
         }
+        if self.teacher is not None:
+            item.update(self.teacher.item(k))
+        return item
 
 
 class EpochBatchSampler(Sampler[list[int]]):

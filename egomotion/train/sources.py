@@ -57,7 +57,7 @@ def _odometry_sources(root: Path, sequences: list[str] | None, cameras: str) -> 
             if sequences is not None:
                 raise DatasetError(f"{seq_dir}: no right images (image_1 or image_3); stereo training needs both")
             continue  # a monocular extract when scanning everything: not usable, skip it
-        seq = open_kitti_sequence(root, name, cameras)
+        seq = open_kitti_sequence(root, name, cameras, ground_truth=False)  # no labels in training, ever
         sources.append(StereoSource(name, "odometry", list(seq.left_paths), list(seq.right_paths),
                                     list(seq.frame_indices), seq.camera))
     return sources

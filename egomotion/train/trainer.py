@@ -35,6 +35,10 @@ log = logging.getLogger(__name__)
 IMAGE_KEYS = ("left0", "right0", "left1", "right1")
 
 
+class ResumeError(ValueError):
+    """``resume`` was asked for but the output folder has no checkpoint to resume from."""
+
+
 @dataclass
 class DistInfo:
     rank: int = 0
@@ -114,7 +118,11 @@ class Trainer:
         # Networks (a resumed run's checkpoint decides the architecture).
         resume_path = self.out / "last.ckpt"
         self.resumed = None
-        if cfg.resume and resume_path.is_file():
+        if cfg.resume and not resume_path.is_file():
+            # starting fresh here would also truncate the log of the run the user meant to continue
+            raise ResumeError(f"--resume: {resume_path} not found, so there is nothing to continue; "
+                              "run without --resume to start a new training in that folder")
+        if cfg.resume:
             self.resumed = load_checkpoint(resume_path, map_location="cpu")
             networks = self.resumed.networks
         elif cfg.init:
@@ -122,15 +130,21 @@ class Trainer:
         else:
             channels = cfg.channels or (1 if all(_is_grey(s) for s in self.sources) else 3)
             torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts)
-            networks = Networks.build(NetworkConfig(image_channels=channels, input_size=tuple(cfg.size)))
+            networks = Networks.build(NetworkConfig(image_channels=channels, input_size=tuple(cfg.size),
+                                                    disparity_input=cfg.disparity_input))
         if tuple(networks.config.input_size) != tuple(cfg.size):
             networks.config.input_size = tuple(cfg.size)  # fully convolutional: record the new training size
         self.networks = networks.to(self.device)
         self.memory_format = torch.channels_last if cfg.channels_last else torch.contiguous_format
         for module in self.networks.modules().values():
             module.to(memory_format=self.memory_format)
+        teacher = None
+        if cfg.teacher:
+            from .teacher import compute_teacher_labels
+
+            teacher = compute_teacher_labels(self.sources, self.pairs, tuple(cfg.size))
         self.dataset = StereoPairDataset(self.sources, self.pairs, tuple(cfg.size), networks.config.image_channels,
-                                         cfg.resize)
+                                         cfg.resize, teacher=teacher)
 
         # Length and phases.
         self.steps_per_epoch = steps_per_epoch(len(self.pairs), cfg.batch_size, self.dist.world_size)
@@ -177,7 +191,17 @@ class Trainer:
         return self.cfg.lr * self.cfg.lr_gamma ** drops
 
     def refining(self, step: int) -> bool:
-        return step >= self.refine_start
+        return step >= self.refine_start and self.photometric(step)
+
+    def photometric(self, step: int) -> bool:
+        """Whether the paper's base losses are on at ``step`` (before ``photometric_from_step``: the teacher alone)."""
+        return not self.cfg.teacher or step >= self.cfg.photometric_from_step
+
+    def phase(self, step: int) -> str:
+        """``teacher``, ``base`` or ``refinement``: what the loss of ``step`` is made of."""
+        if not self.photometric(step):
+            return "teacher"
+        return "refinement" if self.refining(step) else "base"
 
     def compute_loss(self, batch: dict[str, torch.Tensor], refine: bool, step: int = 0,
                      keep_maps: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict]:
@@ -189,20 +213,37 @@ class Trainer:
         if self.cfg.augment and self.flow_model.training:
             generator = torch.Generator().manual_seed(self.cfg.seed * 7919 + step * 131 + self.dist.rank)
             inputs = StereoPairs(*photometric_augment(images, generator))
+        photometric = self.photometric(step)
+        stereo = self.networks.config.disparity_input == "stereo"
+        flow_inputs = inputs.flow_inputs()
+        disparity_inputs = inputs.disparity_inputs(stereo)
+        if not photometric:  # the teacher alone labels t0 -> t1 on the left camera: the first B of each
+            batch_size = pairs.left0.shape[0]
+            flow_inputs, disparity_inputs = flow_inputs[:batch_size], disparity_inputs[:batch_size]
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            flows = self.flow_model(inputs.flow_inputs().contiguous(memory_format=self.memory_format))
-            disps = self.disparity_model(inputs.disparity_inputs().contiguous(memory_format=self.memory_format))
+            flows = self.flow_model(flow_inputs.contiguous(memory_format=self.memory_format))
+            disps = self.disparity_model(disparity_inputs.contiguous(memory_format=self.memory_format))
         # The losses work on plain float32 NCHW (two-channel maps: the copy is cheap).
         flows = [f.float().contiguous() for f in flows]
         disps = [d.float().contiguous() for d in disps]
-        loss, scalars, maps = base_loss(pairs, flows, disps, self.cfg.loss, keep_maps)
+        loss, scalars, maps = flows[0].new_zeros(()), {}, {}
+        if photometric:
+            loss, scalars, maps = base_loss(pairs, flows, disps, self.cfg.loss, keep_maps)
+        if self.cfg.teacher:
+            from .teacher import teacher_loss
+
+            labels = {k: v.to(self.device) for k, v in batch.items() if k.startswith("teacher_")}
+            distill, distill_scalars = teacher_loss(flows, disps, labels, self.cfg.loss.scale_weights)
+            loss = loss + self.cfg.teacher_weight * distill
+            scalars.update(distill_scalars)
         extras: dict = {"maps": maps, "flow": flows[0].detach(), "disparity": disps[0].detach(), "refinement": None}
         if refine:
             from ..losses.refinement import refinement_loss
 
             batch_size = pairs.left0.shape[0]
             ref = refinement_loss(pairs.left0, pairs.right0, pairs.left1, flows[0][:batch_size],
-                                  disps[0][:batch_size, :1], intrinsics, self.ransac_config(), self.cfg.loss)
+                                  disps[0][:batch_size, :1], intrinsics, self.ransac_config(), self.cfg.loss,
+                                  seed_key=(self.cfg.seed, step, self.dist.rank))
             loss = loss + self.cfg.loss.refine_flow_weight * ref.flow_loss \
                 + self.cfg.loss.refine_disparity_weight * ref.disparity_loss
             scalars.update({
@@ -326,7 +367,7 @@ class Trainer:
                     means = self._reduce({k: sum(v) / len(v) for k, v in window.items()})
                     now = time.perf_counter()
                     record = {"step": self.step, "epoch": (self.step - 1) // self.steps_per_epoch,
-                              "phase": "refinement" if means.get("refinement", 0) > 0 else "base",
+                              "phase": self.phase(self.step - 1),
                               "steps_per_s": window_steps / max(now - window_start, 1e-9),
                               "elapsed_s": now - started, **means}
                     window, window_start, window_steps = {}, now, 0
@@ -337,7 +378,7 @@ class Trainer:
                         if writer is not None:
                             for k, v in means.items():
                                 writer.add_scalar(f"train/{k}", v, self.step)
-                        bar.set_postfix(loss=f"{record['loss']:.4f}", photo=f"{record['photometric']:.4f}",
+                        bar.set_postfix(loss=f"{record['loss']:.4f}", photo=f"{record.get('photometric', 0):.4f}",
                                         phase=record["phase"], refresh=False)
                 if want_images and main:
                     self._images(writer, extras, batch)

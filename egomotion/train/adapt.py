@@ -1,0 +1,96 @@
+"""Self-supervised adaptation: fine-tune a model on a user's own unlabelled stereo sequence.
+
+    egomotion adapt --data ROOT --sequence SS --out DIR [--minutes M] [--from CKPT]
+
+The paper's losses (photometric + SSIM, consistency, smoothness) with the RANSAC refinement losses, on the
+sequence's own stereo pairs, starting from the shipped model (or ``--from``), for ``M`` minutes of training; the
+classical front end's pseudo-labels stay in at the small weight of the recipe's last stage (``--teacher-weight 0``
+drops them). No ground truth is read, even where the sequence has one. Writes ``DIR/model.ckpt`` (weights only,
+for ``egomotion run --checkpoint``), ``DIR/adapt.json`` and the trainer's ``DIR/train/``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..losses.unsupervised import StereoPairs, base_loss
+from ..models.checkpoint import read_header, save_checkpoint
+from .config import TrainConfig
+
+ADAPT_LR = 1e-4  # the recipe's last stage: a fine-tune, not a new training
+ADAPT_BATCH = 4
+EVAL_PAIRS = 24  # pairs (evenly spaced over the sequence) on which the before/after photometric loss is measured
+
+
+@dataclass
+class AdaptResult:
+    """What :func:`adapt` did: the new checkpoint and the photometric loss before and after."""
+
+    checkpoint: str
+    model_id: str
+    initial_model_id: str
+    photometric_before: float
+    photometric_after: float
+    steps: int
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def mean_photometric(trainer, indices: list[int]) -> float:
+    """The base loss's full-resolution photometric term, averaged over the dataset items ``indices``, in eval mode
+    and without augmentation (the same pairs before and after, so the two figures compare)."""
+    trainer.flow_model.eval()
+    trainer.disparity_model.eval()
+    stereo = trainer.networks.config.disparity_input == "stereo"
+    values = []
+    with torch.no_grad():
+        for k in indices:
+            item = trainer.dataset[k]
+            pairs = StereoPairs(*(item[key][None].to(trainer.device) for key in ("left0", "right0", "left1", "right1")))
+            flows = trainer.flow_model(pairs.flow_inputs())
+            disps = trainer.disparity_model(pairs.disparity_inputs(stereo))
+            _, scalars, _ = base_loss(pairs, flows, disps, trainer.cfg.loss)
+            values.append(float(scalars["photometric"]))
+    return float(np.mean(values))
+
+
+def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init: str | Path | None = None,
+          teacher_weight: float = 0.1, threads: int | None = None, seed: int = 0, progress: bool = False) -> AdaptResult:
+    """Fine-tune ``init`` (default: the shipped model) on ``sequence`` under ``data`` for ``minutes``; see the
+    module docstring. Raises ``DatasetError`` for a missing sequence, ``CheckpointError`` for a bad ``init``."""
+    from ..models.default_model import default_checkpoint
+    from .trainer import Trainer
+
+    if minutes <= 0:
+        raise ValueError(f"--minutes must be positive, got {minutes:g}")
+    out = Path(out)
+    init = Path(init) if init is not None else default_checkpoint()
+    header = read_header(init)
+    size = tuple(header["network"]["input_size"])
+    config = TrainConfig(
+        data=[str(data)], out=str(out / "train"), sequences=[sequence], size=size, batch_size=ADAPT_BATCH,
+        steps=10 ** 9, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(), init=str(init),
+        teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0, seed=seed, threads=threads,
+        tensorboard=False, progress=progress, checkpoint_every=10 ** 9,
+    )
+    started = time.perf_counter()
+    trainer = Trainer(config)
+    indices = sorted({round(v) for v in np.linspace(0, len(trainer.dataset) - 1, EVAL_PAIRS)})
+    before = mean_photometric(trainer, indices)
+    summary = trainer.run()
+    after = mean_photometric(trainer, indices)
+    checkpoint = out / "model.ckpt"
+    model_id = save_checkpoint(checkpoint, trainer.networks, step=trainer.step,
+                               train={"adapted_from": header.get("model_id"), "sequence": sequence,
+                                      "minutes": minutes, "teacher_weight": teacher_weight})
+    result = AdaptResult(str(checkpoint), model_id, str(header.get("model_id")), before, after, summary["steps"],
+                         time.perf_counter() - started)
+    (out / "adapt.json").write_text(json.dumps(result.to_dict(), indent=2))
+    return result
