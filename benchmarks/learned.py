@@ -1,6 +1,8 @@
-"""Speed of the learned front end: a training step, each network's inference, the learned pipeline end to end.
+"""Speed of the learned front end: a training step, each network's inference, the learned pipeline end to end;
+with ``--eval``, its accuracy beside the classical front end instead (:mod:`benchmarks.learned_eval`).
 
     python -m benchmarks.learned [--repeats 10] [--threads N] [--frames 30]
+    python -m benchmarks.learned --eval [--checkpoint C] [--loco 06=C,...] [--ablation NAME=C ...]
 
 At 448x128 on real KITTI 06 frames:
 
@@ -163,7 +165,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--processes", type=int, default=default_processes(),
                         help="processes sharing the pipeline's pairs, as `egomotion run --processes` (default: one "
                              "per core up to 8, here %(default)s)")
+    parser.add_argument("--eval", action="store_true", help="accuracy instead of speed (benchmarks.learned_eval)")
+    from benchmarks.learned_eval import add_arguments, run_eval
+
+    add_arguments(parser)
     args = parser.parse_args(argv)
+    if args.eval:
+        run_eval(args)
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     data = Path(args.data_root) / "kitti_odom_06_stereo_f000-050"

@@ -26,9 +26,6 @@ from pathlib import Path
 import torch
 
 from benchmarks.common import SHARED_DATA, discover_stereo_clips, format_table, machine_description
-from egomotion.evaluation.odometry import DEFAULT_LENGTHS
-
-LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -42,6 +39,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--lr", type=float, default=1e-3,
                         help="Adam learning rate (default 1e-3: a short run; the trainer's own default is 1e-4)")
     parser.add_argument("--no-refinement", action="store_true")
+    parser.add_argument("--from", dest="init", default=None, metavar="CKPT",
+                        help="start from these weights ('default': the model shipped in the package); default: new ones")
     parser.add_argument("--eval-frames", type=int, default=None, help="frames per extract to evaluate (all)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -49,26 +48,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def evaluate(checkpoint: Path, clips, out: Path, max_frames: int | None) -> list[dict]:
-    """Both front ends on every clip through the real pipeline; returns one row per (clip, front end)."""
-    from egomotion.data.kitti import open_kitti_sequence
-    from egomotion.estimator import Estimator, EstimatorConfig
-    from egomotion.frontends import make_frontend
-    from egomotion.pipeline import run_sequence
+    """Both front ends on every clip through the real pipeline at 448x128 with the exact refinement; one row per
+    (clip, front end) (benchmarks.learned_eval's rows)."""
+    from benchmarks.learned_eval import odometry_row
 
-    rows = []
-    frontends = {"learned": make_frontend("learned", checkpoint=str(checkpoint)), "classical": make_frontend("classical")}
-    for clip in clips:
-        sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
-        for name, frontend in frontends.items():
-            result = run_sequence(sequence, Estimator(frontend, EstimatorConfig()), out / "eval" / clip.name / name,
-                                  lengths=LENGTHS, overlays=1, plots=True)
-            m = result.metrics or {}
-            rows.append({"clip": clip.name, "frontend": name, "frames": len(sequence),
-                         "t_rel_percent": m.get("t_rel_percent"), "r_rel_deg_per_100m": m.get("r_rel_deg_per_100m"),
-                         "ate_rmse_m": m.get("ate_rmse_m"), "no_estimate": sum(not x.ok for x in result.motions),
-                         "inlier_ratio": float(sum(x.inlier_ratio for x in result.motions) / max(len(result.motions), 1)),
-                         "fps": len(result.motions) / max(result.wall_s, 1e-9)})
-    return rows
+    return [odometry_row(clip, frontend, str(checkpoint) if frontend == "learned" else None, "448x128", False,
+                         out / "eval", max_frames)
+            for clip in clips for frontend in ("learned", "classical")]
 
 
 def beats_classical(rows: list[dict]) -> list[str]:
@@ -82,6 +68,15 @@ def beats_classical(rows: list[dict]) -> list[str]:
             if a["ate_rmse_m"] < b["ate_rmse_m"] and t_ok:
                 wins.append(clip)
     return wins
+
+
+def resolve_init(value: str | None) -> str | None:
+    """``--from``: a checkpoint path, ``default`` for the shipped model, or None (new weights)."""
+    if value == "default":
+        from egomotion.models.default_model import default_checkpoint
+
+        return str(default_checkpoint())
+    return value
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -111,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict:
                          out=str(out), size=size, batch_size=batch, steps=steps, time_limit_s=limit, lr=args.lr,
                          refinement=not args.no_refinement, device=str(device), log_every=max(1, steps // 40),
                          image_every=max(1, steps // 10), checkpoint_every=10 ** 9, progress=False,
-                         threads=args.threads)
+                         threads=args.threads, init=resolve_init(args.init))
     started = time.perf_counter()
     trainer = Trainer(config)
     summary = trainer.run()
@@ -120,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{' (time limit reached)' if summary['stopped_early'] else ''}")
     curve = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     print(format_table(["step", "phase", "loss", "photometric", "inliers"],
-                       [[r["step"], r["phase"], r["loss"], r["photometric"], r.get("inlier_fraction")] for r in curve]))
+                       [[r["step"], r["phase"], r["loss"], r.get("photometric"), r.get("inlier_fraction")] for r in curve]))
     print(f"checkpoint {summary['checkpoint']} (model_id {summary['model_id']})")
     sys.stdout.flush()
 

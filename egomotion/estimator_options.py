@@ -75,7 +75,8 @@ class EstimatorFields(StageThreads):
     have them, from this one definition."""
 
     frontend: Literal["classical", "learned"] = Field(default="classical", description="front end")
-    checkpoint: str | None = Field(default=None, description="learned front end weights (file path)")
+    checkpoint: str | None = Field(default=None, description="learned front end weights (file path; none: the model "
+                                                             "shipped in the package)")
     size: str = Field(default="448x128", description="processing size WIDTHxHEIGHT or 'native'")
     linear_only: bool = Field(default=False, description="the paper's pipeline: first-order motion field only (no "
                                                         "exact refinement, no motion prior)")
@@ -104,9 +105,13 @@ class EstimatorOptions(EstimatorFields):
     model_config = ConfigDict(extra="forbid")
 
     @model_validator(mode="after")
-    def _learned_needs_checkpoint(self) -> "EstimatorOptions":
+    def _learned_has_a_model(self) -> "EstimatorOptions":
         if self.frontend == "learned" and not self.checkpoint:
-            raise ValueError("checkpoint: the learned front end needs a checkpoint")
+            from .models.default_model import DEFAULT_MODEL_PATH
+
+            if not DEFAULT_MODEL_PATH.is_file():
+                raise ValueError(f"checkpoint: none named, and this installation has no default model "
+                                 f"({DEFAULT_MODEL_PATH} is missing)")
         return self
 
     @classmethod

@@ -49,11 +49,9 @@ def test_validation_errors_name_the_field(field, value, words):
         EstimatorOptions.from_fields({field: value})
 
 
-def test_unknown_option_and_learned_without_checkpoint_are_refused():
+def test_unknown_option_is_refused():
     with pytest.raises(ValidationError, match="sise"):
         EstimatorOptions(sise="448x128")
-    with pytest.raises(EstimatorOptionsError, match="checkpoint: the learned front end needs a checkpoint"):
-        EstimatorOptions.from_fields({"frontend": "learned"})
 
 
 def test_build_gives_the_configured_classical_estimator():

@@ -146,8 +146,6 @@ def test_errors_are_clear(checkpoint, frames, tmp_path):
     images, cam, _ = frames
     with pytest.raises(ValueError, match="runtime"):
         make_frontend("learned", checkpoint=str(checkpoint[0]), runtime="tensorrt")
-    with pytest.raises(ValueError, match="needs --checkpoint"):
-        make_frontend("learned")
     with pytest.raises(CheckpointError, match="not found"):
         make_frontend("learned", checkpoint=str(tmp_path / "nope.ckpt"))
     frontend = make_frontend("learned", checkpoint=str(checkpoint[0]), runtime="torch")

@@ -195,8 +195,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     from ..estimator_options import EstimatorOptions
     from ..report import ReportOptions, build_report
 
-    if args.frontend == "learned" and not args.checkpoint:
-        raise UserError("--frontend learned needs --checkpoint")
     if args.checkpoint_no_refinement and args.frontend != "learned":
         raise UserError("--checkpoint-no-refinement needs --frontend learned (it is the ablation's second model)")
     options = ReportOptions(

@@ -100,9 +100,6 @@ def _check_options(options: JobOptions, settings) -> None:
         parse_size(options.size)
     except ValueError as exc:
         raise ProblemError(422, str(exc), field="options.size", slug="validation") from None
-    if options.frontend == "learned" and not options.checkpoint:
-        raise ProblemError(422, "the learned front end needs options.checkpoint", field="options.checkpoint",
-                           slug="validation")
     try:
         resolve_checkpoint(options.checkpoint, settings)
     except ValueError as exc:
