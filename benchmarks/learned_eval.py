@@ -12,7 +12,7 @@ Sections (each a table, all of them in ``OUT/summary.json``):
   clip at 448x128, exact and linear, beside the same figures of the main model and of classical;
 * ablations: each ``--ablation NAME=CKPT`` on every clip at 448x128 with the exact refinement, and pooled;
 * dense accuracy: flow EPE / Fl (all ground-truth pixels) on Middlebury's "other" pairs, learned against DIS;
-  disparity EPE / D1 (error > 3 px and > 5 %) on the KITTI 2015 pair at the pipeline's 448x128 and on Middlebury
+  disparity EPE / D1 (error > 3 px and > 5 %) on the KITTI 2015 pair at the model's size (448x128) and on Middlebury
   Motorcycle at its own size, learned against SGBM (SGBM's holes filled from the nearest valid pixel, as the KITTI
   devkit does for sparse methods; its density printed beside).
 """
@@ -87,6 +87,11 @@ class DensePredictor:
 
     networks: object
 
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(width, height) the networks were trained at."""
+        return tuple(self.networks.config.input_size)
+
     @classmethod
     def load(cls, checkpoint: str | None) -> "DensePredictor":
         from egomotion.models.checkpoint import load_checkpoint
@@ -157,8 +162,9 @@ def middlebury_flow_rows(data_root: Path, predictor: DensePredictor) -> list[dic
 
 
 def disparity_rows(data_root: Path, predictor: DensePredictor) -> list[dict]:
-    """Disparity EPE / D1: the KITTI 2015 pair at 448x128 (the pipeline's size) and Middlebury Motorcycle at its
-    own size, learned against SGBM (holes filled from the nearest valid pixel; density beside)."""
+    """Disparity EPE / D1: the KITTI 2015 pair at the model's own input size (as the pipeline runs it: 448x128 for
+    the shipped model) and Middlebury Motorcycle at its own size, learned against SGBM at the same size (holes
+    filled from the nearest valid pixel; density beside)."""
     from egomotion.evaluation.depth import disparity_errors
     from egomotion.evaluation.flow import fill_invalid
     from egomotion.frontends.classical import ClassicalFrontend
@@ -170,7 +176,7 @@ def disparity_rows(data_root: Path, predictor: DensePredictor) -> list[dict]:
         raw = cv2.imread(str(kitti / "disp_occ_0" / "000046_10.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
         gt = np.where(raw > 0, raw / 256.0, 0.0).astype(np.float32)
         sets.append(("KITTI 2015 000046", read_image(kitti / "image_2" / "000046_10.png"),
-                     read_image(kitti / "image_3" / "000046_10.png"), gt, (448, 128)))
+                     read_image(kitti / "image_3" / "000046_10.png"), gt, predictor.input_size))
     moto = data_root / "middlebury2014_motorcycle_quarter"
     if moto.is_dir():
         left = read_image(moto / "motorcycle_left.png")
