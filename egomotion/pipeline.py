@@ -208,6 +208,7 @@ def write_results(
     config: dict,
     frontend: str,
     wall_s: float,
+    model_id: str = "",
     lengths: Sequence[float] | str = "auto",
     overlays: int = 3,
     plots: bool = True,
@@ -216,7 +217,8 @@ def write_results(
     """Write ``poses.txt``, ``motion.csv``, ``metrics.json`` (with ground truth), ``trajectory.png``
     and ``overlays`` inlier-mask overlays for the motions of ``sequence`` into ``out_dir``.
 
-    ``config`` and ``frontend`` describe the estimator (recorded in the metrics); ``wall_s`` is the
+    ``config``, ``frontend`` and ``model_id`` (the front end's weights or parameters) describe the estimator
+    (recorded in the metrics); ``wall_s`` is the
     time the motions took, for the frames/s figure. ``lengths``: t_rel segment lengths in metres, or ``auto`` /
     ``kitti`` / ``ours`` (``egomotion.evaluation.odometry.resolve_lengths``)."""
     from .evaluation.odometry import evaluate_odometry, resolve_lengths
@@ -241,6 +243,7 @@ def write_results(
         metrics["frames_per_second"] = len(motions) / wall_s if wall_s > 0 else None
         metrics["config"] = config
         metrics["frontend"] = frontend
+        metrics["model_id"] = model_id
         metrics.update(extra_metrics or {})
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         files["metrics.json"] = str(out / "metrics.json")
@@ -287,5 +290,6 @@ def run_sequence(
                                 keep_maps=kept.__contains__)
     wall = time.perf_counter() - started
     return write_results(sequence, motions, out_dir, config=estimator.config.describe(),
-                         frontend=estimator.frontend.name, wall_s=wall, lengths=lengths,
+                         frontend=estimator.frontend.name, model_id=estimator.frontend.model_id, wall_s=wall,
+                         lengths=lengths,
                          overlays=overlays, plots=plots)

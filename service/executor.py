@@ -178,8 +178,9 @@ class JobExecutor:
                 asked["lost"] = True
             elif answer:
                 asked["cancel"] = True
-            self.metrics.frames.inc()
-            self.metrics.frame_latency.observe(float(getattr(motion, "timings_ms", {}).get("total", 0.0)) / 1e3)
+            if motion is not None:  # an adaptation job reports seconds of training, not frames
+                self.metrics.frames.inc()
+                self.metrics.frame_latency.observe(float(getattr(motion, "timings_ms", {}).get("total", 0.0)) / 1e3)
 
         def should_cancel() -> bool:
             return cancel_event.is_set() or asked["cancel"] or asked["lost"] or self._stopping.is_set()

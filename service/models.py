@@ -14,10 +14,23 @@ TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"}
 SEQUENCE_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 
 
+MODEL_NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$"
+
+
 class JobOptions(BaseModel):
-    """How to estimate: the same settings as ``egomotion run`` (see ``egomotion run --help``)."""
+    """How to estimate: the same settings as ``egomotion run`` (see ``egomotion run --help``); or, with ``task``
+    ``adapt``, how to fine-tune the learned model on the sequence (``egomotion adapt``)."""
 
     model_config = ConfigDict(extra="forbid")
+
+    task: Literal["estimate", "adapt"] = Field(
+        default="estimate", description="estimate the trajectory, or adapt the learned model to the sequence "
+                                        "(self-supervised; its result a checkpoint in the models folder)")
+    adapt_minutes: float = Field(default=5.0, gt=0, le=240, description="adapt: training minutes")
+    model_name: str | None = Field(
+        default=None, pattern=MODEL_NAME_PATTERN,
+        description="adapt: the checkpoint's file name in the models folder, which later jobs name as "
+                    "options.checkpoint (default adapted-<job id>.ckpt); an existing name is refused")
 
     frontend: Literal["classical", "learned"] = "classical"
     checkpoint: str | None = Field(
@@ -67,6 +80,8 @@ class JobResults(BaseModel):
     files: list[str] = Field(default_factory=list)
     frames: list[int] = Field(default_factory=list, description="frame indices t served by /inliers and /depth")
     has_metrics: bool = False
+    model: str | None = Field(default=None, description="adapt: the checkpoint written to the models folder")
+    adaptation: dict | None = Field(default=None, description="adapt: photometric loss before/after, steps, model ids")
 
 
 class Job(BaseModel):

@@ -246,7 +246,8 @@ def run_sequence_on_ray(sequence, estimator_options: "EstimatorOptions", out_dir
                                       progress=progress, should_cancel=should_cancel, on_motion=on_motion,
                                       keep_maps=kept.__contains__)
     result = write_results(sequence, motions, out_dir, config=estimator.config.describe(),
-                           frontend=estimator.frontend.name, wall_s=time.perf_counter() - started,
+                           frontend=estimator.frontend.name, model_id=estimator.frontend.model_id,
+                           wall_s=time.perf_counter() - started,
                            lengths=lengths, overlays=overlays, extra_metrics={"ray": report})
     log.info("Ray run of %d pairs in %d chunks, overlap gap %s m", len(motions), len(report["chunks"]),
              report["overlap_max_translation_gap_m"])

@@ -74,11 +74,56 @@ def build_estimator(options: JobOptions, settings: ServiceSettings):
     return estimator_options(options, settings).build()
 
 
+def adapted_model_name(options: JobOptions, job_id: str) -> str:
+    """The file name an adaptation job writes into the models folder."""
+    return options.model_name or f"adapted-{job_id}.ckpt"
+
+
+def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions, settings: ServiceSettings,
+                  progress: ProgressFn, should_cancel: Callable[[], bool]) -> dict:
+    """An ``adapt`` job: ``egomotion adapt`` on the sequence, its checkpoint copied into the models folder under
+    :func:`adapted_model_name`. Progress counts seconds of training (``frames_done`` / ``frames_total``)."""
+    from egomotion.pipeline import Cancelled
+    from egomotion.train.adapt import adapt
+
+    if settings.models_dir is None:
+        raise ValueError("this server has no models folder (EGOMOTION_MODELS_DIR): an adaptation has nowhere to go")
+    paths = job_paths(settings, job_id)
+    shutil.rmtree(paths.output, ignore_errors=True)  # a restarted attempt starts clean
+    total = max(1, round(options.adapt_minutes * 60))
+    progress(0, total, None)
+    reported = {"seconds": 0}
+    cancelled = {"asked": False}
+
+    def should_stop(seconds: float) -> bool:
+        if int(seconds) > reported["seconds"]:
+            reported["seconds"] = min(int(seconds), total)
+            progress(reported["seconds"], total, None)
+        cancelled["asked"] = should_cancel()
+        return cancelled["asked"]
+
+    result = adapt(data_path, sequence_name, paths.output, options.adapt_minutes,
+                   init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop)
+    if cancelled["asked"]:
+        raise Cancelled(f"job {job_id} cancelled during adaptation")
+    name = adapted_model_name(options, job_id)
+    target = settings.models_dir / name
+    tmp = target.with_name(f".{name}.tmp")
+    shutil.copyfile(result.checkpoint, tmp)
+    tmp.replace(target)  # later jobs never see a half-written model
+    progress(total, total, None)
+    files = sorted(p.name for p in paths.output.iterdir() if p.is_file())
+    return {"files": files, "frames": [], "has_metrics": False, "model": name, "adaptation": result.to_dict()
+            | {"checkpoint": name}}
+
+
 def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions, settings: ServiceSettings,
             progress: ProgressFn, should_cancel: Callable[[], bool]) -> dict:
     """Run one job attempt from scratch; returns the ``results`` record (files, frames, has_metrics).
 
     Raises ``egomotion.pipeline.Cancelled`` when ``should_cancel`` answers True, or the pipeline's errors."""
+    if options.task == "adapt":
+        return run_adapt_job(job_id, data_path, sequence_name, options, settings, progress, should_cancel)
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
 

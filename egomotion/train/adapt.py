@@ -14,6 +14,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -62,9 +63,12 @@ def mean_photometric(trainer, indices: list[int]) -> float:
 
 
 def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init: str | Path | None = None,
-          teacher_weight: float = 0.1, threads: int | None = None, seed: int = 0, progress: bool = False) -> AdaptResult:
+          teacher_weight: float = 0.1, threads: int | None = None, seed: int = 0, progress: bool = False,
+          should_stop: Callable[[float], bool] | None = None) -> AdaptResult:
     """Fine-tune ``init`` (default: the shipped model) on ``sequence`` under ``data`` for ``minutes``; see the
-    module docstring. Raises ``DatasetError`` for a missing sequence, ``CheckpointError`` for a bad ``init``."""
+    module docstring. ``should_stop(seconds_trained)``, asked after every step, ends the training early when True
+    (the model so far is still written). Raises ``DatasetError`` for a missing sequence, ``CheckpointError`` for a
+    bad ``init``."""
     from ..models.default_model import default_checkpoint
     from .trainer import Trainer
 
@@ -84,7 +88,9 @@ def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init
     trainer = Trainer(config)
     indices = sorted({round(v) for v in np.linspace(0, len(trainer.dataset) - 1, EVAL_PAIRS)})
     before = mean_photometric(trainer, indices)
-    summary = trainer.run()
+    training_started = time.perf_counter()
+    stop = None if should_stop is None else (lambda _step: should_stop(time.perf_counter() - training_started))
+    summary = trainer.run(should_stop=stop)
     after = mean_photometric(trainer, indices)
     checkpoint = out / "model.ckpt"
     model_id = save_checkpoint(checkpoint, trainer.networks, step=trainer.step,

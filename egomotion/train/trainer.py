@@ -15,6 +15,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 import torch.distributed as dist
@@ -332,8 +333,11 @@ class Trainer:
         return bool(over.item())
 
     # ----------------------------------------------------------------- loop
-    def run(self) -> dict:
-        """Train to ``total_steps`` (continuing from a resumed step) and return a summary."""
+    def run(self, should_stop: Callable[[int], bool] | None = None) -> dict:
+        """Train to ``total_steps`` (continuing from a resumed step) and return a summary.
+
+        ``should_stop(step)``, asked after every step: True ends the run there, saved, as a time limit does
+        (a service job's progress report and cancel check)."""
         from tqdm import tqdm
 
         main = self.dist.main
@@ -361,7 +365,7 @@ class Trainer:
                 window_steps += 1
                 for k, v in scalars.items():
                     window.setdefault(k, []).append(v)
-                out_of_time = self._out_of_time(started)
+                out_of_time = self._out_of_time(started) or (should_stop is not None and bool(should_stop(self.step)))
                 last = self.step >= self.total_steps or out_of_time
                 if self.step % self.cfg.log_every == 0 or last or self.step == first_step + 1:
                     means = self._reduce({k: sum(v) / len(v) for k, v in window.items()})

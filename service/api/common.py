@@ -42,7 +42,8 @@ def job_model(job: JobRecord) -> Job:
     results = None
     if job.results is not None:
         results = JobResults(files=list(job.results.get("files", [])), frames=list(job.results.get("frames", [])),
-                             has_metrics=bool(job.results.get("has_metrics")))
+                             has_metrics=bool(job.results.get("has_metrics")), model=job.results.get("model"),
+                             adaptation=job.results.get("adaptation"))
     return Job(
         id=job.id, state=job.state, source=job.source, sequence=job.sequence, options=JobOptions(**job.options),
         created_at=created, updated_at=as_utc(job.updated_at), started_at=started, finished_at=finished,

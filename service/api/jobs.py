@@ -104,6 +104,13 @@ def _check_options(options: JobOptions, settings) -> None:
         resolve_checkpoint(options.checkpoint, settings)
     except ValueError as exc:
         raise ProblemError(422, str(exc), field="options.checkpoint", slug="validation") from None
+    if options.task == "adapt":
+        if settings.models_dir is None:
+            raise ProblemError(422, "this server has no models folder (EGOMOTION_MODELS_DIR): an adaptation has "
+                               "nowhere to write its model", field="options.task", slug="validation")
+        if options.model_name and (settings.models_dir / options.model_name).exists():
+            raise ProblemError(422, f"a model named {options.model_name!r} exists already", field="options.model_name",
+                               slug="validation")
 
 
 def _request_hash(*parts: Any) -> str:

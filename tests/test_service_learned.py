@@ -1,0 +1,78 @@
+"""The learned model in the batch service: an adaptation job writes a checkpoint into the models folder that a
+later job names; a learned job without a checkpoint uses the model shipped in the package."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from egomotion.models import NetworkConfig, Networks, load_checkpoint, save_checkpoint
+from egomotion.models.default_model import DEFAULT_MODEL_PATH
+from service_harness import ServiceProcess, wait_job
+
+TINY_MODEL = "tiny.ckpt"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    models = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    save_checkpoint(models / TINY_MODEL, Networks.build(NetworkConfig(image_channels=1, input_size=(112, 32),
+                                                                      disparity_input="stereo")))
+    service = ServiceProcess(tmp_path_factory.mktemp("service"), env={"EGOMOTION_MODELS_DIR": str(models)})
+    service.models = models
+    service.start()
+    yield service
+    service.stop()
+
+
+def _submit(client, options: dict):
+    return client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": options})
+
+
+def test_adaptation_job_writes_a_model_that_later_jobs_use(server) -> None:
+    with server.client() as client:
+        response = _submit(client, {"task": "adapt", "frontend": "learned", "checkpoint": TINY_MODEL,
+                                    "adapt_minutes": 0.1, "model_name": "ours-06.ckpt"})
+        assert response.status_code == 202, response.text
+        job = wait_job(client, response.json()["id"], timeout=300)
+        assert job["state"] == "succeeded", job.get("error")
+        results = job["results"]
+        assert results["model"] == "ours-06.ckpt" and "model.ckpt" in results["files"]
+        adaptation = results["adaptation"]
+        assert adaptation["steps"] >= 1 and adaptation["photometric_before"] > 0
+        adapted = load_checkpoint(server.models / "ours-06.ckpt")
+        assert adapted.model_id == adaptation["model_id"] != load_checkpoint(server.models / TINY_MODEL).model_id
+        # the same name twice is refused before anything runs
+        again = _submit(client, {"task": "adapt", "checkpoint": TINY_MODEL, "model_name": "ours-06.ckpt"})
+        assert again.status_code == 422 and "exists already" in again.text
+        # a later job names the adapted model
+        response = _submit(client, {"frontend": "learned", "checkpoint": "ours-06.ckpt", "size": "224x64",
+                                    "max_frames": 4})
+        job = wait_job(client, response.json()["id"], timeout=120)
+        assert job["state"] == "succeeded", job.get("error")
+        motion = client.get(f"/v1/jobs/{job['id']}/motion").json()
+        assert len(motion) == 3
+
+
+def test_adaptation_needs_a_models_folder(tmp_path) -> None:
+    service = ServiceProcess(tmp_path / "bare")
+    service.start()
+    try:
+        with service.client() as client:
+            response = _submit(client, {"task": "adapt"})
+            assert response.status_code == 422 and "models folder" in response.text
+    finally:
+        service.stop()
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="this checkout has no shipped model file")
+def test_learned_job_without_a_checkpoint_uses_the_shipped_model(server) -> None:
+    shipped = load_checkpoint(DEFAULT_MODEL_PATH, with_optimizer=False).model_id
+    with server.client() as client:
+        response = _submit(client, {"frontend": "learned", "max_frames": 4})
+        assert response.status_code == 202, response.text
+        job = wait_job(client, response.json()["id"], timeout=120)
+        assert job["state"] == "succeeded", job.get("error")
+        metrics = client.get(f"/v1/jobs/{job['id']}/files/metrics.json")
+        assert metrics.status_code == 200
+        assert shipped in metrics.text  # the model id is reported with the results, as for a named checkpoint
