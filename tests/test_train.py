@@ -218,12 +218,20 @@ def test_train_command_writes_log_checkpoint_and_tensorboard(tmp_path, shared_da
 
 
 def test_gpu_script_runs_on_cpu(tmp_path, shared_data, capsys):
+    from benchmarks.train_gpu import beats_classical
     from benchmarks.train_gpu import main as train_gpu
 
     result = train_gpu(["--steps", "2", "--size", "112x32", "--eval-frames", "3", "--threads", "1",
                         "--data-root", str(shared_data), "--out", str(tmp_path / "gpu")])
     text = capsys.readouterr().out
-    assert "steps/s" in text and "learned beats classical on" in text
+    # the verdict it prints is the one its own rows give (the clips where learned has the lower ATE)
+    verdict = next(line for line in text.splitlines() if line.startswith("learned beats classical on: "))
+    wins = beats_classical(result["evaluation"])
+    assert verdict.split(": ", 1)[1] == (", ".join(wins) if wins else "no extract")
+    assert result["beats_classical_on"] == wins
+    assert {r["model_id"] for r in result["evaluation"] if r["frontend"] == "learned"} == {result["model_id"]}
+    trained = [json.loads(line) for line in (tmp_path / "gpu" / "train_log.jsonl").read_text().splitlines()]
+    assert trained[-1]["step"] == 2 and all(r["loss"] > 0 for r in trained)
     assert result["steps"] == 2 and Path(result["checkpoint"]).is_file()
     clips = {r["clip"] for r in result["evaluation"]}
     assert {"kitti_odom_00_stereo_f000-099", "kitti_odom_06_stereo_f000-050"} <= clips

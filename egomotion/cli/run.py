@@ -111,8 +111,8 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
         raise UserError(f"no frame pair could be estimated (first reason: {reason}); output in {args.out}")
     failed = sum(not m.ok for m in result.motions)
     print(f"{len(result.motions)} frame pairs in {result.wall_s:.1f} s "
-          f"({len(result.motions) / max(result.wall_s, 1e-9):.1f} frames/s), {failed} without estimate",
-          file=sys.stderr)
+          f"({len(result.motions) / max(result.wall_s, 1e-9):.1f} frames/s), {failed} without estimate; "
+          f"{estimator.frontend.name} front end, model_id {estimator.frontend.model_id}", file=sys.stderr)
     for name, path in result.files.items():
         print(f"  wrote {path}", file=sys.stderr)
     return result.metrics
