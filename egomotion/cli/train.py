@@ -39,6 +39,7 @@ def config_from_args(args: argparse.Namespace):
         tensorboard=not args.no_tensorboard, progress=not args.quiet, ransac_hypotheses=args.hypotheses,
         ransac_threshold=args.threshold, loss=loss, teacher=args.teacher, teacher_weight=args.teacher_weight,
         photometric_from_step=args.photometric_from_step, disparity_input=args.disparity_input,
+        geometric_augment=args.geometric_augment, flow_sequences=parse_sequences(args.flow_sequences) or [],
     )
 
 
@@ -48,7 +49,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     try:
         trainer = Trainer(config_from_args(args))
-    except (DatasetError, ResumeError) as exc:
+    except (DatasetError, ResumeError, ValueError) as exc:  # the trainer's ValueErrors name a bad setting
         raise UserError(str(exc)) from None
     try:
         if trainer.dist.main:
@@ -75,11 +76,12 @@ def cmd_train_recipe(args: argparse.Namespace) -> int:
     from ..train.trainer import ResumeError
 
     base = TrainConfig(data=list(args.data), out=args.out, sequences=parse_sequences(args.sequences), channels=1,
+                       flow_sequences=parse_sequences(args.flow_sequences) or [],
                        disparity_input="stereo", seed=args.seed, threads=args.threads, tensorboard=False,
                        progress=not args.quiet, log_every=50, checkpoint_every=250)
     try:
         result = run_recipe(base, time_limit_s=args.time_limit)
-    except (DatasetError, ResumeError) as exc:
+    except (DatasetError, ResumeError, ValueError) as exc:
         raise UserError(str(exc)) from None
     print(json.dumps(result))
     if not result["finished"]:
@@ -201,6 +203,11 @@ def register(parsers: CommandParsers) -> None:
     train.add_argument("--teacher-weight", type=float, default=1.0, help="weight of the pseudo-label loss (default 1)")
     train.add_argument("--photometric-from-step", type=int, default=0,
                        help="with --teacher: the pseudo-label loss alone before this step, then the paper's losses too")
+    train.add_argument("--flow-sequences", default=None,
+                       help="left-only sequences (e.g. 07) whose temporal pairs train the flow network on the "
+                            "teacher's labels; teacher-only runs (--photometric-from-step = --steps)")
+    train.add_argument("--geometric-augment", action="store_true",
+                       help="teacher phase: random zoom-and-crop and mirrored flow pairs, labels moved with them")
     train.add_argument("--disparity-input", default="left", choices=["left", "stereo"],
                        help="a new model's disparity network sees the left image (the paper) or the stereo pair")
     train.add_argument("--no-augment", action="store_true", help="no photometric augmentation")
@@ -225,6 +232,8 @@ def register(parsers: CommandParsers) -> None:
                     "OUT/<stage>/last.ckpt each; a rerun skips finished stages and resumes an unfinished one.")
     recipe.add_argument("--data", action="append", required=True, metavar="ROOT", help="dataset root; repeatable")
     recipe.add_argument("--sequences", default=None, help="comma-separated sequence names, or a file of names")
+    recipe.add_argument("--flow-sequences", default=None,
+                        help="left-only sequences (e.g. 07) for the flow network in the teacher stages")
     recipe.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="training time of this call at most; run again to continue")
     recipe.add_argument("--threads", type=int, default=None, help="torch CPU threads")

@@ -1,8 +1,9 @@
-"""Photometric augmentation of the network inputs (the losses see the original images).
+"""Augmentation of the network inputs (the losses see the original images).
 
-Per sample, one random gamma, brightness and (RGB) per-channel colour gain are applied to all four images
-of the sample, so the stereo and temporal pairs stay photometrically consistent with each other;
-Monodepth's ranges.
+Photometric: per sample, one random gamma, brightness and (RGB) per-channel colour gain are applied to all four
+images of the sample, so the stereo and temporal pairs stay photometrically consistent with each other;
+Monodepth's ranges. Geometric (the teacher phase only, whose labels move with the images): a random zoom-and-crop
+and a mirrored flow pair (:func:`zoom_augment`), so that a few hundred frames look like more than they are.
 """
 from __future__ import annotations
 
@@ -37,3 +38,57 @@ def photometric_augment(images: list[torch.Tensor], generator: torch.Generator,
     gamma = (apply * gamma + (1 - apply)).to(device)
     gain = (apply * gain + (1 - apply)).to(device)
     return [(image.clamp_min(1e-6) ** gamma * gain).clamp(0.0, 1.0) for image in images]
+
+
+@dataclass
+class ZoomConfig:
+    """Random zoom-and-crop of the teacher phase: each sample is magnified by a factor in ``zoom`` about a random
+    point (as a longer lens would see it), flow and disparity labels scale with it; ``flip``: the probability
+    of mirroring a sample's flow pair (its flow label mirrored, u negated; the disparity input is left as it is,
+    since a mirrored stereo pair would need the right image's disparity)."""
+
+    zoom: tuple[float, float] = (1.0, 1.5)
+    flip: float = 0.5
+
+
+def _zoom_grids(batch: int, zoom: torch.Tensor, centre: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``grid_sample`` grids (B, H, W, 2) that read the window of 1/zoom of the image around ``centre``."""
+    ys = torch.linspace(-1.0, 1.0, height)
+    xs = torch.linspace(-1.0, 1.0, width)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    base = torch.stack((grid_x, grid_y), dim=-1)[None]  # (1, H, W, 2) in [-1, 1], align_corners=True
+    return base / zoom.view(batch, 1, 1, 1) + centre.view(batch, 1, 1, 2)
+
+
+def zoom_augment(flow_inputs: torch.Tensor, disparity_inputs: torch.Tensor, labels: dict[str, torch.Tensor],
+                 generator: torch.Generator, config: ZoomConfig | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """Zoomed (and partly mirrored) copies of the first-``B`` network inputs of the teacher phase and their
+    ``teacher_*`` labels (see :class:`ZoomConfig`). ``flow_inputs`` (B, 2C, H, W), ``disparity_inputs``
+    (B, C or 2C, H, W); the labels (B, 2 or 1, H, W) in pixels, with their ``*_valid`` masks."""
+    import torch.nn.functional as F
+
+    config = config or ZoomConfig()
+    batch, _, height, width = flow_inputs.shape
+    zoom = _uniform(generator, batch, *config.zoom)
+    # the window stays inside the image: its centre within 1 - 1/zoom of the middle (normalised units)
+    reach = 1.0 - 1.0 / zoom
+    centre = (torch.rand(batch, 2, generator=generator) * 2 - 1) * reach[:, None]
+    grid = _zoom_grids(batch, zoom, centre, height, width).to(flow_inputs.device)
+
+    def resample(x: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+        return F.grid_sample(x, grid, mode=mode, padding_mode="border", align_corners=True)
+
+    scale = zoom.view(batch, 1, 1, 1).to(flow_inputs.device)
+    flows, disparities = resample(flow_inputs), resample(disparity_inputs)
+    out = dict(labels)
+    for key in ("teacher_flow", "teacher_disparity"):
+        valid = resample(labels[f"{key}_valid"])
+        out[key] = resample(labels[key] * labels[f"{key}_valid"]) / valid.clamp_min(1e-6) * scale
+        out[f"{key}_valid"] = (valid > 0.999).float()  # only labels whose whole neighbourhood was labelled
+    flip = (torch.rand(batch, generator=generator) < config.flip).view(batch, 1, 1, 1).to(flow_inputs.device)
+    flows = torch.where(flip, flows.flip(-1), flows)
+    mirrored = out["teacher_flow"].flip(-1) * torch.tensor([-1.0, 1.0], device=flows.device).view(1, 2, 1, 1)
+    out["teacher_flow"] = torch.where(flip, mirrored, out["teacher_flow"])
+    out["teacher_flow_valid"] = torch.where(flip, out["teacher_flow_valid"].flip(-1), out["teacher_flow_valid"])
+    return flows, disparities, out

@@ -19,7 +19,9 @@ class TrainConfig(DictConfig):
     then base + refinement losses (unless ``refinement`` is False: the ablation).
     Stages before the paper's (each off by default, each measured in docs/training.md): ``teacher`` adds a masked
     loss towards the classical front end's pseudo-labels (:mod:`egomotion.train.teacher`; no ground truth), weighted
-    ``teacher_weight``; ``photometric_from_step`` trains on that loss alone before the paper's base losses start.
+    ``teacher_weight``; ``photometric_from_step`` trains on that loss alone before the paper's base losses start,
+    with ``geometric_augment`` zooming, cropping and mirroring those samples with their labels; ``flow_sequences``
+    adds left-only sequences (temporal pairs for the flow network) to such teacher-only runs.
     ``disparity_input`` builds a new model's disparity network on the left image (the paper) or on the stereo pair.
     Schedule: Adam at ``lr``, multiplied by ``lr_gamma`` at each fraction of the run in ``lr_decay_at``
     (Monodepth's halving at 30 and 40 of 50 epochs).
@@ -67,5 +69,7 @@ class TrainConfig(DictConfig):
     teacher: bool = False
     teacher_weight: float = 1.0
     photometric_from_step: int = 0
+    flow_sequences: list[str] = field(default_factory=list)  # left-only sequences for the flow network (teacher only)
+    geometric_augment: bool = False  # teacher phase: random zoom-and-crop and mirrored flow pairs (augment.zoom_augment)
     disparity_input: str = "left"
     loss: LossConfig = field(default_factory=LossConfig)

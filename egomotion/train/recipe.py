@@ -1,12 +1,15 @@
 """The default model's training recipe: stages that converge on two CPU cores, each resumable.
 
-    egomotion train-recipe --data ROOT [--data ROOT2 ...] --sequences 00,02,06 --out DIR [--time-limit S]
+    egomotion train-recipe --data ROOT [--data ROOT2 ...] --sequences 00,02,06 [--flow-sequences 07] --out DIR
+                           [--time-limit S]
 
 Stages (docs/training.md says why, with the ablation figures):
 
 1. ``teacher-224``: 224x64, the classical front end's pseudo-labels alone (:mod:`egomotion.train.teacher`), a
-   high learning rate: the networks learn to match in minutes at a quarter of the pixels;
-2. ``teacher-448``: 448x128, the same labels at the size the pipeline runs at, from stage 1's weights;
+   high learning rate: the networks learn to match in minutes at a quarter of the pixels; random zoom-and-crop
+   and mirrored flow pairs (``geometric_augment``) and left-only sequences for the flow network
+   (``--flow-sequences``) against memorising a few hundred frames;
+2. ``teacher-448``: 448x128, the same at the size the pipeline runs at, from stage 1's weights;
 3. ``paper-448``: 448x128, the paper's losses (photometric + SSIM, forward-backward consistency, edge-aware
    smoothness, out-of-image masks) with the RANSAC refinement losses from the first step, the pseudo-labels kept
    at a small weight so the photometric terms refine the flow without letting it drift.
@@ -56,6 +59,7 @@ def stage_config(stage: Stage, base: TrainConfig, out: Path, init: Path | None) 
         teacher=True, teacher_weight=stage.teacher_weight,
         photometric_from_step=stage.steps if stage.teacher_only else 0,
         refinement=stage.refinement and not stage.teacher_only, refine_from_step=0,
+        geometric_augment=stage.teacher_only, flow_sequences=list(base.flow_sequences) if stage.teacher_only else [],
         init=None if init is None else str(init), resume=(out / "last.ckpt").is_file(),
     )
 

@@ -32,6 +32,7 @@ class StereoSource:
     right: list[Path]
     frames: list[int]  # frame numbers (file indices), aligned with left/right
     camera: Camera  # at the images' native size
+    stereo: bool = True  # False: a left-only sequence for the flow network (``right`` repeats ``left``)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -91,6 +92,37 @@ def _raw_sources(root: Path, sequences: list[str] | None, cameras: str) -> list[
             camera = Camera.from_kitti_calib(calib, first.shape[1], first.shape[0], p_left, p_right)
             sources.append(StereoSource(drive.name, "raw", [left[i] for i in common], [right[i] for i in common],
                                         common, camera))
+    return sources
+
+
+def find_flow_sources(roots: list[str | Path], sequences: list[str]) -> list[StereoSource]:
+    """Left-only KITTI odometry sequences (``ROOT/sequences/SS/image_0`` or ``image_2`` + ``calib.txt``) for the
+    flow network's teacher phase: monocular extracts add temporal pairs where no right image exists. The sources
+    are marked ``stereo=False`` and their ``right`` list repeats ``left`` (the disparity network gets no label
+    from them). ``DatasetError`` when a named sequence is under no root."""
+    from ..data.kitti import _list_frames
+    from ..images import read_image
+
+    sources = []
+    for name in sequences:
+        for root in (Path(r) for r in roots):
+            seq_dir = root / "sequences" / name
+            folder = next((seq_dir / f for f in ("image_0", "image_2") if (seq_dir / f).is_dir()), None)
+            if folder is None or not (seq_dir / "calib.txt").is_file():
+                continue
+            frames = sorted(_list_frames(folder).items())
+            if len(frames) < 2:
+                raise DatasetError(f"{folder}: fewer than two frames")
+            first = read_image(frames[0][1])
+            rows = ("P0", "P1") if folder.name == "image_0" else ("P2", "P3")
+            camera = Camera.from_kitti_calib(seq_dir / "calib.txt", first.shape[1], first.shape[0], *rows)
+            paths = [p for _, p in frames]
+            sources.append(StereoSource(name, "odometry", paths, list(paths), [i for i, _ in frames], camera,
+                                        stereo=False))
+            break
+        else:
+            raise DatasetError(f"flow sequence {name} not found (sequences/{name}/image_0 or image_2 with calib.txt) "
+                               f"under {', '.join(str(r) for r in roots)}")
     return sources
 
 

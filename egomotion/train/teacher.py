@@ -3,8 +3,8 @@
 For every training pair ``(t0, t1)`` the classical estimator (SGBM disparity, DIS flow) runs at the training size
 exactly as ``egomotion run`` does: a first step gives the pair's motion, then the front end runs again guided by
 that motion (the estimator's motion prior, the most accurate flow it makes). What it keeps: the flow ``t0 -> t1``
-where the forward-backward check passed, and the left disparity at ``t0`` where SGBM's checks passed. No ground
-truth is read. The networks are then pulled towards these labels with a masked robust loss
+where the forward-backward check passed, and the left disparity at ``t0`` where SGBM's checks passed; a left-only
+sequence (``StereoSource.stereo`` False) gets unguided DIS flow and no disparity label. No ground truth is read. The networks are then pulled towards these labels with a masked robust loss
 (:func:`teacher_loss`) beside, or before, the paper's photometric losses: a small network on two CPU cores learns
 flow from the teacher in minutes where the photometric loss alone left it near zero flow (docs/training.md).
 """
@@ -72,6 +72,9 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
 
     for pair in pairs:
         source = sources[pair.source]
+        if not source.stereo:
+            _add_flow_only(labels, estimator.frontend, image(source.left[pair.i0]), image(source.left[pair.i1]), size)
+            continue
         left0, right0, left1 = image(source.left[pair.i0]), image(source.right[pair.i0]), image(source.left[pair.i1])
         motion = estimator.step(left0, right0, left1, source.camera)
         prior = motion.pose if motion.ok else None
@@ -89,6 +92,29 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
     log.info("teacher labels for %d pairs in %.1f s, coverage %s", len(pairs), time.perf_counter() - started,
              labels.coverage())
     return labels
+
+
+def _add_flow_only(labels: TeacherLabels, frontend, left0: np.ndarray, left1: np.ndarray,
+                   size: tuple[int, int]) -> None:
+    """A left-only pair's labels: DIS flow with its forward-backward check, unguided (no disparity to guide it
+    with), and no disparity label."""
+    from ..images import to_gray
+
+    grey = [_resized(to_gray(im), size) for im in (left0, left1)]
+    flow, valid = frontend.flow(grey[0], grey[1])
+    valid = valid & np.isfinite(flow).all(axis=2)
+    labels.flow.append(np.where(valid[..., None], flow, 0).astype(np.float16))
+    labels.flow_valid.append(valid)
+    labels.disparity.append(np.zeros(valid.shape, np.float16))
+    labels.disparity_valid.append(np.zeros(valid.shape, bool))
+
+
+def _resized(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    return cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
 
 
 def _pooled(label: torch.Tensor, valid: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:

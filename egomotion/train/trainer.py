@@ -26,10 +26,10 @@ from ..images import read_image
 from ..losses.unsupervised import StereoPairs, base_loss
 from ..models.checkpoint import load_checkpoint, save_checkpoint
 from ..models.networks import NetworkConfig, Networks, check_size
-from .augment import photometric_augment
+from .augment import photometric_augment, zoom_augment
 from .config import PAPER_EPOCHS, TrainConfig
 from .dataset import EpochBatchSampler, StereoPairDataset, build_pairs, steps_per_epoch
-from .sources import StereoSource, find_sources
+from .sources import StereoSource, find_flow_sources, find_sources
 from .splits import PAPER_EXCLUSION_FILES, read_exclusions
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,10 @@ class Trainer:
 
         # Data.
         self.sources = find_sources(cfg.data, cfg.sequences, cfg.cameras)
+        if cfg.flow_sequences:
+            if not cfg.teacher:
+                raise ValueError("flow_sequences (left-only) need the teacher: the paper's losses need stereo pairs")
+            self.sources += find_flow_sources(cfg.data, cfg.flow_sequences)
         files = list(cfg.exclude)
         if cfg.paper_exclusions and any(s.layout == "raw" for s in self.sources):
             files += [str(p) for p in PAPER_EXCLUSION_FILES if p.is_file()]
@@ -160,6 +164,9 @@ class Trainer:
             self.refine_start = cfg.refine_from_epoch * self.steps_per_epoch
         if not cfg.refinement:
             self.refine_start = math.inf
+        if cfg.flow_sequences and cfg.photometric_from_step < self.total_steps:
+            raise ValueError("flow_sequences (left-only) are for teacher-only runs: set photometric_from_step to the "
+                             "run's steps, the paper's losses need stereo pairs")
 
         params = list(self.networks.flow.parameters()) + list(self.networks.disparity.parameters())
         self.params = params
@@ -218,9 +225,13 @@ class Trainer:
         stereo = self.networks.config.disparity_input == "stereo"
         flow_inputs = inputs.flow_inputs()
         disparity_inputs = inputs.disparity_inputs(stereo)
+        labels = {k: v.to(self.device) for k, v in batch.items() if k.startswith("teacher_")}
         if not photometric:  # the teacher alone labels t0 -> t1 on the left camera: the first B of each
             batch_size = pairs.left0.shape[0]
             flow_inputs, disparity_inputs = flow_inputs[:batch_size], disparity_inputs[:batch_size]
+            if self.cfg.geometric_augment and self.flow_model.training:
+                generator = torch.Generator().manual_seed(self.cfg.seed * 104729 + step * 131 + self.dist.rank)
+                flow_inputs, disparity_inputs, labels = zoom_augment(flow_inputs, disparity_inputs, labels, generator)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             flows = self.flow_model(flow_inputs.contiguous(memory_format=self.memory_format))
             disps = self.disparity_model(disparity_inputs.contiguous(memory_format=self.memory_format))
@@ -233,7 +244,6 @@ class Trainer:
         if self.cfg.teacher:
             from .teacher import teacher_loss
 
-            labels = {k: v.to(self.device) for k, v in batch.items() if k.startswith("teacher_")}
             distill, distill_scalars = teacher_loss(flows, disps, labels, self.cfg.loss.scale_weights)
             loss = loss + self.cfg.teacher_weight * distill
             scalars.update(distill_scalars)
