@@ -200,6 +200,14 @@ class _InPlace:
         return future
 
 
+def rebased_ground_truth(sequence: KittiSequence) -> np.ndarray | None:
+    """The ground-truth poses ``(N, 4, 4)`` rebased so that the first frame is the identity, like the estimate
+    (what the metrics and the trajectory plot compare against); None without ground truth."""
+    if sequence.gt_poses is None:
+        return None
+    return np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
+
+
 def write_results(
     sequence: KittiSequence,
     motions: Sequence[Motion],
@@ -232,9 +240,9 @@ def write_results(
     write_motion_csv(out / "motion.csv", motions, sequence.frame_indices[0])
     files["poses.txt"], files["motion.csv"] = str(out / "poses.txt"), str(out / "motion.csv")
 
-    gt = None if sequence.gt_poses is None else np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
+    gt = rebased_ground_truth(sequence)
     metrics = None
-    if gt is not None:  # ground truth rebased so that its first frame is the identity, like ours
+    if gt is not None:
         metrics = evaluate_odometry(gt, poses, lengths=resolve_lengths(lengths, gt)).to_dict()
         metrics["frames"] = len(poses)
         metrics["no_estimate_frames"] = sum(not m.ok for m in motions)

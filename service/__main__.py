@@ -82,13 +82,13 @@ def settings_from_args(args: argparse.Namespace):
     return settings
 
 
-def serve_api(settings, extra_checks=None, on_shutdown=None) -> None:
+def serve_api(settings, extra_checks=None, on_shutdown=None, zenoh_session=None) -> None:
     """Run uvicorn with the app until interrupted (SIGINT / SIGTERM: running jobs go back to the queue)."""
     import uvicorn
 
     from .app import create_app
 
-    app = create_app(settings, extra_checks, on_shutdown)
+    app = create_app(settings, extra_checks, on_shutdown, zenoh_session)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
                             log_config=None, access_log=False, timeout_graceful_shutdown=30)
     uvicorn.Server(config).run()

@@ -1,7 +1,8 @@
 """The FastAPI application factory: API routers, problem errors, the store and the executor.
 
 ``create_app(settings)`` builds everything from one ``ServiceSettings``; the lifespan recovers interrupted
-jobs, then starts the executor, and stops it (jobs back to the queue) on shutdown.
+jobs, then starts the executor, and stops it (jobs back to the queue) on shutdown. The web dashboard
+(``service.dashboard``, ``/ui``) and the offline Swagger UI (``/docs``) are part of the same app.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from .executor import JobExecutor
 from .metrics import ServiceMetrics
 from .models import Check, JobCreate, Problem
 from .security import KeyRing
+from .sessions import SessionStore
 from .store import JobStore
 
 log = logging.getLogger(__name__)
@@ -54,6 +56,8 @@ class ServiceContext:
     metrics: ServiceMetrics
     keys: KeyRing
     extra_checks: dict[str, Callable[[], Check]]
+    sessions: SessionStore
+    live: Any = None  # the dashboard's VehicleMonitor under ``egomotion serve`` (a zenoh session), else None
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
@@ -86,10 +90,13 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
 
 
 def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], Check]] | None = None,
-               on_shutdown: Callable[[], None] | None = None) -> FastAPI:
+               on_shutdown: Callable[[], None] | None = None, zenoh_session: Any = None) -> FastAPI:
     """The service as an ASGI app (one process: it holds the executor). ``extra_checks`` join ``/readyz`` and
-    ``on_shutdown`` runs after the executor stopped (``egomotion serve``: its stream worker and router)."""
+    ``on_shutdown`` runs after the executor stopped (``egomotion serve``: its stream worker and router);
+    ``zenoh_session`` (``egomotion serve``'s) feeds the dashboard's live vehicles panel."""
     from .api import health, jobs, results
+    from .dashboard import install_dashboard
+    from .dashboard.live import VehicleMonitor
 
     results_dir = settings.resolved_results_dir
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -100,7 +107,7 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
     if not len(keys):
         log.warning("no API keys configured (EGOMOTION_API_KEYS): every authenticated request will get 401")
     context = ServiceContext(settings, store, JobExecutor(store, settings, metrics), metrics, keys,
-                             dict(extra_checks or {}))
+                             dict(extra_checks or {}), SessionStore(store.engine, settings.session_ttl_s))
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -113,16 +120,20 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
         if orphans:
             log.info("removed %d folder(s) of uploads that were never accepted", len(orphans))
         context.executor.start()
+        if zenoh_session is not None:
+            context.live = VehicleMonitor(zenoh_session).start()
         try:
             yield
         finally:
+            if context.live is not None:
+                context.live.close()  # before on_shutdown closes the session
             context.executor.stop()
             store.close()
             if on_shutdown is not None:
                 on_shutdown()
 
     app = FastAPI(
-        title="hybrid-egomotion batch service", version="1.0.0", lifespan=lifespan,
+        title="hybrid-egomotion batch service", version="1.0.0", lifespan=lifespan, docs_url=None, redoc_url=None,
         description="Stereo egomotion jobs on KITTI-layout sequences: submit, follow, fetch poses, masks and "
                     "metrics. Authenticate with `Authorization: Bearer <API key>`; errors are RFC 9457 problems.",
         responses={401: {"model": Problem, "description": "missing or unknown API key"}},
@@ -132,6 +143,7 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
     app.include_router(health.router)
     app.include_router(jobs.router)
     app.include_router(results.router)
+    install_dashboard(app)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
 
     @app.middleware("http")

@@ -33,6 +33,9 @@ class FrameStore:
     def overlay_path(self, frame: int) -> Path:
         return self.folder / f"inliers_{frame:06d}.png"
 
+    def depth_view_path(self, frame: int) -> Path:
+        return self.folder / f"depthview_{frame:06d}.png"
+
     def valid_path(self, frame: int) -> Path:
         return self.folder / f"valid_{frame:06d}.png"
 
@@ -82,6 +85,23 @@ class FrameStore:
             judged = judged_pixels(valid, self.load_depth(frame) if valid is None else None)
             tmp = path.with_name(path.stem + ".tmp.png")
             save_inlier_overlay(tmp, left_image, mask, judged)
+            tmp.replace(path)  # concurrent requests never serve a half-written file
+        return path
+
+    def depth_view(self, frame: int) -> Path:
+        """Frame ``frame``'s depth colour-mapped for viewing (``egomotion.evaluation.plots.colour_depth``), drawn
+        once, then cached."""
+        from egomotion.evaluation.plots import colour_depth
+
+        path = self.depth_view_path(frame)
+        if not path.is_file():
+            depth = self.load_depth(frame)
+            if depth is None:
+                raise FileNotFoundError(f"no depth for frame {frame}")
+            tmp = path.with_name(path.stem + ".tmp.png")
+            if not cv2.imwrite(str(tmp), cv2.cvtColor(colour_depth(depth), cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+                raise OSError(f"could not write {tmp}")
             tmp.replace(path)  # concurrent requests never serve a half-written file
         return path
 

@@ -26,6 +26,8 @@ class JobOptions(BaseModel):
     size: str = Field(default="448x128", pattern=r"^(native|[0-9]{2,5}x[0-9]{2,5})$",
                       description="processing size WIDTHxHEIGHT or 'native' (the server applies the CLI's rules)")
     linear_only: bool = Field(default=False, description="first-order motion field only (no exact refinement)")
+    motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
+                                                         "(false: egomotion run --no-motion-prior)")
     hypotheses: int = Field(default=100, ge=1, le=100000, description="RANSAC hypotheses")
     threshold: float = Field(default=1.0, gt=0, le=1000, description="RANSAC inlier threshold (px)")
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="RANSAC seed")

@@ -37,6 +37,11 @@ class JobPaths:
     def frames(self) -> FrameStore:
         return FrameStore(self.root / "frames")
 
+    @property
+    def metrics_file(self) -> Path:
+        """``metrics.json`` of a succeeded job (absent without ground truth)."""
+        return self.output / "metrics.json"
+
 
 def job_paths(settings: ServiceSettings, job_id: str) -> JobPaths:
     return JobPaths(settings.resolved_results_dir / job_id)

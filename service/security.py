@@ -1,6 +1,7 @@
-"""Bearer API keys: who is calling, and which jobs they may see.
+"""API keys: who is calling, and which jobs they may see.
 
-A job belongs to the key that made it (stored as a digest, never the key); admin keys see every job.
+A job belongs to the key that made it (stored as a digest, never the key); admin keys see every job. A caller
+is a Bearer key, or a dashboard session cookie opened with one (``service.sessions``): the same principal.
 """
 from __future__ import annotations
 
@@ -41,6 +42,13 @@ class KeyRing:
     def __len__(self) -> int:
         return len(self._digests)
 
+    def principal_of(self, owner: str) -> Principal | None:
+        """The principal of a key digest that is still configured (a dashboard session's), else None."""
+        for known, admin in self._digests.items():
+            if hmac.compare_digest(known, owner):
+                return Principal(owner=known, admin=admin)
+        return None
+
     def authenticate(self, authorization: str | None) -> Principal:
         """The principal of an ``Authorization: Bearer KEY`` header; 401 problem otherwise."""
         challenge = {"WWW-Authenticate": 'Bearer realm="egomotion"'}
@@ -61,6 +69,13 @@ class KeyRing:
 
 def require_principal(request: Request,
                       _declared: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)) -> Principal:
-    """FastAPI dependency: the authenticated caller."""
-    ring: KeyRing = request.app.state.service.keys
-    return ring.authenticate(request.headers.get("authorization"))
+    """FastAPI dependency: the authenticated caller, by ``Authorization: Bearer`` or, without that header, by the
+    dashboard's session cookie (then state-changing requests need its CSRF token)."""
+    from .sessions import CSRF_HEADER, SESSION_COOKIE, cookie_principal
+
+    ctx = request.app.state.service
+    authorization = request.headers.get("authorization")
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if authorization is None and cookie:
+        return cookie_principal(request.method, cookie, request.headers.get(CSRF_HEADER), ctx.sessions, ctx.keys)
+    return ctx.keys.authenticate(authorization)

@@ -77,7 +77,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             router.close()
 
         try:
-            serve_api(settings, extra_checks={"stream_worker": stream_worker_check}, on_shutdown=stop_stream)
+            serve_api(settings, extra_checks={"stream_worker": stream_worker_check}, on_shutdown=stop_stream,
+                      zenoh_session=router.session)  # the dashboard's live vehicles panel listens on it
         finally:
             stop_stream()
     if failure:
@@ -92,7 +93,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from service.models import JobOptions
 
     options = JobOptions(frontend=args.frontend, checkpoint=args.checkpoint, size=args.size,
-                         linear_only=args.linear_only, hypotheses=args.hypotheses, threshold=args.threshold,
+                         linear_only=args.linear_only, motion_prior=args.motion_prior, hypotheses=args.hypotheses, threshold=args.threshold,
                          seed=args.seed, max_frames=args.max_frames, lengths=parse_lengths(args.lengths))
     key = args.idempotency_key or uuid.uuid4().hex  # a retried submit (network error) never runs twice
     try:

@@ -127,3 +127,27 @@ def save_inlier_overlay(path: str | Path, image, mask, valid=None) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"could not write overlay PNG {path}")
     return path
+
+
+DEPTH_VIEW_MAX_M = 50.0  # colour-mapped depth: 0 m (red) to this (blue); farther is drawn as this
+
+
+def depth_colour_table() -> np.ndarray:
+    """``(256, 3)`` uint8 RGB: the colour of depth ``k / 255 * DEPTH_VIEW_MAX_M`` (turbo, reversed: near is red)."""
+    import cv2
+
+    ramp = np.arange(255, -1, -1, dtype=np.uint8).reshape(256, 1)
+    return cv2.cvtColor(cv2.applyColorMap(ramp, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB).reshape(256, 3)
+
+
+def colour_depth(depth, max_m: float = DEPTH_VIEW_MAX_M) -> np.ndarray:
+    """A depth map (metres HxW, 0 / NaN / inf = invalid) as RGB uint8 by :func:`depth_colour_table`,
+    clipped at ``max_m``; invalid pixels black."""
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"depth: expected a 2-D map, got shape {d.shape}")
+    valid = np.isfinite(d) & (d > 0)
+    index = np.clip(np.rint(np.where(valid, d, 0.0) / max_m * 255.0), 0, 255).astype(np.uint8)
+    rgb = depth_colour_table()[index]
+    rgb[~valid] = 0
+    return rgb

@@ -63,6 +63,11 @@ class ServiceSettings(EgomotionSettings):
 
     metrics_public: bool = Field(default=False, description="serve /metrics without an API key")
     save_frames: bool = Field(default=True, description="keep every frame's inlier mask and depth for the API")
+    session_ttl_s: float = Field(default=8 * 3600.0, gt=0, le=30 * 86400,
+                                 description="a dashboard sign-in lasts this long (the session cookie's expiry)")
+    session_cookie_secure: bool = Field(default=False,
+                                        description="mark the dashboard's session cookie Secure (set it when the "
+                                                    "service is reached over HTTPS)")
 
     @field_validator("api_keys", "admin_api_keys", mode="before")
     @classmethod

@@ -10,7 +10,7 @@ import shutil
 import time
 import uuid
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, AsyncIterator
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -349,32 +349,44 @@ async def job_events(job_id: str, request: Request,
     """One ``progress`` event (data: ``JobEvent`` JSON) on every change, ``done`` when the job is final."""
     ctx = context(request)
     await run_in_threadpool(visible_job, ctx, job_id, principal)
+    return event_stream_response(job_event_stream(ctx, request, [job_id]))
 
-    async def stream():
-        last: JobEvent | None = None
-        count = 0
-        opened = last_sent = time.monotonic()
-        while time.monotonic() - opened < SSE_MAX_S:
+
+async def job_event_stream(ctx: ServiceContext, request: Request, job_ids: list[str]) -> AsyncIterator[str]:
+    """Server-sent events of some jobs (already checked visible): a ``progress`` event (data: ``JobEvent``) on
+    every change of one, its ``done`` event once it is final; the stream ends when all are final (or gone)."""
+    last: dict[str, JobEvent] = {}
+    watching = list(dict.fromkeys(job_ids))
+    count = 0
+    opened = last_sent = time.monotonic()
+    while watching and time.monotonic() - opened < SSE_MAX_S:
+        for job_id in list(watching):
             job = await run_in_threadpool(ctx.store.get, job_id)
-            if job is None:
-                return
+            if job is None:  # purged meanwhile
+                watching.remove(job_id)
+                continue
             event = _event(job)
             final = job.state in TERMINAL_STATES
-            if event != last or final:
+            if event != last.get(job_id) or final:
                 count += 1
                 name = "done" if final else "progress"
                 yield f"id: {count}\nevent: {name}\ndata: {event.model_dump_json()}\n\n"
-                last, last_sent = event, time.monotonic()
+                last[job_id], last_sent = event, time.monotonic()
             if final:
-                return
-            if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
-                yield ": keep-alive\n\n"
-                last_sent = time.monotonic()
-            if await request.is_disconnected():
-                return
-            await asyncio.sleep(SSE_POLL_S)
+                watching.remove(job_id)
+        if not watching:
+            return
+        if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
+            yield ": keep-alive\n\n"
+            last_sent = time.monotonic()
+        if await request.is_disconnected():
+            return
+        await asyncio.sleep(SSE_POLL_S)
 
-    return StreamingResponse(stream(), media_type="text/event-stream",
+
+def event_stream_response(events: AsyncIterator[str]) -> StreamingResponse:
+    """Server-sent events, unbuffered by proxies."""
+    return StreamingResponse(events, media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from fastapi import APIRouter, Depends, Path as PathParam, Query, Request
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 
 from egomotion.pipeline import MOTION_CSV_FIELDS
 
@@ -82,8 +82,8 @@ def motion(job_id: str, request: Request, principal: Principal = Depends(require
 @router.get("/metrics", response_model=OdometryMetrics, summary="Odometry metrics (when ground truth came along)",
             responses=_PROBLEMS)
 def metrics(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
-    job, out = _finished(request, job_id, principal)
-    path = out / "metrics.json"
+    job, _out = _finished(request, job_id, principal)
+    path = job_paths(context(request).settings, job.id).metrics_file
     if not path.is_file():
         raise ProblemError(404, f"job {job.id} has no metrics: its sequence came without ground truth poses",
                            field="job_id", slug="no-ground-truth")
@@ -96,6 +96,33 @@ def metrics(job_id: str, request: Request, principal: Principal = Depends(requir
 def trajectory(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
     job, out = _finished(request, job_id, principal)
     return FileResponse(_output_file(out, "trajectory.png", job.id), media_type="image/png")
+
+
+def job_sequence(job: JobRecord):
+    """The job's input sequence (its frames only: ``max_frames`` applied); a 404 problem once it is gone."""
+    from egomotion.data.kitti import open_kitti_sequence
+
+    try:
+        return open_kitti_sequence(job.data_path, job.sequence).truncated(job.options.get("max_frames"))
+    except (ValueError, OSError) as exc:
+        raise ProblemError(404, f"the input of job {job.id} is no longer readable: {type(exc).__name__}",
+                           field="job_id", slug="input-gone") from None
+
+
+@router.get("/ground-truth", response_class=PlainTextResponse,
+            summary="Ground-truth poses of the job's frames, KITTI format, rebased to start at the identity",
+            responses={200: {"content": {"text/plain": {}}}, **_PROBLEMS})
+def ground_truth(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> Response:
+    """What the metrics and the trajectory plot compare the estimate with (any state: it is input, not result)."""
+    from egomotion.pipeline import rebased_ground_truth
+    from egomotion.poses import format_kitti_pose
+
+    job = visible_job(context(request), job_id, principal)
+    gt = rebased_ground_truth(job_sequence(job))
+    if gt is None:
+        raise ProblemError(404, f"job {job.id} has no ground truth: its sequence came without poses",
+                           field="job_id", slug="no-ground-truth")
+    return Response("".join(format_kitti_pose(p) + "\n" for p in gt), media_type="text/plain; charset=utf-8")
 
 
 def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
@@ -114,16 +141,13 @@ def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
 def inliers(job_id: str, request: Request, frame: int = FrameIndex,
             principal: Principal = Depends(require_principal)) -> FileResponse:
     """Green: RANSAC inliers, red: outliers (drawn by the same function as ``egomotion run``'s overlays)."""
-    from egomotion.data.kitti import open_kitti_sequence
-
     job, paths = _frame_job(request, job_id, principal, frame)
     written = paths.output / f"inliers_{frame:06d}.png"  # one of the run's own overlays
     if written.is_file():
         return FileResponse(written, media_type="image/png")
+    sequence = job_sequence(job)
     try:
-        sequence = open_kitti_sequence(job.data_path, job.sequence)
-        position = sequence.frame_indices.index(frame)
-        left = sequence.frame(position).left
+        left = sequence.frame(sequence.frame_indices.index(frame)).left
     except (ValueError, OSError) as exc:
         raise ProblemError(404, f"the input of job {job.id} is no longer readable: {type(exc).__name__}",
                            field="job_id", slug="input-gone") from None

@@ -1,0 +1,82 @@
+// New job: submit to POST /v1/jobs (upload or server path) and show the API's validation errors by their field.
+"use strict";
+(function () {
+  const { api, problem } = window.egomotion;
+  const form = document.querySelector("[data-new-job]");
+  const status = form.querySelector("[data-status]");
+  const button = form.querySelector("[data-submit]");
+
+  function source() {
+    const checked = form.querySelector('input[name="source"]:checked');
+    return checked ? checked.value : "upload";
+  }
+  function showSource() {
+    form.querySelectorAll("[data-source]").forEach((el) => { el.hidden = el.dataset.source !== source(); });
+  }
+  form.querySelectorAll('input[name="source"]').forEach((el) => el.addEventListener("change", showSource));
+  showSource();
+
+  function clearErrors() {
+    form.querySelectorAll("[data-error-for]").forEach((el) => { el.hidden = true; el.textContent = ""; });
+    form.querySelectorAll("[aria-invalid]").forEach((el) => el.removeAttribute("aria-invalid"));
+  }
+  function showError(field, message) {
+    // a field the form has a place for, else the box at the top ("options" as a whole goes there too)
+    if (source() === "path" && (field === "sequence" || field === "path")) field = "path";
+    const slot = form.querySelector(`[data-error-for="${CSS.escape(field || "*")}"]`) || form.querySelector('[data-error-for="*"]');
+    slot.textContent = slot.textContent ? `${slot.textContent}; ${message}` : message;
+    slot.hidden = false;
+    const input = slot.id ? form.querySelector(`[aria-describedby~="${slot.id}"]`) : null;
+    if (input) input.setAttribute("aria-invalid", "true");
+  }
+
+  function options() {
+    const value = (name) => form.elements[name].value.trim();
+    const chosen = { frontend: value("frontend"), size: value("size"), motion_prior: form.elements.motion_prior.checked };
+    if (value("checkpoint")) chosen.checkpoint = value("checkpoint");
+    if (value("max_frames")) {
+      const n = Number(value("max_frames"));
+      chosen.max_frames = Number.isInteger(n) ? n : value("max_frames"); // the API says what is wrong with it
+    }
+    return chosen;
+  }
+
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    clearErrors();
+    let request;
+    if (source() === "upload") {
+      const file = form.elements.archive.files[0];
+      if (!file) { showError("archive", "choose an archive to upload"); return; }
+      const body = new FormData();
+      body.append("archive", file);
+      if (form.elements.sequence.value.trim()) body.append("sequence", form.elements.sequence.value.trim());
+      body.append("options", JSON.stringify(options()));
+      request = { method: "POST", body };
+    } else {
+      const [path, sequence] = form.elements.server_sequence.value.split("|");
+      request = { method: "POST", headers: { "Content-Type": "application/json" },
+                  body: JSON.stringify({ path, sequence, options: options() }) };
+    }
+    button.disabled = true;
+    status.textContent = "Submitting…";
+    try {
+      const response = await api("/v1/jobs", request);
+      if (response.status === 202) {
+        const job = await response.json();
+        status.textContent = "Queued.";
+        window.location.assign(`/ui/jobs/${job.id}`);
+        return;
+      }
+      const p = await problem(response);
+      const errors = p.errors && p.errors.length ? p.errors : [{ field: p.field, message: p.detail || p.title }];
+      errors.forEach((e) => showError(e.field, e.message));
+      status.textContent = `Refused: ${p.title || response.status}`;
+    } catch (e) {
+      showError("*", `the server could not be reached: ${e}`);
+      status.textContent = "";
+    } finally {
+      button.disabled = false;
+    }
+  });
+})();
