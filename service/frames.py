@@ -9,7 +9,9 @@ on request by the same ``save_inlier_overlay`` as ``egomotion run`` and cached b
 from __future__ import annotations
 
 import re
+import uuid
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -76,37 +78,46 @@ class FrameStore:
         from egomotion.evaluation.plots import save_inlier_overlay
         from egomotion.motion import judged_pixels
 
-        path = self.overlay_path(frame)
-        if not path.is_file():
+        def draw(tmp: Path) -> None:
             mask = self.load_mask(frame)
             if mask is None:
                 raise FileNotFoundError(f"no inlier mask for frame {frame}")
             valid = self.load_valid(frame)
-            judged = judged_pixels(valid, self.load_depth(frame) if valid is None else None)
-            tmp = path.with_name(path.stem + ".tmp.png")
-            save_inlier_overlay(tmp, left_image, mask, judged)
-            tmp.replace(path)  # concurrent requests never serve a half-written file
-        return path
+            save_inlier_overlay(tmp, left_image, mask, judged_pixels(valid, self.load_depth(frame) if valid is None
+                                                                     else None))
+
+        return _drawn_once(self.overlay_path(frame), draw)
 
     def depth_view(self, frame: int) -> Path:
         """Frame ``frame``'s depth colour-mapped for viewing (``egomotion.evaluation.plots.colour_depth``), drawn
         once, then cached."""
         from egomotion.evaluation.plots import colour_depth
 
-        path = self.depth_view_path(frame)
-        if not path.is_file():
+        def draw(tmp: Path) -> None:
             depth = self.load_depth(frame)
             if depth is None:
                 raise FileNotFoundError(f"no depth for frame {frame}")
-            tmp = path.with_name(path.stem + ".tmp.png")
             if not cv2.imwrite(str(tmp), cv2.cvtColor(colour_depth(depth), cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_PNG_COMPRESSION, 1]):
                 raise OSError(f"could not write {tmp}")
-            tmp.replace(path)  # concurrent requests never serve a half-written file
-        return path
+
+        return _drawn_once(self.depth_view_path(frame), draw)
 
     def size_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.folder.iterdir()) if self.folder.is_dir() else 0
+
+
+def _drawn_once(path: Path, draw: Callable[[Path], None]) -> Path:
+    """``path``, drawn by ``draw(tmp)`` into a temporary file of its own (concurrent requests each draw their own,
+    and the last rename wins: none ever serves or removes a half-written file) unless it exists already."""
+    if not path.is_file():
+        tmp = path.with_name(f"{path.stem}.{uuid.uuid4().hex}.tmp.png")
+        try:
+            draw(tmp)
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
+    return path
 
 
 def _write_bilevel(path: Path, mask: np.ndarray) -> None:

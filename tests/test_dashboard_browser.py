@@ -1,0 +1,229 @@
+"""The dashboard end to end in a real headless Chromium (Debian's ``chromium``, driven by Playwright for Python).
+
+One browser session does what a user does: a wrong key is refused, signing in, submitting the bundled sample
+through the form, watching its progress reach the end on the jobs list without a reload, the job page (t_rel
+equal to ``metrics.json``, a drawn trajectory, the frame viewer moved by keyboard to a frame with another
+overlay), cancelling and deleting a job after confirming, a CSRF attempt refused, signing out. With
+``EGOMOTION_SCREENSHOTS=DIR`` it also saves the screenshots of ``docs/images`` there.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from service_harness import FAST, USER_KEY, ServiceProcess, wait_job
+
+CHROMIUM = os.environ.get("EGOMOTION_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+if CHROMIUM is None:
+    pytest.skip("no Chromium here (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
+
+SCREENSHOTS = os.environ.get("EGOMOTION_SCREENSHOTS")
+DESKTOP, PHONE = {"width": 1280, "height": 800}, {"width": 390, "height": 844}
+TIMEOUT_MS = 60_000
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    service = ServiceProcess(tmp_path_factory.mktemp("dashboard-browser"))
+    service.start()
+    yield service
+    service.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as playwright:
+        try:
+            chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        except Exception as exc:  # a broken install: say so rather than fail every test
+            pytest.skip(f"Chromium at {CHROMIUM} does not start: {exc}")
+        yield chromium
+        chromium.close()
+
+
+def _shot(page, name: str) -> None:
+    if SCREENSHOTS:
+        Path(SCREENSHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(SCREENSHOTS) / name), full_page=False)
+
+
+def _until(page, script: str, timeout_s: float = TIMEOUT_MS / 1000) -> None:
+    """Poll ``script`` (a JavaScript function) until it returns something truthy. Not Playwright's own
+    wait-for-function: its in-page polling evaluates strings, which the dashboard's Content-Security-Policy
+    (rightly) forbids."""
+    deadline = time.monotonic() + timeout_s
+    while not page.evaluate(script):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {script}")
+        time.sleep(0.1)
+
+
+def _image_digest(page, selector: str) -> str:
+    """SHA-256 of the bytes behind an ``<img>`` as the page fetched them (with its cookie)."""
+    data = page.evaluate("""async (sel) => {
+        const response = await fetch(document.querySelector(sel).src, {credentials: "same-origin"});
+        return Array.from(new Uint8Array(await response.arrayBuffer()));
+    }""", selector)
+    return hashlib.sha256(bytes(data)).hexdigest()
+
+
+def test_dashboard_end_to_end(server, browser) -> None:
+    context = browser.new_context(viewport=DESKTOP)
+    context.set_default_timeout(TIMEOUT_MS)
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.on("response", lambda r: errors.append(f"{r.status} {r.request.method} {r.url}") if r.status >= 500 else None)
+    expected = re.compile(r"status of (401|403|422) ")  # the refusals this test provokes on purpose
+    page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" and not expected.search(msg.text)
+            else None)
+
+    # nothing without signing in; a wrong key is refused with a message
+    page.goto(f"{server.url}/ui/jobs")
+    assert page.url.startswith(f"{server.url}/ui/login")
+    page.fill('input[name="api_key"]', "not-a-key")
+    page.click('button[type="submit"]')
+    assert "Unknown API key" in page.locator('[role="alert"]').inner_text()
+    assert not [c for c in context.cookies() if c["name"] == "egomotion_session"]
+    page.fill('input[name="api_key"]', USER_KEY)
+    page.click('button[type="submit"]')
+    page.wait_for_url(f"{server.url}/ui/jobs")
+    session = next(c for c in context.cookies() if c["name"] == "egomotion_session")
+    assert session["httpOnly"] and session["sameSite"] == "Strict" and session["expires"] > 0
+    assert page.evaluate("document.cookie") == ""  # HttpOnly: scripts cannot read it
+
+    # a wrong option is answered by the API's validation, next to its field
+    page.goto(f"{server.url}/ui/jobs/new")
+    page.check("#source-path")
+    page.select_option("#server-sequence", "kitti|06")
+    page.fill("#size", "huge")
+    page.click("[data-submit]")
+    size_error = page.locator('[data-error-for="options.size"]')
+    size_error.wait_for(state="visible")
+    assert "size" in size_error.inner_text().lower() or "match" in size_error.inner_text().lower()
+    assert page.get_attribute("#size", "aria-invalid") == "true"
+
+    # submit the bundled sample through the form
+    page.fill("#size", FAST["size"])
+    page.click("[data-submit]")
+    page.wait_for_url(re.compile(r".*/ui/jobs/[0-9a-f]{32}$"))
+    job_id = page.url.rsplit("/", 1)[1]
+
+    # the jobs list follows its progress to the end without a reload
+    page.goto(f"{server.url}/ui/jobs")
+    page.evaluate("window.__not_reloaded = true")
+    row = page.locator(f'tr[data-job-id="{job_id}"]')
+    row.locator('[data-field="state"]').filter(has_text="succeeded").wait_for()
+    assert page.evaluate("window.__not_reloaded") is True
+    progress = row.locator('[data-field="progress"]')
+    total = int(progress.get_attribute("max"))
+    assert total == 50 and page.evaluate("(el) => el.value", progress.element_handle()) == total
+    assert row.locator('[data-field="frames"]').inner_text() == f"{total} / {total}"
+    assert row.locator('[data-field="t_rel"]').inner_text() not in ("", "—")
+
+    # the job page: t_rel as in metrics.json, a drawn trajectory, the frame viewer
+    with server.client(USER_KEY) as api:
+        metrics = api.get(f"/v1/jobs/{job_id}/metrics").json()
+    page.goto(f"{server.url}/ui/jobs/{job_id}")
+    shown = page.locator('[data-metric="t_rel"]').inner_text()
+    assert shown == f"{metrics['t_rel_percent']:.3f}"
+    assert page.locator('[data-metric="ate"]').inner_text() == f"{metrics['ate_rmse_m']:.3f}"
+    trajectory = page.locator('[data-plot="trajectory"]')
+    _until(page, "() => document.querySelector('[data-plot=\"trajectory\"]').dataset.points > 0")
+    assert int(trajectory.get_attribute("data-points")) == total + 1
+    assert int(trajectory.get_attribute("data-gt-points")) == total + 1
+    drawn = page.evaluate("""() => {
+        const c = document.querySelector('[data-plot="trajectory"] canvas');
+        const px = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let coloured = 0;
+        for (let i = 0; i < px.length; i += 4) if (px[i + 3] > 0 && !(px[i] > 240 && px[i+1] > 240 && px[i+2] > 240)) coloured++;
+        return coloured;
+    }""")
+    assert drawn > 200  # lines, not an empty canvas
+    box = trajectory.locator(".u-over").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    for plot in ("inlier_ratio", "speed", "yaw_rate", "timings"):
+        assert int(page.get_attribute(f'[data-plot="{plot}"]', "data-points")) == total
+
+    viewer = page.locator("[data-frame-viewer]")
+    assert viewer.get_attribute("data-frame") == "0"
+    _until(page, "() => { const i = document.querySelector('[data-overlay]'); return i.complete && i.naturalWidth > 0; }")
+    first = _image_digest(page, "[data-overlay]")
+    first_depth = _image_digest(page, "[data-depth]")
+    _shot(page, "dashboard_job.png")
+    viewer.focus()
+    for _ in range(10):
+        page.keyboard.press("ArrowRight")
+    assert viewer.get_attribute("data-frame") == "10"
+    assert "frame 10" in page.locator("[data-frame-label]").inner_text()
+    _until(page, "() => { const i = document.querySelector('[data-overlay]'); "
+                 "return i.src.endsWith('/inliers/10.png') && i.complete && i.naturalWidth > 0; }")
+    _until(page, "() => { const i = document.querySelector('[data-depth]'); "
+                 "return i.src.endsWith('/depth/10.png') && i.complete && i.naturalWidth > 0; }")
+    assert _image_digest(page, "[data-overlay]") != first and _image_digest(page, "[data-depth]") != first_depth
+    assert "inlier ratio" in page.locator("[data-frame-numbers]").inner_text()
+    page.keyboard.press("ArrowLeft")
+    assert viewer.get_attribute("data-frame") == "9"
+    viewer.scroll_into_view_if_needed()
+    _shot(page, "dashboard_frame_viewer.png")
+    # phone width: the pages fit (no sideways scrolling of the page; a wide table scrolls in its own box)
+    page.set_viewport_size(PHONE)
+    for path in (f"/ui/jobs/{job_id}", "/ui/jobs", "/ui/jobs/new"):
+        page.goto(f"{server.url}{path}")
+        if path.endswith(job_id):
+            _until(page, "() => document.querySelector('[data-plot=\"trajectory\"]').dataset.points > 0")
+        assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"], path
+        _shot(page, {"/ui/jobs": "dashboard_jobs_phone.png", "/ui/jobs/new": "dashboard_new_job_phone.png"}
+              .get(path, "dashboard_job_phone.png"))
+    page.set_viewport_size(DESKTOP)
+    page.goto(f"{server.url}/ui/jobs")
+    _shot(page, "dashboard_jobs.png")
+
+    # a CSRF attempt: a state-changing request from the page without the token is refused
+    status = page.evaluate("""async (id) => (await fetch(`/v1/jobs/${id}?purge=true`, {method: "DELETE"})).status""",
+                           job_id)
+    assert status == 403
+    with server.client(USER_KEY) as api:
+        assert api.get(f"/v1/jobs/{job_id}").status_code == 200
+
+    # cancel a long job (after saying no once), then delete it
+    with server.client(USER_KEY) as api:
+        long_job = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": {"size": "native"}}).json()
+    page.goto(f"{server.url}/ui/jobs/{long_job['id']}")
+    cancel = page.locator('[data-action="cancel"]')
+    page.once("dialog", lambda dialog: dialog.dismiss())
+    cancel.click()
+    with server.client(USER_KEY) as api:
+        assert not api.get(f"/v1/jobs/{long_job['id']}").json()["cancel_requested"]
+    page.once("dialog", lambda dialog: dialog.accept())
+    cancel.click()
+    page.locator('[data-field="state"]').filter(has_text="cancelled").wait_for()
+    with server.client(USER_KEY) as api:
+        assert wait_job(api, long_job["id"], timeout=60)["state"] == "cancelled"
+    delete = page.locator('[data-action="delete"]')
+    delete.wait_for(state="visible")
+    _until(page, "() => [...document.images].every((i) => i.complete)")  # not deleting files mid-download
+    page.once("dialog", lambda dialog: dialog.accept())
+    delete.click()
+    page.wait_for_url(f"{server.url}/ui/jobs")
+    with server.client(USER_KEY) as api:
+        assert api.get(f"/v1/jobs/{long_job['id']}").status_code == 404
+
+    # sign out: the pages and the API refuse the browser from then on
+    page.click("header .signout button")
+    page.wait_for_url(f"{server.url}/ui/login?signed_out=true")
+    page.goto(f"{server.url}/ui/jobs/{job_id}")
+    assert page.url.startswith(f"{server.url}/ui/login")
+    assert page.evaluate("async (id) => (await fetch(`/v1/jobs/${id}`)).status", job_id) == 401
+    context.add_cookies([session])  # the old cookie, replayed: the server has forgotten it
+    page.goto(f"{server.url}/ui/jobs")
+    assert page.url.startswith(f"{server.url}/ui/login")
+    assert not errors, f"{errors}\n{server.log_tail()}"
+    context.close()
