@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -13,7 +14,9 @@ import sys
 import tarfile
 import time
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import httpx
 
@@ -122,6 +125,24 @@ def wait_job(client: httpx.Client, job_id: str, timeout: float = 120.0, states=(
         return job if job["state"] in states else None
 
     return wait_for(final, timeout, what=f"job {job_id} to reach {states}")
+
+
+# ---- the dashboard ----------------------------------------------------------------------------------------
+def hidden_field(html: str, name: str) -> str:
+    """The value of a hidden form field of a page."""
+    return re.search(rf'name="{name}" value="([^"]+)"', html).group(1)
+
+
+@contextmanager
+def sign_in(url: str, key: str) -> Iterator[httpx.Client]:
+    """A browser-like client signed in through the form (cookies kept), its CSRF token in ``.csrf``."""
+    with httpx.Client(base_url=url, timeout=60, follow_redirects=True) as client:
+        form = client.get("/ui/login")
+        answer = client.post("/ui/login", data={"api_key": key, "csrf_token": hidden_field(form.text, "csrf_token"),
+                                                "next": "/ui/jobs"})
+        assert answer.status_code == 200 and answer.url.path == "/ui/jobs", answer.text[:300]
+        client.csrf = re.search(r'name="csrf-token" content="([^"]+)"', answer.text).group(1)  # type: ignore[attr-defined]
+        yield client
 
 
 # ---- archives ---------------------------------------------------------------------------------------------

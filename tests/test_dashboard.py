@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import json
 import re
-from contextlib import contextmanager
-from typing import Iterator
 
 import httpx
 import numpy as np
 import pytest
 
-from service_harness import ADMIN_KEY, FAST, OTHER_KEY, USER_KEY, ServiceProcess, auth, wait_job
+from service_harness import ADMIN_KEY, FAST, OTHER_KEY, USER_KEY, ServiceProcess, auth, hidden_field, sign_in, wait_job
 
 
 @pytest.fixture(scope="module")
@@ -28,22 +26,6 @@ def finished_job(server) -> dict:
     with server.client(USER_KEY) as client:
         job = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": {**FAST}}).json()
         return wait_job(client, job["id"], timeout=240)
-
-
-def _hidden(html: str, name: str) -> str:
-    return re.search(rf'name="{name}" value="([^"]+)"', html).group(1)
-
-
-@contextmanager
-def sign_in(url: str, key: str) -> Iterator[httpx.Client]:
-    """A browser-like client signed in through the form (cookies kept), its CSRF token in ``.csrf``."""
-    with httpx.Client(base_url=url, timeout=60, follow_redirects=True) as client:
-        form = client.get("/ui/login")
-        answer = client.post("/ui/login", data={"api_key": key, "csrf_token": _hidden(form.text, "csrf_token"),
-                                                "next": "/ui/jobs"})
-        assert answer.status_code == 200 and answer.url.path == "/ui/jobs", answer.text[:300]
-        client.csrf = re.search(r'name="csrf-token" content="([^"]+)"', answer.text).group(1)  # type: ignore[attr-defined]
-        yield client
 
 
 def test_nothing_is_visible_signed_out(server, finished_job) -> None:
@@ -64,13 +46,13 @@ def test_nothing_is_visible_signed_out(server, finished_job) -> None:
 def test_sign_in_cookie_and_wrong_key(server) -> None:
     with httpx.Client(base_url=server.url, timeout=30) as client:
         form = client.get("/ui/login")
-        token = _hidden(form.text, "csrf_token")
+        token = hidden_field(form.text, "csrf_token")
         wrong = client.post("/ui/login", data={"api_key": "not-a-key", "csrf_token": token})
         assert wrong.status_code == 401 and "Unknown API key" in wrong.text
         assert "egomotion_session" not in client.cookies
         forged = httpx.post(f"{server.url}/ui/login", data={"api_key": USER_KEY, "csrf_token": "made-up"})
         assert forged.status_code == 403 and "egomotion_session" not in forged.headers.get("set-cookie", "")
-        answer = client.post("/ui/login", data={"api_key": USER_KEY, "csrf_token": _hidden(wrong.text, "csrf_token"),
+        answer = client.post("/ui/login", data={"api_key": USER_KEY, "csrf_token": hidden_field(wrong.text, "csrf_token"),
                                                 "next": "https://evil.example/"}, follow_redirects=False)
         assert answer.status_code == 303 and answer.headers["location"] == "/ui/jobs"  # never off-site
         cookie = next(c for c in answer.headers.get_list("set-cookie") if c.startswith("egomotion_session="))
