@@ -27,6 +27,7 @@ if CHROMIUM is None:
 SCREENSHOTS = os.environ.get("EGOMOTION_SCREENSHOTS")
 DESKTOP, PHONE = {"width": 1280, "height": 800}, {"width": 390, "height": 844}
 TIMEOUT_MS = 60_000
+SLOW = {"size": "native", "hypotheses": 20000}  # seconds a frame: still running when the test cancels it
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +64,11 @@ def _until(page, script: str, timeout_s: float = TIMEOUT_MS / 1000) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {script}")
         time.sleep(0.1)
+
+
+def _metrics(server, job_id: str) -> dict:
+    with server.client(USER_KEY) as api:
+        return api.get(f"/v1/jobs/{job_id}/metrics").json()
 
 
 def _image_digest(page, selector: str) -> str:
@@ -110,27 +116,67 @@ def test_dashboard_end_to_end(server, browser) -> None:
     assert "size" in size_error.inner_text().lower() or "match" in size_error.inner_text().lower()
     assert page.get_attribute("#size", "aria-invalid") == "true"
 
+    # a slow job runs first (one job at a time), so the sample waits in the queue: its whole progress is seen
+    with server.client(USER_KEY) as api:
+        blocker = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": SLOW}).json()
+        wait_job(api, blocker["id"], timeout=60, states=("running",))
+
     # submit the bundled sample through the form
     page.fill("#size", FAST["size"])
     page.click("[data-submit]")
     page.wait_for_url(re.compile(r".*/ui/jobs/[0-9a-f]{32}$"))
     job_id = page.url.rsplit("/", 1)[1]
+    assert job_id != blocker["id"]
 
-    # the jobs list follows its progress to the end without a reload
+    # the jobs list, opened while the sample is queued, follows it to the end without a reload
     page.goto(f"{server.url}/ui/jobs")
-    page.evaluate("window.__not_reloaded = true")
     row = page.locator(f'tr[data-job-id="{job_id}"]')
+    assert row.locator('[data-field="state"]').inner_text() == "queued"
+    page.evaluate("""(id) => {
+        window.__not_reloaded = true;
+        window.__seen = [];
+        const row = document.querySelector(`tr[data-job-id="${id}"]`);
+        new MutationObserver(() => window.__seen.push(row.querySelector('[data-field="frames"]').textContent))
+            .observe(row, {subtree: true, childList: true, characterData: true});
+    }""", job_id)
+
+    # meanwhile, in a second tab: cancel the slow job (after saying no once), then delete it
+    tab = context.new_page()
+    tab.goto(f"{server.url}/ui/jobs/{blocker['id']}")
+    cancel = tab.locator('[data-action="cancel"]')
+    tab.once("dialog", lambda dialog: dialog.dismiss())
+    cancel.click()
+    with server.client(USER_KEY) as api:
+        assert not api.get(f"/v1/jobs/{blocker['id']}").json()["cancel_requested"]
+    tab.once("dialog", lambda dialog: dialog.accept())
+    cancel.click()
+    tab.locator('[data-field="state"]').filter(has_text="cancelled").wait_for()
+    with server.client(USER_KEY) as api:
+        assert wait_job(api, blocker["id"], timeout=60)["state"] == "cancelled"
+    delete = tab.locator('[data-action="delete"]')
+    delete.wait_for(state="visible")
+    _until(tab, "() => [...document.images].every((i) => i.complete)")  # not deleting files mid-download
+    tab.once("dialog", lambda dialog: dialog.accept())
+    delete.click()
+    tab.wait_for_url(f"{server.url}/ui/jobs")
+    with server.client(USER_KEY) as api:
+        assert api.get(f"/v1/jobs/{blocker['id']}").status_code == 404
+    tab.close()
+
     row.locator('[data-field="state"]').filter(has_text="succeeded").wait_for()
     assert page.evaluate("window.__not_reloaded") is True
     progress = row.locator('[data-field="progress"]')
     total = int(progress.get_attribute("max"))
     assert total == 50 and page.evaluate("(el) => el.value", progress.element_handle()) == total
     assert row.locator('[data-field="frames"]').inner_text() == f"{total} / {total}"
-    assert row.locator('[data-field="t_rel"]').inner_text() not in ("", "—")
+    seen = page.evaluate("window.__seen")
+    assert len(set(seen)) >= 3 and f"{total} / {total}" in seen, seen  # it moved, live
+    _until(page, f"() => document.querySelector('tr[data-job-id=\"{job_id}\"] [data-field=\"t_rel\"]')"
+                 ".textContent !== '—'")
+    assert row.locator('[data-field="t_rel"]').inner_text() == f"{_metrics(server, job_id)['t_rel_percent']:.3f}"
 
     # the job page: t_rel as in metrics.json, a drawn trajectory, the frame viewer
-    with server.client(USER_KEY) as api:
-        metrics = api.get(f"/v1/jobs/{job_id}/metrics").json()
+    metrics = _metrics(server, job_id)
     page.goto(f"{server.url}/ui/jobs/{job_id}")
     shown = page.locator('[data-metric="t_rel"]').inner_text()
     assert shown == f"{metrics['t_rel_percent']:.3f}"
@@ -192,29 +238,6 @@ def test_dashboard_end_to_end(server, browser) -> None:
     assert status == 403
     with server.client(USER_KEY) as api:
         assert api.get(f"/v1/jobs/{job_id}").status_code == 200
-
-    # cancel a long job (after saying no once), then delete it
-    with server.client(USER_KEY) as api:
-        long_job = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": {"size": "native"}}).json()
-    page.goto(f"{server.url}/ui/jobs/{long_job['id']}")
-    cancel = page.locator('[data-action="cancel"]')
-    page.once("dialog", lambda dialog: dialog.dismiss())
-    cancel.click()
-    with server.client(USER_KEY) as api:
-        assert not api.get(f"/v1/jobs/{long_job['id']}").json()["cancel_requested"]
-    page.once("dialog", lambda dialog: dialog.accept())
-    cancel.click()
-    page.locator('[data-field="state"]').filter(has_text="cancelled").wait_for()
-    with server.client(USER_KEY) as api:
-        assert wait_job(api, long_job["id"], timeout=60)["state"] == "cancelled"
-    delete = page.locator('[data-action="delete"]')
-    delete.wait_for(state="visible")
-    _until(page, "() => [...document.images].every((i) => i.complete)")  # not deleting files mid-download
-    page.once("dialog", lambda dialog: dialog.accept())
-    delete.click()
-    page.wait_for_url(f"{server.url}/ui/jobs")
-    with server.client(USER_KEY) as api:
-        assert api.get(f"/v1/jobs/{long_job['id']}").status_code == 404
 
     # sign out: the pages and the API refuse the browser from then on
     page.click("header .signout button")
