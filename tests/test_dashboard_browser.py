@@ -128,6 +128,11 @@ def test_dashboard_end_to_end(server, browser) -> None:
     job_id = page.url.rsplit("/", 1)[1]
     assert job_id != blocker["id"]
 
+    # its job page, opened while it is queued, fills in as it goes (checked at the end, never reloaded)
+    job_tab = context.new_page()
+    job_tab.goto(f"{server.url}/ui/jobs/{job_id}")
+    assert job_tab.locator('[data-metric="t_rel"]').inner_text() == "—"
+
     # the jobs list, opened while the sample is queued, follows it to the end without a reload
     page.goto(f"{server.url}/ui/jobs")
     row = page.locator(f'tr[data-job-id="{job_id}"]')
@@ -175,6 +180,13 @@ def test_dashboard_end_to_end(server, browser) -> None:
                  ".textContent !== '—'")
     assert row.locator('[data-field="t_rel"]').inner_text() == f"{_metrics(server, job_id)['t_rel_percent']:.3f}"
 
+    _until(job_tab, "() => document.querySelector('[data-plot=\"trajectory\"]').dataset.points > 0")
+    assert job_tab.locator('[data-field="state"]').first.inner_text() == "succeeded"
+    assert job_tab.locator('[data-metric="t_rel"]').inner_text() == f"{_metrics(server, job_id)['t_rel_percent']:.3f}"
+    assert job_tab.get_attribute("[data-frame-slider]", "max") == str(total - 1)
+    assert job_tab.locator('[data-action="delete"]').is_visible() and not job_tab.locator('[data-action="cancel"]').is_visible()
+    job_tab.close()
+
     # the job page: t_rel as in metrics.json, a drawn trajectory, the frame viewer
     metrics = _metrics(server, job_id)
     page.goto(f"{server.url}/ui/jobs/{job_id}")
@@ -195,6 +207,19 @@ def test_dashboard_end_to_end(server, browser) -> None:
     assert drawn > 200  # lines, not an empty canvas
     box = trajectory.locator(".u-over").bounding_box()
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.move(box["x"] + box["width"] / 2 + 1, box["y"] + box["height"] / 2)
+    readout = page.locator('[data-readout="trajectory"]').inner_text()
+    assert re.match(r"frame \d+: estimate x -?\d+\.\d\d, z -?\d+\.\d\d m", readout), readout  # hover says where
+    assert page.locator('[data-plot="trajectory"] .hover-marker').is_visible()
+    span = lambda: (lambda lo, hi: hi - lo)(*map(float, trajectory.get_attribute("data-x-range").split(",")))  # noqa: E731
+    full = span()
+    page.mouse.move(box["x"] + box["width"] * 0.4, box["y"] + box["height"] * 0.4)  # drag a box: zoom in
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] * 0.6, box["y"] + box["height"] * 0.6, steps=5)
+    page.mouse.up()
+    assert span() < full / 2
+    page.click("[data-reset-zoom]")
+    assert abs(span() - full) < 1e-9
     for plot in ("inlier_ratio", "speed", "yaw_rate", "timings"):
         assert int(page.get_attribute(f'[data-plot="{plot}"]', "data-points")) == total
 

@@ -134,6 +134,9 @@
       });
       return best && best.d < 900 ? best.i : null; // within 30 px
     };
+    const marker = document.createElement("div"); // the hovered frame's estimate
+    marker.className = "hover-marker";
+    marker.hidden = true;
     const plot = new uPlot({
       mode: 2, width: width(el), height: 360, legend: { show: true, live: false },
       scales: { x: { time: false, auto: false, range: () => ranges.x }, z: { auto: false, range: () => ranges.z } },
@@ -141,14 +144,19 @@
       series,
       cursor: { drag: { x: true, y: true, uni: 20 }, points: { show: false } },
       hooks: {
+        setScale: [(u, key) => { if (key === "x" && u.scales.x.min != null) el.dataset.xRange = `${u.scales.x.min},${u.scales.x.max}`; }],
         setCursor: [(u) => {
           const i = nearest(u);
+          marker.hidden = i == null;
           if (i == null) return;
+          marker.style.left = `${u.valToPos(est[i][0], "x")}px`;
+          marker.style.top = `${u.valToPos(est[i][1], "z")}px`;
           const g = gt && gt[i] ? ` · ground truth x ${gt[i][0].toFixed(2)}, z ${gt[i][1].toFixed(2)} m` : "";
           readout.textContent = `frame ${i}: estimate x ${est[i][0].toFixed(2)}, z ${est[i][1].toFixed(2)} m${g}`;
         }],
       },
     }, data, el);
+    plot.over.append(marker);
     el.dataset.points = String(est.length);
     el.dataset.gtPoints = String(gt ? gt.length : 0);
     const reset = () => { plot.setScale("x", { min: ranges.x[0], max: ranges.x[1] }); plot.setScale("z", { min: ranges.z[0], max: ranges.z[1] }); };
