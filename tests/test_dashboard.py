@@ -180,3 +180,46 @@ def test_motion_prior_option_reaches_the_estimator(server) -> None:
     bad = httpx.post(f"{server.url}/v1/jobs", headers=auth(USER_KEY),
                      json={"path": "kitti", "sequence": "06", "options": {"motion_prior": "sometimes"}})
     assert bad.status_code == 422 and bad.json()["field"] == "options.motion_prior"
+
+
+def test_jobs_list_pages(server, finished_job) -> None:
+    with server.client(USER_KEY) as api:
+        everyone = [j["id"] for j in api.get("/v1/jobs", params={"limit": 100}).json()["items"]]
+    assert len(everyone) >= 3  # this module's jobs so far
+    with sign_in(server.url, USER_KEY) as browser:
+        seen: list[str] = []
+        page = browser.get("/ui/jobs", params={"limit": 2})
+        while True:
+            ids = re.findall(r'<tr data-job-id="([0-9a-f]{32})"', page.text)
+            assert 1 <= len(ids) <= 2
+            seen += ids
+            following = re.search(r'<a href="([^"]+)" rel="next">', page.text)
+            if following is None:
+                break
+            page = browser.get(following.group(1).replace("&amp;", "&"))
+        assert seen == everyone  # every job once, newest first, page after page
+        assert f"of {len(everyone)}" in page.text and 'rel="prev"' in page.text
+
+
+def test_sessions_end_with_their_key_and_their_expiry(tmp_path) -> None:
+    """On a real SQLite database: a session whose key left the configuration, or whose time is up, opens nothing."""
+    import time
+
+    from service.security import KeyRing, key_digest
+    from service.sessions import SessionStore, current_session
+    from service.store import JobStore
+
+    store = JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite3'}")
+    try:
+        sessions = SessionStore(store.engine, ttl_s=1.0)
+        token, record = sessions.create(key_digest(USER_KEY))
+        assert record.token_digest != token and USER_KEY not in record.owner  # neither token nor key stored
+        with_key, admin_now, without_key = KeyRing({USER_KEY: False}), KeyRing({USER_KEY: True}), KeyRing({OTHER_KEY: False})
+        assert current_session(token, sessions, with_key).principal.admin is False
+        assert current_session(token, sessions, admin_now).principal.admin is True  # the configuration decides
+        assert current_session(token, sessions, without_key) is None
+        assert current_session(token + "x", sessions, with_key) is None
+        time.sleep(1.1)
+        assert current_session(token, sessions, with_key) is None
+    finally:
+        store.close()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from service_harness import FAST, USER_KEY, ServiceProcess, wait_job
+from service_harness import FAST, USER_KEY, ServiceProcess, sample_entries, wait_job, zip_bytes
 
 CHROMIUM = os.environ.get("EGOMOTION_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
@@ -87,7 +87,7 @@ def test_dashboard_end_to_end(server, browser) -> None:
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.on("response", lambda r: errors.append(f"{r.status} {r.request.method} {r.url}") if r.status >= 500 else None)
-    expected = re.compile(r"status of (401|403|422) ")  # the refusals this test provokes on purpose
+    expected = re.compile(r"status of (401|403|415|422) ")  # the refusals this test provokes on purpose
     page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" and not expected.search(msg.text)
             else None)
 
@@ -263,6 +263,23 @@ def test_dashboard_end_to_end(server, browser) -> None:
     assert status == 403
     with server.client(USER_KEY) as api:
         assert api.get(f"/v1/jobs/{job_id}").status_code == 200
+
+    # an upload through the form: a file that is no archive is refused next to the field, a real one is a job
+    page.goto(f"{server.url}/ui/jobs/new")
+    page.check("#source-upload")
+    page.set_input_files("#archive", files=[{"name": "notes.txt", "mimeType": "text/plain", "buffer": b"not an archive"}])
+    page.fill("#size", FAST["size"])
+    page.click("[data-submit]")
+    archive_error = page.locator('[data-error-for="archive"]')
+    archive_error.wait_for(state="visible")
+    assert "zip" in archive_error.inner_text() and page.get_attribute("#archive", "aria-invalid") == "true"
+    page.set_input_files("#archive", files=[{"name": "06.zip", "mimeType": "application/zip",
+                                             "buffer": zip_bytes(sample_entries(frames=4))}])
+    page.click("[data-submit]")
+    page.wait_for_url(re.compile(r".*/ui/jobs/[0-9a-f]{32}$"))
+    with server.client(USER_KEY) as api:
+        uploaded = api.get(f"/v1/jobs/{page.url.rsplit('/', 1)[1]}").json()
+    assert uploaded["source"] == "upload" and uploaded["frames_total"] == 3 and uploaded["options"]["size"] == FAST["size"]
 
     # sign out: the pages and the API refuse the browser from then on
     page.click("header .signout button")

@@ -47,23 +47,23 @@ def _page(request: Request, session: Session, template: str, active: str, values
 
 @router.get("/ui/jobs")
 def jobs_page(request: Request, session: Session = Depends(page_session),
-              state: JobState | None = Query(default=None), offset: int = Query(default=0, ge=0, le=10**9)
-              ) -> Response:
+              state: JobState | None = Query(default=None), offset: int = Query(default=0, ge=0, le=10**9),
+              limit: int = Query(default=PAGE_SIZE, ge=1, le=100)) -> Response:
     ctx = context(request)
     principal = session.principal
-    jobs, total = ctx.store.list(None if principal.admin else principal.owner, state, PAGE_SIZE, offset)
+    jobs, total = ctx.store.list(None if principal.admin else principal.owner, state, limit, offset)
     rows = [{"job": job_model(j), "t_rel": (read_metrics(ctx.settings, j) or {}).get("t_rel_percent")}
             for j in jobs]
 
     def page_url(at: int) -> str:
-        query = {"offset": at, **({"state": state} if state else {})}
+        query = {"offset": at, **({"state": state} if state else {}), **({"limit": limit} if limit != PAGE_SIZE else {})}
         return "/ui/jobs?" + urlencode(query)
 
     return _page(request, session, "jobs.html", "jobs", {
         "rows": rows, "total": total, "state": state, "states": STATES, "offset": offset,
         "first": offset + 1 if rows else 0, "last": offset + len(rows),
-        "previous_url": page_url(max(offset - PAGE_SIZE, 0)) if offset > 0 else None,
-        "next_url": page_url(offset + PAGE_SIZE) if offset + len(rows) < total else None,
+        "previous_url": page_url(max(offset - limit, 0)) if offset > 0 else None,
+        "next_url": page_url(offset + limit) if offset + len(rows) < total else None,
     })
 
 
