@@ -206,7 +206,7 @@ def test_sessions_end_with_their_key_and_their_expiry(tmp_path) -> None:
     import time
 
     from service.security import KeyRing, key_digest
-    from service.sessions import SessionStore, current_session
+    from service.sessions import SessionRecord, SessionStore, current_session
     from service.store import JobStore
 
     store = JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite3'}")
@@ -221,5 +221,8 @@ def test_sessions_end_with_their_key_and_their_expiry(tmp_path) -> None:
         assert current_session(token + "x", sessions, with_key) is None
         time.sleep(1.1)
         assert current_session(token, sessions, with_key) is None
+        later, _ = sessions.create(key_digest(USER_KEY))  # a sign-in sweeps the expired rows, and only those
+        with sessions._session() as db:
+            assert [r.token_digest for r in db.query(SessionRecord)] == [sessions.get(later).token_digest]
     finally:
         store.close()

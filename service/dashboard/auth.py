@@ -100,7 +100,10 @@ async def login(request: Request) -> Response:
         principal = ctx.keys.authenticate(f"Bearer {key}")
     except ProblemError:
         return _login_page(request, 401, "Unknown API key: check it and try again.", next_path)
-    token, record = await run_in_threadpool(ctx.sessions.create, principal.owner)
+    previous = request.cookies.get(SESSION_COOKIE)
+    if previous:  # signing in again replaces the browser's session (a new token: no session fixation)
+        await run_in_threadpool(ctx.sessions.delete, previous)
+    token, _record = await run_in_threadpool(ctx.sessions.create, principal.owner)
     response = RedirectResponse(next_path, status_code=303)
     _set_cookie(request, response, SESSION_COOKIE, token, int(ctx.sessions.ttl_s))
     response.delete_cookie(LOGIN_CSRF_COOKIE, path="/ui/login", httponly=True, samesite="strict")
