@@ -115,7 +115,7 @@ def test_job_page_hooks_match_the_result_files(server, finished_job) -> None:
         assert page.status_code == 200
         assert "script-src 'self'" in page.headers["content-security-policy"]
         cells = dict(re.findall(r'data-metric="(\w+)" data-key="(\w+)"', page.text))
-        assert {"t_rel", "r_rel", "ate", "rpe_trans", "rpe_rot", "path_length_ratio", "frames_per_second"} <= set(cells)
+        assert {"t_rel", "r_rel", "ate", "rpe", "rpe_rot", "path_length_ratio", "frames_per_second"} <= set(cells)
         for hook, key in cells.items():
             decimals, raw, shown = re.search(rf'data-metric="{hook}" data-key="{key}" data-decimals="(\d+)"\s+'
                                              rf'data-value="([^"]*)">([^<]*)<', page.text).groups()

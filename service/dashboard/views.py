@@ -28,7 +28,7 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("t_rel", "t_rel_percent", "t_rel (KITTI devkit)", "%", 3),
     MetricSpec("r_rel", "r_rel_deg_per_100m", "r_rel (KITTI devkit)", "deg/100 m", 3),
     MetricSpec("ate", "ate_rmse_m", "ATE RMSE", "m", 3),
-    MetricSpec("rpe_trans", "rpe_trans_rmse_m", "RPE translation RMSE (per frame)", "m", 4),
+    MetricSpec("rpe", "rpe_trans_rmse_m", "RPE translation RMSE (per frame)", "m", 4),
     MetricSpec("rpe_rot", "rpe_rot_rmse_deg", "RPE rotation RMSE (per frame)", "deg", 4),
     MetricSpec("path_length_ratio", "path_length_ratio", "path length / ground truth", "", 4),
     MetricSpec("drift", "end_point_drift_percent", "end-point drift", "%", 3),
