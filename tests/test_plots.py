@@ -111,3 +111,19 @@ def test_save_inlier_overlay_round_trips_losslessly(tmp_path):
     assert _png_size(path) == (50, 30)
     back = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
     assert np.array_equal(back, inlier_overlay(image, mask))
+
+
+def test_colour_depth_maps_near_red_far_blue_invalid_black():
+    from egomotion.evaluation.plots import DEPTH_VIEW_MAX_M, colour_depth, depth_colour_table
+
+    depth = np.array([[0.5, DEPTH_VIEW_MAX_M / 2, DEPTH_VIEW_MAX_M * 3, 0.0, np.nan, np.inf]])
+    rgb = colour_depth(depth)
+    assert rgb.shape == (1, 6, 3) and rgb.dtype == np.uint8
+    near, middle, far = rgb[0, 0].astype(int), rgb[0, 1], rgb[0, 2].astype(int)
+    assert near[0] > 100 and near[0] > near[2]  # red end
+    assert far[2] > far[0]  # blue end; beyond the range is drawn as the range's end
+    np.testing.assert_array_equal(far, depth_colour_table()[255])
+    np.testing.assert_array_equal(middle, depth_colour_table()[128])
+    assert not rgb[0, 3:].any()  # 0, NaN, inf: no depth, black
+    with pytest.raises(ValueError, match="2-D"):
+        colour_depth(np.zeros(4))
