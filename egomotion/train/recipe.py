@@ -6,9 +6,8 @@
 Stages (docs/training.md says why, with the ablation figures):
 
 1. ``teacher-224``: 224x64, the classical front end's pseudo-labels alone (:mod:`egomotion.train.teacher`), a
-   high learning rate: the networks learn to match in minutes at a quarter of the pixels; random zoom-and-crop
-   and mirrored flow pairs (``geometric_augment``) and left-only sequences for the flow network
-   (``--flow-sequences``) against memorising a few hundred frames;
+   high learning rate: the networks learn to match in minutes at a quarter of the pixels (left-only sequences for
+   the flow network may join with ``--flow-sequences``; the shipped model had none);
 2. ``teacher-448``: 448x128, the same at the size the pipeline runs at, from stage 1's weights;
 3. ``paper-448``: 448x128, the paper's losses (photometric + SSIM, forward-backward consistency, edge-aware
    smoothness, out-of-image masks) with the RANSAC refinement losses from the first step, the pseudo-labels kept
@@ -43,6 +42,7 @@ class Stage:
     teacher_only: bool  # the pseudo-label loss alone (the paper's losses off)
     teacher_weight: float = 1.0
     refinement: bool = True  # with the paper's losses: the RANSAC refinement losses from the stage's first step
+    geometric_augment: bool = False  # teacher-only stages: zoom-and-crop and mirrored flow pairs (off in the shipped model)
 
 
 DEFAULT_STAGES: tuple[Stage, ...] = (
@@ -59,7 +59,8 @@ def stage_config(stage: Stage, base: TrainConfig, out: Path, init: Path | None) 
         teacher=True, teacher_weight=stage.teacher_weight,
         photometric_from_step=stage.steps if stage.teacher_only else 0,
         refinement=stage.refinement and not stage.teacher_only, refine_from_step=0,
-        geometric_augment=stage.teacher_only, flow_sequences=list(base.flow_sequences) if stage.teacher_only else [],
+        geometric_augment=stage.geometric_augment and stage.teacher_only,
+        flow_sequences=list(base.flow_sequences) if stage.teacher_only else [],
         init=None if init is None else str(init), resume=(out / "last.ckpt").is_file(),
     )
 
