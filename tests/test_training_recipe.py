@@ -3,12 +3,14 @@ recipe and its resume, the trainer's seeding and resume defects, adaptation, shi
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from egomotion.cli import main
+from egomotion.data.kitti import DatasetError
 from egomotion.geometry import RansacConfig
 from egomotion.losses.refinement import ransac_inliers, sample_seed
 from egomotion.models import load_checkpoint, read_header, save_checkpoint
@@ -170,3 +172,56 @@ def test_ship_model_writes_float16_weights_that_load_as_float32(tmp_path):
     assert all(p.dtype == torch.float32 for p in loaded.networks.flow.parameters())
     for a, b in zip(loaded.networks.flow.parameters(), nets.flow.parameters()):
         torch.testing.assert_close(a, b, atol=2e-3, rtol=2e-3)
+
+
+def test_zoom_augment_moves_the_labels_with_the_images():
+    """A horizontal ramp image shifted by a constant flow: after the zoom the label is the zoomed shift, and it
+    still maps the zoomed first image onto the zoomed second one; a mirrored pair's label is mirrored and negated."""
+    from egomotion.train.augment import ZoomConfig, zoom_augment
+
+    height, width, shift = 32, 64, 2.0
+    xs = torch.linspace(0, 1, width).view(1, 1, 1, width).expand(1, 1, height, width)
+    image0 = torch.sin(xs * 12.0)
+    image1 = torch.sin((xs - shift / (width - 1)) * 12.0)  # image0 moved right by `shift` px
+    flow_inputs = torch.cat((image0, image1), dim=1).repeat(2, 1, 1, 1)
+    labels = {"teacher_flow": torch.tensor([shift, 0.0]).view(1, 2, 1, 1).expand(2, 2, height, width).clone(),
+              "teacher_flow_valid": torch.ones(2, 1, height, width),
+              "teacher_disparity": torch.full((2, 1, height, width), 4.0),
+              "teacher_disparity_valid": torch.ones(2, 1, height, width)}
+    generator = torch.Generator().manual_seed(0)
+    flows, disps, out = zoom_augment(flow_inputs, flow_inputs[:, :1], labels, generator,
+                                     ZoomConfig(zoom=(1.5, 1.5), flip=0.0))
+    assert disps.shape == (2, 1, height, width)
+    torch.testing.assert_close(out["teacher_flow"][:, 0], torch.full((2, height, width), 1.5 * shift))
+    torch.testing.assert_close(out["teacher_disparity"], torch.full((2, 1, height, width), 6.0))
+    # the zoomed label maps the zoomed images: x in image 0 is x + 1.5 * shift in image 1 (inside the image)
+    a, b = flows[0, 0, 5], flows[0, 1, 5]
+    k = int(round(1.5 * shift))
+    torch.testing.assert_close(a[: width - k], b[k:], atol=0.05, rtol=0)
+    flows, _, out = zoom_augment(flow_inputs, flow_inputs[:, :1], labels, torch.Generator().manual_seed(0),
+                                 ZoomConfig(zoom=(1.0, 1.0), flip=1.0))
+    torch.testing.assert_close(flows, flow_inputs.flip(-1))
+    torch.testing.assert_close(out["teacher_flow"][:, 0], torch.full((2, height, width), -shift))
+
+
+def test_left_only_sequences_train_the_flow_network_only(tmp_path, shared_data):
+    root = few_frames_root(tmp_path, shared_data, range(10, 13))
+    mono = tmp_path / "mono"
+    src = shared_data / "kitti_odom_07_mono_f000-159" / "sequences" / "07"
+    (mono / "sequences" / "07" / "image_0").mkdir(parents=True)
+    for i in range(3):
+        (mono / "sequences" / "07" / "image_0" / f"{i:06d}.png").symlink_to(src / "image_0" / f"{i:06d}.png")
+    (mono / "sequences" / "07" / "calib.txt").symlink_to(src / "calib.txt")
+    both = [str(root), str(mono)]
+    trainer = Trainer(replace(tiny_config(root, tmp_path / "out", teacher=True, flow_sequences=["07"],
+                                          photometric_from_step=4, geometric_augment=True), data=both))
+    assert [(s.name, s.stereo) for s in trainer.sources] == [("06", True), ("07", False)]
+    labels = trainer.dataset.teacher
+    mono_pairs = [k for k, p in enumerate(trainer.pairs) if not trainer.sources[p.source].stereo]
+    assert len(mono_pairs) == 4
+    assert all(labels.flow_valid[k].mean() > 0.3 and not labels.disparity_valid[k].any() for k in mono_pairs)
+    assert trainer.run()["steps"] == 4
+    with pytest.raises(ValueError, match="teacher-only"):
+        Trainer(replace(tiny_config(root, tmp_path / "bad", teacher=True, flow_sequences=["07"]), data=both))
+    with pytest.raises(DatasetError, match="flow sequence 99"):
+        Trainer(tiny_config(root, tmp_path / "bad2", teacher=True, flow_sequences=["99"], photometric_from_step=4))
