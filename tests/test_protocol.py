@@ -344,6 +344,25 @@ def test_keys():
             keys.frames_key(bad)
 
 
+@pytest.mark.parametrize("bad", ["car-1\n", "car-1\r\n", "\ncar-1", "car 1"])
+def test_ids_must_match_whole_not_up_to_a_trailing_newline(bad):
+    """``re.match`` with ``$`` accepts "car-1\\n": every id check is a full match."""
+    assert not keys.is_valid_id(bad)
+    with pytest.raises(ProtocolError, match="invalid"):
+        keys.check_id(bad)
+    with pytest.raises(ProtocolError):
+        keys.worker_token_key(bad)
+    assert keys.vehicle_of(f"egomotion/v1/vehicles/{bad}/frames") is None
+    assert keys.worker_of(f"egomotion/v1/workers/{bad}") is None
+    from egomotion.settings.streaming import StreamSettings, WorkerSettings
+    with pytest.raises(ValueError, match="worker_id"):
+        WorkerSettings(worker_id=bad)
+    with pytest.raises(ValueError, match="vehicle_id"):
+        StreamSettings(vehicle_id=bad)
+    code, text = code_of(forge_frame(bad, 0, gray(), gray(), CAMERA))
+    assert code == "malformed" and "vehicle_id" in text
+
+
 def test_rendezvous_owner_is_deterministic_and_moves_only_the_dead_workers_vehicles():
     vehicles = [f"car-{i}" for i in range(200)]
     workers = ["w-a", "w-b", "w-c"]

@@ -16,6 +16,8 @@ import re
 from .errors import ProtocolError
 
 PREFIX = "egomotion/v1"
+# Anchored for pydantic's `pattern=` (Rust regex: `$` is the end of the text). Python code must use
+# `is_valid_id` (a full match): with `re.match`, `$` also matches before a trailing newline.
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 _ID = re.compile(ID_PATTERN)
 
@@ -27,12 +29,17 @@ WORKER_TOKENS = f"{PREFIX}/workers/*"
 ALL_WORKER_STATUS = f"{PREFIX}/workers/*/status"
 
 
+def is_valid_id(value: object) -> bool:
+    """True when ``value`` is, as a whole, a vehicle or worker id (no trailing newline slips through)."""
+    return isinstance(value, str) and _ID.fullmatch(value) is not None
+
+
 def check_id(value: str, what: str = "vehicle id") -> str:
     """Validate a vehicle or worker id: 1-64 of ``A-Z a-z 0-9 _ . -``, starting alphanumeric.
 
     Ids become one key-expression chunk, so ``/``, ``*``, ``$``, ``?`` and ``#`` are never allowed.
     """
-    if not isinstance(value, str) or not _ID.match(value):
+    if not is_valid_id(value):
         raise ProtocolError("malformed", f"{what} {value!r} is invalid: use 1-64 characters of A-Z a-z 0-9 _ . - "
                                          "starting with a letter or digit")
     return value
@@ -67,7 +74,7 @@ def _chunk(key: str, collection: str, index: int) -> str | None:
     if len(parts) < index + 1 or parts[0] != "egomotion" or parts[1] != "v1" or parts[2] != collection:
         return None
     value = parts[index]
-    return value if _ID.match(value) else None
+    return value if is_valid_id(value) else None
 
 
 def vehicle_of(key: str) -> str | None:

@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from ..estimator_options import EstimatorFields, parse_size
-from ..protocol.keys import ID_PATTERN
+from ..protocol.keys import ID_PATTERN, is_valid_id
 from . import ZenohSettings
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -63,9 +63,7 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     @field_validator("worker_id")
     @classmethod
     def _valid_id(cls, value: str | None) -> str | None:
-        import re
-
-        if value is not None and not re.match(ID_PATTERN, value):
+        if value is not None and not is_valid_id(value):
             raise ValueError("use 1-64 characters of A-Z a-z 0-9 _ . - starting with a letter or digit")
         return value
 
