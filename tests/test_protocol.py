@@ -276,6 +276,37 @@ def test_wrong_shapes():
     assert code == "wrong_shape" and "30x20" in text
 
 
+def _jpeg_frame(left_blob: bytes, width=48, height=32, channels=1) -> bytes:
+    """A frame whose left image is ``left_blob`` (a JPEG), declared ``width x height x channels``."""
+    payload = forge_frame("car-1", 0, gray(), gray(), CAMERA, encoding="jpeg")
+    header, _ = envelope.unpack_header(payload)
+    header.pop("blobs")
+    header["left"].update(width=width, height=height, channels=channels)
+    return envelope.pack(header, {"left": left_blob, "right": codecs.encode_image(gray(), "jpeg")})
+
+
+def test_a_jpeg_larger_than_declared_is_refused_from_its_header_before_decoding():
+    """A big JPEG declared small is refused by its frame header (SOFn), as a PNG by its IHDR: nothing decoded."""
+    big = codecs.encode_image(np.zeros((2400, 3200), np.uint8), "jpeg")
+    code, text = code_of(_jpeg_frame(big))
+    assert code == "wrong_shape" and "left: JPEG is 3200x2400, the header declares 48x32" in text, text
+    # a header that claims a huge image with no pixel data behind it: refused without allocating for it
+    sof = big.index(b"\xff\xc0")
+    huge = big[:sof + 5] + struct.pack(">HH", 60000, 60000) + big[sof + 9:sof + 40]
+    code, text = code_of(_jpeg_frame(huge))
+    assert code == "wrong_shape" and "JPEG is 60000x60000" in text, text
+    # colour JPEG declared grey
+    colour = codecs.encode_image(np.dstack([gray()] * 3), "jpeg")
+    code, text = code_of(_jpeg_frame(colour))
+    assert code == "wrong_shape" and "3 colour component(s)" in text, text
+    # not a JPEG at all, or a JPEG cut before its frame header
+    for junk in (b"GIF89a" + bytes(100), big[:sof]):
+        code, text = code_of(_jpeg_frame(junk))
+        assert code == "corrupt" and "not a JPEG" in text, text
+    # the right size still decodes
+    assert decode_frame(_jpeg_frame(codecs.encode_image(gray(), "jpeg"))).left.shape == (32, 48)
+
+
 def test_sdk_refuses_to_encode_inconsistent_frames():
     with pytest.raises(ValueError, match="differ in shape"):
         frame_bytes(right=gray(40, 32))

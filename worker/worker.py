@@ -96,6 +96,7 @@ class Worker:
         self._publishers: dict[str, tuple[Any, Any]] = {}  # processing thread only
         self._subscribers: dict[str, Any] = {}  # control thread only
         self._owned: set[str] = set()
+        self._refused: set[str] = set()  # owned by hashing, beyond max_vehicles (control thread writes)
         self._changed = threading.Event()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -169,9 +170,11 @@ class Worker:
         with self._lock:
             pending = sum(len(box) for box in self._inbox.values())
             owned = sorted(self._owned)
+            refused = sorted(self._refused)
         return {
             "worker_id": self.worker_id, "protocol": 1, "uptime_s": round(time.time() - self.started_at, 3),
             "live_workers": sorted(workers), "live_vehicles": sorted(vehicles), "owned_vehicles": owned,
+            "refused_vehicles": refused, "max_vehicles": self.settings.max_vehicles,
             "pending_frames": pending, "stats": dict(self.stats),
             "frontend": self.estimator.frontend.name if self.estimator else None,
             "model_id": self.estimator.frontend.model_id if self.estimator else None,
@@ -211,6 +214,10 @@ class Worker:
             if len(waiting) > self.settings.max_queue:  # memory bound: keep only the oldest one's header
                 oldest = waiting[0]
                 oldest.payload, oldest.overflow = header_prefix(oldest.payload), True
+            if len(box) > 2 * self.settings.max_queue:  # and a bound on the headers kept to report: a stalled
+                flagged = next(p for p in box if p.overflow or p.oversize is not None)  # loop must not grow it
+                box.remove(flagged)
+                self.stats["dropped_unreported"] += 1
             if vehicle not in self._scheduled:
                 self._scheduled.add(vehicle)
                 self._work.put(("frames", vehicle))
@@ -231,7 +238,7 @@ class Worker:
                 self._ready.set()
                 continue
             seen_version = version
-            owned = {v for v in vehicles if owner(v, workers) == self.worker_id}
+            owned = self._within_capacity({v for v in vehicles if owner(v, workers) == self.worker_id})
             for vehicle in sorted(owned - self._owned):
                 if previous_workers is None:
                     reason = "reassigned: this worker started while the vehicle was streaming"
@@ -249,6 +256,22 @@ class Worker:
                 self._owned = owned
             previous_workers, previous_vehicles = workers, vehicles
             self._ready.set()
+
+    def _within_capacity(self, mine: set[str]) -> set[str]:
+        """At most ``max_vehicles`` of the vehicles this worker owns: those it serves already first (a new vehicle
+        never displaces one being served), then by id. The others are refused: logged once, named in the status."""
+        limit = self.settings.max_vehicles
+        kept = sorted(mine & self._owned)[:limit]
+        kept += sorted(mine - self._owned)[:limit - len(kept)]
+        refused = mine - set(kept)
+        with self._lock:
+            newly = refused - self._refused
+            self._refused = refused
+        for vehicle in sorted(newly):
+            self.stats["vehicles_refused"] += 1
+            log.warning("not serving vehicle: this worker serves %d vehicles already (max_vehicles)", limit,
+                        extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+        return set(kept)
 
     def _acquire(self, vehicle: str, reason: str) -> None:
         with self._lock:

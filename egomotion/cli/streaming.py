@@ -75,6 +75,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         if value != field.default:
             flags[name] = value
     flags.update(worker_id=args.worker_id, behind_policy=args.behind, max_queue=args.max_queue,
+                 max_vehicles=args.max_vehicles,
                  max_frame_bytes=None if args.max_frame_mb is None else int(args.max_frame_mb * 1024 * 1024),
                  connect_wait_s=args.connect_wait)
     settings = load_settings(WorkerSettings, args.config, **flags)
@@ -115,6 +116,8 @@ def register(parsers: CommandParsers) -> None:
     worker.add_argument("--behind", choices=["newest", "queue"], default=None,
                         help="when behind: skip to the newest frame (default) or process every frame in order")
     worker.add_argument("--max-queue", type=int, default=None, help="pending frames per vehicle (default 16)")
+    worker.add_argument("--max-vehicles", type=int, default=None,
+                        help="serve at most this many vehicles (default 256)")
     worker.add_argument("--max-frame-mb", type=float, default=None, help="reject larger frame messages (default 16)")
     worker.add_argument("--connect-wait", type=float, default=None,
                         help="seconds to keep retrying to reach the router at start (default 30)")

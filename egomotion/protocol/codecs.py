@@ -53,6 +53,40 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", data[16:24])
 
 
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...): they carry the image size.
+# C4 (DHT), C8 (JPG extension) and CC (DAC) share the range but are not frame headers.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_JPEG_NO_LENGTH = frozenset([0x01, *range(0xD0, 0xD8)])  # TEM and RSTn stand alone
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int, int] | None:
+    """(width, height, components) from a JPEG's frame header (SOFn), read before decoding so that a file
+    larger than it declares allocates nothing; None when there is no frame header before the first scan."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in _JPEG_NO_LENGTH:
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or a scan before any frame header
+            return None
+        length = struct.unpack(">H", data[pos + 2:pos + 4])[0]
+        if marker in _JPEG_SOF:
+            if length < 8 or pos + 10 > len(data):
+                return None
+            height, width = struct.unpack(">HH", data[pos + 5:pos + 9])
+            return width, height, data[pos + 9]
+        pos += 2 + length
+    return None
+
+
 def decode_image(data: bytes, encoding: str, width: int, height: int, channels: int, name: str) -> np.ndarray:
     """Decode an image blob and check it against its declared size and channel count.
 
@@ -71,7 +105,17 @@ def decode_image(data: bytes, encoding: str, width: int, height: int, channels: 
             raise ProtocolError("corrupt", f"{name}: not a PNG (bad signature or IHDR)")
         if size != (width, height):
             raise ProtocolError("wrong_shape", f"{name}: PNG is {size[0]}x{size[1]}, the header declares {width}x{height}")
-    elif encoding != "jpeg":
+    elif encoding == "jpeg":
+        info = _jpeg_size(data)
+        if info is None:
+            raise ProtocolError("corrupt", f"{name}: not a JPEG (no SOI marker, or no frame header before the scan)")
+        if info[:2] != (width, height):
+            raise ProtocolError("wrong_shape", f"{name}: JPEG is {info[0]}x{info[1]}, the header declares "
+                                               f"{width}x{height}")
+        if info[2] != channels:
+            raise ProtocolError("wrong_shape", f"{name}: JPEG has {info[2]} colour component(s), the header "
+                                               f"declares {channels} channel(s)")
+    else:
         raise ProtocolError("malformed", f"{name}: unknown image encoding {encoding!r}")
     image = decode_png(data) if encoding == "png" else None  # RGB already; None: OpenCV decodes it
     if image is None:

@@ -48,6 +48,9 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
                            description="frames pending per vehicle before the oldest is skipped (either policy)")
+    max_vehicles: int = Field(default=256, ge=1, le=100_000,
+                              description="vehicles this worker serves (subscribers, inboxes, state) at most; the "
+                                          "ones beyond are refused, named in the status, and not served")
     max_frame_bytes: int = Field(default=16 * 1024 * 1024, gt=0, description="larger frame messages are rejected")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="larger images are rejected")
     prepare_ahead: bool = Field(default=True, description="between frames, do the next step's per-frame work "
