@@ -50,6 +50,8 @@ from .sharding import Membership, owner
 from .state import VehicleState
 
 log = logging.getLogger("egomotion.worker")
+# Headers (~1 KB each, 64 KiB at most) of frames to report as skipped / oversized that one vehicle's inbox keeps.
+MAX_REPORTS = 1024
 
 
 def default_worker_id() -> str:
@@ -214,9 +216,9 @@ class Worker:
             if len(waiting) > self.settings.max_queue:  # memory bound: keep only the oldest one's header
                 oldest = waiting[0]
                 oldest.payload, oldest.overflow = header_prefix(oldest.payload), True
-            if len(box) > 2 * self.settings.max_queue:  # and a bound on the headers kept to report: a stalled
-                flagged = next(p for p in box if p.overflow or p.oversize is not None)  # loop must not grow it
-                box.remove(flagged)
+            if len(box) > self.settings.max_queue + MAX_REPORTS:  # a bound on the headers kept to report too:
+                flagged = next(p for p in box if p.overflow or p.oversize is not None)  # a stalled loop must
+                box.remove(flagged)  # not grow it without end
                 self.stats["dropped_unreported"] += 1
             if vehicle not in self._scheduled:
                 self._scheduled.add(vehicle)
