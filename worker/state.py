@@ -15,6 +15,8 @@ import numpy as np
 
 from egomotion.camera import Camera
 
+from .reorder import Reorder
+
 
 @dataclass
 class PreviousFrame:
@@ -45,6 +47,8 @@ class VehicleState:
     accumulated: np.ndarray = field(default_factory=lambda: np.eye(4))
     origin_seq: int | None = None
     pending_reset: str | None = None
+    # Received frames back in sequence order (duplicates dropped, a frame after a hole held a moment): reorder.py
+    order: Reorder = field(default_factory=lambda: Reorder(window=64, wait_s=0.05))
 
     def observe(self, seq: int) -> None:
         """Note a frame's sequence number (processed, skipped or rejected); a discontinuity forces a reset."""

@@ -9,6 +9,7 @@ Threads (zenoh callbacks never wait on the estimator):
 """
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import os
@@ -46,6 +47,7 @@ from egomotion.protocol import (
 from egomotion.protocol.envelope import header_prefix
 from egomotion.settings.streaming import WorkerSettings
 
+from .reorder import Arrival, Reorder, fingerprint
 from .sharding import Membership, owner
 from .state import VehicleState
 
@@ -96,6 +98,7 @@ class Worker:
         self._work: queue.Queue[tuple] = queue.Queue()
         self._states: dict[str, VehicleState] = {}  # processing thread only
         self._publishers: dict[str, tuple[Any, Any]] = {}  # processing thread only
+        self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway; processing only
         self._subscribers: dict[str, Any] = {}  # control thread only
         self._owned: set[str] = set()
         self._refused: set[str] = set()  # owned by hashing, beyond max_vehicles (control thread writes)
@@ -293,9 +296,13 @@ class Worker:
 
     def _processing_loop(self) -> None:
         while not self._stop.is_set():
+            wait = 0.2 if not self._timers else min(0.2, max(0.0, self._timers[0][0] - time.time()))
             try:
-                item = self._work.get(timeout=0.2)
+                item = self._work.get(timeout=wait)
             except queue.Empty:
+                item = None
+            self._serve_due()
+            if item is None:
                 continue
             try:
                 if item[0] == "release":
@@ -330,28 +337,57 @@ class Worker:
         return taken
 
     def _handle_vehicle(self, vehicle: str) -> None:
-        taken = self._take(vehicle)
-        headers: list[FrameHeader | None] = []
-        for item in taken:
+        state = self._state(vehicle)
+        for item in self._take(vehicle):
             try:
                 header = decode_frame_header(item.payload)
                 if header.vehicle_id != vehicle:
                     raise ProtocolError("malformed", f"header vehicle_id {header.vehicle_id!r} differs from the "
                                                      f"key's vehicle {vehicle!r}")
-                headers.append(header)
             except ProtocolError as exc:
-                headers.append(None)
                 code = "oversized" if item.oversize is not None else exc.code
                 text = (f"frame is {item.oversize} bytes, the limit is {self.limits.max_bytes}"
                         if item.oversize is not None else exc.detail)
                 self._publish_error(vehicle, None, item, code, text)
-        candidates = [i for i, (item, header) in enumerate(zip(taken, headers))
-                      if header is not None and item.oversize is None and not item.overflow]
-        chosen = candidates[-1] if candidates else None
-        for i, (item, header) in enumerate(zip(taken, headers)):
-            if header is None:
                 continue
-            state = self._state(vehicle)
+            verdict = state.order.offer(Arrival(header.seq, item.received, (item, header)),
+                                        fingerprint(header_prefix(item.payload)), header.capture_time)
+            if verdict == "duplicate":  # the first copy is (or will be) answered: one answer per frame
+                self.stats["duplicates"] += 1
+                log.info("dropped a duplicate of frame %d", header.seq,
+                         extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+            elif verdict == "late":
+                self.stats["late"] += 1
+                self._publish_skipped(vehicle, header, item, f"late: arrived after seq {state.order.next_seq - 1} "
+                                                             f"was served (frames are never paired backwards)")
+        self._serve_in_order(vehicle, state)
+
+    def _serve_due(self) -> None:
+        """Serve the held frames whose wait for a missing frame is over."""
+        now = time.time()
+        while self._timers and self._timers[0][0] <= now:
+            _, vehicle = heapq.heappop(self._timers)
+            state = self._states.get(vehicle)
+            if state is None:
+                continue
+            try:
+                self._serve_in_order(vehicle, state)
+            except Exception:  # serving must go on for every other vehicle
+                self.stats["internal_errors"] += 1
+                log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
+                                                                         "vehicle_id": vehicle})
+
+    def _serve_in_order(self, vehicle: str, state: VehicleState) -> None:
+        """The frames the reorder buffer releases, in sequence order: report the flagged ones, skip all but the
+        newest ("newest" policy) or process each ("queue")."""
+        released, deadline = state.order.release(time.time())
+        if deadline is not None:
+            heapq.heappush(self._timers, (deadline, vehicle))
+        entries: list[tuple[Pending, FrameHeader]] = [arrival.item for arrival in released]
+        candidates = [i for i, (item, _) in enumerate(entries) if item.oversize is None and not item.overflow]
+        chosen = set(candidates) if self.settings.behind_policy == "queue" else set(candidates[-1:])
+        newest = entries[candidates[-1]][1].seq if candidates else None
+        for i, (item, header) in enumerate(entries):
             state.observe(header.seq)
             if item.oversize is not None:
                 self._publish_error(vehicle, header, item, "oversized",
@@ -359,9 +395,8 @@ class Worker:
             elif item.overflow:
                 self._publish_skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
                                                              "frames pending for this vehicle")
-            elif i != chosen:
-                self._publish_skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq "
-                                                             f"{headers[chosen].seq}")
+            elif i not in chosen:
+                self._publish_skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
             else:
                 self._process(vehicle, header, item, state)
 
@@ -383,7 +418,8 @@ class Worker:
         if state is None:
             with self._lock:
                 acquired = self._acquired.get(vehicle, "appeared")
-            state = self._states[vehicle] = VehicleState(vehicle, acquired=acquired)
+            order = Reorder(self.settings.reorder_window, self.settings.reorder_wait_ms / 1e3)
+            state = self._states[vehicle] = VehicleState(vehicle, acquired=acquired, order=order)
         return state
 
     def _handle_release(self, vehicle: str, reason: str, at: float) -> None:
@@ -401,7 +437,10 @@ class Worker:
             except ProtocolError:
                 continue
             self._publish_skipped(vehicle, header, item, reason)
-        self._states.pop(vehicle, None)
+        state = self._states.pop(vehicle, None)
+        for arrival in state.order.drain() if state is not None else ():  # held for a missing frame
+            item, header = arrival.item
+            self._publish_skipped(vehicle, header, item, reason)
         for publisher in self._publishers.pop(vehicle, ()):
             publisher.undeclare()
 

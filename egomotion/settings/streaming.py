@@ -48,6 +48,12 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
                            description="frames pending per vehicle before the oldest is skipped (either policy)")
+    reorder_wait_ms: float = Field(default=50.0, ge=0.0, le=10_000.0,
+                                   description="how long a frame that comes after a missing one waits for it "
+                                               "(0: serve at once, the hole is a gap)")
+    reorder_window: int = Field(default=64, ge=1, le=100_000,
+                                description="sequence numbers remembered per vehicle to drop duplicates and tell a "
+                                            "late frame from a restarted sequence")
     max_vehicles: int = Field(default=256, ge=1, le=100_000,
                               description="vehicles this worker serves (subscribers, inboxes, state) at most; the "
                                           "ones beyond are refused, named in the status, and not served")
