@@ -74,8 +74,9 @@ USER 10001:10001
 WORKDIR /var/lib/egomotion
 EXPOSE 8000 7447
 
-# /healthz of the API by default; a worker container checks its zenoh liveliness token instead
-# (compose.yaml: egomotion-healthcheck worker).
+# /readyz of the API by default: with `egomotion serve` it fails while no embedded stream worker serves (its
+# processing loop stalled, it is being restarted), where /healthz would only say that the process answers.
+# A worker container checks its zenoh token and heartbeat instead (compose.yaml: egomotion-healthcheck worker).
 HEALTHCHECK --interval=30s --timeout=10s --start-period=60s --retries=3 CMD ["egomotion-healthcheck", "http"]
 
 # All in one (API + embedded zenoh router + a worker); host and port come from EGOMOTION_HOST / EGOMOTION_PORT.

@@ -107,6 +107,8 @@ class Worker:
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
         self._ready = threading.Event()
+        self._beat = time.monotonic()  # the processing loop's heartbeat: set each time it comes round
+        self._stalled_at: float | None = None  # when the watchdog found the loop silent (monotonic)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -130,7 +132,9 @@ class Worker:
                     self._member(kind, str(reply.ok.key_expr), alive=True)
         self._declared.append(session.declare_queryable(keys.worker_status_key(self.worker_id), self._on_status_query))
         self._token = liveliness.declare_token(keys.worker_token_key(self.worker_id))
-        for name, target in (("processing", self._processing_loop), ("control", self._control_loop)):
+        self._beat = time.monotonic()
+        for name, target in (("processing", self._processing_loop), ("control", self._control_loop),
+                             ("watchdog", self._watchdog_loop)):
             thread = threading.Thread(target=target, name=f"egomotion-worker-{name}", daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -150,7 +154,7 @@ class Worker:
         self._stop.set()
         self._changed.set()
         for thread in self._threads:
-            thread.join(timeout=10.0)
+            thread.join(timeout=1.0 if self.stalled else 10.0)  # a wedged loop never joins: do not wait for it
         token = getattr(self, "_token", None)
         for entity in [*self._subscribers.values(), *self._declared, *(p for pair in self._publishers.values()
                                                                      for p in pair), token]:
@@ -169,6 +173,31 @@ class Worker:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    @property
+    def stalled(self) -> bool:
+        """True once the processing loop stayed silent for ``heartbeat_timeout_s`` (the token is withdrawn)."""
+        return self._stalled_at is not None
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the processing loop last came round."""
+        return time.monotonic() - self._beat
+
+    def _watchdog_loop(self) -> None:
+        """Liveness follows the processing loop: when it stops coming round, withdraw the liveliness token (the
+        vehicles move to the other workers) and report unhealthy; a stall is final (``run_worker`` exits)."""
+        timeout = self.settings.heartbeat_timeout_s
+        while not self._stop.wait(min(0.25, timeout / 4)):
+            age = self.heartbeat_age_s()
+            if age <= timeout or self.stalled:
+                continue
+            self._stalled_at = time.monotonic()
+            log.error("processing loop silent for %.1f s (heartbeat_timeout_s %.1f): withdrawing the worker token",
+                      age, timeout, extra={"worker_id": self.worker_id})
+            try:
+                self._token.undeclare()
+            except Exception:  # the session is closing anyway
+                log.debug("token undeclare failed", exc_info=True)
+
     def status(self) -> dict:
         """JSON-able status (also served on ``egomotion/v1/workers/{id}/status``)."""
         _, workers, vehicles = self.membership.snapshot()
@@ -181,6 +210,8 @@ class Worker:
             "live_workers": sorted(workers), "live_vehicles": sorted(vehicles), "owned_vehicles": owned,
             "refused_vehicles": refused, "max_vehicles": self.settings.max_vehicles,
             "pending_frames": pending, "stats": dict(self.stats),
+            "healthy": not self.stalled, "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
+            "heartbeat_timeout_s": self.settings.heartbeat_timeout_s,
             "frontend": self.estimator.frontend.name if self.estimator else None,
             "model_id": self.estimator.frontend.model_id if self.estimator else None,
             "size": self.settings.size, "device": self.device, "behind_policy": self.settings.behind_policy,
@@ -296,6 +327,7 @@ class Worker:
 
     def _processing_loop(self) -> None:
         while not self._stop.is_set():
+            self._beat = time.monotonic()
             wait = 0.2 if not self._timers else min(0.2, max(0.0, self._timers[0][0] - time.time()))
             try:
                 item = self._work.get(timeout=wait)
@@ -558,19 +590,26 @@ class Worker:
             received_time=item.received))
 
 
-def run_worker(settings: WorkerSettings, stop_event: threading.Event | None = None,
-               estimator: Estimator | None = None, on_ready: Callable[[Worker], None] | None = None) -> int:
-    """Serve until ``stop_event`` is set (forever if ``None``); the in-process API for ``egomotion serve``.
+STALLED = 3  # run_worker's return value (and `egomotion worker`'s exit status) when the processing loop stalled
 
-    ``on_ready(worker)`` is called once the worker is announced and serving. Returns 0.
+
+def run_worker(settings: WorkerSettings, stop_event: threading.Event | None = None,
+               estimator: Estimator | None = None, on_ready: Callable[[Worker], None] | None = None,
+               session: Any = None) -> int:
+    """Serve until ``stop_event`` is set (forever if ``None``) or the processing loop stalls.
+
+    ``on_ready(worker)`` is called once the worker is announced and serving. Returns 0 when stopped, ``STALLED``
+    (3) when the loop stayed silent for ``heartbeat_timeout_s``: a wedged thread cannot be stopped, so the process
+    (``egomotion worker``, restarted by its supervisor) or ``worker.supervisor`` (``egomotion serve``) starts anew.
     """
     stop_event = stop_event or threading.Event()
-    worker = Worker(settings, estimator).start()
+    worker = Worker(settings, estimator, session).start()
     try:
         if on_ready is not None:
             on_ready(worker)
-        while not stop_event.wait(0.5):
-            pass
+        while not stop_event.wait(0.25):
+            if worker.stalled:
+                return STALLED
     finally:
         worker.stop()
     return 0

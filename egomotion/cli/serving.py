@@ -39,7 +39,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         serve_api(settings)
         return 0
 
-    from worker.worker import run_worker
+    from worker.supervisor import WorkerSupervisor
 
     from ..settings.streaming import WorkerSettings
     from ..transport import start_router
@@ -51,37 +51,30 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         raise UserError(str(exc)) from None
     stop = threading.Event()
-    failure: list[BaseException] = []
-
-    def worker_main() -> None:
-        try:
-            run_worker(worker_settings, stop)
-        except BaseException as exc:  # reported by /readyz and below
-            failure.append(exc)
 
     with start_router(listen) as router:
         print(f"zenoh router listening on {', '.join(router.listen)}", file=sys.stderr, flush=True)
-        worker = threading.Thread(target=worker_main, name="egomotion-stream-worker", daemon=True)
-        worker.start()
+        # restarted whenever it stops (a stalled processing loop, a failure); /readyz says whether one serves
+        supervisor = WorkerSupervisor(worker_settings, stop).start()
 
         def stream_worker_check():
             from service.models import Check
 
-            if failure:
-                return Check(ok=False, reason=f"stream worker stopped: {type(failure[0]).__name__}: {failure[0]}")
-            return Check(ok=worker.is_alive(), reason=None if worker.is_alive() else "stream worker not running")
+            ok, reason = supervisor.check()
+            return Check(ok=ok, reason=reason)
 
         def stop_stream() -> None:  # in the API's shutdown, before uvicorn re-raises SIGTERM
             stop.set()
-            worker.join(timeout=15)
+            supervisor.join(timeout=15)
             router.close()
 
         try:
             serve_api(settings, extra_checks={"stream_worker": stream_worker_check}, on_shutdown=stop_stream)
         finally:
             stop_stream()
-    if failure:
-        print(f"egomotion serve: stream worker failed: {failure[0]}", file=sys.stderr)
+    if supervisor.restarts:
+        print(f"egomotion serve: the stream worker was restarted {supervisor.restarts} time(s), last: "
+              f"{supervisor.last_failure}", file=sys.stderr)
     return 0
 
 

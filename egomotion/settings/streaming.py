@@ -48,6 +48,10 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
                            description="frames pending per vehicle before the oldest is skipped (either policy)")
+    heartbeat_timeout_s: float = Field(default=15.0, ge=0.5, le=3600.0,
+                                       description="the processing loop silent this long (a frame stuck in the "
+                                                   "estimator): the worker withdraws its token, reports unhealthy "
+                                                   "and `egomotion worker` exits with status 3")
     reorder_wait_ms: float = Field(default=50.0, ge=0.0, le=10_000.0,
                                    description="how long a frame that comes after a missing one waits for it "
                                                "(0: serve at once, the hole is a gap)")
