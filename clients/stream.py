@@ -15,6 +15,9 @@ with VehicleClient("car-7", camera, settings) as client:   # settings: egomotion
 - ``Trajectory``: absolute poses from results (holding the last pose across frames without a motion).
 - ``list_workers(session)``: the status of every live worker (which vehicles each one serves).
 
+A result is accepted only from the worker that owns its vehicle (rendezvous hashing over the live workers'
+liveliness tokens, ``clients.owners``); others are counted in ``ResultSubscriber.rejected_results`` and dropped.
+
 Errors: ``NoWorkerError`` (nobody serves the vehicle), ``ResultTimeout`` (no answer in time), ``FrameRejected``
 (``result.raise_for_error()`` on an error result); all are ``StreamError``; the two timeouts are ``TimeoutError`` too.
 """
@@ -36,6 +39,8 @@ from egomotion.images import read_image, resize
 from egomotion.protocol import ProtocolError, ResultMessage, decode_result, encode_frame, keys
 from egomotion.concurrency import both
 from egomotion.settings.streaming import StreamSettings
+
+from .owners import WorkerView
 
 log = logging.getLogger("egomotion.clients.stream")
 
@@ -252,16 +257,22 @@ class ResultSubscriber(_SessionOwner):
 
     Deliveries go to ``callback`` (called on a zenoh thread: keep it short), to the blocking ``get``/``wait_for``,
     and to every running ``stream()`` async iterator. Up to ``buffer`` results are kept for ``get``/``wait_for``.
+
+    With ``verify_owner`` (default) a result is delivered only when it was published on its own vehicle's key by
+    the worker that owns the vehicle (``clients.owners.WorkerView``); any other is dropped and counted in
+    ``rejected_results``. ``owner_grace_s``: how long a worker that handed a vehicle over is still heard.
     """
 
     def __init__(self, vehicle_id: str = "*", settings: StreamSettings | None = None, session: Any = None,
                  callback: Callable[[StreamResult], None] | None = None, include_errors: bool = True,
-                 buffer: int = 10_000) -> None:
+                 buffer: int = 10_000, verify_owner: bool = True, owner_grace_s: float = 2.0) -> None:
         settings = _settings(settings)
         super().__init__(settings, session)
         self.vehicle_id = vehicle_id
         self.callback = callback
         self.invalid_messages = 0
+        self.rejected_results = 0
+        self.workers = WorkerView(self.session, owner_grace_s) if verify_owner else None
         self._buffer: OrderedDict[int, StreamResult] = OrderedDict()  # arrival order
         self._max_buffer = buffer
         self._cond = threading.Condition()
@@ -282,6 +293,11 @@ class ResultSubscriber(_SessionOwner):
             log.warning("ignored an invalid result message on %s: %s", sample.key_expr, exc)
             return
         result = StreamResult(message, str(sample.key_expr), received)
+        problem = self._untrusted(result)
+        if problem is not None:
+            self.rejected_results += 1
+            log.warning("ignored a result on %s: %s", result.key, problem)
+            return
         for hook in self.on_result:
             hook(result)
         if self.callback is not None:
@@ -301,6 +317,16 @@ class ResultSubscriber(_SessionOwner):
                 loop.call_soon_threadsafe(sink.put_nowait, result)
             except RuntimeError:  # that loop is closed
                 pass
+
+    def _untrusted(self, result: StreamResult) -> str | None:
+        """Why ``result`` is not to be believed, or None."""
+        vehicle = keys.vehicle_of(result.key)
+        if vehicle != result.vehicle_id:
+            return f"it names vehicle {result.vehicle_id!r}, not the vehicle of its key"
+        if self.workers is not None and not self.workers.may_answer(vehicle, result.header.worker_id):
+            return (f"worker {result.header.worker_id!r} does not own vehicle {vehicle!r} (owner: "
+                    f"{self.workers.owner(vehicle) or 'no live worker'})")
+        return None
 
     def _wait(self, match: Callable[[StreamResult], bool], timeout: float, what: str) -> StreamResult:
         deadline = time.monotonic() + timeout
@@ -370,6 +396,8 @@ class ResultSubscriber(_SessionOwner):
                 subscriber.undeclare()
             except Exception:
                 pass
+        if self.workers is not None:
+            self.workers.close()
         self._close_session()
 
     def __enter__(self) -> "ResultSubscriber":
@@ -405,10 +433,19 @@ class VehicleClient:
 
     @property
     def has_worker(self) -> bool:
-        return self.publisher.has_worker
+        """A worker subscribes to this vehicle's frames, and the SDK knows which worker owns it."""
+        workers = self.results.workers
+        return self.publisher.has_worker and (workers is None or workers.owner(self.vehicle_id) is not None)
 
     def wait_for_worker(self, timeout: float | None = None) -> None:
+        """Block until a worker serves this vehicle and its token is known (results are trusted from it only)."""
+        timeout = self.settings.worker_wait_s if timeout is None else timeout
+        started = time.monotonic()
         self.publisher.wait_for_worker(timeout)
+        workers = self.results.workers
+        if workers is not None and not workers.wait_for_any(max(0.0, timeout - (time.monotonic() - started))):
+            raise NoWorkerError(f"a subscriber serves vehicle {self.vehicle_id!r} but no worker token is visible "
+                                f"on {keys.WORKER_TOKENS} after {timeout:g} s (a router ACL that hides them?)")
 
     def send(self, left: np.ndarray, right: np.ndarray, capture_time: float | None = None) -> int:
         """Publish one pair (latency is measured from this call); returns its sequence number."""

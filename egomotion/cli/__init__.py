@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "egomotion.cli.train",  # train, model-info, export-onnx
     "egomotion.cli.streaming",  # router, worker, stream
     "egomotion.cli.serving",  # serve, submit
+    "egomotion.cli.secure",  # secure-zenoh
 ]
 
 

@@ -1,0 +1,73 @@
+"""The router's access-control list for a fleet: zenoh 1.x ``access_control``, subjects by certificate common name.
+
+Default deny. Every vehicle ``v`` (certificate CN ``v``) may only
+  publish its frames ``egomotion/v1/vehicles/v/frames`` and declare its token ``egomotion/v1/vehicles/v``,
+  subscribe to its own results ``.../v/motion`` and ``.../v/errors``, and follow the worker tokens;
+and receive only those results, the worker tokens and the subscriptions to its frames (so that it sees that a
+worker serves it). Workers (their CNs) may subscribe to every vehicle's frames, publish results, declare worker
+tokens, follow the vehicle tokens and answer status queries. Nobody else gets anything, the admin space (``@/**``)
+included: it is not in any rule.
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+from ..protocol import keys
+
+
+
+def _rule(rule_id: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(key_exprs)}
+
+
+def worker_rules() -> list[dict]:
+    """What every worker may send (ingress at the router) and receive (egress)."""
+    tokens = [keys.WORKER_TOKENS, keys.VEHICLE_TOKENS]
+    results = [keys.ALL_MOTION, keys.ALL_ERRORS]
+    return [
+        _rule("workers-frames-in", "ingress", ["declare_subscriber"], [keys.ALL_FRAMES]),
+        _rule("workers-frames-out", "egress", ["put"], [keys.ALL_FRAMES]),
+        _rule("workers-results-in", "ingress", ["put", "declare_subscriber"], results),
+        _rule("workers-results-out", "egress", ["declare_subscriber"], results),
+        _rule("workers-token-in", "ingress", ["liveliness_token"], [keys.WORKER_TOKENS]),
+        _rule("workers-tokens-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+        _rule("workers-tokens-out", "egress", ["liveliness_token", "reply"], tokens),
+        _rule("workers-status-in", "ingress", ["declare_queryable", "reply", "query"], [keys.ALL_WORKER_STATUS]),
+        _rule("workers-status-out", "egress", ["declare_queryable", "query", "reply"], [keys.ALL_WORKER_STATUS]),
+    ]
+
+
+def vehicle_rules(vehicle: str) -> list[dict]:
+    """What vehicle ``vehicle`` may send and receive: its own keys, and the worker tokens."""
+    keys.check_id(vehicle)
+    own_results = [keys.motion_key(vehicle), keys.errors_key(vehicle)]
+    return [
+        _rule(f"{vehicle}-frames-in", "ingress", ["put", "declare_subscriber"], [keys.frames_key(vehicle)]),
+        _rule(f"{vehicle}-frames-out", "egress", ["declare_subscriber"], [keys.frames_key(vehicle)]),
+        _rule(f"{vehicle}-token-in", "ingress", ["liveliness_token"], [keys.vehicle_token_key(vehicle)]),
+        _rule(f"{vehicle}-results-in", "ingress", ["declare_subscriber"], own_results),
+        _rule(f"{vehicle}-results-out", "egress", ["put"], own_results),
+        _rule(f"{vehicle}-workers-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [keys.WORKER_TOKENS]),
+        _rule(f"{vehicle}-workers-out", "egress", ["liveliness_token", "reply"], [keys.WORKER_TOKENS]),
+    ]
+
+
+def fleet_acl(vehicles: Iterable[str], workers: Iterable[str]) -> dict:
+    """The ``access_control`` section: ``workers`` and ``vehicles`` are certificate common names (vehicle CN =
+    vehicle id); a worker's id is free (workers are trusted alike)."""
+    vehicles, workers = sorted(set(vehicles)), sorted(set(workers))
+    if not workers:
+        raise ValueError("a fleet needs at least one worker certificate name")
+    if set(vehicles) & set(workers):
+        raise ValueError(f"names both a vehicle and a worker: {sorted(set(vehicles) & set(workers))}")
+    rules = worker_rules()
+    subjects = [{"id": "workers", "cert_common_names": workers}]
+    policies = [{"id": "workers", "rules": [r["id"] for r in rules], "subjects": ["workers"]}]
+    for vehicle in vehicles:
+        own = vehicle_rules(vehicle)
+        rules += own
+        subjects.append({"id": f"vehicle-{vehicle}", "cert_common_names": [vehicle]})
+        policies.append({"id": f"vehicle-{vehicle}", "rules": [r["id"] for r in own], "subjects": [f"vehicle-{vehicle}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

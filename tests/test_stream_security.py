@@ -1,0 +1,166 @@
+"""The secure streaming deployment (issue 17, item 1): a real router with the config `egomotion secure-zenoh` writes
+(TLS only, client certificates required, the fleet's ACL), a real worker and vehicles with their certificates, and
+each attack of the issue refused. Plus the SDK's own check, on a plain router: a result is accepted only from the
+worker that owns its vehicle.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from clients.stream import VehicleClient, list_workers
+from egomotion.cli import main as cli
+from egomotion.data.kitti import open_kitti_sequence
+from egomotion.images import resize
+from egomotion.protocol import ResultHeader, encode_result, keys, pose_list
+from egomotion.protocol.sharding import owner
+from egomotion.settings.streaming import RouterSettings, StreamSettings, WorkerSettings
+from egomotion.transport import TransportError, open_session, start_router
+from stream_support import forge_frame, free_endpoint, wait_until
+from worker.worker import Worker
+
+SIZE = (448, 128)
+WORKER = "w-secure"
+FAKE_WORKER = next(f"w{i}" for i in range(1000) if owner("car-1", [WORKER, f"w{i}"]) == f"w{i}")  # would win car-1
+
+
+def forged_result(vehicle: str, seq: int, worker_id: str) -> bytes:
+    """A made-up answer: 500 m forward."""
+    pose = np.eye(4)
+    pose[2, 3] = 500.0
+    return encode_result(ResultHeader(vehicle_id=vehicle, seq=seq, prev_seq=seq - 1, status="ok", pose=pose_list(pose),
+                                      accumulated_pose=pose_list(pose), origin_seq=0, worker_id=worker_id))
+
+
+@pytest.fixture(scope="module")
+def frames(sample_root):
+    sequence = open_kitti_sequence(sample_root, "06").truncated(6)
+    return sequence.camera.scaled(*SIZE), [(resize(f.left, *SIZE), resize(f.right, *SIZE))
+                                           for f in (sequence.frame(i) for i in range(6))]
+
+
+class Received:
+    """A raw zenoh subscriber that records what reaches it."""
+
+    def __init__(self, session, key: str) -> None:
+        self.keys: list[str] = []
+        self._sub = session.declare_subscriber(key, lambda s: self.keys.append(str(s.key_expr)))
+
+
+def test_the_sdk_accepts_a_result_only_from_the_worker_that_owns_the_vehicle(frames):
+    """No ACL here (a plain loopback router): the SDK's own check refuses a made-up worker's answer."""
+    camera, images = frames
+    endpoint = free_endpoint()
+    settings = StreamSettings(zenoh_connect=[endpoint], result_timeout_s=60)
+    with start_router(endpoint), Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id=WORKER, hypotheses=30,
+                                                       linear_only=True)):
+        with VehicleClient("car-1", camera, settings) as client, open_session(settings) as rogue:
+            client.wait_for_worker(10)
+            assert client.request(*images[0]).reset
+            rogue.put(keys.motion_key("car-1"), forged_result("car-1", 1, FAKE_WORKER))
+            rogue.put(keys.motion_key("car-1"), forged_result("car-2", 1, WORKER))  # another vehicle's, on car-1's key
+            wait_until(lambda: client.results.rejected_results == 2, 5, "both forged results to be refused")
+            answer = client.request(*images[1])
+            assert answer.header.worker_id == WORKER and abs(answer.pose[2, 3]) < 5.0
+            assert client.results.drain() == []  # nothing forged was delivered
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory):
+    """`egomotion secure-zenoh` for two vehicles and one worker name, a router on its config."""
+    folder = tmp_path_factory.mktemp("secure")
+    assert cli(["secure-zenoh", "--out", str(folder), "--vehicles", "car-1,car-2", "--workers", "worker",
+                "--rest-port", ""]) == 0
+    port = free_endpoint().rsplit(":", 1)[1]
+    router = start_router(f"tls/127.0.0.1:{port}", RouterSettings(zenoh_config_file=folder / "router.json5"))
+    try:
+        yield folder, f"tls/localhost:{port}", router
+    finally:
+        router.close()
+
+
+def client_settings(folder: Path, endpoint: str, name: str, cls=StreamSettings, **extra):
+    return cls(zenoh_config_file=folder / "clients" / f"{name}.json5", zenoh_connect=[endpoint], **extra)
+
+
+def test_the_secure_config_is_tls_only_with_client_certificates_and_a_default_deny_acl(secure):
+    folder, endpoint, _ = secure
+    config = json.loads("".join(l for l in (folder / "router.json5").read_text().splitlines(True)
+                                if not l.startswith("//")))
+    assert config["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert config["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert config["access_control"]["enabled"] and config["access_control"]["default_permission"] == "deny"
+    for path in (folder / "tls").glob("*-key.pem"):
+        assert path.stat().st_mode & 0o077 == 0, f"{path} is readable by others"
+    # no certificate, no session
+    with pytest.raises(TransportError):
+        open_session(StreamSettings(zenoh_connect=[endpoint]))
+
+
+def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames):
+    folder, endpoint, router = secure
+    camera, images = frames
+    worker = Worker(client_settings(folder, endpoint, "worker", WorkerSettings, worker_id=WORKER, hypotheses=30,
+                                    linear_only=True)).start()
+    car1 = VehicleClient("car-1", camera, client_settings(folder, endpoint, "car-1", result_timeout_s=60))
+    car2 = VehicleClient("car-2", camera, client_settings(folder, endpoint, "car-2", result_timeout_s=60))
+    rogue = open_session(client_settings(folder, endpoint, "worker"))  # a worker's certificate, misused
+    thief = open_session(client_settings(folder, endpoint, "car-2"))  # car-2's certificate, a session of its own
+    try:
+        car1.wait_for_worker(10)
+        car2.wait_for_worker(10)
+        # (a session also delivers its own puts to its own subscribers: the thief publishes nothing)
+        stolen_results = Received(thief, keys.ALL_MOTION)
+        stolen_frames = Received(thief, keys.frames_key("car-1"))
+        stolen_one = Received(thief, keys.motion_key("car-1"))
+        assert car1.request(*images[0]).reset
+        assert car2.request(*images[0]).reset  # each vehicle is served through TLS and the ACL
+
+        # a result from a made-up worker (with a worker's certificate): the SDK refuses it; from a vehicle's
+        # certificate on another vehicle's key: the router drops it (car-1's SDK never sees it)
+        rogue.put(keys.motion_key("car-1"), forged_result("car-1", 1, FAKE_WORKER))
+        car2.session.put(keys.motion_key("car-1"), forged_result("car-1", 1, WORKER))
+        wait_until(lambda: car1.results.rejected_results >= 1, 5, "the made-up worker's result to be refused")
+        time.sleep(0.5)
+        assert car1.results.rejected_results == 1
+        answer = car1.request(*images[1])
+        assert answer.header.worker_id == WORKER and abs(answer.pose[2, 3]) < 5.0 and not answer.reset
+        assert car1.results.drain() == []
+
+        # a vehicle declaring a worker token (one that would take car-1 over): refused, nobody sees it
+        token = car2.session.liveliness().declare_token(keys.worker_token_key(FAKE_WORKER))
+        time.sleep(1.0)
+        assert worker.status()["live_workers"] == [WORKER] and "car-1" in worker.status()["owned_vehicles"]
+        assert car1.results.workers.live == {WORKER}
+        assert car1.request(*images[2]).header.worker_id == WORKER
+
+        # replaying a sequence number on another vehicle's key to reset it: dropped by the router
+        car2.session.put(keys.frames_key("car-1"), forge_frame("car-1", 0, *images[0], camera))
+        time.sleep(0.5)
+        after = car1.request(*images[3])
+        assert after.status == "ok" and not after.reset and after.header.prev_seq == 2
+
+        # reading another vehicle's results or frames: nothing arrives (not even car-2's own: `*` is not its key)
+        assert stolen_results.keys == [] and stolen_one.keys == []
+        assert stolen_frames.keys == []
+        # the workers' status (which vehicles exist) is not for vehicles
+        assert list_workers(thief, timeout=1.0) == []
+
+        # the router's admin space: no client reads it, not even a worker
+        router_zid = str(router.session.info.zid())
+        for session in (thief, rogue):
+            replies = [str(r.ok.key_expr) for r in session.get("@/**", timeout=1.0) if r.ok is not None]
+            assert not [k for k in replies if k.startswith(f"@/{router_zid}")], replies
+        token.undeclare()
+    finally:
+        for closing in (car1, car2):
+            closing.close()
+        rogue.close()
+        thief.close()
+        worker.stop()
