@@ -2,8 +2,9 @@
 # hybrid-egomotion, CPU image: the batch service, stream workers and the CLI (docs/deployment.md).
 #
 #   docker build -f docker/Dockerfile -t egomotion:cpu .          # from the repository root
-#   docker run --rm -p 8000:8000 -p 7447:7447 -e EGOMOTION_API_KEYS=change-me egomotion:cpu
-#       (all in one: API + embedded zenoh router + one worker; docker/compose.yaml runs them apart)
+#   docker run --rm -p 8000:8000 -e EGOMOTION_API_KEYS=change-me egomotion:cpu
+#       (all in one: API + embedded zenoh router on the container's loopback + one worker; vehicles from other
+#        machines go through docker/compose.yaml's router, which speaks TLS with client certificates and an ACL)
 #
 # torch is pinned (==2.13.0) and comes from the PyTorch CPU wheel index: PyPI's default Linux wheel of torch
 # is the CUDA build and pulls several GB of nvidia-* wheels. The build fails if a CUDA torch got in anyway.
@@ -72,7 +73,7 @@ ENV PATH="/opt/venv/bin:${PATH}" \
 
 USER 10001:10001
 WORKDIR /var/lib/egomotion
-EXPOSE 8000 7447
+EXPOSE 8000
 
 # /readyz of the API by default: with `egomotion serve` it fails while no embedded stream worker serves (its
 # processing loop stalled, it is being restarted), where /healthz would only say that the process answers.
@@ -80,4 +81,6 @@ EXPOSE 8000 7447
 HEALTHCHECK --interval=30s --timeout=10s --start-period=60s --retries=3 CMD ["egomotion-healthcheck", "http"]
 
 # All in one (API + embedded zenoh router + a worker); host and port come from EGOMOTION_HOST / EGOMOTION_PORT.
-CMD ["egomotion", "serve", "--zenoh-listen", "tcp/0.0.0.0:7447"]
+# The embedded router listens on the container's loopback only (tcp/127.0.0.1:7447, no TLS, no ACL): never
+# publish it; a router for vehicles is the secure one of docker/compose.yaml (docs/deployment.md).
+CMD ["egomotion", "serve"]

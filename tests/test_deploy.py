@@ -324,20 +324,41 @@ def test_every_configured_variable_is_a_setting_and_valid(clean_settings_env):
             clean_settings_env.delenv(key)
 
 
-def test_router_config_is_a_valid_zenoh_router_config():
+def secure_dir(folder: Path, tls_path: str | None = None) -> Path:
+    """What an operator runs once before `docker compose up` (docs/deployment.md): `egomotion secure-zenoh`."""
+    argv = [sys.executable, "-m", "egomotion", "secure-zenoh", "--out", str(folder), "--vehicles", "car-1,car-2"]
+    proc = subprocess.run(argv + (["--tls-path", tls_path] if tls_path else []), cwd=REPO, env=base_env(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return folder
+
+
+def test_router_config_is_a_secure_zenoh_router_config(tmp_path):
+    """The router of the compose stack reads what `egomotion secure-zenoh` writes: TLS only, mTLS, a default-deny
+    ACL, the frame sizes of the clients, the REST plugin on loopback; compose mounts it, with no fallback."""
     import zenoh
 
     from egomotion.settings import ZenohSettings
 
-    path = DOCKER / "zenoh-router.json5"
-    config = zenoh.Config.from_file(str(path))
+    folder = secure_dir(tmp_path / "secure", "/etc/egomotion/tls")
+    config = zenoh.Config.from_file(str(folder / "router.json5"))
     assert json.loads(config.get_json("mode")) == "router"
+    assert json.loads(config.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    tls = json.loads(config.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == "/etc/egomotion/tls/ca.pem"
+    acl = json.loads(config.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rx = json.loads(config.get_json("transport/link/rx"))
     defaults = ZenohSettings()
     assert rx == {"buffer_size": defaults.zenoh_rx_buffer_size, "max_message_size": defaults.zenoh_max_message_size}
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     rest = json.loads(config.get_json("plugins"))["rest"]
     assert rest["http_port"].startswith("127.0.0.1:"), "the REST plugin stays on the container's loopback"
+    router = load_compose({"EGOMOTION_API_KEYS": API_KEY})["services"]["router"]
+    command = router["command"]
+    (config_mount,) = [v for v in router["volumes"] if v["target"] == command[command.index("-c") + 1]]
+    assert config_mount["source"] == "./secure/router.json5" and config_mount["bind"]["create_host_path"] is False
+    assert not (DOCKER / "zenoh-router.json5").exists(), "no open router config to fall back to"
 
 
 @pytest.fixture
@@ -397,7 +418,10 @@ class PathMap:
 def mounts_of(service: dict, volumes_dir: Path) -> dict[str, Path]:
     mounts = {}
     for spec in service.get("volumes", []):
-        source, target = spec.split(":")[:2]
+        if isinstance(spec, dict):  # long syntax
+            source, target = spec["source"], spec["target"]
+        else:
+            source, target = spec.split(":")[:2]
         bind = source.startswith(("/", ".", "~"))
         mounts[target] = (DOCKER / source).resolve() if bind else volumes_dir / source
     return mounts
@@ -488,10 +512,12 @@ def json_records(text: str) -> list[dict]:
 @pytest.mark.timeout(300)
 def test_compose_commands_start_router_service_and_worker(tmp_path, processes):
     zenoh_port, http_port = free_port(), free_port()
+    secure = secure_dir(tmp_path / "secure")  # here the configs name the certificates where they are
     variables = {  # what an operator gives compose (docker/.env): keys, datasets, where the router is
         "EGOMOTION_API_KEYS": API_KEY,
         "EGOMOTION_DATASETS": str(REPO / "egomotion" / "sample" / "kitti"),
-        "EGOMOTION_ZENOH_CONNECT": f"tcp/127.0.0.1:{zenoh_port}",
+        "EGOMOTION_ZENOH_CONNECT": f"tls/localhost:{zenoh_port}",
+        "EGOMOTION_ZENOH_SECURE_DIR": str(secure),
     }
     document = load_compose(variables)
     services = document["services"]
@@ -502,9 +528,9 @@ def test_compose_commands_start_router_service_and_worker(tmp_path, processes):
     command = router["command"]
     config = PathMap(tmp_path / "router", mounts_of(router, tmp_path / "volumes")).path(
         command[command.index("-c") + 1])
-    assert Path(config).resolve() == (DOCKER / "zenoh-router.json5").resolve()
+    assert Path(config).resolve() == (secure / "router.json5").resolve()
     started = [processes("router", local_argv(["egomotion", "router", "--zenoh-config", config,
-                                                "--listen", f"tcp/127.0.0.1:{zenoh_port}"]),
+                                                "--listen", f"tls/127.0.0.1:{zenoh_port}"]),
                          base_env(), tmp_path / "router")]
 
     # service and worker: their compose command lines, with their compose environments
@@ -552,7 +578,9 @@ def test_image_default_command_serves_all_in_one(tmp_path, processes):
     env = {k: paths.value(v) for k, v in image.env().items() if k.startswith("EGOMOTION_")}
     env.update(EGOMOTION_HOST="127.0.0.1", EGOMOTION_PORT=str(http_port), EGOMOTION_API_KEYS=API_KEY)
     env = {**base_env(), **env}
-    argv = [re.sub(r"tcp/0\.0\.0\.0:\d+", f"tcp/127.0.0.1:{zenoh_port}", a) for a in image.exec_form("CMD")]
+    command = image.exec_form("CMD")
+    assert not any("0.0.0.0" in a for a in command), "the image's embedded router stays on its loopback"
+    argv = [*command, "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]  # its default port, free here
     cwd = Path(paths.path(image.all("WORKDIR", final=True)[-1]))
     started = [processes("all-in-one", local_argv(argv), env, cwd)]
 

@@ -74,3 +74,17 @@ def test_the_env_file_with_api_keys_is_never_committed():
     assert "docker/.env" in (REPO / "docs" / "deployment.md").read_text()
     result = subprocess.run(["git", "check-ignore", "-q", "docker/.env"], cwd=REPO, timeout=30)
     assert result.returncode == 0, "docker/.env is not in .gitignore"
+
+
+def test_the_secure_zenoh_folder_with_private_keys_is_never_committed():
+    """docs/deployment.md has `egomotion secure-zenoh` write keys into docker/secure: git must ignore them."""
+    import shutil
+    import subprocess
+
+    import pytest
+
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    assert "--out docker/secure" in (REPO / "docs" / "deployment.md").read_text()
+    result = subprocess.run(["git", "check-ignore", "-q", "docker/secure/tls/ca-key.pem"], cwd=REPO, timeout=30)
+    assert result.returncode == 0, "docker/secure/ is not in .gitignore"

@@ -28,7 +28,9 @@ def worker_rules() -> list[dict]:
     return [
         _rule("workers-frames-in", "ingress", ["declare_subscriber"], [keys.ALL_FRAMES]),
         _rule("workers-frames-out", "egress", ["put"], [keys.ALL_FRAMES]),
-        _rule("workers-results-in", "ingress", ["put", "declare_subscriber"], results),
+        _rule("workers-results-in", "ingress", ["put"], results),
+        # subscriptions travel to the publishers' side: zenoh filters puts nobody wants there, and a publisher's
+        # matching status (the SDK's wait_for_worker) comes from them
         _rule("workers-results-out", "egress", ["declare_subscriber"], results),
         _rule("workers-token-in", "ingress", ["liveliness_token"], [keys.WORKER_TOKENS]),
         _rule("workers-tokens-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
@@ -43,7 +45,7 @@ def vehicle_rules(vehicle: str) -> list[dict]:
     keys.check_id(vehicle)
     own_results = [keys.motion_key(vehicle), keys.errors_key(vehicle)]
     return [
-        _rule(f"{vehicle}-frames-in", "ingress", ["put", "declare_subscriber"], [keys.frames_key(vehicle)]),
+        _rule(f"{vehicle}-frames-in", "ingress", ["put"], [keys.frames_key(vehicle)]),
         _rule(f"{vehicle}-frames-out", "egress", ["declare_subscriber"], [keys.frames_key(vehicle)]),
         _rule(f"{vehicle}-token-in", "ingress", ["liveliness_token"], [keys.vehicle_token_key(vehicle)]),
         _rule(f"{vehicle}-results-in", "ingress", ["declare_subscriber"], own_results),
