@@ -62,8 +62,8 @@ def test_documented_checkpoints_are_what_train_writes():
         assert "best.safetensors" not in text and "best.ckpt" not in text, path.name
 
 
-def test_the_env_file_with_api_keys_is_never_committed():
-    """docs/deployment.md puts API keys in docker/.env and says it is not committed: git must ignore it."""
+def _git_ignores(path: str, documented: str) -> None:
+    """docs/deployment.md mentions ``documented`` and git ignores ``path`` (nothing secret gets committed)."""
     import shutil
     import subprocess
 
@@ -71,20 +71,16 @@ def test_the_env_file_with_api_keys_is_never_committed():
 
     if shutil.which("git") is None or not (REPO / ".git").exists():
         pytest.skip("not a git checkout")
-    assert "docker/.env" in (REPO / "docs" / "deployment.md").read_text()
-    result = subprocess.run(["git", "check-ignore", "-q", "docker/.env"], cwd=REPO, timeout=30)
-    assert result.returncode == 0, "docker/.env is not in .gitignore"
+    assert documented in (REPO / "docs" / "deployment.md").read_text()
+    result = subprocess.run(["git", "check-ignore", "-q", path], cwd=REPO, timeout=30)
+    assert result.returncode == 0, f"{path} is not in .gitignore"
+
+
+def test_the_env_file_with_api_keys_is_never_committed():
+    """docs/deployment.md puts API keys in docker/.env and says it is not committed: git must ignore it."""
+    _git_ignores("docker/.env", "docker/.env")
 
 
 def test_the_secure_zenoh_folder_with_private_keys_is_never_committed():
     """docs/deployment.md has `egomotion secure-zenoh` write keys into docker/secure: git must ignore them."""
-    import shutil
-    import subprocess
-
-    import pytest
-
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        pytest.skip("not a git checkout")
-    assert "--out docker/secure" in (REPO / "docs" / "deployment.md").read_text()
-    result = subprocess.run(["git", "check-ignore", "-q", "docker/secure/tls/ca-key.pem"], cwd=REPO, timeout=30)
-    assert result.returncode == 0, "docker/secure/ is not in .gitignore"
+    _git_ignores("docker/secure/tls/ca-key.pem", "--out docker/secure")
