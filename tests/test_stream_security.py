@@ -154,6 +154,8 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
 
         # the router's admin space: no client reads it, not even a worker
         router_zid = str(router.session.info.zid())
+        local = [str(r.ok.key_expr) for r in router.session.get(f"@/{router_zid}/**", timeout=1.0) if r.ok]
+        assert local, "the admin space is on (the REST health check reads it locally): the refusal below is the ACL's"
         for session in (thief, rogue):
             replies = [str(r.ok.key_expr) for r in session.get("@/**", timeout=1.0) if r.ok is not None]
             assert not [k for k in replies if k.startswith(f"@/{router_zid}")], replies
@@ -164,3 +166,11 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
         rogue.close()
         thief.close()
         worker.stop()
+
+
+def test_secure_zenoh_names_what_is_wrong(tmp_path, capsys):
+    for argv, needle in [(["--vehicles", "car/1"], "car/1"), (["--vehicles", "car 1"], "invalid"),
+                         (["--vehicles", "router"], "router"), (["--vehicles", "car-1", "--workers", "car-1"], "both"),
+                         (["--vehicles", "car-1", "--listen", "tcp/0.0.0.0:7447"], "tls/ endpoints only")]:
+        assert cli(["secure-zenoh", "--out", str(tmp_path / "s"), *argv]) == 2, argv
+        assert needle in capsys.readouterr().err, argv
