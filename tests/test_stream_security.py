@@ -168,6 +168,29 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
         worker.stop()
 
 
+def test_egomotion_stream_as_a_vehicle_through_the_secure_router(secure, sample_root, tmp_path):
+    """The documented vehicle command: `egomotion stream --zenoh-config clients/car-1.json5 --connect tls/...`."""
+    import os
+    import subprocess
+    import sys
+
+    from stream_support import REPO
+
+    folder, endpoint, _ = secure
+    settings = client_settings(folder, endpoint, "worker", WorkerSettings, worker_id=WORKER, hypotheses=30,
+                               linear_only=True)
+    with Worker(settings):
+        proc = subprocess.run(
+            [sys.executable, "-m", "egomotion", "stream", "--zenoh-config", str(folder / "clients" / "car-1.json5"),
+             "--connect", endpoint, "--vehicle", "car-1", "--data", str(sample_root), "--sequence", "06",
+             "--out", str(tmp_path / "out"), "--max-frames", "3", "--send-size", "448x128", "--quiet"],
+            cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)), capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = (tmp_path / "out" / "stream.csv").read_text().splitlines()[1:]
+    assert [row.split(",")[2] for row in rows] == ["no_estimate", "ok", "ok"], rows
+    assert all(WORKER in row for row in rows)
+
+
 def test_secure_zenoh_names_what_is_wrong(tmp_path, capsys):
     for argv, needle in [(["--vehicles", "car/1"], "car/1"), (["--vehicles", "car 1"], "invalid"),
                          (["--vehicles", "router"], "router"), (["--vehicles", "car-1", "--workers", "car-1"], "both"),
