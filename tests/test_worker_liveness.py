@@ -13,7 +13,7 @@ from egomotion.data.kitti import open_kitti_sequence
 from egomotion.images import resize
 from egomotion.protocol import keys
 from egomotion.settings.streaming import StreamSettings, WorkerSettings
-from egomotion.transport import start_router
+from egomotion.transport import open_session, start_router
 from stream_support import REPO, free_endpoint, wait_until
 from worker.supervisor import WorkerSupervisor
 from worker.worker import STALLED, estimator_from_settings, run_worker
@@ -60,9 +60,12 @@ def healthcheck_module():
     return module
 
 
-def live_workers(session) -> list[str]:
-    return sorted(keys.worker_of(str(r.ok.key_expr)) for r in session.liveliness().get(keys.WORKER_TOKENS, timeout=2)
-                  if r.ok is not None)
+def live_workers(endpoint: str) -> list[str]:
+    """The worker tokens a new session sees (a session with a liveliness subscriber of its own may answer a
+    liveliness query from what it has received so far)."""
+    with open_session(StreamSettings(zenoh_connect=[endpoint])) as session:
+        return sorted(keys.worker_of(str(r.ok.key_expr))
+                      for r in session.liveliness().get(keys.WORKER_TOKENS, timeout=2) if r.ok is not None)
 
 
 def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and_stops(frames, monkeypatch):
@@ -86,7 +89,7 @@ def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and
             assert list_workers(client.session)[0]["healthy"] is True
             client.send(*images[1])
             assert wedged.entered.wait(30)  # the loop is stuck in the estimator from now on
-            wait_until(lambda: "w-wedged" not in live_workers(client.session), 5, "the wedged worker's token to go")
+            wait_until(lambda: "w-wedged" not in live_workers(endpoint), 5, "the wedged worker's token to go")
             problem = check()
             assert problem is not None and "no live worker token w-wedged" in problem, problem
             thread.join(10)
@@ -118,7 +121,7 @@ def test_the_supervisor_of_egomotion_serve_starts_a_new_worker_after_a_stall(fra
             wait_until(lambda: supervisor.check()[0] and supervisor.current.worker_id != first, 30, "a new worker")
             assert supervisor.restarts == 1 and "stalled" in supervisor.last_failure
             assert "1 restart(s)" in supervisor.check()[1]
-            wait_until(lambda: live_workers(client.session) == [supervisor.current.worker_id], 10, "only the new token")
+            wait_until(lambda: live_workers(endpoint) == [supervisor.current.worker_id], 10, "only the new token")
             client.wait_for_worker(10)
             served = client.request(*images[2], timeout=30)
             assert served.header.worker_id == supervisor.current.worker_id and served.reset
