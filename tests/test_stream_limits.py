@@ -36,7 +36,9 @@ def test_a_worker_serves_at_most_max_vehicles_and_names_the_refused_ones():
             gone = sorted(served)[0]
             by_id.pop(gone).close()
             wait_until(lambda: worker.status()["refused_vehicles"] == [], 10, "the refused vehicle to be served")
-            assert set(worker.status()["owned_vehicles"]) == set(by_id)
+            assert set(worker.status()["owned_vehicles"]) == set(by_id)  # in the same update
+            for vehicle in by_id.values():
+                vehicle.wait_for_worker(5)
         finally:
             for vehicle in vehicles:
                 vehicle.close()

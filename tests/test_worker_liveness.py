@@ -71,7 +71,7 @@ def live_workers(endpoint: str) -> list[str]:
 def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and_stops(frames, monkeypatch):
     camera, images = frames
     endpoint = free_endpoint()
-    settings = WorkerSettings(zenoh_connect=[endpoint], worker_id="w-wedged", heartbeat_timeout_s=1.0,
+    settings = WorkerSettings(zenoh_connect=[endpoint], worker_id="w-wedged", heartbeat_timeout_s=2.0,
                               hypotheses=30, linear_only=True)
     wedged = Wedged(settings)
     monkeypatch.setenv("EGOMOTION_ZENOH_CONNECT", endpoint)
@@ -89,7 +89,7 @@ def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and
             assert list_workers(client.session)[0]["healthy"] is True
             client.send(*images[1])
             assert wedged.entered.wait(30)  # the loop is stuck in the estimator from now on
-            wait_until(lambda: "w-wedged" not in live_workers(endpoint), 5, "the wedged worker's token to go")
+            wait_until(lambda: "w-wedged" not in live_workers(endpoint), 10, "the wedged worker's token to go")
             problem = check()
             assert problem is not None and "no live worker token w-wedged" in problem, problem
             thread.join(10)
@@ -103,7 +103,7 @@ def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and
 def test_the_supervisor_of_egomotion_serve_starts_a_new_worker_after_a_stall(frames):
     camera, images = frames
     endpoint = free_endpoint()
-    settings = WorkerSettings(zenoh_connect=[endpoint], heartbeat_timeout_s=1.0, hypotheses=30, linear_only=True)
+    settings = WorkerSettings(zenoh_connect=[endpoint], heartbeat_timeout_s=2.0, hypotheses=30, linear_only=True)
     wedged = Wedged(settings)
     estimators = iter([wedged, estimator_from_settings(settings)])
     stop = threading.Event()

@@ -101,7 +101,7 @@ class Worker:
         self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway; processing only
         self._subscribers: dict[str, Any] = {}  # control thread only
         self._owned: set[str] = set()
-        self._refused: set[str] = set()  # owned by hashing, beyond max_vehicles (control thread writes)
+        self._refused: set[str] = set()  # owned by hashing, beyond max_vehicles (control thread writes, with _owned)
         self._changed = threading.Event()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -274,7 +274,7 @@ class Worker:
                 self._ready.set()
                 continue
             seen_version = version
-            owned = self._within_capacity({v for v in vehicles if owner(v, workers) == self.worker_id})
+            owned, refused = self._within_capacity({v for v in vehicles if owner(v, workers) == self.worker_id})
             for vehicle in sorted(owned - self._owned):
                 if previous_workers is None:
                     reason = "reassigned: this worker started while the vehicle was streaming"
@@ -288,26 +288,23 @@ class Worker:
             for vehicle in sorted(self._owned - owned):
                 new_owner = owner(vehicle, workers) if vehicle in vehicles else None
                 self._release(vehicle, f"vehicle moved to worker {new_owner}" if new_owner else "vehicle left")
-            with self._lock:
-                self._owned = owned
+            with self._lock:  # together: the status never shows a refused vehicle freed but not yet served
+                self._owned, self._refused = owned, refused
             previous_workers, previous_vehicles = workers, vehicles
             self._ready.set()
 
-    def _within_capacity(self, mine: set[str]) -> set[str]:
-        """At most ``max_vehicles`` of the vehicles this worker owns: those it serves already first (a new vehicle
-        never displaces one being served), then by id. The others are refused: logged once, named in the status."""
+    def _within_capacity(self, mine: set[str]) -> tuple[set[str], set[str]]:
+        """(served, refused): at most ``max_vehicles`` of the vehicles this worker owns, those it serves already
+        first (a new vehicle never displaces one being served), then by id. A newly refused one is logged once."""
         limit = self.settings.max_vehicles
         kept = sorted(mine & self._owned)[:limit]
         kept += sorted(mine - self._owned)[:limit - len(kept)]
         refused = mine - set(kept)
-        with self._lock:
-            newly = refused - self._refused
-            self._refused = refused
-        for vehicle in sorted(newly):
+        for vehicle in sorted(refused - self._refused):
             self.stats["vehicles_refused"] += 1
             log.warning("not serving vehicle: this worker serves %d vehicles already (max_vehicles)", limit,
                         extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
-        return set(kept)
+        return set(kept), refused
 
     def _acquire(self, vehicle: str, reason: str) -> None:
         with self._lock:
