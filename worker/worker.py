@@ -5,7 +5,8 @@ Threads (zenoh callbacks never wait on the estimator):
 - the *processing* thread takes vehicles round-robin, skips or queues per policy, decodes, runs the Estimator
   and publishes results (it alone touches per-vehicle state, the Estimator and the publishers);
 - the *control* thread follows liveliness changes, recomputes which vehicles this worker owns (rendezvous
-  hashing, ``worker.sharding``) and declares / undeclares the per-vehicle frame subscribers.
+  hashing, ``worker.sharding``) and declares / undeclares the per-vehicle frame subscribers;
+- the *watchdog* thread follows the processing thread's heartbeat and withdraws the worker's token when it stalls.
 """
 from __future__ import annotations
 
@@ -331,19 +332,23 @@ class Worker:
             except queue.Empty:
                 item = None
             self._serve_due()
-            if item is None:
-                continue
-            try:
-                if item[0] == "release":
-                    self._handle_release(*item[1:])
-                else:
-                    self._handle_vehicle(item[1])
-                    if self.settings.prepare_ahead and self._work.empty():
-                        self._prepare_ahead(item[1])
-            except Exception:  # serving must go on for every other vehicle
-                self.stats["internal_errors"] += 1
-                log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
-                                                                         "vehicle_id": item[1]})
+            if item is not None:
+                self._guarded(item[1], self._handle_release if item[0] == "release" else self._turn, *item[1:])
+
+    def _guarded(self, vehicle: str, action: Callable[..., None], *args: Any) -> None:
+        """Run one piece of serving; a failure is logged and counted, and serving goes on for every other vehicle."""
+        try:
+            action(*args)
+        except Exception:
+            self.stats["internal_errors"] += 1
+            log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
+                                                                     "vehicle_id": vehicle})
+
+    def _turn(self, vehicle: str) -> None:
+        """A vehicle's turn: its pending frames, then (while nothing waits) the preparation of its next step."""
+        self._handle_vehicle(vehicle)
+        if self.settings.prepare_ahead and self._work.empty():
+            self._prepare_ahead(vehicle)
 
     def _take(self, vehicle: str) -> list[Pending]:
         """The vehicle's pending frames for this turn (all for "newest", one for "queue")."""
@@ -397,14 +402,8 @@ class Worker:
         while self._timers and self._timers[0][0] <= now:
             _, vehicle = heapq.heappop(self._timers)
             state = self._states.get(vehicle)
-            if state is None:
-                continue
-            try:
-                self._serve_in_order(vehicle, state)
-            except Exception:  # serving must go on for every other vehicle
-                self.stats["internal_errors"] += 1
-                log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
-                                                                         "vehicle_id": vehicle})
+            if state is not None:
+                self._guarded(vehicle, self._serve_in_order, vehicle, state)
 
     def _serve_in_order(self, vehicle: str, state: VehicleState) -> None:
         """The frames the reorder buffer releases, in sequence order: report the flagged ones, skip all but the
