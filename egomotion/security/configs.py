@@ -35,7 +35,7 @@ def router_config(tls: TlsFiles, acl: dict, listen: list[str] | None = None, res
     """A zenohd / ``egomotion router --zenoh-config`` configuration: TLS-only listeners, mTLS, the ACL.
 
     ``rest_port`` (e.g. ``"127.0.0.1:8000"``) adds zenohd's REST plugin for a container health check; keep it on
-    loopback: the plugin speaks for the router itself, outside the ACL.
+    loopback: it is plain HTTP, not behind the TLS listener and its client certificates.
     """
     listen = listen or ["tls/0.0.0.0:7447"]
     if any(not endpoint.startswith("tls/") for endpoint in listen):
