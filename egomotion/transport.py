@@ -85,9 +85,10 @@ def _describe(settings: ZenohSettings) -> str:
     return ", ".join(parts)
 
 
-def open_session(settings: ZenohSettings, wait_s: float | None = None):
+def open_session(settings: ZenohSettings, wait_s: float | None = None, access_control: dict | None = None):
     """Open a zenoh session; retries for ``wait_s`` (default: ``settings.connect_wait_s`` or 0) while no
-    router is reachable, then raises ``TransportError`` naming the endpoints."""
+    router is reachable, then raises ``TransportError`` naming the endpoints. ``access_control``: a zenoh
+    ``access_control`` section to add to the configuration."""
     import zenoh
 
     wait = float(getattr(settings, "connect_wait_s", 0.0) if wait_s is None else wait_s)
@@ -96,6 +97,8 @@ def open_session(settings: ZenohSettings, wait_s: float | None = None):
     while True:
         attempt += 1
         config = zenoh_config(settings)  # a bad setting raises TransportError at once, no retry
+        if access_control is not None:
+            _insert(config, "access_control", access_control)
         try:
             return zenoh.open(config)
         except Exception as exc:
@@ -131,11 +134,13 @@ class RouterHandle:
         self.close()
 
 
-def start_router(listen: str | Iterable[str] | None = None, settings: ZenohSettings | None = None) -> RouterHandle:
+def start_router(listen: str | Iterable[str] | None = None, settings: ZenohSettings | None = None,
+                 access_control: dict | None = None) -> RouterHandle:
     """Start a zenoh router in this process (``mode: router``) listening on ``listen``.
 
     ``listen`` (one endpoint or several) overrides ``settings.zenoh_listen``; the default is
-    ``tcp/127.0.0.1:7447``. Raises ``TransportError`` if the endpoint is taken or invalid.
+    ``tcp/127.0.0.1:7447``. ``access_control``: a zenoh ``access_control`` section to enforce (e.g.
+    ``egomotion.security.acl.embedded_acl()``). Raises ``TransportError`` if the endpoint is taken or invalid.
     """
     from .settings.streaming import RouterSettings
 
@@ -144,6 +149,6 @@ def start_router(listen: str | Iterable[str] | None = None, settings: ZenohSetti
     if listen is not None:
         updates["zenoh_listen"] = [listen] if isinstance(listen, str) else list(listen)
     router_settings = base.model_copy(update=updates)  # the updated fields count as explicit
-    session = open_session(router_settings, wait_s=0.0)
+    session = open_session(router_settings, wait_s=0.0, access_control=access_control)
     log.info("zenoh router listening on %s", ", ".join(router_settings.zenoh_listen))
     return RouterHandle(session, list(router_settings.zenoh_listen))

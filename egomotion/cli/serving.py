@@ -41,6 +41,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from worker.supervisor import WorkerSupervisor
 
+    from ..security.acl import embedded_acl
     from ..settings.streaming import WorkerSettings
     from ..transport import start_router
 
@@ -52,10 +53,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     stop = threading.Event()
 
-    with start_router(listen) as router:
+    # Its worker runs in the router's own session, so every client is a vehicle: none may declare a worker token,
+    # publish a result or read the admin space (security.acl.embedded_acl; certificates: `egomotion secure-zenoh`).
+    protocols = {endpoint.split("/", 1)[0] for endpoint in listen}
+    with start_router(listen, access_control=embedded_acl(protocols)) as router:
         print(f"zenoh router listening on {', '.join(router.listen)}", file=sys.stderr, flush=True)
         # restarted whenever it stops (a stalled processing loop, a failure); /readyz says whether one serves
-        supervisor = WorkerSupervisor(worker_settings, stop).start()
+        supervisor = WorkerSupervisor(worker_settings, stop, session=router.session).start()
 
         def stream_worker_check():
             from service.models import Check

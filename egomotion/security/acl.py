@@ -40,20 +40,38 @@ def worker_rules() -> list[dict]:
     ]
 
 
+def _vehicle_rules(name: str, chunk: str) -> list[dict]:
+    """The rules of the vehicle(s) whose id is the key chunk ``chunk`` (an id, or ``*`` for any)."""
+    vehicle = f"{keys.PREFIX}/vehicles/{chunk}"
+    own_results = [f"{vehicle}/motion", f"{vehicle}/errors"]
+    return [
+        _rule(f"{name}-frames-in", "ingress", ["put"], [f"{vehicle}/frames"]),
+        _rule(f"{name}-frames-out", "egress", ["declare_subscriber"], [f"{vehicle}/frames"]),
+        _rule(f"{name}-token-in", "ingress", ["liveliness_token"], [vehicle]),
+        _rule(f"{name}-results-in", "ingress", ["declare_subscriber"], own_results),
+        _rule(f"{name}-results-out", "egress", ["put"], own_results),
+        _rule(f"{name}-workers-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [keys.WORKER_TOKENS]),
+        _rule(f"{name}-workers-out", "egress", ["liveliness_token", "reply"], [keys.WORKER_TOKENS]),
+    ]
+
+
 def vehicle_rules(vehicle: str) -> list[dict]:
     """What vehicle ``vehicle`` may send and receive: its own keys, and the worker tokens."""
-    keys.check_id(vehicle)
-    own_results = [keys.motion_key(vehicle), keys.errors_key(vehicle)]
-    return [
-        _rule(f"{vehicle}-frames-in", "ingress", ["put"], [keys.frames_key(vehicle)]),
-        _rule(f"{vehicle}-frames-out", "egress", ["declare_subscriber"], [keys.frames_key(vehicle)]),
-        _rule(f"{vehicle}-token-in", "ingress", ["liveliness_token"], [keys.vehicle_token_key(vehicle)]),
-        _rule(f"{vehicle}-results-in", "ingress", ["declare_subscriber"], own_results),
-        _rule(f"{vehicle}-results-out", "egress", ["put"], own_results),
-        _rule(f"{vehicle}-workers-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-              [keys.WORKER_TOKENS]),
-        _rule(f"{vehicle}-workers-out", "egress", ["liveliness_token", "reply"], [keys.WORKER_TOKENS]),
-    ]
+    return _vehicle_rules(keys.check_id(vehicle), vehicle)
+
+
+def embedded_acl(protocols: Iterable[str] = ("tcp",)) -> dict:
+    """The ``access_control`` of a router whose only worker runs in the router's own session (``egomotion serve``):
+    every client that connects over ``protocols`` is a vehicle, any vehicle (no identity without certificates), and
+    may also query the workers' status (the health check). No client may declare a worker token, publish a result
+    or read the admin space; the router's own session is not subject to the ACL, so its worker is."""
+    rules = [*_vehicle_rules("clients", "*"),
+             _rule("clients-status-in", "ingress", ["query"], [keys.ALL_WORKER_STATUS]),
+             _rule("clients-status-out", "egress", ["reply", "declare_queryable"], [keys.ALL_WORKER_STATUS])]
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": "clients", "link_protocols": sorted(set(protocols))}],
+            "policies": [{"id": "clients", "rules": [r["id"] for r in rules], "subjects": ["clients"]}]}
 
 
 def fleet_acl(vehicles: Iterable[str], workers: Iterable[str]) -> dict:
