@@ -100,15 +100,19 @@ def test_a_wedged_processing_loop_withdraws_the_token_fails_the_health_check_and
             thread.join(15)
 
 
-def test_the_supervisor_of_egomotion_serve_starts_a_new_worker_after_a_stall(frames):
+@pytest.mark.parametrize("shared", [False, True], ids=["own-session", "router-session"])
+def test_the_supervisor_of_egomotion_serve_starts_a_new_worker_after_a_stall(frames, shared):
+    """``shared``: the workers run in the router's own session, as in ``egomotion serve``."""
     camera, images = frames
     endpoint = free_endpoint()
     settings = WorkerSettings(zenoh_connect=[endpoint], heartbeat_timeout_s=2.0, hypotheses=30, linear_only=True)
     wedged = Wedged(settings)
     estimators = iter([wedged, estimator_from_settings(settings)])
     stop = threading.Event()
-    with start_router(endpoint), VehicleClient("car-super", camera, StreamSettings(zenoh_connect=[endpoint])) as client:
-        supervisor = WorkerSupervisor(settings, stop, estimator_factory=lambda: next(estimators), backoff_s=0.2).start()
+    with start_router(endpoint) as router, \
+            VehicleClient("car-super", camera, StreamSettings(zenoh_connect=[endpoint])) as client:
+        supervisor = WorkerSupervisor(settings, stop, session=router.session if shared else None,
+                                      estimator_factory=lambda: next(estimators), backoff_s=0.2).start()
         try:
             wait_until(lambda: supervisor.check()[0], 30, "the first worker serving")
             first = supervisor.current.worker_id
