@@ -276,6 +276,37 @@ def test_wrong_shapes():
     assert code == "wrong_shape" and "30x20" in text
 
 
+def _jpeg_frame(left_blob: bytes, width=48, height=32, channels=1) -> bytes:
+    """A frame whose left image is ``left_blob`` (a JPEG), declared ``width x height x channels``."""
+    payload = forge_frame("car-1", 0, gray(), gray(), CAMERA, encoding="jpeg")
+    header, _ = envelope.unpack_header(payload)
+    header.pop("blobs")
+    header["left"].update(width=width, height=height, channels=channels)
+    return envelope.pack(header, {"left": left_blob, "right": codecs.encode_image(gray(), "jpeg")})
+
+
+def test_a_jpeg_larger_than_declared_is_refused_from_its_header_before_decoding():
+    """A big JPEG declared small is refused by its frame header (SOFn), as a PNG by its IHDR: nothing decoded."""
+    big = codecs.encode_image(np.zeros((2400, 3200), np.uint8), "jpeg")
+    code, text = code_of(_jpeg_frame(big))
+    assert code == "wrong_shape" and "left: JPEG is 3200x2400, the header declares 48x32" in text, text
+    # a header that claims a huge image with no pixel data behind it: refused without allocating for it
+    sof = big.index(b"\xff\xc0")
+    huge = big[:sof + 5] + struct.pack(">HH", 60000, 60000) + big[sof + 9:sof + 40]
+    code, text = code_of(_jpeg_frame(huge))
+    assert code == "wrong_shape" and "JPEG is 60000x60000" in text, text
+    # colour JPEG declared grey
+    colour = codecs.encode_image(np.dstack([gray()] * 3), "jpeg")
+    code, text = code_of(_jpeg_frame(colour))
+    assert code == "wrong_shape" and "3 colour component(s)" in text, text
+    # not a JPEG at all, or a JPEG cut before its frame header
+    for junk in (b"GIF89a" + bytes(100), big[:sof]):
+        code, text = code_of(_jpeg_frame(junk))
+        assert code == "corrupt" and "not a JPEG" in text, text
+    # the right size still decodes
+    assert decode_frame(_jpeg_frame(codecs.encode_image(gray(), "jpeg"))).left.shape == (32, 48)
+
+
 def test_sdk_refuses_to_encode_inconsistent_frames():
     with pytest.raises(ValueError, match="differ in shape"):
         frame_bytes(right=gray(40, 32))
@@ -342,6 +373,25 @@ def test_keys():
     for bad in ["", "a/b", "*", "a*", "$x", "-lead", "x" * 65]:
         with pytest.raises(ProtocolError):
             keys.frames_key(bad)
+
+
+@pytest.mark.parametrize("bad", ["car-1\n", "car-1\r\n", "\ncar-1", "car 1"])
+def test_ids_must_match_whole_not_up_to_a_trailing_newline(bad):
+    """``re.match`` with ``$`` accepts "car-1\\n": every id check is a full match."""
+    assert not keys.is_valid_id(bad)
+    with pytest.raises(ProtocolError, match="invalid"):
+        keys.check_id(bad)
+    with pytest.raises(ProtocolError):
+        keys.worker_token_key(bad)
+    assert keys.vehicle_of(f"egomotion/v1/vehicles/{bad}/frames") is None
+    assert keys.worker_of(f"egomotion/v1/workers/{bad}") is None
+    from egomotion.settings.streaming import StreamSettings, WorkerSettings
+    with pytest.raises(ValueError, match="worker_id"):
+        WorkerSettings(worker_id=bad)
+    with pytest.raises(ValueError, match="vehicle_id"):
+        StreamSettings(vehicle_id=bad)
+    code, text = code_of(forge_frame(bad, 0, gray(), gray(), CAMERA))
+    assert code == "malformed" and "vehicle_id" in text
 
 
 def test_rendezvous_owner_is_deterministic_and_moves_only_the_dead_workers_vehicles():

@@ -5,10 +5,12 @@ Threads (zenoh callbacks never wait on the estimator):
 - the *processing* thread takes vehicles round-robin, skips or queues per policy, decodes, runs the Estimator
   and publishes results (it alone touches per-vehicle state, the Estimator and the publishers);
 - the *control* thread follows liveliness changes, recomputes which vehicles this worker owns (rendezvous
-  hashing, ``worker.sharding``) and declares / undeclares the per-vehicle frame subscribers.
+  hashing, ``worker.sharding``) and declares / undeclares the per-vehicle frame subscribers;
+- the *watchdog* thread follows the processing thread's heartbeat and withdraws the worker's token when it stalls.
 """
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import os
@@ -46,10 +48,13 @@ from egomotion.protocol import (
 from egomotion.protocol.envelope import header_prefix
 from egomotion.settings.streaming import WorkerSettings
 
+from .reorder import Arrival, Reorder, fingerprint
 from .sharding import Membership, owner
 from .state import VehicleState
 
 log = logging.getLogger("egomotion.worker")
+# Headers (~1 KB each, 64 KiB at most) of frames to report as skipped / oversized that one vehicle's inbox keeps.
+MAX_REPORTS = 1024
 
 
 def default_worker_id() -> str:
@@ -94,13 +99,17 @@ class Worker:
         self._work: queue.Queue[tuple] = queue.Queue()
         self._states: dict[str, VehicleState] = {}  # processing thread only
         self._publishers: dict[str, tuple[Any, Any]] = {}  # processing thread only
+        self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway; processing only
         self._subscribers: dict[str, Any] = {}  # control thread only
         self._owned: set[str] = set()
+        self._refused: set[str] = set()  # owned by hashing, beyond max_vehicles (control thread writes, with _owned)
         self._changed = threading.Event()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
         self._ready = threading.Event()
+        self._beat = time.monotonic()  # the processing loop's heartbeat: set each time it comes round
+        self._stalled_at: float | None = None  # when the watchdog found the loop silent (monotonic)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -124,7 +133,9 @@ class Worker:
                     self._member(kind, str(reply.ok.key_expr), alive=True)
         self._declared.append(session.declare_queryable(keys.worker_status_key(self.worker_id), self._on_status_query))
         self._token = liveliness.declare_token(keys.worker_token_key(self.worker_id))
-        for name, target in (("processing", self._processing_loop), ("control", self._control_loop)):
+        self._beat = time.monotonic()
+        for name, target in (("processing", self._processing_loop), ("control", self._control_loop),
+                             ("watchdog", self._watchdog_loop)):
             thread = threading.Thread(target=target, name=f"egomotion-worker-{name}", daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -144,7 +155,7 @@ class Worker:
         self._stop.set()
         self._changed.set()
         for thread in self._threads:
-            thread.join(timeout=10.0)
+            thread.join(timeout=1.0 if self.stalled else 10.0)  # a wedged loop never joins: do not wait for it
         token = getattr(self, "_token", None)
         for entity in [*self._subscribers.values(), *self._declared, *(p for pair in self._publishers.values()
                                                                      for p in pair), token]:
@@ -163,16 +174,45 @@ class Worker:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    @property
+    def stalled(self) -> bool:
+        """True once the processing loop stayed silent for ``heartbeat_timeout_s`` (the token is withdrawn)."""
+        return self._stalled_at is not None
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the processing loop last came round."""
+        return time.monotonic() - self._beat
+
+    def _watchdog_loop(self) -> None:
+        """Liveness follows the processing loop: when it stops coming round, withdraw the liveliness token (the
+        vehicles move to the other workers) and report unhealthy; a stall is final (``run_worker`` exits)."""
+        timeout = self.settings.heartbeat_timeout_s
+        while not self._stop.wait(min(0.25, timeout / 4)):
+            age = self.heartbeat_age_s()
+            if age <= timeout or self.stalled:
+                continue
+            self._stalled_at = time.monotonic()
+            log.error("processing loop silent for %.1f s (heartbeat_timeout_s %.1f): withdrawing the worker token",
+                      age, timeout, extra={"worker_id": self.worker_id})
+            try:
+                self._token.undeclare()
+            except Exception:  # the session is closing anyway
+                log.debug("token undeclare failed", exc_info=True)
+
     def status(self) -> dict:
         """JSON-able status (also served on ``egomotion/v1/workers/{id}/status``)."""
         _, workers, vehicles = self.membership.snapshot()
         with self._lock:
             pending = sum(len(box) for box in self._inbox.values())
             owned = sorted(self._owned)
+            refused = sorted(self._refused)
         return {
             "worker_id": self.worker_id, "protocol": 1, "uptime_s": round(time.time() - self.started_at, 3),
             "live_workers": sorted(workers), "live_vehicles": sorted(vehicles), "owned_vehicles": owned,
+            "refused_vehicles": refused, "max_vehicles": self.settings.max_vehicles,
             "pending_frames": pending, "stats": dict(self.stats),
+            "healthy": not self.stalled, "heartbeat_age_s": round(self.heartbeat_age_s(), 3),
+            "heartbeat_timeout_s": self.settings.heartbeat_timeout_s,
             "frontend": self.estimator.frontend.name if self.estimator else None,
             "model_id": self.estimator.frontend.model_id if self.estimator else None,
             "size": self.settings.size, "device": self.device, "behind_policy": self.settings.behind_policy,
@@ -211,6 +251,10 @@ class Worker:
             if len(waiting) > self.settings.max_queue:  # memory bound: keep only the oldest one's header
                 oldest = waiting[0]
                 oldest.payload, oldest.overflow = header_prefix(oldest.payload), True
+            if len(box) > self.settings.max_queue + MAX_REPORTS:  # a bound on the headers kept to report too:
+                flagged = next(p for p in box if p.overflow or p.oversize is not None)  # a stalled loop must
+                box.remove(flagged)  # not grow it without end
+                self.stats["dropped_unreported"] += 1
             if vehicle not in self._scheduled:
                 self._scheduled.add(vehicle)
                 self._work.put(("frames", vehicle))
@@ -231,7 +275,7 @@ class Worker:
                 self._ready.set()
                 continue
             seen_version = version
-            owned = {v for v in vehicles if owner(v, workers) == self.worker_id}
+            owned, refused = self._within_capacity({v for v in vehicles if owner(v, workers) == self.worker_id})
             for vehicle in sorted(owned - self._owned):
                 if previous_workers is None:
                     reason = "reassigned: this worker started while the vehicle was streaming"
@@ -245,10 +289,23 @@ class Worker:
             for vehicle in sorted(self._owned - owned):
                 new_owner = owner(vehicle, workers) if vehicle in vehicles else None
                 self._release(vehicle, f"vehicle moved to worker {new_owner}" if new_owner else "vehicle left")
-            with self._lock:
-                self._owned = owned
+            with self._lock:  # together: the status never shows a refused vehicle freed but not yet served
+                self._owned, self._refused = owned, refused
             previous_workers, previous_vehicles = workers, vehicles
             self._ready.set()
+
+    def _within_capacity(self, mine: set[str]) -> tuple[set[str], set[str]]:
+        """(served, refused): at most ``max_vehicles`` of the vehicles this worker owns, those it serves already
+        first (a new vehicle never displaces one being served), then by id. A newly refused one is logged once."""
+        limit = self.settings.max_vehicles
+        kept = sorted(mine & self._owned)[:limit]
+        kept += sorted(mine - self._owned)[:limit - len(kept)]
+        refused = mine - set(kept)
+        for vehicle in sorted(refused - self._refused):
+            self.stats["vehicles_refused"] += 1
+            log.warning("not serving vehicle: this worker serves %d vehicles already (max_vehicles)", limit,
+                        extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+        return set(kept), refused
 
     def _acquire(self, vehicle: str, reason: str) -> None:
         with self._lock:
@@ -268,21 +325,30 @@ class Worker:
 
     def _processing_loop(self) -> None:
         while not self._stop.is_set():
+            self._beat = time.monotonic()
+            wait = 0.2 if not self._timers else min(0.2, max(0.0, self._timers[0][0] - time.time()))
             try:
-                item = self._work.get(timeout=0.2)
+                item = self._work.get(timeout=wait)
             except queue.Empty:
-                continue
-            try:
-                if item[0] == "release":
-                    self._handle_release(*item[1:])
-                else:
-                    self._handle_vehicle(item[1])
-                    if self.settings.prepare_ahead and self._work.empty():
-                        self._prepare_ahead(item[1])
-            except Exception:  # serving must go on for every other vehicle
-                self.stats["internal_errors"] += 1
-                log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
-                                                                         "vehicle_id": item[1]})
+                item = None
+            self._serve_due()
+            if item is not None:
+                self._guarded(item[1], self._handle_release if item[0] == "release" else self._turn, *item[1:])
+
+    def _guarded(self, vehicle: str, action: Callable[..., None], *args: Any) -> None:
+        """Run one piece of serving; a failure is logged and counted, and serving goes on for every other vehicle."""
+        try:
+            action(*args)
+        except Exception:
+            self.stats["internal_errors"] += 1
+            log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
+                                                                     "vehicle_id": vehicle})
+
+    def _turn(self, vehicle: str) -> None:
+        """A vehicle's turn: its pending frames, then (while nothing waits) the preparation of its next step."""
+        self._handle_vehicle(vehicle)
+        if self.settings.prepare_ahead and self._work.empty():
+            self._prepare_ahead(vehicle)
 
     def _take(self, vehicle: str) -> list[Pending]:
         """The vehicle's pending frames for this turn (all for "newest", one for "queue")."""
@@ -305,28 +371,51 @@ class Worker:
         return taken
 
     def _handle_vehicle(self, vehicle: str) -> None:
-        taken = self._take(vehicle)
-        headers: list[FrameHeader | None] = []
-        for item in taken:
+        state = self._state(vehicle)
+        for item in self._take(vehicle):
             try:
                 header = decode_frame_header(item.payload)
                 if header.vehicle_id != vehicle:
                     raise ProtocolError("malformed", f"header vehicle_id {header.vehicle_id!r} differs from the "
                                                      f"key's vehicle {vehicle!r}")
-                headers.append(header)
             except ProtocolError as exc:
-                headers.append(None)
                 code = "oversized" if item.oversize is not None else exc.code
                 text = (f"frame is {item.oversize} bytes, the limit is {self.limits.max_bytes}"
                         if item.oversize is not None else exc.detail)
                 self._publish_error(vehicle, None, item, code, text)
-        candidates = [i for i, (item, header) in enumerate(zip(taken, headers))
-                      if header is not None and item.oversize is None and not item.overflow]
-        chosen = candidates[-1] if candidates else None
-        for i, (item, header) in enumerate(zip(taken, headers)):
-            if header is None:
                 continue
-            state = self._state(vehicle)
+            verdict = state.order.offer(Arrival(header.seq, item.received, (item, header)),
+                                        fingerprint(header_prefix(item.payload)), header.capture_time)
+            if verdict == "duplicate":  # the first copy is (or will be) answered: one answer per frame
+                self.stats["duplicates"] += 1
+                log.info("dropped a duplicate of frame %d", header.seq,
+                         extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+            elif verdict == "late":
+                self.stats["late"] += 1
+                self._publish_skipped(vehicle, header, item, f"late: arrived after seq {state.order.next_seq - 1} "
+                                                             f"was served (frames are never paired backwards)")
+        self._serve_in_order(vehicle, state)
+
+    def _serve_due(self) -> None:
+        """Serve the held frames whose wait for a missing frame is over."""
+        now = time.time()
+        while self._timers and self._timers[0][0] <= now:
+            _, vehicle = heapq.heappop(self._timers)
+            state = self._states.get(vehicle)
+            if state is not None:
+                self._guarded(vehicle, self._serve_in_order, vehicle, state)
+
+    def _serve_in_order(self, vehicle: str, state: VehicleState) -> None:
+        """The frames the reorder buffer releases, in sequence order: report the flagged ones, skip all but the
+        newest ("newest" policy) or process each ("queue")."""
+        released, deadline = state.order.release(time.time())
+        if deadline is not None:
+            heapq.heappush(self._timers, (deadline, vehicle))
+        entries: list[tuple[Pending, FrameHeader]] = [arrival.item for arrival in released]
+        candidates = [i for i, (item, _) in enumerate(entries) if item.oversize is None and not item.overflow]
+        chosen = set(candidates) if self.settings.behind_policy == "queue" else set(candidates[-1:])
+        newest = entries[candidates[-1]][1].seq if candidates else None
+        for i, (item, header) in enumerate(entries):
             state.observe(header.seq)
             if item.oversize is not None:
                 self._publish_error(vehicle, header, item, "oversized",
@@ -334,9 +423,8 @@ class Worker:
             elif item.overflow:
                 self._publish_skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
                                                              "frames pending for this vehicle")
-            elif i != chosen:
-                self._publish_skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq "
-                                                             f"{headers[chosen].seq}")
+            elif i not in chosen:
+                self._publish_skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
             else:
                 self._process(vehicle, header, item, state)
 
@@ -358,7 +446,8 @@ class Worker:
         if state is None:
             with self._lock:
                 acquired = self._acquired.get(vehicle, "appeared")
-            state = self._states[vehicle] = VehicleState(vehicle, acquired=acquired)
+            order = Reorder(self.settings.reorder_window, self.settings.reorder_wait_ms / 1e3)
+            state = self._states[vehicle] = VehicleState(vehicle, acquired=acquired, order=order)
         return state
 
     def _handle_release(self, vehicle: str, reason: str, at: float) -> None:
@@ -376,7 +465,10 @@ class Worker:
             except ProtocolError:
                 continue
             self._publish_skipped(vehicle, header, item, reason)
-        self._states.pop(vehicle, None)
+        state = self._states.pop(vehicle, None)
+        for arrival in state.order.drain() if state is not None else ():  # held for a missing frame
+            item, header = arrival.item
+            self._publish_skipped(vehicle, header, item, reason)
         for publisher in self._publishers.pop(vehicle, ()):
             publisher.undeclare()
 
@@ -494,19 +586,26 @@ class Worker:
             received_time=item.received))
 
 
-def run_worker(settings: WorkerSettings, stop_event: threading.Event | None = None,
-               estimator: Estimator | None = None, on_ready: Callable[[Worker], None] | None = None) -> int:
-    """Serve until ``stop_event`` is set (forever if ``None``); the in-process API for ``egomotion serve``.
+STALLED = 3  # run_worker's return value (and `egomotion worker`'s exit status) when the processing loop stalled
 
-    ``on_ready(worker)`` is called once the worker is announced and serving. Returns 0.
+
+def run_worker(settings: WorkerSettings, stop_event: threading.Event | None = None,
+               estimator: Estimator | None = None, on_ready: Callable[[Worker], None] | None = None,
+               session: Any = None) -> int:
+    """Serve until ``stop_event`` is set (forever if ``None``) or the processing loop stalls.
+
+    ``on_ready(worker)`` is called once the worker is announced and serving. Returns 0 when stopped, ``STALLED``
+    (3) when the loop stayed silent for ``heartbeat_timeout_s``: a wedged thread cannot be stopped, so the process
+    (``egomotion worker``, restarted by its supervisor) or ``worker.supervisor`` (``egomotion serve``) starts anew.
     """
     stop_event = stop_event or threading.Event()
-    worker = Worker(settings, estimator).start()
+    worker = Worker(settings, estimator, session).start()
     try:
         if on_ready is not None:
             on_ready(worker)
-        while not stop_event.wait(0.5):
-            pass
+        while not stop_event.wait(0.25):
+            if worker.stalled:
+                return STALLED
     finally:
         worker.stop()
     return 0

@@ -39,8 +39,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         serve_api(settings)
         return 0
 
-    from worker.worker import run_worker
+    from worker.supervisor import WorkerSupervisor
 
+    from ..security.acl import embedded_acl
     from ..settings.streaming import WorkerSettings
     from ..transport import start_router
 
@@ -51,29 +52,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         raise UserError(str(exc)) from None
     stop = threading.Event()
-    failure: list[BaseException] = []
 
-    def worker_main() -> None:
-        try:
-            run_worker(worker_settings, stop)
-        except BaseException as exc:  # reported by /readyz and below
-            failure.append(exc)
-
-    with start_router(listen) as router:
+    # Its worker runs in the router's own session, so every client is a vehicle: none may declare a worker token,
+    # publish a result or read the admin space (security.acl.embedded_acl; certificates: `egomotion secure-zenoh`).
+    protocols = {endpoint.split("/", 1)[0] for endpoint in listen}
+    with start_router(listen, access_control=embedded_acl(protocols)) as router:
         print(f"zenoh router listening on {', '.join(router.listen)}", file=sys.stderr, flush=True)
-        worker = threading.Thread(target=worker_main, name="egomotion-stream-worker", daemon=True)
-        worker.start()
+        # restarted whenever it stops (a stalled processing loop, a failure); /readyz says whether one serves
+        supervisor = WorkerSupervisor(worker_settings, stop, session=router.session).start()
 
         def stream_worker_check():
             from service.models import Check
 
-            if failure:
-                return Check(ok=False, reason=f"stream worker stopped: {type(failure[0]).__name__}: {failure[0]}")
-            return Check(ok=worker.is_alive(), reason=None if worker.is_alive() else "stream worker not running")
+            ok, reason = supervisor.check()
+            return Check(ok=ok, reason=reason)
 
         def stop_stream() -> None:  # in the API's shutdown, before uvicorn re-raises SIGTERM
             stop.set()
-            worker.join(timeout=15)
+            supervisor.join(timeout=15)
             router.close()
 
         try:
@@ -81,8 +77,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
                       zenoh_session=router.session)  # the dashboard's live vehicles panel listens on it
         finally:
             stop_stream()
-    if failure:
-        print(f"egomotion serve: stream worker failed: {failure[0]}", file=sys.stderr)
+    if supervisor.restarts:
+        print(f"egomotion serve: the stream worker was restarted {supervisor.restarts} time(s), last: "
+              f"{supervisor.last_failure}", file=sys.stderr)
     return 0
 
 

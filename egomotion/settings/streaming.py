@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from ..estimator_options import EstimatorFields, parse_size
-from ..protocol.keys import ID_PATTERN
+from ..protocol.keys import ID_PATTERN, is_valid_id
 from . import ZenohSettings
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -48,6 +48,19 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
         default="newest", description="newest: skip to the newest pending frame of a vehicle; queue: process in order")
     max_queue: int = Field(default=16, ge=1, le=10_000,
                            description="frames pending per vehicle before the oldest is skipped (either policy)")
+    heartbeat_timeout_s: float = Field(default=15.0, ge=0.5, le=3600.0,
+                                       description="the processing loop silent this long (a frame stuck in the "
+                                                   "estimator): the worker withdraws its token, reports unhealthy "
+                                                   "and `egomotion worker` exits with status 3")
+    reorder_wait_ms: float = Field(default=50.0, ge=0.0, le=10_000.0,
+                                   description="how long a frame that comes after a missing one waits for it "
+                                               "(0: serve at once, the hole is a gap)")
+    reorder_window: int = Field(default=64, ge=1, le=100_000,
+                                description="sequence numbers remembered per vehicle to drop duplicates and tell a "
+                                            "late frame from a restarted sequence")
+    max_vehicles: int = Field(default=256, ge=1, le=100_000,
+                              description="vehicles this worker serves (subscribers, inboxes, state) at most; the "
+                                          "ones beyond are refused, named in the status, and not served")
     max_frame_bytes: int = Field(default=16 * 1024 * 1024, gt=0, description="larger frame messages are rejected")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="larger images are rejected")
     prepare_ahead: bool = Field(default=True, description="between frames, do the next step's per-frame work "
@@ -63,9 +76,7 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     @field_validator("worker_id")
     @classmethod
     def _valid_id(cls, value: str | None) -> str | None:
-        import re
-
-        if value is not None and not re.match(ID_PATTERN, value):
+        if value is not None and not is_valid_id(value):
             raise ValueError("use 1-64 characters of A-Z a-z 0-9 _ . - starting with a letter or digit")
         return value
 

@@ -1,0 +1,93 @@
+"""The router's access-control list for a fleet: zenoh 1.x ``access_control``, subjects by certificate common name.
+
+Default deny. Every vehicle ``v`` (certificate CN ``v``) may only
+  publish its frames ``egomotion/v1/vehicles/v/frames`` and declare its token ``egomotion/v1/vehicles/v``,
+  subscribe to its own results ``.../v/motion`` and ``.../v/errors``, and follow the worker tokens;
+and receive only those results, the worker tokens and the subscriptions to its frames (so that it sees that a
+worker serves it). Workers (their CNs) may subscribe to every vehicle's frames, publish results, declare worker
+tokens, follow the vehicle tokens and answer status queries. Nobody else gets anything, the admin space (``@/**``)
+included: it is not in any rule.
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+from ..protocol import keys
+
+
+
+def _rule(rule_id: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(key_exprs)}
+
+
+def worker_rules() -> list[dict]:
+    """What every worker may send (ingress at the router) and receive (egress)."""
+    tokens = [keys.WORKER_TOKENS, keys.VEHICLE_TOKENS]
+    results = [keys.ALL_MOTION, keys.ALL_ERRORS]
+    return [
+        _rule("workers-frames-in", "ingress", ["declare_subscriber"], [keys.ALL_FRAMES]),
+        _rule("workers-frames-out", "egress", ["put"], [keys.ALL_FRAMES]),
+        _rule("workers-results-in", "ingress", ["put"], results),
+        # subscriptions travel to the publishers' side: zenoh filters puts nobody wants there, and a publisher's
+        # matching status (the SDK's wait_for_worker) comes from them
+        _rule("workers-results-out", "egress", ["declare_subscriber"], results),
+        _rule("workers-token-in", "ingress", ["liveliness_token"], [keys.WORKER_TOKENS]),
+        _rule("workers-tokens-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
+        _rule("workers-tokens-out", "egress", ["liveliness_token", "reply"], tokens),
+        _rule("workers-status-in", "ingress", ["declare_queryable", "reply", "query"], [keys.ALL_WORKER_STATUS]),
+        _rule("workers-status-out", "egress", ["declare_queryable", "query", "reply"], [keys.ALL_WORKER_STATUS]),
+    ]
+
+
+def _vehicle_rules(name: str, chunk: str) -> list[dict]:
+    """The rules of the vehicle(s) whose id is the key chunk ``chunk`` (an id, or ``*`` for any)."""
+    vehicle = f"{keys.PREFIX}/vehicles/{chunk}"
+    own_results = [f"{vehicle}/motion", f"{vehicle}/errors"]
+    return [
+        _rule(f"{name}-frames-in", "ingress", ["put"], [f"{vehicle}/frames"]),
+        _rule(f"{name}-frames-out", "egress", ["declare_subscriber"], [f"{vehicle}/frames"]),
+        _rule(f"{name}-token-in", "ingress", ["liveliness_token"], [vehicle]),
+        _rule(f"{name}-results-in", "ingress", ["declare_subscriber"], own_results),
+        _rule(f"{name}-results-out", "egress", ["put"], own_results),
+        _rule(f"{name}-workers-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [keys.WORKER_TOKENS]),
+        _rule(f"{name}-workers-out", "egress", ["liveliness_token", "reply"], [keys.WORKER_TOKENS]),
+    ]
+
+
+def vehicle_rules(vehicle: str) -> list[dict]:
+    """What vehicle ``vehicle`` may send and receive: its own keys, and the worker tokens."""
+    return _vehicle_rules(keys.check_id(vehicle), vehicle)
+
+
+def embedded_acl(protocols: Iterable[str] = ("tcp",)) -> dict:
+    """The ``access_control`` of a router whose only worker runs in the router's own session (``egomotion serve``):
+    every client that connects over ``protocols`` is a vehicle, any vehicle (no identity without certificates), and
+    may also query the workers' status (the health check). No client may declare a worker token, publish a result
+    or read the admin space; the router's own session is not subject to the ACL, so its worker is."""
+    rules = [*_vehicle_rules("clients", "*"),
+             _rule("clients-status-in", "ingress", ["query"], [keys.ALL_WORKER_STATUS]),
+             _rule("clients-status-out", "egress", ["reply", "declare_queryable"], [keys.ALL_WORKER_STATUS])]
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": "clients", "link_protocols": sorted(set(protocols))}],
+            "policies": [{"id": "clients", "rules": [r["id"] for r in rules], "subjects": ["clients"]}]}
+
+
+def fleet_acl(vehicles: Iterable[str], workers: Iterable[str]) -> dict:
+    """The ``access_control`` section: ``workers`` and ``vehicles`` are certificate common names (vehicle CN =
+    vehicle id); a worker's id is free (workers are trusted alike)."""
+    vehicles, workers = sorted(set(vehicles)), sorted(set(workers))
+    if not workers:
+        raise ValueError("a fleet needs at least one worker certificate name")
+    if set(vehicles) & set(workers):
+        raise ValueError(f"names both a vehicle and a worker: {sorted(set(vehicles) & set(workers))}")
+    rules = worker_rules()
+    subjects = [{"id": "workers", "cert_common_names": workers}]
+    policies = [{"id": "workers", "rules": [r["id"] for r in rules], "subjects": ["workers"]}]
+    for vehicle in vehicles:
+        own = vehicle_rules(vehicle)
+        rules += own
+        subjects.append({"id": f"vehicle-{vehicle}", "cert_common_names": [vehicle]})
+        policies.append({"id": f"vehicle-{vehicle}", "rules": [r["id"] for r in own], "subjects": [f"vehicle-{vehicle}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
