@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import torch
 
-from benchmarks.common import StereoClip, discover_stereo_clips, format_table, machine_description
+from benchmarks.common import StereoClip, discover_stereo_clips, format_table, machine_description, markdown_table
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS as LENGTHS  # 10-50 m: our extracts are 28-84 m long
 
 SIZES = ("448x128", "native")
@@ -201,16 +201,16 @@ def disparity_rows(data_root: Path, predictor: DensePredictor) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------------- driver
-def parse_named(values: list[str] | None) -> dict[str, str]:
-    """``NAME=PATH`` items (comma-separated or repeated) as a dict."""
-    named: dict[str, str] = {}
+def parse_named(values: list[str] | None) -> list[tuple[str, str]]:
+    """``NAME=PATH`` items (comma-separated or repeated), in order; a name may come more than once."""
+    named: list[tuple[str, str]] = []
     for value in values or []:
         for item in value.split(","):
             if item.strip():
                 name, sep, path = item.partition("=")
                 if not sep or not path:
                     raise SystemExit(f"expected NAME=CHECKPOINT, got {item!r}")
-                named[name.strip()] = path.strip()
+                named.append((name.strip(), path.strip()))
     return named
 
 
@@ -230,10 +230,11 @@ def run_eval(args) -> dict:
     sizes = tuple(s for s in args.sizes.split(",") if s)
     print(f"{machine_description()}; checkpoint {args.checkpoint or 'the shipped model'}")
     summary: dict = {"machine": machine_description(), "checkpoint": args.checkpoint}
+    format_table_ = markdown_table if args.markdown else format_table
     columns = ["clip", "model", "size", "mode", "t_rel %", "r_rel deg/100m", "ATE m", "path ratio", "inliers", "fps"]
 
     def table(rows: list[dict]) -> str:
-        return format_table(columns, [[r["clip"], r["model"], r["size"], r["mode"], r["t_rel_percent"],
+        return format_table_(columns, [[r["clip"], r["model"], r["size"], r["mode"], r["t_rel_percent"],
                                        r["r_rel_deg_per_100m"], r["ate_rmse_m"], r["path_length_ratio"],
                                        r["inlier_ratio"], r["fps"]] for r in rows])
 
@@ -244,24 +245,25 @@ def run_eval(args) -> dict:
     loco = parse_named(args.loco)
     if loco:
         rows = []
-        for name, checkpoint in loco.items():
+        for name, checkpoint in loco:
             clip = clip_for(name, clips)
+            stage = Path(checkpoint).parent.name  # the recipe's stage folder, e.g. paper-448
             for linear_only in (False, True):
                 rows.append(odometry_row(clip, "learned", checkpoint, "448x128", linear_only, out / "loco",
-                                         args.max_frames, label=f"without {clip.sequence}"))
+                                         args.max_frames, label=f"without {clip.sequence} ({stage})"))
                 print_progress(rows[-1])
         summary["leave_one_clip_out"] = rows
         print("\nleave-one-clip-out (each model trained without the clip it is run on)\n" + table(rows), flush=True)
     ablations = parse_named(args.ablation)
     if ablations:
         rows = []
-        for name, checkpoint in ablations.items():
+        for name, checkpoint in ablations:
             for clip in clips:
                 rows.append(odometry_row(clip, "learned", checkpoint, "448x128", False, out / "ablation",
                                          args.max_frames, label=name))
                 print_progress(rows[-1])
         summary["ablation"] = rows
-        pooled = {name: pooled_t_rel([r for r in rows if r["model"] == name]) for name in ablations}
+        pooled = {name: pooled_t_rel([r for r in rows if r["model"] == name]) for name, _ in ablations}
         summary["ablation_mean_t_rel"] = pooled
         print("\nablation (448x128, exact refinement)\n" + table(rows))
         print("mean t_rel over the clips: " + ", ".join(f"{k} {v:.2f} %" for k, v in pooled.items() if v is not None),
@@ -272,13 +274,13 @@ def run_eval(args) -> dict:
         disparity = disparity_rows(data_root, predictor)
         summary["flow"], summary["disparity"] = flow, disparity
         print("\nflow (Middlebury other, all ground-truth pixels)\n"
-              + format_table(["set", "method", "EPE px", "Fl %"],
+              + format_table_(["set", "method", "EPE px", "Fl %"],
                              [[r["set"], r["method"], r["epe"], r["fl_percent"]] for r in flow]))
         means = {m: float(np.mean([r["epe"] for r in flow if r["method"] == m])) for m in {r["method"] for r in flow}}
         summary["flow_mean_epe"] = means
         print("mean EPE: " + ", ".join(f"{k} {v:.3f} px" for k, v in sorted(means.items())))
         print("\ndisparity (all ground-truth pixels)\n"
-              + format_table(["set", "size", "method", "EPE px", "D1 %", "density"],
+              + format_table_(["set", "size", "method", "EPE px", "D1 %", "density"],
                              [[r["set"], r["size"], r["method"], r["epe"], r["d1_percent"], r["density"]]
                               for r in disparity]), flush=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -299,3 +301,4 @@ def add_arguments(parser) -> None:
     parser.add_argument("--skip-odometry", action="store_true")
     parser.add_argument("--skip-dense", action="store_true")
     parser.add_argument("--out", default="runs/learned_eval")
+    parser.add_argument("--markdown", action="store_true", help="print the tables as Markdown (for docs/)")
