@@ -125,8 +125,8 @@ def bench_inference(repeats: int) -> None:
 
 def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
     """Frames/s of ``egomotion run --frontend learned --processes N`` (estimate_sequence: frames read from disk,
-    stages overlapped, the pairs shared by ``processes`` processes), with untrained weights: the networks cost the same, the geometry's time depends on what they
-    predict (a trained model's flow has more structure; rerun with a checkpoint when there is one)."""
+    stages overlapped, the pairs shared by ``processes`` processes), with the shipped model (untrained weights
+    where the package has none: the networks cost the same, the geometry's time depends on what they predict)."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.estimator_options import EstimatorOptions
     from egomotion.models import NetworkConfig, Networks, save_checkpoint
@@ -135,10 +135,16 @@ def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
     sequence = open_kitti_sequence(data, "06").truncated(frames + 1)
     print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk, "
           f"{processes} process(es))")
+    from egomotion.models.default_model import DEFAULT_MODEL_PATH
+
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.ckpt"
-        torch.manual_seed(0)  # the same untrained weights every run: the geometry's time depends on their output
-        save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
+        if DEFAULT_MODEL_PATH.is_file():  # the shipped model: the geometry's time depends on what it predicts
+            path = DEFAULT_MODEL_PATH
+        else:  # the same untrained weights every run
+            torch.manual_seed(0)
+            save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
+        print(f"  model {path.name}")
         for linear_only in (False, True):
             estimator = EstimatorOptions(frontend="learned", checkpoint=str(path), linear_only=linear_only).build()
             estimate_sequence(sequence.truncated(3), estimator)  # warm-up
