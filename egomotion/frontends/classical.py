@@ -33,6 +33,14 @@ DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DI
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
 
+def inside_border(height: int, width: int, margin: int) -> np.ndarray:
+    """True at least ``margin`` pixels away from every image side (all False if nothing is)."""
+    inside = np.zeros((height, width), dtype=bool)
+    if 2 * margin < min(height, width):
+        inside[margin:height - margin, margin:width - margin] = True
+    return inside
+
+
 @dataclass(frozen=True)
 class ClassicalConfig:
     """Parameters of the classical front end (pixel quantities at ``REFERENCE_WIDTH``, scaled with the width).
@@ -288,11 +296,7 @@ class ClassicalFrontend:
 
     def border_mask(self, height: int, width: int) -> np.ndarray:
         """True away from the image border (``border`` px at the reference width, scaled)."""
-        margin = self._border_px(width)
-        inside = np.zeros((height, width), dtype=bool)
-        if 2 * margin < min(height, width):
-            inside[margin:height - margin, margin:width - margin] = True
-        return inside
+        return inside_border(height, width, self._border_px(width))
 
     def _grey(self, images: tuple[np.ndarray, ...], names: tuple[str, ...], camera: Camera) -> list[np.ndarray]:
         """Grey uint8 versions of ``images``, checked to share one size that matches ``camera``."""

@@ -19,10 +19,11 @@ import cv2
 import numpy as np
 import torch
 
-from ..camera import Camera
+from ..camera import REFERENCE_WIDTH, Camera
 from ..concurrency import available_cores
 from ..images import ImageError, to_gray
 from .base import FrontendOutput
+from .classical import ClassicalConfig, inside_border
 
 RUNTIMES = ("onnx", "torch")
 
@@ -33,12 +34,16 @@ class LearnedFrontend:
     name = "learned"
 
     def __init__(self, checkpoint: str | Path, runtime: str = "onnx", threads: int | None = None,
-                 device: str = "cpu", channels_last: bool = False) -> None:
+                 device: str = "cpu", channels_last: bool = False, border: float | None = None) -> None:
+        """``border``: px at KITTI's native width (scaled with the image) where the predictions are not used; None
+        takes the classical front end's (``ClassicalConfig.border``): the networks' outputs there come from zero
+        padding, and the pseudo-labels they were trained on have none there either."""
         from ..models.checkpoint import load_checkpoint
 
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
         ckpt = load_checkpoint(checkpoint, map_location="cpu", with_optimizer=False)
+        self.border = ClassicalConfig.border if border is None else float(border)
         self.checkpoint = Path(checkpoint)
         self.model_id = ckpt.model_id
         self.config = ckpt.networks.config
@@ -165,6 +170,7 @@ class LearnedFrontend:
         ys = np.arange(height, dtype=np.float32)[:, None]
         tx, ty = xs + flow[..., 0], ys + flow[..., 1]
         flow_valid = (tx >= 0) & (tx <= width - 1) & (ty >= 0) & (ty <= height - 1)
+        flow_valid &= inside_border(height, width, int(round(self.border * width / REFERENCE_WIDTH)))
         disparity_valid = (disp > 0) & (xs - disp >= 0)  # the matching right pixel is inside the image
         return FrontendOutput(flow=flow, disparity=disp, flow_valid=flow_valid, disparity_valid=disparity_valid,
                               timings_ms=timings)
