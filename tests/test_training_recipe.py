@@ -225,3 +225,11 @@ def test_left_only_sequences_train_the_flow_network_only(tmp_path, shared_data):
         Trainer(replace(tiny_config(root, tmp_path / "bad", teacher=True, flow_sequences=["07"]), data=both))
     with pytest.raises(DatasetError, match="flow sequence 99"):
         Trainer(tiny_config(root, tmp_path / "bad2", teacher=True, flow_sequences=["99"], photometric_from_step=4))
+
+
+def test_max_pairs_keeps_an_even_spread(tmp_path, shared_data):
+    root = few_frames_root(tmp_path, shared_data, range(0, 6))  # 10 pairs (5 steps, both time orders)
+    trainer = Trainer(tiny_config(root, tmp_path / "out", max_pairs=3))
+    everything = Trainer(tiny_config(root, tmp_path / "all"))
+    assert len(everything.pairs) == 10 and len(trainer.pairs) == 3
+    assert trainer.pairs == [everything.pairs[0], everything.pairs[4], everything.pairs[9]]

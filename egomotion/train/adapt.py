@@ -26,6 +26,9 @@ from .config import TrainConfig
 ADAPT_LR = 1e-4  # the recipe's last stage: a fine-tune, not a new training
 ADAPT_BATCH = 4
 EVAL_PAIRS = 24  # pairs (evenly spaced over the sequence) on which the before/after photometric loss is measured
+# Pairs trained on, evenly spread: minutes of CPU fine-tuning see a few hundred samples, and the pseudo-labels of a
+# whole KITTI sequence (9,000 pairs) would take minutes to compute and gigabytes to hold.
+MAX_PAIRS = 600
 
 
 @dataclass
@@ -80,6 +83,7 @@ def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init
     size = tuple(header["network"]["input_size"])
     config = TrainConfig(
         data=[str(data)], out=str(out / "train"), sequences=[sequence], size=size, batch_size=ADAPT_BATCH,
+        max_pairs=MAX_PAIRS,
         steps=10 ** 9, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(), init=str(init),
         teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0, seed=seed, threads=threads,
         tensorboard=False, progress=progress, checkpoint_every=10 ** 9,

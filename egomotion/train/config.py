@@ -38,6 +38,7 @@ class TrainConfig(DictConfig):
     channels: int | None = None  # None: 1 if every training image is grey, else 3
     resize: str = "area"
     max_gap: int = 1
+    max_pairs: int | None = None  # keep at most this many pairs, evenly spread (adaptation on a long sequence)
     batch_size: int = 4
     epochs: int = PAPER_EPOCHS
     steps: int | None = None

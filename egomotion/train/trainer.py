@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
@@ -119,6 +120,10 @@ class Trainer:
             files += [str(p) for p in PAPER_EXCLUSION_FILES if p.is_file()]
         exclusions = read_exclusions(files)
         self.pairs = build_pairs(self.sources, cfg.max_gap, exclusions, cfg.exclude_radius)
+        if cfg.max_pairs is not None and len(self.pairs) > cfg.max_pairs:
+            # evenly spread over the sequences: a long sequence's pseudo-labels would cost minutes and gigabytes
+            keep = np.linspace(0, len(self.pairs) - 1, cfg.max_pairs).round().astype(int)
+            self.pairs = [self.pairs[k] for k in sorted(set(keep.tolist()))]
 
         # Networks (a resumed run's checkpoint decides the architecture).
         resume_path = self.out / "last.ckpt"
