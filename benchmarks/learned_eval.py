@@ -247,7 +247,8 @@ def run_eval(args) -> dict:
         rows = []
         for name, checkpoint in loco:
             clip = clip_for(name, clips)
-            stage = Path(checkpoint).parent.name  # the recipe's stage folder, e.g. paper-448
+            folder = Path(checkpoint).parent
+            stage = f"{folder.parent.name}/{folder.name}"  # the run and the recipe's stage, e.g. loco06/paper-448
             for linear_only in (False, True):
                 rows.append(odometry_row(clip, "learned", checkpoint, "448x128", linear_only, out / "loco",
                                          args.max_frames, label=f"without {clip.sequence} ({stage})"))
