@@ -2,7 +2,9 @@
 
 Nothing in an archive can write outside the destination: absolute names, ``..``, backslashes, links
 (symbolic or hard), devices and FIFOs are refused, the whole archive with them. Expansion is bounded by
-the actual bytes written (total, per-member ratio, member count), not by what the headers claim.
+the actual bytes written (total, compression ratio, member count), not by what the headers claim. The ratio is
+per member for zip (each member is compressed on its own) and over the whole archive for tar (a ``.tar.gz`` is
+one compressed stream, so its members have no compressed size of their own).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ class UploadError(ValueError):
 class ExtractLimits:
     max_bytes: int  # total bytes all members may expand to
     max_members: int
-    max_ratio: float  # uncompressed / compressed of one member (zip bombs)
+    max_ratio: float  # uncompressed / compressed: of one zip member, of the whole tar archive (bombs)
 
 
 @dataclass(frozen=True)
@@ -75,8 +77,9 @@ def safe_member_path(name: str) -> PurePosixPath | None:
 class _Budget:
     """Counts members and written bytes against the limits."""
 
-    def __init__(self, limits: ExtractLimits) -> None:
+    def __init__(self, limits: ExtractLimits, archive_bytes: int) -> None:
         self.limits, self.members, self.bytes, self.files = limits, 0, 0, 0
+        self.archive_bytes = archive_bytes  # the size of the archive file as uploaded
 
     def member(self, name: str) -> None:
         self.members += 1
@@ -85,7 +88,10 @@ class _Budget:
                               status=413)
 
     def write(self, source: BinaryIO, target: Path, name: str, compressed_size: int | None) -> None:
-        """Copy one member, stopping as soon as a limit is passed (headers are not trusted)."""
+        """Copy one member, stopping as soon as a limit is passed (headers are not trusted).
+
+        ``compressed_size`` is the member's own (zip); None for a tar member, whose ratio counts against the
+        whole archive: everything written so far over the archive's size."""
         fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
         written = 0
         with os.fdopen(fd, "wb") as out:
@@ -99,6 +105,11 @@ class _Budget:
                         written > self.limits.max_ratio * max(compressed_size, 1):
                     raise UploadError(f"archive entry {name!r} expands more than {self.limits.max_ratio:g} times "
                                       f"(a compression bomb?)", slug="archive-too-large", status=413)
+                if compressed_size is None and self.bytes > 1_000_000 and \
+                        self.bytes > self.limits.max_ratio * max(self.archive_bytes, 1):
+                    raise UploadError(f"archive expands more than {self.limits.max_ratio:g} times its size "
+                                      f"(stopped at entry {name!r}; a compression bomb?)", slug="archive-too-large",
+                                      status=413)
                 out.write(chunk)
         self.files += 1
 
@@ -166,7 +177,7 @@ def extract_archive(path: str | Path, dest: str | Path, limits: ExtractLimits) -
     path, dest = Path(path), Path(dest)
     kind = archive_kind(path)
     dest.mkdir(parents=True, exist_ok=False)
-    budget = _Budget(limits)
+    budget = _Budget(limits, path.stat().st_size)
     try:
         if kind == "zip":
             _extract_zip(path, dest, budget)

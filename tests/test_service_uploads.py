@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import tarfile
 import zipfile
 from pathlib import Path
 
@@ -59,6 +60,23 @@ def test_expansion_is_bounded_by_bytes_written(tmp_path: Path) -> None:
     small = ExtractLimits(max_bytes=1024 * 1024, max_members=100, max_ratio=1e9)
     with pytest.raises(UploadError, match="expands to more than"):
         _extract(tmp_path, bomb.getvalue(), small, name="total")
+
+
+@pytest.mark.parametrize("mode", ["w:gz", "w:bz2", "w:xz"])
+def test_tar_expansion_ratio_counts_against_the_whole_archive(tmp_path: Path, mode: str) -> None:
+    """A tar's members have no compressed size of their own: the bound is bytes written over the archive's size."""
+    bomb = io.BytesIO()
+    with tarfile.open(fileobj=bomb, mode=mode) as archive:
+        for i in range(4):  # ~KBs compressed, 32 MiB written if nothing stopped it
+            info = tarfile.TarInfo(f"zeros{i}.bin")
+            info.size = 8 * 1024 * 1024
+            archive.addfile(info, io.BytesIO(b"\0" * info.size))
+    with pytest.raises(UploadError, match="expands more than 200 times its size") as err:
+        _extract(tmp_path, bomb.getvalue(), name="tarbomb")
+    assert err.value.status == 413 and err.value.field == "archive"
+    assert not (tmp_path / "tarbomb").exists()
+    # a real sequence (PNG frames barely compress) passes the same bound
+    assert _extract(tmp_path, tar_bytes(sample_entries(3)), name="fine").files == 7
 
 
 def test_member_count_and_duplicates_are_bounded(tmp_path: Path) -> None:

@@ -44,7 +44,7 @@ class ServiceSettings(EgomotionSettings):
     max_upload_bytes: int = Field(default=512 * MiB, gt=0, description="largest accepted request body")
     max_extracted_bytes: int = Field(default=2048 * MiB, gt=0, description="largest total size an archive may expand to")
     max_archive_members: int = Field(default=20000, gt=0, description="most entries an archive may have")
-    max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion of one archive member")
+    max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion: of one zip member, of a whole tar archive")
 
     executor: Literal["local", "ray"] = Field(default="local", description="where jobs run")
     # Same name, default and check as WorkerSettings.device: one config file (or EGOMOTION_DEVICE) serves both.
