@@ -18,6 +18,22 @@ _TITLES = {400: "Bad Request", 401: "Unauthorized", 403: "Forbidden", 404: "Not 
            500: "Internal Server Error", 503: "Service Unavailable"}
 
 
+def hide_paths(message: str, settings: Any, first: dict[Any, str] | None = None) -> str:
+    """``message`` with the server's own folders (results, data root, models) replaced by placeholders: what a
+    job's error or a problem's detail may show a client (docs/service.md: messages never show server paths).
+    ``first``: more specific folders (a job's upload, shown as ``<archive>``), replaced before those."""
+    from pathlib import Path
+
+    folders = [*(first or {}).items(), (settings.resolved_results_dir, "<results>"),
+               (settings.data_root, "<data root>"), (settings.models_dir, "<models>")]
+    for folder, shown in folders:
+        if folder is None:
+            continue
+        for spelling in {str(Path(folder)), str(Path(folder).resolve())}:
+            message = message.replace(spelling, shown)
+    return message
+
+
 def problem_type(slug: str) -> str:
     """Problem type URI, e.g. ``urn:egomotion:problem:unsafe-archive``."""
     return f"urn:egomotion:problem:{slug}"

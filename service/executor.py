@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from egomotion.settings.service import ServiceSettings
 
+from .errors import hide_paths
 from .metrics import ServiceMetrics
 from .models import JobOptions
 from .store import JobRecord, JobStore, as_utc, utcnow
@@ -159,7 +160,7 @@ class JobExecutor:
     def _run_logged(self, job: JobRecord) -> None:
         from egomotion.pipeline import Cancelled
 
-        from .runner import run_job
+        from .runner import job_paths, run_job
 
         extra = {"job_id": job.id}
         with self._lock:
@@ -192,7 +193,8 @@ class JobExecutor:
         except Cancelled:
             state = "cancelled"
         except Exception as exc:
-            state, error = "failed", describe_error(exc)
+            state, error = "failed", hide_paths(describe_error(exc), self.settings,
+                                                {job_paths(self.settings, job.id).input: "<archive>"})
             log.warning("job %s failed: %s", job.id, error, exc_info=not isinstance(exc, _USER_ERRORS),
                         extra=extra)
         finally:

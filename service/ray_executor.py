@@ -141,11 +141,14 @@ def _actor():
 
                 self.estimator = EstimatorOptions.from_fields(estimator_options).build()
 
-            def run_chunk(self, root: str, sequence: str, cameras: str, start: int, stop: int) -> list:
+            def run_chunk(self, root: str, sequence: str, cameras: str, start: int, stop: int,
+                          confine_to: str | None = None, skip_unreadable: bool = False) -> list:
                 from egomotion.data.kitti import open_kitti_sequence
                 from egomotion.pipeline import estimate_sequence
 
-                window = open_kitti_sequence(root, sequence, cameras).window(start, stop)
+                # the driver's confinement and unreadable-frame policy, on every file the actor opens
+                window = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to).window(start, stop)
+                window.skip_unreadable = skip_unreadable
                 # one pair at a time on the actor's one CPU, motion priors as in a local run
                 return estimate_sequence(window, self.estimator, overlap=False, read_ahead=False)
 
@@ -189,7 +192,9 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
             while idle and todo:
                 k, actor = todo.pop(), idle.pop()
                 ref = actor.run_chunk.remote(str(sequence.root), sequence.sequence, sequence.cameras,
-                                             chunks[k].start, chunks[k].stop)
+                                             chunks[k].start, chunks[k].stop,
+                                             None if sequence.confine_to is None else str(sequence.confine_to),
+                                             sequence.skip_unreadable)
                 pending[ref] = (k, actor)
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
             if should_cancel is not None and should_cancel():

@@ -52,6 +52,28 @@ def remove_job_files(settings: ServiceSettings, job_id: str) -> None:
     shutil.rmtree(job_paths(settings, job_id).root, ignore_errors=True)
 
 
+def input_root(settings: ServiceSettings, job_id: str, data_path: str | Path) -> Path:
+    """The folder every file a job reads must stay in: its own upload folder, or the data root for a path job."""
+    own = job_paths(settings, job_id).root.resolve()
+    if Path(data_path).resolve().is_relative_to(own):
+        return own
+    if settings.data_root is None:
+        raise ValueError("this server has no data root (EGOMOTION_DATA_ROOT) any more: the job's path is not served")
+    return settings.data_root.resolve()
+
+
+def open_job_sequence(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str,
+                      max_frames: int | None):
+    """A job's input sequence as every part of the service opens it: confined to :func:`input_root` (each file
+    checked as it is opened), and an unreadable frame bridged over as ``egomotion run`` does."""
+    from egomotion.data.kitti import open_kitti_sequence
+
+    sequence = open_kitti_sequence(data_path, sequence_name,
+                                   confine_to=input_root(settings, job_id, data_path)).truncated(max_frames)
+    sequence.skip_unreadable = True  # one policy with `egomotion run`: reported in motion.csv, not the job's end
+    return sequence
+
+
 def resolve_checkpoint(name: str | None, settings: ServiceSettings) -> str | None:
     """A job's checkpoint name -> a file inside ``models_dir`` (ValueError naming the problem otherwise)."""
     if name is None:
@@ -129,13 +151,12 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
     Raises ``egomotion.pipeline.Cancelled`` when ``should_cancel`` answers True, or the pipeline's errors."""
     if options.task == "adapt":
         return run_adapt_job(job_id, data_path, sequence_name, options, settings, progress, should_cancel)
-    from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
 
     paths = job_paths(settings, job_id)
     for folder in (paths.output, paths.frames.folder):  # a restarted attempt starts clean
         shutil.rmtree(folder, ignore_errors=True)
-    sequence = open_kitti_sequence(data_path, sequence_name).truncated(options.max_frames)
+    sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
     frames = paths.frames
 
     def save_frame(done: int, total: int, motion) -> None:

@@ -7,11 +7,18 @@ file that covers only some of the frames is ignored with a warning (the run goes
 
 An unreadable frame raises ``ImageError`` from ``KittiSequence.frame`` and is recorded in
 ``KittiSequence.unreadable``; with ``skip_unreadable`` set, ``egomotion.pipeline.estimate_sequence``
-bridges over it instead of stopping (docs/architecture.md, "Unreadable frames").
+bridges over it instead of stopping (docs/architecture.md, "Unreadable frames"). Its message names the file
+relative to the dataset root (``sequences/06/image_0/000002.png``), for the CLI and the service alike.
+
+``confine_to`` (the service's data root, or a job's upload folder) makes every file the reader opens be checked,
+links followed, to lie inside that folder at the moment it is opened (``OutsideRootError`` otherwise): the
+sequence folder, calibration, timestamps, ground truth and every frame, when the sequence is opened and again
+whenever a frame is read.
 """
 from __future__ import annotations
 
 import logging
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +39,19 @@ log = logging.getLogger(__name__)
 
 class DatasetError(ValueError):
     """A sequence folder is missing a needed file or is inconsistent."""
+
+
+class OutsideRootError(DatasetError):
+    """A file of the sequence resolves (through a link) outside the folder it is confined to."""
+
+
+def confined(path: Path, root: Path | None) -> Path:
+    """``path`` itself, after checking (links followed) that it lies inside ``root``; no check without a root.
+
+    Called right before each open, so a link swapped in after the sequence was accepted is refused too."""
+    if root is not None and not Path(path).resolve().is_relative_to(root):
+        raise OutsideRootError(f"{path} links outside the data root (refused)")
+    return path
 
 
 @dataclass
@@ -63,6 +83,8 @@ class KittiSequence:
     skip_unreadable: bool = False
     # Frame index -> what was wrong with it (naming the file), filled in by frame() as it meets them.
     unreadable: dict[int, str] = field(default_factory=dict, compare=False, repr=False)
+    # Every file read must resolve inside this folder (resolved), checked as it is opened; None: no check.
+    confine_to: Path | None = None
 
     def __len__(self) -> int:
         return len(self.left_paths)
@@ -76,12 +98,14 @@ class KittiSequence:
         try:
             return self._read_frame(i, right)
         except ImageError as error:
-            self.unreadable[self.frame_indices[i]] = str(error)
-            raise
+            # named relative to the dataset root: what the user gave, never the server's own folders
+            message = str(error).replace(f"{self.root}{os.sep}", "")
+            self.unreadable[self.frame_indices[i]] = message
+            raise ImageError(message) from None
 
     def _read_frame(self, i: int, with_right: bool = True) -> StereoFrame:
-        left = read_image(self.left_paths[i])
-        right = read_image(self.right_paths[i]) if with_right else None
+        left = read_image(confined(self.left_paths[i], self.confine_to))
+        right = read_image(confined(self.right_paths[i], self.confine_to)) if with_right else None
         if right is not None and left.shape[:2] != right.shape[:2]:
             raise ImageError(
                 f"frame {self.frame_indices[i]}: left {left.shape[1]}x{left.shape[0]} and right "
@@ -131,35 +155,37 @@ class KittiSequence:
             self.root, self.sequence, self.left_paths[part], self.right_paths[part], self.frame_indices[part],
             self.camera, self.timestamps[part] if self.timestamps else None,
             None if self.gt_poses is None else self.gt_poses[part], self.cameras, dict(self.meta),
-            self.skip_unreadable,
+            self.skip_unreadable, confine_to=self.confine_to,
         )
 
 
-def _list_frames(folder: Path) -> dict[int, Path]:
-    if not folder.is_dir():
+def _list_frames(folder: Path, confine_to: Path | None = None) -> dict[int, Path]:
+    if not confined(folder, confine_to).is_dir():
         raise DatasetError(f"image folder not found: {folder}")
     frames = {}
     for path in folder.iterdir():
         match = _FRAME.match(path.name)
         if match:
-            frames[int(match.group(1))] = path
+            frames[int(match.group(1))] = confined(path, confine_to)
     return frames
 
 
 def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
-                        ground_truth: bool = True) -> KittiSequence:
+                        ground_truth: bool = True, confine_to: str | Path | None = None) -> KittiSequence:
     """Open ``ROOT/sequences/SEQUENCE``; ``cameras`` is ``gray``, ``color`` or ``auto`` (gray if present).
-    ``ground_truth=False`` never opens the pose file (training and adaptation must not read it)."""
+    ``ground_truth=False`` never opens the pose file (training and adaptation must not read it).
+    ``confine_to``: every file must resolve inside this folder (``OutsideRootError``), here and at every read."""
     root = Path(root)
+    inside = None if confine_to is None else Path(confine_to).resolve()
     seq_dir = root / "sequences" / sequence
-    if not seq_dir.is_dir():
+    if not confined(seq_dir, inside).is_dir():
         raise DatasetError(f"sequence folder not found: {seq_dir}")
     if cameras == "auto":
         cameras = "gray" if (seq_dir / "image_0").is_dir() else "color"
     if cameras not in CAMERA_PAIRS:
         raise DatasetError(f"cameras must be gray, color or auto, got {cameras!r}")
     left_name, right_name, p_left, p_right = CAMERA_PAIRS[cameras]
-    left, right = _list_frames(seq_dir / left_name), _list_frames(seq_dir / right_name)
+    left, right = _list_frames(seq_dir / left_name, inside), _list_frames(seq_dir / right_name, inside)
     if not left:
         raise DatasetError(f"no frames in {seq_dir / left_name}")
     if len(left) != len(right) or set(left) != set(right):
@@ -173,19 +199,19 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
     if len(indices) < 2:
         raise DatasetError(f"{seq_dir}: need at least 2 frames, found {len(indices)}")
     width, height = _frame_size(left[i] for i in indices)
-    camera = Camera.from_kitti_calib(seq_dir / "calib.txt", width, height, p_left, p_right)
+    camera = Camera.from_kitti_calib(confined(seq_dir / "calib.txt", inside), width, height, p_left, p_right)
 
     timestamps = None
     times_file = seq_dir / "times.txt"
-    if times_file.is_file():
+    if confined(times_file, inside).is_file():
         all_times = [float(v) for v in times_file.read_text().split()]
         if all_times and indices[-1] < len(all_times):
             timestamps = [all_times[i] for i in indices]
 
-    gt = _ground_truth(root / "poses" / f"{sequence}.txt", indices) if ground_truth else None
+    gt = _ground_truth(confined(root / "poses" / f"{sequence}.txt", inside), indices) if ground_truth else None
     return KittiSequence(
         root, sequence, [left[i] for i in indices], [right[i] for i in indices], indices, camera,
-        timestamps, gt, cameras,
+        timestamps, gt, cameras, confine_to=inside,
     )
 
 

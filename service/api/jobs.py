@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from ..app import ServiceContext
-from ..errors import ProblemError, validation_problem
+from ..errors import ProblemError, hide_paths, validation_problem
 from ..models import SEQUENCE_PATTERN, TERMINAL_STATES, Job, JobCreate, JobEvent, JobList, JobOptions, JobState, Problem
 from ..runner import job_paths, remove_job_files, resolve_checkpoint
 from ..security import Principal, require_principal
@@ -131,16 +131,19 @@ def _replayed(ctx, principal: Principal, key: str | None, request_hash: str) -> 
     return existing
 
 
-def _open_sequence(root: Path, sequence: str, field: str, hide: Path | None = None):
-    """Open and validate a sequence; a 422 naming ``field`` (server paths hidden) if it is not usable."""
-    from egomotion.data.kitti import open_kitti_sequence
+def _open_sequence(settings, root: Path, sequence: str, field: str, confine_to: Path,
+                   shown: dict[Path, str] | None = None):
+    """Open and validate a sequence, every file confined to ``confine_to``; a 422 naming ``field`` if it is not
+    usable, a 403 if a file links out of its folder (server paths hidden in both)."""
+    from egomotion.data.kitti import OutsideRootError, open_kitti_sequence
 
     try:
-        return open_kitti_sequence(root, sequence)
+        return open_kitti_sequence(root, sequence, confine_to=confine_to)
+    except OutsideRootError as exc:
+        raise ProblemError(403, f"sequence {sequence!r}: {hide_paths(str(exc), settings, shown)}", field=field,
+                           slug="path-outside-data-root") from None
     except (ValueError, OSError) as exc:
-        message = str(exc)
-        if hide is not None:
-            message = message.replace(str(hide), "<data root>" if field != "archive" else "<archive>")
+        message = hide_paths(str(exc), settings, shown)
         raise ProblemError(422, f"not a usable KITTI sequence: {message}", field=field, slug="invalid-sequence") \
             from None
 
@@ -199,12 +202,7 @@ def _path_job(ctx, principal: Principal, body: JobCreate, key: str | None) -> tu
     if not (candidate / "sequences" / body.sequence).is_dir():
         raise ProblemError(422, f"no sequence {body.sequence!r} under {body.path!r}/sequences", field="sequence",
                            slug="sequence-not-found")
-    sequence = _open_sequence(candidate, body.sequence, "path", hide=root)
-    # Links inside the data root must not reach out of it either.
-    for file in [*sequence.left_paths, *sequence.right_paths, candidate / "sequences" / body.sequence / "calib.txt"]:
-        if not Path(file).resolve().is_relative_to(root):
-            raise ProblemError(403, f"sequence {body.sequence!r} links to files outside the data root",
-                               field="path", slug="path-outside-data-root")
+    sequence = _open_sequence(settings, candidate, body.sequence, "path", confine_to=root)
     record = _record(principal, uuid.uuid4().hex, "path", body.sequence, candidate, body.options, len(sequence),
                      key, request_hash)
     return _insert(ctx, record, None)
@@ -235,7 +233,8 @@ def _upload_job(ctx, principal: Principal, archive: UploadFile, sequence: str | 
         extract_archive(stored, paths.input, limits)
         stored.unlink()
         dataset, name = locate_dataset(paths.input, sequence)
-        opened = _open_sequence(dataset, name, "archive", hide=paths.input)
+        opened = _open_sequence(settings, dataset, name, "archive", confine_to=paths.root,
+                                shown={paths.input: "<archive>"})
         record = _record(principal, job_id, "upload", name, dataset, options, len(opened), key, request_hash)
     except UploadError as exc:
         shutil.rmtree(paths.root, ignore_errors=True)

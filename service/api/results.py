@@ -98,12 +98,14 @@ def trajectory(job_id: str, request: Request, principal: Principal = Depends(req
     return FileResponse(_output_file(out, "trajectory.png", job.id), media_type="image/png")
 
 
-def job_sequence(job: JobRecord):
-    """The job's input sequence (its frames only: ``max_frames`` applied); a 404 problem once it is gone."""
-    from egomotion.data.kitti import open_kitti_sequence
+def job_sequence(request: Request, job: JobRecord):
+    """The job's input sequence (its frames only: ``max_frames`` applied; confined as the job was); a 404
+    problem once it is gone."""
+    from ..runner import open_job_sequence
 
     try:
-        return open_kitti_sequence(job.data_path, job.sequence).truncated(job.options.get("max_frames"))
+        return open_job_sequence(context(request).settings, job.id, job.data_path, job.sequence,
+                                 job.options.get("max_frames"))
     except (ValueError, OSError) as exc:
         raise ProblemError(404, f"the input of job {job.id} is no longer readable: {type(exc).__name__}",
                            field="job_id", slug="input-gone") from None
@@ -118,7 +120,7 @@ def ground_truth(job_id: str, request: Request, principal: Principal = Depends(r
     from egomotion.poses import format_kitti_pose
 
     job = visible_job(context(request), job_id, principal)
-    gt = rebased_ground_truth(job_sequence(job))
+    gt = rebased_ground_truth(job_sequence(request, job))
     if gt is None:
         raise ProblemError(404, f"job {job.id} has no ground truth: its sequence came without poses",
                            field="job_id", slug="no-ground-truth")
@@ -131,7 +133,12 @@ def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
     paths = job_paths(ctx.settings, job.id)
     if not paths.frames.mask_path(frame).is_file():
         known = (job.results or {}).get("frames") or paths.frames.frames()
-        span = f"frames {known[0]}..{known[-1]}" if known else "no frames yet"
+        if known:
+            span = f"frames {known[0]}..{known[-1]}"
+        elif not ctx.settings.save_frames:
+            span = "this server keeps no per-frame masks or depth: save_frames is false"
+        else:
+            span = "no frames yet"
         raise ProblemError(404, f"job {job.id} has no frame {frame} ({span})", field="frame", slug="frame-not-found")
     return job, paths
 
@@ -141,11 +148,14 @@ def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
 def inliers(job_id: str, request: Request, frame: int = FrameIndex,
             principal: Principal = Depends(require_principal)) -> FileResponse:
     """Green: RANSAC inliers, red: outliers (drawn by the same function as ``egomotion run``'s overlays)."""
-    job, paths = _frame_job(request, job_id, principal, frame)
-    written = paths.output / f"inliers_{frame:06d}.png"  # one of the run's own overlays
+    ctx = context(request)
+    job = visible_job(ctx, job_id, principal)
+    # one of the run's own overlays (listed in results.files): served as written, saved frames or not
+    written = job_paths(ctx.settings, job.id).output / f"inliers_{frame:06d}.png"
     if written.is_file():
         return FileResponse(written, media_type="image/png")
-    sequence = job_sequence(job)
+    job, paths = _frame_job(request, job_id, principal, frame)
+    sequence = job_sequence(request, job)
     try:
         left = sequence.frame(sequence.frame_indices.index(frame)).left
     except (ValueError, OSError) as exc:
