@@ -13,12 +13,19 @@ class ImageError(ValueError):
     """An image is unreadable, of the wrong type or shape, or holds non-finite values."""
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an 8-bit image file as ``uint8`` HxW (grey) or HxWx3 (RGB)."""
+def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
+    """Read an 8-bit image file as ``uint8`` HxW (grey) or HxWx3 (RGB).
+
+    ``max_pixels``: a PNG or JPEG whose header declares more pixels is refused (``FrameTooLargeError``) before
+    it is decoded, so a huge frame allocates nothing; any other format is checked once decoded."""
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"image not found: {path}")
     data = path.read_bytes()
+    if max_pixels is not None:
+        from .protocol.codecs import declared_image_size
+
+        check_frame_pixels(declared_image_size(data), max_pixels, str(path))
     image = decode_png(data)  # the common PNGs at about twice OpenCV's speed; None: OpenCV decodes it
     if image is not None:
         return normalize_image(image, str(path))  # RGB already
@@ -28,7 +35,20 @@ def read_image(path: str | Path) -> np.ndarray:
         image = None
     if image is None:
         raise ImageError(f"unreadable image (corrupt or not an image): {path}")
+    if max_pixels is not None:
+        check_frame_pixels((image.shape[1], image.shape[0]), max_pixels, str(path))
     return normalize_image(image, str(path), bgr=True)
+
+
+class FrameTooLargeError(ValueError):
+    """An input frame has more pixels than allowed (not an unreadable frame: it is never skipped over)."""
+
+
+def check_frame_pixels(size: tuple[int, int] | None, max_pixels: int, name: str) -> None:
+    """Refuse a frame of ``size`` (width, height; None: not known) larger than ``max_pixels``."""
+    if size is not None and size[0] * size[1] > max_pixels:
+        raise FrameTooLargeError(f"{name}: frame is {size[0]}x{size[1]} ({size[0] * size[1]} pixels), more than "
+                                 f"the {max_pixels} allowed (max_frame_pixels)")
 
 
 def normalize_image(image: np.ndarray, name: str = "image", bgr: bool = False) -> np.ndarray:

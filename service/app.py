@@ -112,7 +112,8 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         # A SQLite store belongs to this process alone: whatever it left running was interrupted.
-        recovered = store.recover(all_running=store.is_sqlite, lease_s=settings.job_lease_s)
+        recovered = store.recover(all_running=store.is_sqlite, lease_s=settings.job_lease_s,
+                                  max_attempts=settings.max_attempts)
         if recovered:
             log.warning("%d interrupted job(s) queued again: %s", len(recovered), ", ".join(recovered))
         # With a shared database another replica may be mid-upload: only folders older than an hour go then.

@@ -20,16 +20,24 @@ from egomotion.settings.service import ServiceSettings
 from .errors import hide_paths
 from .metrics import ServiceMetrics
 from .models import JobOptions
-from .store import JobRecord, JobStore, as_utc, utcnow
+from .job_process import JobCall, JobProcessDied, run_in_process
+from .store import JobRecord, JobStore, as_utc, attempts_exhausted, utcnow
 
 log = logging.getLogger(__name__)
 
 _USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError)  # DatasetError, ImageError, PoseFileError
 
 
+def is_user_error(exc: BaseException) -> bool:
+    """Bad input (named in the message), as opposed to a fault of the service (logged with its traceback)."""
+    from .job_process import JobAttemptError, JobProcessDied, JobTimedOut
+
+    return isinstance(exc, (*_USER_ERRORS, JobAttemptError, JobProcessDied, JobTimedOut))
+
+
 def describe_error(exc: BaseException) -> str:
     """The job record's ``error``: the message for bad input, type and message for anything else."""
-    if isinstance(exc, _USER_ERRORS):
+    if is_user_error(exc):
         return str(exc) or type(exc).__name__
     return f"{type(exc).__name__}: {exc}"
 
@@ -105,6 +113,10 @@ class JobExecutor:
                 self.startup_error = f"Ray is not available: {describe_error(exc)}"
                 log.error(self.startup_error)
                 return False
+        else:
+            from .job_process import warm_up
+
+            warm_up()  # the first job starts as fast as the others
         self._started.set()
         return True
 
@@ -123,7 +135,8 @@ class JobExecutor:
                     last_retention = time.monotonic()
                 if time.monotonic() - last_sweep >= sweep_every:
                     self.store.heartbeat(self.running, self.runner_id)
-                    if self.store.recover(all_running=False, lease_s=self.settings.job_lease_s):
+                    if self.store.recover(all_running=False, lease_s=self.settings.job_lease_s,
+                                          max_attempts=self.settings.max_attempts):
                         continue  # taken-over jobs are queued: claim them now
                     last_sweep = time.monotonic()
                 with self._lock:
@@ -173,34 +186,50 @@ class JobExecutor:
         log.info("job %s started (attempt %d, %s)", job.id, job.attempts, "restarted" if job.restarted else "first",
                  extra=extra)
 
-        def progress(done: int, total: int, motion) -> None:
+        def progress(done: int, total: int, latency_s: float | None) -> None:
             answer = self.store.progress(job.id, self.runner_id, done, total)
             if answer is None:
                 asked["lost"] = True
             elif answer:
                 asked["cancel"] = True
-            if motion is not None:  # an adaptation job reports seconds of training, not frames
+            if latency_s is not None:  # an adaptation job reports seconds of training, not frames
                 self.metrics.frames.inc()
-                self.metrics.frame_latency.observe(float(getattr(motion, "timings_ms", {}).get("total", 0.0)) / 1e3)
+                self.metrics.frame_latency.observe(latency_s)
 
         def should_cancel() -> bool:
             return cancel_event.is_set() or asked["cancel"] or asked["lost"] or self._stopping.is_set()
 
+        def in_thread_progress(done: int, total: int, motion) -> None:
+            progress(done, total, None if motion is None else
+                     float(getattr(motion, "timings_ms", {}).get("total", 0.0)) / 1e3)
+
+        def started_in(pid: int) -> None:
+            log.info("job %s attempt %d runs in process %d", job.id, job.attempts, pid, extra=extra)
+
         state, error, results = "succeeded", None, None
         try:
-            results = run_job(job.id, job.data_path, job.sequence, JobOptions(**job.options), self.settings,
-                              progress, should_cancel)
+            if self.settings.executor == "ray":  # the driver needs this process's Ray connection; actors isolate
+                results = run_job(job.id, job.data_path, job.sequence, JobOptions(**job.options), self.settings,
+                                  in_thread_progress, should_cancel)
+            else:
+                results = run_in_process(JobCall(job.id, job.data_path, job.sequence, dict(job.options),
+                                                 self.settings), progress, should_cancel, started_in)
         except Cancelled:
             state = "cancelled"
+        except JobProcessDied as exc:
+            if job.attempts < self.settings.max_attempts and not asked["lost"]:
+                self._release(job.id)
+                self.store.requeue(job.id, self.runner_id)
+                log.warning("job %s: %s on attempt %d; queued again", job.id, exc, job.attempts, extra=extra)
+                return
+            state, error = "failed", f"{exc} on attempt {job.attempts}; {attempts_exhausted(job.attempts)}"
+            log.warning("job %s failed: %s", job.id, error, extra=extra)
         except Exception as exc:
             state, error = "failed", hide_paths(describe_error(exc), self.settings,
                                                 {job_paths(self.settings, job.id).input: "<archive>"})
-            log.warning("job %s failed: %s", job.id, error, exc_info=not isinstance(exc, _USER_ERRORS),
-                        extra=extra)
+            log.warning("job %s failed: %s", job.id, error, exc_info=not is_user_error(exc), extra=extra)
         finally:
-            with self._lock:
-                self._active.pop(job.id, None)
-            self._wake.set()
+            self._release(job.id)
         run_s = time.perf_counter() - started
 
         if state == "cancelled" and not (asked["cancel"] or self.store_cancel_requested(job.id)):
@@ -212,6 +241,12 @@ class JobExecutor:
             self.metrics.jobs_finished.labels(state).inc()
             self.metrics.job_duration.labels(state).observe(run_s)
             log.info("job %s %s in %.1f s", job.id, state, run_s, extra=extra)
+
+    def _release(self, job_id: str) -> None:
+        """The job's slot is free again (idempotent)."""
+        with self._lock:
+            self._active.pop(job_id, None)
+        self._wake.set()
 
     def store_cancel_requested(self, job_id: str) -> bool:
         job = self.store.get(job_id)

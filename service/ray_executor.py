@@ -142,12 +142,14 @@ def _actor():
                 self.estimator = EstimatorOptions.from_fields(estimator_options).build()
 
             def run_chunk(self, root: str, sequence: str, cameras: str, start: int, stop: int,
-                          confine_to: str | None = None, skip_unreadable: bool = False) -> list:
+                          confine_to: str | None = None, skip_unreadable: bool = False,
+                          max_pixels: int | None = None) -> list:
                 from egomotion.data.kitti import open_kitti_sequence
                 from egomotion.pipeline import estimate_sequence
 
                 # the driver's confinement and unreadable-frame policy, on every file the actor opens
-                window = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to).window(start, stop)
+                window = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to,
+                                             max_pixels=max_pixels).window(start, stop)
                 window.skip_unreadable = skip_unreadable
                 # one pair at a time on the actor's one CPU, motion priors as in a local run
                 return estimate_sequence(window, self.estimator, overlap=False, read_ahead=False)
@@ -194,7 +196,7 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
                 ref = actor.run_chunk.remote(str(sequence.root), sequence.sequence, sequence.cameras,
                                              chunks[k].start, chunks[k].stop,
                                              None if sequence.confine_to is None else str(sequence.confine_to),
-                                             sequence.skip_unreadable)
+                                             sequence.skip_unreadable, sequence.max_pixels)
                 pending[ref] = (k, actor)
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
             if should_cancel is not None and should_cancel():

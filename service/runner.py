@@ -65,11 +65,12 @@ def input_root(settings: ServiceSettings, job_id: str, data_path: str | Path) ->
 def open_job_sequence(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str,
                       max_frames: int | None):
     """A job's input sequence as every part of the service opens it: confined to :func:`input_root` (each file
-    checked as it is opened), and an unreadable frame bridged over as ``egomotion run`` does."""
+    checked as it is opened), frames bounded by ``max_frame_pixels`` (from their headers), and an unreadable
+    frame bridged over as ``egomotion run`` does."""
     from egomotion.data.kitti import open_kitti_sequence
 
-    sequence = open_kitti_sequence(data_path, sequence_name,
-                                   confine_to=input_root(settings, job_id, data_path)).truncated(max_frames)
+    sequence = open_kitti_sequence(data_path, sequence_name, confine_to=input_root(settings, job_id, data_path),
+                                   max_pixels=settings.max_frame_pixels).truncated(max_frames)
     sequence.skip_unreadable = True  # one policy with `egomotion run`: reported in motion.csv, not the job's end
     return sequence
 

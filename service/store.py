@@ -25,6 +25,12 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
+def attempts_exhausted(attempts: int) -> str:
+    """The ``error`` of a job failed for being interrupted on every one of its attempts."""
+    return (f"the job was interrupted on each of its {attempts} attempts (its process died or the server stopped "
+            f"while running it): not run again (max_attempts {attempts})")
+
+
 def as_utc(value: datetime | None) -> datetime | None:
     """SQLite hands datetimes back naive; they were written in UTC."""
     if value is None or value.tzinfo is not None:
@@ -218,10 +224,11 @@ class JobStore:
             self._update(job_id, JobRecord.state == "running", cancel_requested=True)
         return self.get(job_id)
 
-    def recover(self, *, all_running: bool, lease_s: float) -> list[str]:
-        """Jobs left ``running`` by a dead process: queued again (``restarted``), or cancelled if a cancel was
-        asked. ``all_running`` (a single-process SQLite store at start) takes every one; otherwise only those
-        whose heartbeat is older than ``lease_s``."""
+    def recover(self, *, all_running: bool, lease_s: float, max_attempts: int | None = None) -> list[str]:
+        """Jobs left ``running`` by a dead process: queued again (``restarted``), cancelled if a cancel was
+        asked, or failed once they have been interrupted on ``max_attempts`` attempts (a job that takes its
+        process down must not come back on every start). ``all_running`` (a single-process SQLite store at
+        start) takes every one; otherwise only those whose heartbeat is older than ``lease_s``."""
         now = utcnow()
         stale = now - timedelta(seconds=lease_s)
         with self._session() as s:
@@ -232,13 +239,17 @@ class JobStore:
             condition = [JobRecord.state == "running", JobRecord.runner_id == job.runner_id]
             if job.cancel_requested:
                 done = self._update(job.id, *condition, state="cancelled", finished_at=now, runner_id=None)
+            elif max_attempts is not None and job.attempts >= max_attempts:
+                done = self._update(job.id, *condition, state="failed", finished_at=now, runner_id=None,
+                                    error=attempts_exhausted(job.attempts))
             else:
                 done = self._update(job.id, *condition, state="queued", runner_id=None, restarted=True,
                                     frames_done=0)
             if done:
                 recovered.append(job.id)
-                log.warning("job %s was interrupted (attempt %d); %s", job.id, job.attempts,
-                            "cancelled as asked" if job.cancel_requested else "queued to restart",
+                outcome = "cancelled as asked" if job.cancel_requested else "queued to restart" \
+                    if max_attempts is None or job.attempts < max_attempts else "failed: no attempts left"
+                log.warning("job %s was interrupted (attempt %d); %s", job.id, job.attempts, outcome,
                             extra={"job_id": job.id})
         return recovered
 

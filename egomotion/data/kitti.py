@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..images import ImageError, read_image
+from ..images import ImageError, check_frame_pixels, read_image
 from ..poses import read_kitti_poses
 
 CAMERA_PAIRS = {"gray": ("image_0", "image_1", "P0", "P1"), "color": ("image_2", "image_3", "P2", "P3")}
@@ -79,12 +79,14 @@ class KittiSequence:
     cameras: str = "gray"
     meta: dict = field(default_factory=dict)
     # True: a frame that raises ImageError is skipped and bridged over by estimate_sequence (egomotion run);
-    # False (the service, Ray, the benchmarks): it stops the run.
+    # False (the benchmarks, a direct caller): it stops the run. The service bridges over it too (one policy).
     skip_unreadable: bool = False
     # Frame index -> what was wrong with it (naming the file), filled in by frame() as it meets them.
     unreadable: dict[int, str] = field(default_factory=dict, compare=False, repr=False)
     # Every file read must resolve inside this folder (resolved), checked as it is opened; None: no check.
     confine_to: Path | None = None
+    # Frames with more pixels are refused from their header, before decoding (FrameTooLargeError); None: any size.
+    max_pixels: int | None = None
 
     def __len__(self) -> int:
         return len(self.left_paths)
@@ -104,8 +106,8 @@ class KittiSequence:
             raise ImageError(message) from None
 
     def _read_frame(self, i: int, with_right: bool = True) -> StereoFrame:
-        left = read_image(confined(self.left_paths[i], self.confine_to))
-        right = read_image(confined(self.right_paths[i], self.confine_to)) if with_right else None
+        left = read_image(confined(self.left_paths[i], self.confine_to), self.max_pixels)
+        right = read_image(confined(self.right_paths[i], self.confine_to), self.max_pixels) if with_right else None
         if right is not None and left.shape[:2] != right.shape[:2]:
             raise ImageError(
                 f"frame {self.frame_indices[i]}: left {left.shape[1]}x{left.shape[0]} and right "
@@ -155,7 +157,7 @@ class KittiSequence:
             self.root, self.sequence, self.left_paths[part], self.right_paths[part], self.frame_indices[part],
             self.camera, self.timestamps[part] if self.timestamps else None,
             None if self.gt_poses is None else self.gt_poses[part], self.cameras, dict(self.meta),
-            self.skip_unreadable, confine_to=self.confine_to,
+            self.skip_unreadable, confine_to=self.confine_to, max_pixels=self.max_pixels,
         )
 
 
@@ -171,10 +173,13 @@ def _list_frames(folder: Path, confine_to: Path | None = None) -> dict[int, Path
 
 
 def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
-                        ground_truth: bool = True, confine_to: str | Path | None = None) -> KittiSequence:
+                        ground_truth: bool = True, confine_to: str | Path | None = None,
+                        max_pixels: int | None = None) -> KittiSequence:
     """Open ``ROOT/sequences/SEQUENCE``; ``cameras`` is ``gray``, ``color`` or ``auto`` (gray if present).
     ``ground_truth=False`` never opens the pose file (training and adaptation must not read it).
-    ``confine_to``: every file must resolve inside this folder (``OutsideRootError``), here and at every read."""
+    ``confine_to``: every file must resolve inside this folder (``OutsideRootError``), here and at every read.
+    ``max_pixels``: the largest frame (``FrameTooLargeError`` from its header, here for the first readable frame
+    and at every read)."""
     root = Path(root)
     inside = None if confine_to is None else Path(confine_to).resolve()
     seq_dir = root / "sequences" / sequence
@@ -198,7 +203,7 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
     indices = sorted(left)
     if len(indices) < 2:
         raise DatasetError(f"{seq_dir}: need at least 2 frames, found {len(indices)}")
-    width, height = _frame_size(left[i] for i in indices)
+    width, height = _frame_size((left[i] for i in indices), max_pixels)
     camera = Camera.from_kitti_calib(confined(seq_dir / "calib.txt", inside), width, height, p_left, p_right)
 
     timestamps = None
@@ -211,17 +216,26 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
     gt = _ground_truth(confined(root / "poses" / f"{sequence}.txt", inside), indices) if ground_truth else None
     return KittiSequence(
         root, sequence, [left[i] for i in indices], [right[i] for i in indices], indices, camera,
-        timestamps, gt, cameras, confine_to=inside,
+        timestamps, gt, cameras, confine_to=inside, max_pixels=max_pixels,
     )
 
 
-def _frame_size(paths: Iterator[Path]) -> tuple[int, int]:
+def _frame_size(paths: Iterator[Path], max_pixels: int | None = None) -> tuple[int, int]:
     """(width, height) of the first readable image: one corrupt first frame must not stop the whole sequence
-    (it is skipped like any other unreadable frame). ``ImageError`` when none is readable."""
+    (it is skipped like any other unreadable frame). ``ImageError`` when none is readable; with ``max_pixels``,
+    ``FrameTooLargeError`` for a frame declaring more pixels in its header (checked before decoding)."""
     first = None
     for path in paths:
+        if max_pixels is not None:
+            from ..protocol.codecs import declared_image_size
+
+            with open(path, "rb") as file:
+                head = file.read(64 * 1024)  # PNG's IHDR is at the start; a JPEG's SOF within its first markers
+            check_frame_pixels(declared_image_size(head), max_pixels, str(path))
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is not None:
+            if max_pixels is not None:  # a format without a header we read: checked once decoded
+                check_frame_pixels((image.shape[1], image.shape[0]), max_pixels, str(path))
             return image.shape[1], image.shape[0]
         first = first or path
     raise ImageError(f"unreadable image (corrupt or not an image): {first}, and no other left image of the "

@@ -87,6 +87,16 @@ def _jpeg_size(data: bytes) -> tuple[int, int, int] | None:
     return None
 
 
+def declared_image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) as a PNG or JPEG file declares it in its header, without decoding anything; None for
+    any other format (or a header that cannot be read)."""
+    size = _png_size(data)
+    if size is None:
+        info = _jpeg_size(data)
+        size = None if info is None else info[:2]
+    return size
+
+
 def decode_image(data: bytes, encoding: str, width: int, height: int, channels: int, name: str) -> np.ndarray:
     """Decode an image blob and check it against its declared size and channel count.
 

@@ -57,6 +57,16 @@ class ServiceSettings(EgomotionSettings):
     max_queued: int = Field(default=1000, ge=1, description="queued jobs beyond which submissions get 503")
     job_lease_s: float = Field(default=60.0, gt=0,
                                description="a running job whose heartbeat is older than this is taken over")
+    max_frame_pixels: int = Field(default=4096 * 4096, ge=256,
+                                  description="largest input frame (width x height, read from the image header "
+                                              "before decoding): a larger one is refused at submission, or fails "
+                                              "its job when met later")
+    job_timeout_s: float | None = Field(default=3600.0, gt=0,
+                                        description="a job attempt running longer is stopped and the job failed; "
+                                                    "None: no limit")
+    max_attempts: int = Field(default=3, ge=1, le=100,
+                              description="a job interrupted this many times (its process died, the server "
+                                          "stopped) is failed instead of queued again")
     job_retention_s: float | None = Field(default=None, gt=0,
                                           description="delete a finished job (its record and its files) this long "
                                                       "after it finished; None keeps every job")

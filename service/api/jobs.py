@@ -136,9 +136,13 @@ def _open_sequence(settings, root: Path, sequence: str, field: str, confine_to: 
     """Open and validate a sequence, every file confined to ``confine_to``; a 422 naming ``field`` if it is not
     usable, a 403 if a file links out of its folder (server paths hidden in both)."""
     from egomotion.data.kitti import OutsideRootError, open_kitti_sequence
+    from egomotion.images import FrameTooLargeError
 
     try:
-        return open_kitti_sequence(root, sequence, confine_to=confine_to)
+        return open_kitti_sequence(root, sequence, confine_to=confine_to, max_pixels=settings.max_frame_pixels)
+    except FrameTooLargeError as exc:
+        raise ProblemError(422, hide_paths(str(exc), settings, shown), field=field, slug="frame-too-large") \
+            from None
     except OutsideRootError as exc:
         raise ProblemError(403, f"sequence {sequence!r}: {hide_paths(str(exc), settings, shown)}", field=field,
                            slug="path-outside-data-root") from None
