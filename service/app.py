@@ -10,6 +10,7 @@ import logging
 import re
 import shutil
 import time
+import uuid
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +90,17 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     return schema
 
 
+HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"})
+_REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{8,64}")
+access_log = logging.getLogger("service.access")
+
+
+def request_id_of(given: str | None) -> str:
+    """The client's ``X-Request-ID`` when it is 8-64 safe characters (so it can be followed end to end), else a
+    new random one (never a client's arbitrary text in the log)."""
+    return given if given and _REQUEST_ID.fullmatch(given) else uuid.uuid4().hex
+
+
 def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], Check]] | None = None,
                on_shutdown: Callable[[], None] | None = None, zenoh_session: Any = None) -> FastAPI:
     """The service as an ASGI app (one process: it holds the executor). ``extra_checks`` join ``/readyz`` and
@@ -148,16 +160,25 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
 
     @app.middleware("http")
-    async def _latency(request: Request, call_next):
+    async def _observe(request: Request, call_next):
+        """Every request: an id (the client's ``X-Request-ID`` if it is a sane one, else a new one) on every log
+        line it causes and on the answer, one access-log line, and its latency by method, route and status."""
+        from egomotion.logs import log_context
+
+        request_id = request_id_of(request.headers.get("x-request-id"))
         started = time.perf_counter()
         status = 500
-        try:
-            response = await call_next(request)
-            status = response.status_code
-            return response
-        finally:
-            route = request.scope.get("route")
-            metrics.http_latency.labels(request.method, getattr(route, "path", "unmatched"), str(status)).observe(
-                time.perf_counter() - started)
+        with log_context(request_id=request_id):
+            try:
+                response = await call_next(request)
+                status = response.status_code
+                response.headers["X-Request-ID"] = request_id
+                return response
+            finally:
+                elapsed = time.perf_counter() - started
+                route = getattr(request.scope.get("route"), "path", "unmatched")
+                method = request.method if request.method in HTTP_METHODS else "other"  # no series per made-up verb
+                metrics.http_latency.labels(method, route, str(status)).observe(elapsed)
+                access_log.info("%s %s %d %.1f ms", method, route, status, elapsed * 1e3)
 
     return app

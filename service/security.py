@@ -1,12 +1,16 @@
 """API keys: who is calling, and which jobs they may see.
 
-A job belongs to the key that made it (stored as a digest, never the key); admin keys see every job. A caller
-is a Bearer key, or a dashboard session cookie opened with one (``service.sessions``): the same principal.
+A job belongs to the principal that made it; admin keys see every job. A key written ``NAME:KEY`` in the
+configuration belongs to the principal ``NAME`` (jobs filed under ``@NAME``), so a user may hold several keys and
+a key can be rotated (add the new one, remove the old) without orphaning that user's jobs; a bare key is its own
+principal (jobs filed under its digest, never the key). A caller is a Bearer key, or a dashboard session cookie
+opened with one (``service.sessions``): the same principal.
 """
 from __future__ import annotations
 
 import hashlib
 import hmac
+import re
 from dataclasses import dataclass
 
 from fastapi import Depends, Request
@@ -33,21 +37,39 @@ def key_digest(key: str) -> str:
     return hashlib.sha256(b"egomotion-api-key:" + key.encode()).hexdigest()[:32]
 
 
+_NAMED_KEY = re.compile(r"([A-Za-z][A-Za-z0-9_.-]{0,62}):(.+)", re.DOTALL)
+
+
+def parse_key(entry: str) -> tuple[str, str]:
+    """A configured key -> ``(owner, secret)``: ``NAME:KEY`` is principal ``@NAME``'s key, a bare key is filed
+    under its own digest."""
+    named = _NAMED_KEY.fullmatch(entry)
+    if named:
+        return f"@{named.group(1)}", named.group(2)
+    return key_digest(entry), entry
+
+
 class KeyRing:
-    """The accepted keys (by digest), compared in constant time."""
+    """The accepted keys (by digest) and the principal each belongs to, compared in constant time."""
 
     def __init__(self, keys: dict[str, bool]) -> None:
-        self._digests = {key_digest(k): admin for k, admin in keys.items() if k}
+        self._digests: dict[str, tuple[str, bool]] = {}  # key digest -> (owner, admin)
+        for entry, admin in keys.items():
+            if entry:
+                owner, secret = parse_key(entry)
+                self._digests[key_digest(secret)] = (owner, admin)
 
     def __len__(self) -> int:
         return len(self._digests)
 
     def principal_of(self, owner: str) -> Principal | None:
-        """The principal of a key digest that is still configured (a dashboard session's), else None."""
-        for known, admin in self._digests.items():
+        """The principal ``owner`` (a dashboard session's) while one of its keys is still configured, else None;
+        admin when one of its keys is an admin key."""
+        found = None
+        for known, admin in self._digests.values():
             if hmac.compare_digest(known, owner):
-                return Principal(owner=known, admin=admin)
-        return None
+                found = Principal(owner=known, admin=admin or bool(found and found.admin))
+        return found
 
     def authenticate(self, authorization: str | None) -> Principal:
         """The principal of an ``Authorization: Bearer KEY`` header; 401 problem otherwise."""
@@ -60,9 +82,9 @@ class KeyRing:
             raise ProblemError(401, "the Authorization header must be 'Bearer <API key>'", field="Authorization",
                                slug="invalid-api-key", headers=challenge)
         digest = key_digest(key.strip())
-        for known, admin in self._digests.items():
+        for known, (owner, admin) in self._digests.items():
             if hmac.compare_digest(known, digest):
-                return Principal(owner=digest, admin=admin)
+                return Principal(owner=owner, admin=admin)
         raise ProblemError(401, "unknown API key", field="Authorization", slug="invalid-api-key",
                            headers={"WWW-Authenticate": 'Bearer realm="egomotion", error="invalid_token"'})
 

@@ -42,6 +42,9 @@ class ServiceSettings(EgomotionSettings):
     models_dir: Path | None = Field(default=None, description="where job checkpoints are looked up by name")
 
     max_upload_bytes: int = Field(default=512 * MiB, gt=0, description="largest accepted request body")
+    request_read_timeout_s: float = Field(default=30.0, gt=0,
+                                          description="a request body that sends nothing for this long is "
+                                                      "answered 408 and its connection closed")
     max_extracted_bytes: int = Field(default=2048 * MiB, gt=0, description="largest total size an archive may expand to")
     max_archive_members: int = Field(default=20000, gt=0, description="most entries an archive may have")
     max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion: of one zip member, of a whole tar archive")

@@ -37,6 +37,17 @@ def _model_loadable() -> Check:
         return result
 
 
+def _has_key(ctx, request: Request) -> bool:
+    """Whether the request carries a configured API key (``Authorization: Bearer``)."""
+    from ..errors import ProblemError
+
+    try:
+        ctx.keys.authenticate(request.headers.get("authorization"))
+    except ProblemError:
+        return False
+    return True
+
+
 @router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
 def healthz() -> Health:
     return Health()
@@ -65,6 +76,10 @@ def readyz(request: Request) -> JSONResponse:
         except Exception as exc:
             checks[name] = Check(ok=False, reason=f"{type(exc).__name__}: {exc}")
     ready = all(c.ok for c in checks.values())
+    if not _has_key(ctx, request):  # anyone may probe readiness; only key holders see why a check fails
+        checks = {name: c if c.ok else Check(ok=False, reason=f"{name} check failed (its reason is shown to "
+                                                                f"callers with an API key)")
+                  for name, c in checks.items()}
     return JSONResponse(Readiness(ready=ready, checks=checks).model_dump(mode="json"), status_code=200 if ready else 503)
 
 

@@ -42,21 +42,35 @@ IdempotencyKey = Annotated[str | None, Header(alias="Idempotency-Key", min_lengt
 
 
 # ---- request bodies ----------------------------------------------------------------------------------
-def _too_large(limit: int, field: str) -> ProblemError:
+def _too_large(limit: int, field: str, close: bool = False) -> ProblemError:
     return ProblemError(413, f"request body is larger than the limit of {limit} bytes", field=field,
-                        slug="upload-too-large", limit_bytes=limit)
+                        slug="upload-too-large", limit_bytes=limit, headers={"Connection": "close"} if close else None)
 
 
-def limited_request(request: Request, limit: int, field: str) -> Request:
-    """The request with its body counted: past ``limit`` bytes it answers 413 naming ``field``."""
+def limited_request(request: Request, limit: int, field: str, read_timeout_s: float) -> Request:
+    """The request with its body counted: past ``limit`` bytes it answers 413 naming ``field``; a body that stalls
+    for ``read_timeout_s`` between chunks is a 408.
+
+    A declared ``Content-Length`` past the limit by more than what is drained for the client's sake is refused
+    at once, nothing read, and the connection closed: a client announcing 10^11 bytes is not waited for."""
     declared = request.headers.get("content-length", "")
     over = declared.isdigit() and int(declared) > limit
+    if over and int(declared) > limit + _DRAIN_EXTRA:
+        raise _too_large(limit, field, close=True)
     received = 0
+
+    async def next_message():
+        try:
+            return await asyncio.wait_for(request.receive(), read_timeout_s)
+        except asyncio.TimeoutError:
+            raise ProblemError(408, f"the request body stalled: nothing received for {read_timeout_s:g} s "
+                                    f"(request_read_timeout_s)", field=field, slug="request-timeout",
+                               headers={"Connection": "close"}) from None
 
     async def drain_then_refuse() -> None:
         drained = 0
         while drained < _DRAIN_EXTRA:
-            message = await request.receive()
+            message = await next_message()
             drained += len(message.get("body", b""))
             if message["type"] != "http.request" or not message.get("more_body", False):
                 break
@@ -66,7 +80,7 @@ def limited_request(request: Request, limit: int, field: str) -> Request:
         nonlocal received
         if over:
             await drain_then_refuse()
-        message = await request.receive()
+        message = await next_message()
         if message["type"] == "http.request":
             received += len(message.get("body", b""))
             if received > limit:
@@ -268,7 +282,7 @@ async def submit_job(request: Request, principal: Principal = Depends(require_pr
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     try:
         if media == "application/json":
-            raw = await limited_request(request, MAX_JSON_BODY, "body").body()
+            raw = await limited_request(request, MAX_JSON_BODY, "body", ctx.settings.request_read_timeout_s).body()
             try:
                 payload = json.loads(raw)
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -280,7 +294,8 @@ async def submit_job(request: Request, principal: Principal = Depends(require_pr
                 raise _Invalid([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
             job, created = await run_in_threadpool(_path_job, ctx, principal, body, idempotency_key)
         elif media == "multipart/form-data":
-            limited = limited_request(request, ctx.settings.max_upload_bytes, "archive")
+            limited = limited_request(request, ctx.settings.max_upload_bytes, "archive",
+                                      ctx.settings.request_read_timeout_s)
             async with limited.form(max_files=1, max_fields=4, max_part_size=256 * 1024) as form:
                 archive = form.get("archive")
                 if not isinstance(archive, UploadFile):
