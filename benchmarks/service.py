@@ -5,6 +5,8 @@
 * one job through the API (``python -m service`` on loopback, SQLite, the SDK: submit, SSE wait) versus
   ``run_sequence`` with the same Estimator in this process, interleaved; the ratio is the service's cost
   (HTTP, database, per-frame mask/depth files, process hop). Path jobs and uploads (zip + safe extraction).
+* the job itself (its ``run_s``: its process, the estimation, every frame's mask and depth saved, the files)
+  against ``egomotion run --processes 1`` in this process on the same clip (issue 17: within 10 %).
 * N jobs submitted at once to a server running ``--concurrency`` jobs in parallel: makespan and throughput.
 
 Times are wall-clock seconds; on a shared machine they are noisy (the load average is printed first):
@@ -83,13 +85,28 @@ def _offline(frames: int, out: Path) -> float:
     return time.perf_counter() - started
 
 
+def _cli_run(frames: int, out: Path) -> float:
+    """``egomotion run --processes 1`` on the clip, in this process (imports already paid), in seconds."""
+    from egomotion.cli import main as egomotion_main
+
+    started = time.perf_counter()
+    assert egomotion_main(["run", "--data", str(SAMPLE / "kitti"), "--sequence", "06", "--max-frames", str(frames),
+                           "--processes", "1", "--out", str(out), "--quiet"]) == 0
+    return time.perf_counter() - started
+
+
+_job_run_s: list[float] = []  # the server's own run_s of each path job timed by _api
+
+
 def _api(client, frames: int, upload: bool) -> float:
     started = time.perf_counter()
     if upload:
         job = client.submit_folder(SAMPLE / "kitti", "06", {"max_frames": frames})
     else:
         job = client.submit_path("kitti", "06", {"max_frames": frames})
-    client.wait(job.id, timeout=1800)
+    done = client.wait(job.id, timeout=1800)
+    if not upload:
+        _job_run_s.append(done.timings.run_s)
     return time.perf_counter() - started
 
 
@@ -121,6 +138,17 @@ def main(argv: list[str] | None = None) -> int:
                 rows = [[name, statistics.median(v), min(v), pairs / statistics.median(v),
                          statistics.median(v) / base] for name, v in times.items()]
                 print(format_table(["one job", "median s", "min s", "frames/s", "x offline"], rows))
+
+                _job_run_s.clear()
+                runs: dict[str, list[float]] = {"egomotion run --processes 1": [], "service job run_s": []}
+                for r in range(args.repeats):  # interleaved, as above
+                    runs["egomotion run --processes 1"].append(_cli_run(args.frames, Path(tmp) / f"cli{r}"))
+                    _api(client, args.frames, upload=False)
+                runs["service job run_s"] = list(_job_run_s)
+                cli = statistics.median(runs["egomotion run --processes 1"])
+                print(format_table(["same clip, frames saved", "median s", "min s", "frames/s", "x egomotion run"],
+                                   [[name, statistics.median(v), min(v), pairs / statistics.median(v),
+                                     statistics.median(v) / cli] for name, v in runs.items()]))
 
                 started = time.perf_counter()
                 with ThreadPoolExecutor(args.concurrent) as pool:

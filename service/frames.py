@@ -9,7 +9,9 @@ on request by the same ``save_inlier_overlay`` as ``egomotion run`` and cached b
 from __future__ import annotations
 
 import re
+import threading
 import uuid
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -18,6 +20,9 @@ import numpy as np
 
 DEPTH_SCALE = 256.0  # KITTI depth PNG: uint16 value = metres * 256
 _MASK = re.compile(r"^mask_(\d{6,})\.png$")
+# zlib level 1 with run-length matching: on KITTI depth at 448x128 ~2.5 ms a frame against ~80 ms at level 9,
+# for ~5 % more bytes (47 against 45 KB); level 9 took half a service job's time (issue 17, item 13)
+_DEPTH_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
 class FrameStore:
@@ -50,7 +55,7 @@ class FrameStore:
             _write_bilevel(self.valid_path(frame), valid_mask)
         d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         encoded = np.clip(np.rint(d * DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        if not cv2.imwrite(str(self.depth_path(frame)), encoded, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        if not cv2.imwrite(str(self.depth_path(frame)), encoded, _DEPTH_PNG):
             raise OSError(f"could not write {self.depth_path(frame)}")
         # the inlier mask last: frames() lists a frame by it, so a listed frame has all its files
         _write_bilevel(self.mask_path(frame), inlier_mask)
@@ -105,6 +110,41 @@ class FrameStore:
 
     def size_bytes(self) -> int:
         return sum(p.stat().st_size for p in self.folder.iterdir()) if self.folder.is_dir() else 0
+
+
+class FrameWriter:
+    """Saves frames into a :class:`FrameStore` on a thread of its own, so that estimation never waits for PNG
+    encoding (OpenCV releases the GIL while it compresses). At most ``backlog`` frames wait; past that
+    :meth:`save` blocks, so memory stays bounded when the disk is slower than the estimator."""
+
+    def __init__(self, store: FrameStore, backlog: int = 8) -> None:
+        self.store = store
+        self._slots = threading.BoundedSemaphore(backlog)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-writer")
+        self._pending: list[Future] = []
+
+    def save(self, frame: int, inlier_mask: np.ndarray, depth: np.ndarray,
+             valid_mask: np.ndarray | None = None) -> None:
+        """Queue frame ``frame``'s maps (the arrays are kept as given: the caller must not change them)."""
+        self._slots.acquire()
+        future = self._pool.submit(self.store.save, frame, inlier_mask, depth, valid_mask)
+        future.add_done_callback(lambda _f: self._slots.release())
+        self._pending = [f for f in self._pending if not f.done() or f.exception() is not None] + [future]
+
+    def close(self) -> None:
+        """Wait until every queued frame is written; raises the first error a write met."""
+        self._pool.shutdown(wait=True)
+        for future in self._pending:
+            future.result()
+
+    def __enter__(self) -> "FrameWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.close()
+        else:  # the job failed or was cancelled: finish the writes in flight, keep the job's own error
+            self._pool.shutdown(wait=True)
 
 
 def _drawn_once(path: Path, draw: Callable[[Path], None]) -> Path:

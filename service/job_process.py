@@ -20,7 +20,9 @@ from egomotion.settings.service import ServiceSettings
 
 log = logging.getLogger(__name__)
 
-_PRELOAD = ["service.runner", "egomotion.pipeline", "egomotion.estimator_options"]
+# imported once in the forkserver, so that no job pays for them (the front ends are the slow ones)
+_PRELOAD = ["service.runner", "service.executor", "service.frames", "egomotion.pipeline",
+            "egomotion.estimator_options", "egomotion.estimator", "egomotion.frontends"]
 _context: Any = None
 
 # (frames done, frames total, the frame's latency in seconds; None for an adaptation's seconds of training)

@@ -13,7 +13,7 @@ from typing import Callable
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.settings.service import ServiceSettings
 
-from .frames import FrameStore
+from .frames import FrameStore, FrameWriter
 from .models import JobOptions
 
 ProgressFn = Callable[[int, int, object], None]
@@ -160,22 +160,24 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
     sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
     frames = paths.frames
 
-    def save_frame(done: int, total: int, motion) -> None:
-        if settings.save_frames:
-            frames.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
+    with FrameWriter(frames) as writer:  # frames are saved beside the estimation, not in its way
 
-    def on_frame(done: int, total: int, motion) -> None:
-        save_frame(done, total, motion)
-        progress(done, total, motion)
+        def save_frame(done: int, total: int, motion) -> None:
+            if settings.save_frames:
+                writer.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
 
-    if settings.executor == "ray":
-        from .ray_executor import run_sequence_on_ray
+        def on_frame(done: int, total: int, motion) -> None:
+            save_frame(done, total, motion)
+            progress(done, total, motion)
 
-        result = run_sequence_on_ray(sequence, estimator_options(options, settings), paths.output,
-                                     lengths=options.lengths, progress=progress, on_frame=save_frame,
-                                     should_cancel=should_cancel, settings=settings)
-    else:
-        result = run_sequence(sequence, build_estimator(options, settings), paths.output, lengths=options.lengths,
-                              progress=on_frame, should_cancel=should_cancel)
+        if settings.executor == "ray":
+            from .ray_executor import run_sequence_on_ray
+
+            result = run_sequence_on_ray(sequence, estimator_options(options, settings), paths.output,
+                                         lengths=options.lengths, progress=progress, on_frame=save_frame,
+                                         should_cancel=should_cancel, settings=settings)
+        else:
+            result = run_sequence(sequence, build_estimator(options, settings), paths.output,
+                                  lengths=options.lengths, progress=on_frame, should_cancel=should_cancel)
     return {"files": sorted(result.files), "frames": frames.frames(), "has_metrics": result.metrics is not None,
             "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None}
