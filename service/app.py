@@ -12,7 +12,7 @@ import shutil
 import time
 import uuid
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, AsyncIterator, Callable
 
@@ -21,6 +21,7 @@ from fastapi.openapi.utils import get_openapi
 
 from egomotion.settings.service import ServiceSettings
 
+from .changes import ChangeFeed
 from .errors import install_problem_handlers
 from .executor import JobExecutor
 from .metrics import ServiceMetrics
@@ -58,6 +59,7 @@ class ServiceContext:
     keys: KeyRing
     extra_checks: dict[str, Callable[[], Check]]
     sessions: SessionStore
+    changes: ChangeFeed = field(default_factory=ChangeFeed)  # wakes the events streams (service/changes.py)
     live: Any = None  # the dashboard's VehicleMonitor under ``egomotion serve`` (a zenoh session), else None
 
 
@@ -120,6 +122,7 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
         log.warning("no API keys configured (EGOMOTION_API_KEYS): every authenticated request will get 401")
     context = ServiceContext(settings, store, JobExecutor(store, settings, metrics), metrics, keys,
                              dict(extra_checks or {}), SessionStore(store.engine, settings.session_ttl_s))
+    store.on_change = context.changes.changed
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

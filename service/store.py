@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from datetime import datetime, timedelta, timezone
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, Integer, String, Text, UniqueConstraint, create_engine,
                         delete, event, func, select, text, update)
@@ -105,6 +105,12 @@ class JobStore:
             event.listen(self.engine, "connect", _sqlite_pragmas)
         Base.metadata.create_all(self.engine)
         self._session = sessionmaker(self.engine, expire_on_commit=False)
+        # Told the id of every job whose row changed here (committed): the events streams wake on it.
+        self.on_change: Callable[[str], None] | None = None
+
+    def _changed(self, job_id: str) -> None:
+        if self.on_change is not None:
+            self.on_change(job_id)
 
     def close(self) -> None:
         self.engine.dispose()
@@ -169,14 +175,42 @@ class JobStore:
         values.setdefault("updated_at", utcnow())
         with self._session() as s, s.begin():
             result = s.execute(update(JobRecord).where(JobRecord.id == job_id, *conditions).values(**values))
-            return result.rowcount == 1
+            changed = result.rowcount == 1
+        if changed:
+            self._changed(job_id)
+        return changed
+
+    def count_active(self, owner: str) -> int:
+        """The owner's jobs that are queued or running (what ``max_active_per_user`` bounds)."""
+        with self._session() as s:
+            return int(s.scalar(select(func.count()).select_from(JobRecord).where(
+                JobRecord.owner == owner, JobRecord.state.in_(("queued", "running")))) or 0)
+
+    def _next_fair(self, s) -> str | None:
+        """The queued job to run next, in fair share: the owner with the fewest jobs running, then the one served
+        longest ago (never served first), then the oldest queued; that owner's oldest queued job. So one user's
+        hundred jobs do not hold back another user's one, and each user's own jobs run in submission order."""
+        waiting = dict(s.execute(select(JobRecord.owner, func.min(JobRecord.created_at))
+                                 .where(JobRecord.state == "queued").group_by(JobRecord.owner)).all())
+        if not waiting:
+            return None
+        owners = list(waiting)
+        running = dict(s.execute(select(JobRecord.owner, func.count()).where(
+            JobRecord.state == "running", JobRecord.owner.in_(owners)).group_by(JobRecord.owner)).all())
+        served = dict(s.execute(select(JobRecord.owner, func.max(JobRecord.started_at)).where(
+            JobRecord.owner.in_(owners), JobRecord.started_at.is_not(None)).group_by(JobRecord.owner)).all())
+        never = datetime.min.replace(tzinfo=timezone.utc)
+        owner = min(owners, key=lambda o: (running.get(o, 0), as_utc(served.get(o)) or never,
+                                           as_utc(waiting[o]) or never, o))
+        return s.scalar(select(JobRecord.id).where(JobRecord.state == "queued", JobRecord.owner == owner)
+                        .order_by(JobRecord.created_at, JobRecord.id).limit(1))
 
     def claim_next(self, runner_id: str) -> JobRecord | None:
-        """Take the oldest queued job (atomically, so two executors never run the same job)."""
-        for _ in range(5):  # another executor may win the race for the oldest row
+        """Take the next queued job in fair share (:meth:`_next_fair`), atomically, so two executors never run
+        the same job."""
+        for _ in range(5):  # another executor may win the race for the row
             with self._session() as s:
-                job_id = s.scalar(select(JobRecord.id).where(JobRecord.state == "queued")
-                                  .order_by(JobRecord.created_at, JobRecord.id).limit(1))
+                job_id = self._next_fair(s)
             if job_id is None:
                 return None
             now = utcnow()
@@ -268,6 +302,9 @@ class JobStore:
     def delete_finished(self, job_id: str) -> bool:
         """Delete the record of a finished job; False when there is none, or the job is queued or running."""
         with self._session() as s, s.begin():
-            return s.execute(delete(JobRecord).where(JobRecord.id == job_id,
-                                                     JobRecord.state.in_(TERMINAL_STATES))).rowcount == 1
+            deleted = s.execute(delete(JobRecord).where(JobRecord.id == job_id,
+                                                        JobRecord.state.in_(TERMINAL_STATES))).rowcount == 1
+        if deleted:
+            self._changed(job_id)
+        return deleted
 

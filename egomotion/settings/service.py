@@ -58,6 +58,9 @@ class ServiceSettings(EgomotionSettings):
     ray_overlap_frames: int = Field(default=2, ge=1, description="frames two neighbouring chunks share")
     concurrency: int = Field(default=1, ge=1, le=64, description="jobs running at once")
     max_queued: int = Field(default=1000, ge=1, description="queued jobs beyond which submissions get 503")
+    max_active_per_user: int = Field(default=100, ge=1,
+                                     description="jobs one principal may have queued or running at once "
+                                                 "(429 past it); jobs are claimed in fair share between users")
     job_lease_s: float = Field(default=60.0, gt=0,
                                description="a running job whose heartbeat is older than this is taken over")
     max_frame_pixels: int = Field(default=4096 * 4096, ge=256,

@@ -172,6 +172,13 @@ def _insert(ctx, record: JobRecord, cleanup: Path | None) -> tuple[JobRecord, bo
             shutil.rmtree(cleanup, ignore_errors=True)
         raise ProblemError(503, f"the queue is full ({ctx.settings.max_queued} jobs waiting); retry later",
                            slug="queue-full", headers={"Retry-After": "30"})
+    active = ctx.store.count_active(record.owner)
+    if active >= ctx.settings.max_active_per_user:  # one user's quota: the queue stays open to the others
+        if cleanup is not None:
+            shutil.rmtree(cleanup, ignore_errors=True)
+        raise ProblemError(429, f"you have {active} jobs queued or running, the most one user may have "
+                                f"(max_active_per_user); retry when one has finished", slug="quota-exceeded",
+                           headers={"Retry-After": "30"})
     try:
         job, created = ctx.store.create(record)
     except IdempotencyConflict as exc:
@@ -357,7 +364,7 @@ def _event(job: JobRecord) -> JobEvent:
                     error=job.error)
 
 
-SSE_POLL_S = 0.25
+SSE_FALLBACK_S = 5.0  # a stream wakes on every change made here; this often for changes by other replicas
 SSE_KEEPALIVE_S = 15.0
 SSE_MAX_S = 3600.0  # a stream ends after an hour; clients reconnect (the SDK does)
 
@@ -381,29 +388,31 @@ async def job_event_stream(ctx: ServiceContext, request: Request, job_ids: list[
     watching = list(dict.fromkeys(job_ids))
     count = 0
     opened = last_sent = time.monotonic()
-    while watching and time.monotonic() - opened < SSE_MAX_S:
-        for job_id in list(watching):
-            job = await run_in_threadpool(ctx.store.get, job_id)
-            if job is None:  # purged meanwhile
-                watching.remove(job_id)
-                continue
-            event = _event(job)
-            final = job.state in TERMINAL_STATES
-            if event != last.get(job_id) or final:
-                count += 1
-                name = "done" if final else "progress"
-                yield f"id: {count}\nevent: {name}\ndata: {event.model_dump_json()}\n\n"
-                last[job_id], last_sent = event, time.monotonic()
-            if final:
-                watching.remove(job_id)
-        if not watching:
-            return
-        if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
-            yield ": keep-alive\n\n"
-            last_sent = time.monotonic()
-        if await request.is_disconnected():
-            return
-        await asyncio.sleep(SSE_POLL_S)
+    # registered before the first read: a change between a read and the wait wakes the wait at once
+    with ctx.changes.watch(watching) as changes:
+        while watching and time.monotonic() - opened < SSE_MAX_S:
+            for job_id in list(watching):
+                job = await run_in_threadpool(ctx.store.get, job_id)
+                if job is None:  # purged meanwhile
+                    watching.remove(job_id)
+                    continue
+                event = _event(job)
+                final = job.state in TERMINAL_STATES
+                if event != last.get(job_id) or final:
+                    count += 1
+                    name = "done" if final else "progress"
+                    yield f"id: {count}\nevent: {name}\ndata: {event.model_dump_json()}\n\n"
+                    last[job_id], last_sent = event, time.monotonic()
+                if final:
+                    watching.remove(job_id)
+            if not watching:
+                return
+            if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
+                yield ": keep-alive\n\n"
+                last_sent = time.monotonic()
+            if await request.is_disconnected():
+                return
+            await changes.wait_for(SSE_FALLBACK_S)
 
 
 def event_stream_response(events: AsyncIterator[str]) -> StreamingResponse:
