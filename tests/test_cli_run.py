@@ -29,7 +29,7 @@ def _small_copy(sample_root, tmp_path, frames: int = 3):
 def test_missing_sequence_exits_2_naming_it(tmp_path, capsys):
     code = main(["run", "--data", str(tmp_path), "--sequence", "42", "--out", str(tmp_path / "o"), "--quiet"])
     assert code == 2
-    assert "sequence folder not found" in capsys.readouterr().err
+    assert "not a KITTI odometry root" in capsys.readouterr().err  # a wrong root said as such
 
 
 def test_no_estimable_pair_exits_2_naming_the_corrupt_file(sample_root, tmp_path, capsys):

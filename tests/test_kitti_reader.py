@@ -55,7 +55,7 @@ def test_frames_may_start_at_any_index(sample_root, tmp_path):
 
 
 def test_errors_name_the_problem(sample_root, tmp_path):
-    with pytest.raises(DatasetError, match="sequence folder not found"):
+    with pytest.raises(DatasetError, match="not a KITTI odometry root"):
         open_kitti_sequence(tmp_path, "06")
     _copy_frames(sample_root, tmp_path, range(0, 3))
     (tmp_path / "sequences/06/calib.txt").unlink()

@@ -90,6 +90,17 @@ def test_submit_without_saved_frames_writes_what_run_writes(server, client, data
         assert missing.status_code == 404 and "save_frames is false" in missing.json()["detail"]
 
 
+def test_submit_with_a_wrong_key_names_the_setting(server, data_root, tmp_path, capsys, monkeypatch) -> None:
+    """Item 14: the 401 says which setting holds the key."""
+    monkeypatch.setenv("EGOMOTION_API_KEY", "not-a-key-of-this-server")
+    argv = ["submit", "--server", server.url, "--data", str(data_root / "good"), "--sequence", "06",
+            "--out", str(tmp_path / "out"), "--quiet"]
+    assert egomotion_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "401" in err or "unknown API key" in err
+    assert "EGOMOTION_API_KEY" in err and "Traceback" not in err
+
+
 # ---- item 8: every file confined to the data root -------------------------------------------------------------
 @pytest.mark.parametrize("path", ["times", "truth"])
 def test_files_linked_out_of_the_data_root_are_refused(client, data_root, path: str) -> None:

@@ -113,8 +113,9 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
     print(f"{len(result.motions)} frame pairs in {result.wall_s:.1f} s "
           f"({len(result.motions) / max(result.wall_s, 1e-9):.1f} frames/s), {failed} without estimate; "
           f"{estimator.frontend.name} front end, model_id {estimator.frontend.model_id}", file=sys.stderr)
-    for name, path in result.files.items():
-        print(f"  wrote {path}", file=sys.stderr)
+    if not args.quiet:
+        for name, path in result.files.items():
+            print(f"  wrote {path}", file=sys.stderr)
     return result.metrics
 
 
@@ -152,14 +153,14 @@ def register(parsers: CommandParsers) -> None:
     run.add_argument("--lengths", default="auto",
                      help="t_rel segment lengths: metres, comma-separated, or 'kitti' (100,...,800), 'ours' "
                           "(10,...,50) or 'auto' (default: kitti for a ground-truth path of 200 m or more, else ours)")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     add_processes_option(run)
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 
     demo = parsers.root.add_parser("demo", help="the main job on the bundled KITTI sample, no arguments needed")
     demo.add_argument("--out", type=output_folder, default="out/demo", help="output folder (default out/demo)")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     add_processes_option(demo)
     # no estimator flags: EstimatorOptions.from_args gives the defaults
     demo.set_defaults(func=cmd_demo, max_frames=None, lengths="auto")

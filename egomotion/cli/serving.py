@@ -104,7 +104,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
             files = client.download_results(job.id, args.out)
             metrics = client.metrics(job.id) if job.results and job.results.has_metrics else None
     except ApiError as exc:
-        raise UserError(str(exc)) from None
+        hint = ""
+        if exc.status == 401:  # the one setting a newcomer has to know
+            hint = (" (set EGOMOTION_API_KEY to a key the server accepts: one of its EGOMOTION_API_KEYS, or the "
+                    "admin key `egomotion serve` printed at start)")
+        raise UserError(f"{exc}{hint}") from None
     except JobFailed as exc:
         raise UserError(str(exc)) from None
     except TimeoutError as exc:
@@ -115,8 +119,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
     fps = job.timings.frames_per_second
     print(f"{job.frames_done} frame pairs in {job.timings.run_s or 0:.1f} s"
           + (f" ({fps:.1f} frames/s)" if fps else "") + f", attempts {job.attempts}", file=sys.stderr)
-    for path in files.values():
-        print(f"  wrote {path}", file=sys.stderr)
+    if not args.quiet:
+        for path in files.values():
+            print(f"  wrote {path}", file=sys.stderr)
     if metrics is not None:
         dumped = metrics.model_dump()
         print(json.dumps({k: dumped[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m")
@@ -148,6 +153,6 @@ def register(parsers: CommandParsers) -> None:
     submit.add_argument("--idempotency-key", default=None, help="retry-safe key (default: a fresh one)")
     submit.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
     submit.add_argument("--http-timeout", type=float, default=300.0, help="seconds per HTTP request (uploads)")
-    submit.add_argument("--quiet", action="store_true", help="no progress bar")
+    submit.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     add_estimator_options(submit, local=False)  # the server chooses its device
     submit.set_defaults(func=cmd_submit)

@@ -161,6 +161,18 @@ class KittiSequence:
         )
 
 
+def _missing_sequence(root: Path, sequence: str) -> str:
+    """Why ``ROOT/sequences/SEQUENCE`` is not there: no such root, a root that is no KITTI odometry root, or a
+    sequence it lacks (naming those it has)."""
+    if not root.is_dir():
+        return f"data root not found: {root} (give the folder that holds sequences/)"
+    if not (root / "sequences").is_dir():
+        return f"{root} is not a KITTI odometry root: it has no sequences/ folder"
+    found = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir() and not p.name.startswith("."))
+    return (f"sequence {sequence!r} not found in {root / 'sequences'} (it has "
+            f"{', '.join(found) if found else 'no sequence'})")
+
+
 def _list_frames(folder: Path, confine_to: Path | None = None) -> dict[int, Path]:
     if not confined(folder, confine_to).is_dir():
         raise DatasetError(f"image folder not found: {folder}")
@@ -184,7 +196,7 @@ def open_kitti_sequence(root: str | Path, sequence: str, cameras: str = "auto",
     inside = None if confine_to is None else Path(confine_to).resolve()
     seq_dir = root / "sequences" / sequence
     if not confined(seq_dir, inside).is_dir():
-        raise DatasetError(f"sequence folder not found: {seq_dir}")
+        raise DatasetError(_missing_sequence(root, sequence))
     if cameras == "auto":
         cameras = "gray" if (seq_dir / "image_0").is_dir() else "color"
     if cameras not in CAMERA_PAIRS:

@@ -225,8 +225,12 @@ def _path_job(ctx, principal: Principal, body: JobCreate, key: str | None) -> tu
         raise ProblemError(422, f"path {body.path!r} is not a folder under the data root", field="path",
                            slug="path-not-found")
     if not (candidate / "sequences" / body.sequence).is_dir():
-        raise ProblemError(422, f"no sequence {body.sequence!r} under {body.path!r}/sequences", field="sequence",
-                           slug="sequence-not-found")
+        seqs = candidate / "sequences"
+        found = sorted(p.name for p in seqs.iterdir() if p.is_dir() and not p.name.startswith(".")) \
+            if seqs.is_dir() else []
+        has = f"it has {', '.join(found)}" if found else "it has no sequences/ folder with a sequence in it"
+        raise ProblemError(422, f"no sequence {body.sequence!r} under {body.path!r}/sequences ({has})",
+                           field="sequence", slug="sequence-not-found")
     sequence = _open_sequence(settings, candidate, body.sequence, "path", confine_to=root)
     record = _record(principal, uuid.uuid4().hex, "path", body.sequence, candidate, body.options, len(sequence),
                      key, request_hash)
