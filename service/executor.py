@@ -25,6 +25,7 @@ from .store import JobRecord, JobStore, as_utc, attempts_exhausted, utcnow
 
 log = logging.getLogger(__name__)
 
+PROGRESS_EVERY_S = 0.2  # how often a running job's progress (and heartbeat) is written to the store
 _USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError)  # DatasetError, ImageError, PoseFileError
 
 
@@ -186,15 +187,22 @@ class JobExecutor:
         log.info("job %s started (attempt %d, %s)", job.id, job.attempts, "restarted" if job.restarted else "first",
                  extra=extra)
 
+        written = {"at": 0.0}
+
         def progress(done: int, total: int, latency_s: float | None) -> None:
+            if latency_s is not None:  # an adaptation job reports seconds of training, not frames
+                self.metrics.frames.inc()
+                self.metrics.frame_latency.observe(latency_s)
+            # At most every PROGRESS_EVERY_S (and the last frame): a committed, fsynced row per frame cost the
+            # job's CPU on small machines; cancels and lost leases are still seen within that time.
+            if done < total and time.monotonic() - written["at"] < PROGRESS_EVERY_S:
+                return
+            written["at"] = time.monotonic()
             answer = self.store.progress(job.id, self.runner_id, done, total)
             if answer is None:
                 asked["lost"] = True
             elif answer:
                 asked["cancel"] = True
-            if latency_s is not None:  # an adaptation job reports seconds of training, not frames
-                self.metrics.frames.inc()
-                self.metrics.frame_latency.observe(latency_s)
 
         def should_cancel() -> bool:
             return cancel_event.is_set() or asked["cancel"] or asked["lost"] or self._stopping.is_set()

@@ -20,9 +20,12 @@ from egomotion.settings.service import ServiceSettings
 
 log = logging.getLogger(__name__)
 
-# imported once in the forkserver, so that no job pays for them (the front ends are the slow ones)
+# imported once in the forkserver, so that no job pays for them (the front ends and matplotlib, which the
+# pipeline imports only to write the plots, are the slow ones: ~1 s a job on 2 cores otherwise)
 _PRELOAD = ["service.runner", "service.executor", "service.frames", "egomotion.pipeline",
-            "egomotion.estimator_options", "egomotion.estimator", "egomotion.frontends"]
+            "egomotion.estimator_options", "egomotion.estimator", "egomotion.frontends",
+            "egomotion.evaluation.odometry", "egomotion.evaluation.plots", "matplotlib.figure",
+            "matplotlib.backends.backend_agg"]
 _context: Any = None
 
 # (frames done, frames total, the frame's latency in seconds; None for an adaptation's seconds of training)
