@@ -13,9 +13,25 @@ log = logging.getLogger(__name__)
 
 PROBLEM_JSON = "application/problem+json"
 _TITLES = {400: "Bad Request", 401: "Unauthorized", 403: "Forbidden", 404: "Not Found",
-           405: "Method Not Allowed", 406: "Not Acceptable", 409: "Conflict", 413: "Content Too Large",
+           405: "Method Not Allowed", 406: "Not Acceptable", 408: "Request Timeout", 409: "Conflict", 413: "Content Too Large",
            415: "Unsupported Media Type", 422: "Unprocessable Content", 429: "Too Many Requests",
            500: "Internal Server Error", 503: "Service Unavailable"}
+
+
+def hide_paths(message: str, settings: Any, first: dict[Any, str] | None = None) -> str:
+    """``message`` with the server's own folders (results, data root, models) replaced by placeholders: what a
+    job's error or a problem's detail may show a client (docs/service.md: messages never show server paths).
+    ``first``: more specific folders (a job's upload, shown as ``<archive>``), replaced before those."""
+    from pathlib import Path
+
+    folders = [*(first or {}).items(), (settings.resolved_results_dir, "<results>"),
+               (settings.data_root, "<data root>"), (settings.models_dir, "<models>")]
+    for folder, shown in folders:
+        if folder is None:
+            continue
+        for spelling in {str(Path(folder)), str(Path(folder).resolve())}:
+            message = message.replace(spelling, shown)
+    return message
 
 
 def problem_type(slug: str) -> str:

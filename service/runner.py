@@ -13,7 +13,7 @@ from typing import Callable
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.settings.service import ServiceSettings
 
-from .frames import FrameStore
+from .frames import FrameStore, FrameWriter
 from .models import JobOptions
 
 ProgressFn = Callable[[int, int, object], None]
@@ -50,6 +50,29 @@ def job_paths(settings: ServiceSettings, job_id: str) -> JobPaths:
 def remove_job_files(settings: ServiceSettings, job_id: str) -> None:
     """Delete a job's folder (input, output, frames), once its record is gone (retention or purge)."""
     shutil.rmtree(job_paths(settings, job_id).root, ignore_errors=True)
+
+
+def input_root(settings: ServiceSettings, job_id: str, data_path: str | Path) -> Path:
+    """The folder every file a job reads must stay in: its own upload folder, or the data root for a path job."""
+    own = job_paths(settings, job_id).root.resolve()
+    if Path(data_path).resolve().is_relative_to(own):
+        return own
+    if settings.data_root is None:
+        raise ValueError("this server has no data root (EGOMOTION_DATA_ROOT) any more: the job's path is not served")
+    return settings.data_root.resolve()
+
+
+def open_job_sequence(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str,
+                      max_frames: int | None):
+    """A job's input sequence as every part of the service opens it: confined to :func:`input_root` (each file
+    checked as it is opened), frames bounded by ``max_frame_pixels`` (from their headers), and an unreadable
+    frame bridged over as ``egomotion run`` does."""
+    from egomotion.data.kitti import open_kitti_sequence
+
+    sequence = open_kitti_sequence(data_path, sequence_name, confine_to=input_root(settings, job_id, data_path),
+                                   max_pixels=settings.max_frame_pixels).truncated(max_frames)
+    sequence.skip_unreadable = True  # one policy with `egomotion run`: reported in motion.csv, not the job's end
+    return sequence
 
 
 def resolve_checkpoint(name: str | None, settings: ServiceSettings) -> str | None:
@@ -129,31 +152,32 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
     Raises ``egomotion.pipeline.Cancelled`` when ``should_cancel`` answers True, or the pipeline's errors."""
     if options.task == "adapt":
         return run_adapt_job(job_id, data_path, sequence_name, options, settings, progress, should_cancel)
-    from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
 
     paths = job_paths(settings, job_id)
     for folder in (paths.output, paths.frames.folder):  # a restarted attempt starts clean
         shutil.rmtree(folder, ignore_errors=True)
-    sequence = open_kitti_sequence(data_path, sequence_name).truncated(options.max_frames)
+    sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
     frames = paths.frames
 
-    def save_frame(done: int, total: int, motion) -> None:
-        if settings.save_frames:
-            frames.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
+    with FrameWriter(frames) as writer:  # frames are saved beside the estimation, not in its way
 
-    def on_frame(done: int, total: int, motion) -> None:
-        save_frame(done, total, motion)
-        progress(done, total, motion)
+        def save_frame(done: int, total: int, motion) -> None:
+            if settings.save_frames:
+                writer.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
 
-    if settings.executor == "ray":
-        from .ray_executor import run_sequence_on_ray
+        def on_frame(done: int, total: int, motion) -> None:
+            save_frame(done, total, motion)
+            progress(done, total, motion)
 
-        result = run_sequence_on_ray(sequence, estimator_options(options, settings), paths.output,
-                                     lengths=options.lengths, progress=progress, on_frame=save_frame,
-                                     should_cancel=should_cancel, settings=settings)
-    else:
-        result = run_sequence(sequence, build_estimator(options, settings), paths.output, lengths=options.lengths,
-                              progress=on_frame, should_cancel=should_cancel)
+        if settings.executor == "ray":
+            from .ray_executor import run_sequence_on_ray
+
+            result = run_sequence_on_ray(sequence, estimator_options(options, settings), paths.output,
+                                         lengths=options.lengths, progress=progress, on_frame=save_frame,
+                                         should_cancel=should_cancel, settings=settings)
+        else:
+            result = run_sequence(sequence, build_estimator(options, settings), paths.output,
+                                  lengths=options.lengths, progress=on_frame, should_cancel=should_cancel)
     return {"files": sorted(result.files), "frames": frames.frames(), "has_metrics": result.metrics is not None,
             "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None}

@@ -42,9 +42,12 @@ class ServiceSettings(EgomotionSettings):
     models_dir: Path | None = Field(default=None, description="where job checkpoints are looked up by name")
 
     max_upload_bytes: int = Field(default=512 * MiB, gt=0, description="largest accepted request body")
+    request_read_timeout_s: float = Field(default=30.0, gt=0,
+                                          description="a request body that sends nothing for this long is "
+                                                      "answered 408 and its connection closed")
     max_extracted_bytes: int = Field(default=2048 * MiB, gt=0, description="largest total size an archive may expand to")
     max_archive_members: int = Field(default=20000, gt=0, description="most entries an archive may have")
-    max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion of one archive member")
+    max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion: of one zip member, of a whole tar archive")
 
     executor: Literal["local", "ray"] = Field(default="local", description="where jobs run")
     # Same name, default and check as WorkerSettings.device: one config file (or EGOMOTION_DEVICE) serves both.
@@ -55,8 +58,21 @@ class ServiceSettings(EgomotionSettings):
     ray_overlap_frames: int = Field(default=2, ge=1, description="frames two neighbouring chunks share")
     concurrency: int = Field(default=1, ge=1, le=64, description="jobs running at once")
     max_queued: int = Field(default=1000, ge=1, description="queued jobs beyond which submissions get 503")
+    max_active_per_user: int = Field(default=100, ge=1,
+                                     description="jobs one principal may have queued or running at once "
+                                                 "(429 past it); jobs are claimed in fair share between users")
     job_lease_s: float = Field(default=60.0, gt=0,
                                description="a running job whose heartbeat is older than this is taken over")
+    max_frame_pixels: int = Field(default=4096 * 4096, ge=256,
+                                  description="largest input frame (width x height, read from the image header "
+                                              "before decoding): a larger one is refused at submission, or fails "
+                                              "its job when met later")
+    job_timeout_s: float | None = Field(default=3600.0, gt=0,
+                                        description="a job attempt running longer is stopped and the job failed; "
+                                                    "None: no limit")
+    max_attempts: int = Field(default=3, ge=1, le=100,
+                              description="a job interrupted this many times (its process died, the server "
+                                          "stopped) is failed instead of queued again")
     job_retention_s: float | None = Field(default=None, gt=0,
                                           description="delete a finished job (its record and its files) this long "
                                                       "after it finished; None keeps every job")

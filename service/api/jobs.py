@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from ..app import ServiceContext
-from ..errors import ProblemError, validation_problem
+from ..errors import ProblemError, hide_paths, validation_problem
 from ..models import SEQUENCE_PATTERN, TERMINAL_STATES, Job, JobCreate, JobEvent, JobList, JobOptions, JobState, Problem
 from ..runner import job_paths, remove_job_files, resolve_checkpoint
 from ..security import Principal, require_principal
@@ -42,21 +42,35 @@ IdempotencyKey = Annotated[str | None, Header(alias="Idempotency-Key", min_lengt
 
 
 # ---- request bodies ----------------------------------------------------------------------------------
-def _too_large(limit: int, field: str) -> ProblemError:
+def _too_large(limit: int, field: str, close: bool = False) -> ProblemError:
     return ProblemError(413, f"request body is larger than the limit of {limit} bytes", field=field,
-                        slug="upload-too-large", limit_bytes=limit)
+                        slug="upload-too-large", limit_bytes=limit, headers={"Connection": "close"} if close else None)
 
 
-def limited_request(request: Request, limit: int, field: str) -> Request:
-    """The request with its body counted: past ``limit`` bytes it answers 413 naming ``field``."""
+def limited_request(request: Request, limit: int, field: str, read_timeout_s: float) -> Request:
+    """The request with its body counted: past ``limit`` bytes it answers 413 naming ``field``; a body that stalls
+    for ``read_timeout_s`` between chunks is a 408.
+
+    A declared ``Content-Length`` past the limit by more than what is drained for the client's sake is refused
+    at once, nothing read, and the connection closed: a client announcing 10^11 bytes is not waited for."""
     declared = request.headers.get("content-length", "")
     over = declared.isdigit() and int(declared) > limit
+    if over and int(declared) > limit + _DRAIN_EXTRA:
+        raise _too_large(limit, field, close=True)
     received = 0
+
+    async def next_message():
+        try:
+            return await asyncio.wait_for(request.receive(), read_timeout_s)
+        except asyncio.TimeoutError:
+            raise ProblemError(408, f"the request body stalled: nothing received for {read_timeout_s:g} s "
+                                    f"(request_read_timeout_s)", field=field, slug="request-timeout",
+                               headers={"Connection": "close"}) from None
 
     async def drain_then_refuse() -> None:
         drained = 0
         while drained < _DRAIN_EXTRA:
-            message = await request.receive()
+            message = await next_message()
             drained += len(message.get("body", b""))
             if message["type"] != "http.request" or not message.get("more_body", False):
                 break
@@ -66,7 +80,7 @@ def limited_request(request: Request, limit: int, field: str) -> Request:
         nonlocal received
         if over:
             await drain_then_refuse()
-        message = await request.receive()
+        message = await next_message()
         if message["type"] == "http.request":
             received += len(message.get("body", b""))
             if received > limit:
@@ -131,16 +145,23 @@ def _replayed(ctx, principal: Principal, key: str | None, request_hash: str) -> 
     return existing
 
 
-def _open_sequence(root: Path, sequence: str, field: str, hide: Path | None = None):
-    """Open and validate a sequence; a 422 naming ``field`` (server paths hidden) if it is not usable."""
-    from egomotion.data.kitti import open_kitti_sequence
+def _open_sequence(settings, root: Path, sequence: str, field: str, confine_to: Path,
+                   shown: dict[Path, str] | None = None):
+    """Open and validate a sequence, every file confined to ``confine_to``; a 422 naming ``field`` if it is not
+    usable, a 403 if a file links out of its folder (server paths hidden in both)."""
+    from egomotion.data.kitti import OutsideRootError, open_kitti_sequence
+    from egomotion.images import FrameTooLargeError
 
     try:
-        return open_kitti_sequence(root, sequence)
+        return open_kitti_sequence(root, sequence, confine_to=confine_to, max_pixels=settings.max_frame_pixels)
+    except FrameTooLargeError as exc:
+        raise ProblemError(422, hide_paths(str(exc), settings, shown), field=field, slug="frame-too-large") \
+            from None
+    except OutsideRootError as exc:
+        raise ProblemError(403, f"sequence {sequence!r}: {hide_paths(str(exc), settings, shown)}", field=field,
+                           slug="path-outside-data-root") from None
     except (ValueError, OSError) as exc:
-        message = str(exc)
-        if hide is not None:
-            message = message.replace(str(hide), "<data root>" if field != "archive" else "<archive>")
+        message = hide_paths(str(exc), settings, shown)
         raise ProblemError(422, f"not a usable KITTI sequence: {message}", field=field, slug="invalid-sequence") \
             from None
 
@@ -151,6 +172,13 @@ def _insert(ctx, record: JobRecord, cleanup: Path | None) -> tuple[JobRecord, bo
             shutil.rmtree(cleanup, ignore_errors=True)
         raise ProblemError(503, f"the queue is full ({ctx.settings.max_queued} jobs waiting); retry later",
                            slug="queue-full", headers={"Retry-After": "30"})
+    active = ctx.store.count_active(record.owner)
+    if active >= ctx.settings.max_active_per_user:  # one user's quota: the queue stays open to the others
+        if cleanup is not None:
+            shutil.rmtree(cleanup, ignore_errors=True)
+        raise ProblemError(429, f"you have {active} jobs queued or running, the most one user may have "
+                                f"(max_active_per_user); retry when one has finished", slug="quota-exceeded",
+                           headers={"Retry-After": "30"})
     try:
         job, created = ctx.store.create(record)
     except IdempotencyConflict as exc:
@@ -197,14 +225,13 @@ def _path_job(ctx, principal: Principal, body: JobCreate, key: str | None) -> tu
         raise ProblemError(422, f"path {body.path!r} is not a folder under the data root", field="path",
                            slug="path-not-found")
     if not (candidate / "sequences" / body.sequence).is_dir():
-        raise ProblemError(422, f"no sequence {body.sequence!r} under {body.path!r}/sequences", field="sequence",
-                           slug="sequence-not-found")
-    sequence = _open_sequence(candidate, body.sequence, "path", hide=root)
-    # Links inside the data root must not reach out of it either.
-    for file in [*sequence.left_paths, *sequence.right_paths, candidate / "sequences" / body.sequence / "calib.txt"]:
-        if not Path(file).resolve().is_relative_to(root):
-            raise ProblemError(403, f"sequence {body.sequence!r} links to files outside the data root",
-                               field="path", slug="path-outside-data-root")
+        seqs = candidate / "sequences"
+        found = sorted(p.name for p in seqs.iterdir() if p.is_dir() and not p.name.startswith(".")) \
+            if seqs.is_dir() else []
+        has = f"it has {', '.join(found)}" if found else "it has no sequences/ folder with a sequence in it"
+        raise ProblemError(422, f"no sequence {body.sequence!r} under {body.path!r}/sequences ({has})",
+                           field="sequence", slug="sequence-not-found")
+    sequence = _open_sequence(settings, candidate, body.sequence, "path", confine_to=root)
     record = _record(principal, uuid.uuid4().hex, "path", body.sequence, candidate, body.options, len(sequence),
                      key, request_hash)
     return _insert(ctx, record, None)
@@ -235,7 +262,8 @@ def _upload_job(ctx, principal: Principal, archive: UploadFile, sequence: str | 
         extract_archive(stored, paths.input, limits)
         stored.unlink()
         dataset, name = locate_dataset(paths.input, sequence)
-        opened = _open_sequence(dataset, name, "archive", hide=paths.input)
+        opened = _open_sequence(settings, dataset, name, "archive", confine_to=paths.root,
+                                shown={paths.input: "<archive>"})
         record = _record(principal, job_id, "upload", name, dataset, options, len(opened), key, request_hash)
     except UploadError as exc:
         shutil.rmtree(paths.root, ignore_errors=True)
@@ -265,7 +293,7 @@ async def submit_job(request: Request, principal: Principal = Depends(require_pr
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     try:
         if media == "application/json":
-            raw = await limited_request(request, MAX_JSON_BODY, "body").body()
+            raw = await limited_request(request, MAX_JSON_BODY, "body", ctx.settings.request_read_timeout_s).body()
             try:
                 payload = json.loads(raw)
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -277,7 +305,8 @@ async def submit_job(request: Request, principal: Principal = Depends(require_pr
                 raise _Invalid([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
             job, created = await run_in_threadpool(_path_job, ctx, principal, body, idempotency_key)
         elif media == "multipart/form-data":
-            limited = limited_request(request, ctx.settings.max_upload_bytes, "archive")
+            limited = limited_request(request, ctx.settings.max_upload_bytes, "archive",
+                                      ctx.settings.request_read_timeout_s)
             async with limited.form(max_files=1, max_fields=4, max_part_size=256 * 1024) as form:
                 archive = form.get("archive")
                 if not isinstance(archive, UploadFile):
@@ -339,7 +368,7 @@ def _event(job: JobRecord) -> JobEvent:
                     error=job.error)
 
 
-SSE_POLL_S = 0.25
+SSE_FALLBACK_S = 5.0  # a stream wakes on every change made here; this often for changes by other replicas
 SSE_KEEPALIVE_S = 15.0
 SSE_MAX_S = 3600.0  # a stream ends after an hour; clients reconnect (the SDK does)
 
@@ -363,29 +392,31 @@ async def job_event_stream(ctx: ServiceContext, request: Request, job_ids: list[
     watching = list(dict.fromkeys(job_ids))
     count = 0
     opened = last_sent = time.monotonic()
-    while watching and time.monotonic() - opened < SSE_MAX_S:
-        for job_id in list(watching):
-            job = await run_in_threadpool(ctx.store.get, job_id)
-            if job is None:  # purged meanwhile
-                watching.remove(job_id)
-                continue
-            event = _event(job)
-            final = job.state in TERMINAL_STATES
-            if event != last.get(job_id) or final:
-                count += 1
-                name = "done" if final else "progress"
-                yield f"id: {count}\nevent: {name}\ndata: {event.model_dump_json()}\n\n"
-                last[job_id], last_sent = event, time.monotonic()
-            if final:
-                watching.remove(job_id)
-        if not watching:
-            return
-        if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
-            yield ": keep-alive\n\n"
-            last_sent = time.monotonic()
-        if await request.is_disconnected():
-            return
-        await asyncio.sleep(SSE_POLL_S)
+    # registered before the first read: a change between a read and the wait wakes the wait at once
+    with ctx.changes.watch(watching) as changes:
+        while watching and time.monotonic() - opened < SSE_MAX_S:
+            for job_id in list(watching):
+                job = await run_in_threadpool(ctx.store.get, job_id)
+                if job is None:  # purged meanwhile
+                    watching.remove(job_id)
+                    continue
+                event = _event(job)
+                final = job.state in TERMINAL_STATES
+                if event != last.get(job_id) or final:
+                    count += 1
+                    name = "done" if final else "progress"
+                    yield f"id: {count}\nevent: {name}\ndata: {event.model_dump_json()}\n\n"
+                    last[job_id], last_sent = event, time.monotonic()
+                if final:
+                    watching.remove(job_id)
+            if not watching:
+                return
+            if time.monotonic() - last_sent > SSE_KEEPALIVE_S:
+                yield ": keep-alive\n\n"
+                last_sent = time.monotonic()
+            if await request.is_disconnected():
+                return
+            await changes.wait_for(SSE_FALLBACK_S)
 
 
 def event_stream_response(events: AsyncIterator[str]) -> StreamingResponse:
