@@ -194,7 +194,7 @@ def test_oversized_upload_and_bad_requests_name_the_field(server, client) -> Non
         (_submit(client, {}, sequence="../06"), 422, "sequence"),
         (_submit(client, {"hypotheses": 0}), 422, "options.hypotheses"),
         (_submit(client, {"size": "10x10"}), 422, "options.size"),
-        (_submit(client, {"frontend": "learned"}), 422, "options.checkpoint"),
+        (_submit(client, {"frontend": "learned", "checkpoint": "missing.ckpt"}), 422, "options.checkpoint"),
         (_submit(client, {"bogus": 1}), 422, "options.bogus"),
         (client.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}), 400, "body"),
         (client.post("/v1/jobs", content=b"x", headers={"content-type": "text/plain"}), 415, "Content-Type"),
