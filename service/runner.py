@@ -116,6 +116,13 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
 
     if settings.models_dir is None:
         raise ValueError("this server has no models folder (EGOMOTION_MODELS_DIR): an adaptation has nowhere to go")
+    # the trainer reads the frames itself: check up front that none of them leads out of the job's root (a link
+    # swapped between this check and the read is not caught here, unlike the estimation jobs' per-read check)
+    sequence = open_job_sequence(settings, job_id, data_path, sequence_name, None)
+    root = input_root(settings, job_id, data_path).resolve()
+    outside = [p for p in (*sequence.left_paths, *sequence.right_paths) if not Path(p).resolve().is_relative_to(root)]
+    if outside:
+        raise ValueError(f"{len(outside)} frame file(s) of sequence {sequence_name} lead outside the data root")
     paths = job_paths(settings, job_id)
     shutil.rmtree(paths.output, ignore_errors=True)  # a restarted attempt starts clean
     total = max(1, round(options.adapt_minutes * 60))
