@@ -145,8 +145,10 @@ def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
             torch.manual_seed(0)
             save_checkpoint(path, Networks.build(NetworkConfig(image_channels=1)))
         print(f"  model {path.name}")
-        for linear_only in (False, True):
-            estimator = EstimatorOptions(frontend="learned", checkpoint=str(path), linear_only=linear_only).build()
+        runs = [("learned", False), ("learned", True), ("classical", False)]  # classical: the same frames, beside
+        for frontend, linear_only in runs:
+            checkpoint = str(path) if frontend == "learned" else None
+            estimator = EstimatorOptions(frontend=frontend, checkpoint=checkpoint, linear_only=linear_only).build()
             estimate_sequence(sequence.truncated(3), estimator)  # warm-up
             stages: dict[str, list[float]] = {}
             start = time.perf_counter()
@@ -156,7 +158,7 @@ def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
                 for k, v in motion.timings_ms.items():
                     stages.setdefault(k, []).append(v)
             detail = ", ".join(f"{k} {np.median(v):.1f}" for k, v in stages.items())
-            label = "linear only (paper)" if linear_only else "with exact SE(3) refinement (default)"
+            label = f"{frontend}, " + ("linear only (paper)" if linear_only else "exact SE(3) refinement (default)")
             print(f"  {label:<40s} {fps:6.1f} frames/s   (target >= 25)   median ms: {detail}", flush=True)
     print(f"  (stage threads: {machine_description()})")
 

@@ -73,6 +73,6 @@ def test_learned_job_without_a_checkpoint_uses_the_shipped_model(server) -> None
         assert response.status_code == 202, response.text
         job = wait_job(client, response.json()["id"], timeout=120)
         assert job["state"] == "succeeded", job.get("error")
-        metrics = client.get(f"/v1/jobs/{job['id']}/files/metrics.json")
+        metrics = client.get(f"/v1/jobs/{job['id']}/metrics")
         assert metrics.status_code == 200
         assert shipped in metrics.text  # the model id is reported with the results, as for a named checkpoint
