@@ -199,7 +199,7 @@ def test_service_job_options_convert_through_estimator_options(tmp_path):
                                            threshold=2.0, seed=3, linear_only=True, max_frames=4), settings)
     assert options == EstimatorOptions(frontend="learned", checkpoint=str((models / "m.ckpt").resolve()),
                                        size="224x64", hypotheses=5, threshold=2.0, seed=3, linear_only=True)
-    with pytest.raises(EstimatorOptionsError, match="checkpoint"):
-        estimator_options(JobOptions(frontend="learned"), settings)
+    # no checkpoint named: none passed on, so the estimator loads the model shipped in the package
+    assert estimator_options(JobOptions(frontend="learned"), settings).checkpoint is None
     with pytest.raises(EstimatorOptionsError, match="^size: .*too small"):  # the API's pattern lets 10x10 through
         estimator_options(JobOptions(size="10x10"), settings)

@@ -43,10 +43,12 @@ def _run_sample_job(settings: ServiceSettings, sample_root, job_id: str) -> dict
 
 @needs_missing_gpu
 def test_the_setting_reaches_the_jobs_estimator(sample_root, tmp_path):
-    done = _run_sample_job(ServiceSettings(state_dir=tmp_path, device="auto"), sample_root, "job-auto")
+    done = _run_sample_job(ServiceSettings(state_dir=tmp_path, device="auto", data_root=sample_root), sample_root,
+                           "job-auto")
     assert "poses.txt" in done["files"]
     with pytest.raises(EstimatorOptionsError, match=f"EGOMOTION_DEVICE.*'{MISSING_GPU}'"):
-        _run_sample_job(ServiceSettings(state_dir=tmp_path, device=MISSING_GPU), sample_root, "job-gpu")
+        _run_sample_job(ServiceSettings(state_dir=tmp_path, device=MISSING_GPU, data_root=sample_root), sample_root,
+                        "job-gpu")
 
 
 @needs_missing_gpu

@@ -72,8 +72,8 @@ def test_sigterm_gives_running_jobs_back_to_the_queue(tmp_path: Path) -> None:
     service.start()
     try:
         with service.client() as client:
-            job = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06",
-                                                "options": {**FAST, "max_frames": 16}}).json()
+            # the whole sample at 448x128 (~2 s): long enough that the stop lands mid-job on an idle machine too
+            job = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": {}}).json()
             wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["frames_done"] >= 1, 120, what="a frame")
         service.stop()  # graceful: the job stops at its next frame and is queued again
         assert service.proc.returncode in (0, -15), service.log_tail()  # uvicorn re-raises SIGTERM after shutdown
