@@ -109,16 +109,23 @@ def cmd_adapt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_weights(path: str):
+    """A checkpoint's networks (no optimizer state), or a one-line ``UserError`` naming what is wrong with the file."""
+    from ..models.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(path, with_optimizer=False)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+
+
 def cmd_ship_model(args: argparse.Namespace) -> int:
     import torch
 
-    from ..models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from ..models.checkpoint import save_checkpoint
     from ..models.default_model import DEFAULT_MODEL_PATH
 
-    try:
-        ckpt = load_checkpoint(args.checkpoint, with_optimizer=False)
-    except CheckpointError as exc:
-        raise UserError(str(exc)) from None
+    ckpt = _load_weights(args.checkpoint)
     out = args.out or DEFAULT_MODEL_PATH
     record = {"shipped_from": ckpt.model_id, "source_step": ckpt.step, "recipe": ckpt.train.get("config", {})}
     model_id = save_checkpoint(out, ckpt.networks, step=ckpt.step, train=record,
@@ -147,13 +154,9 @@ def cmd_model_info(args: argparse.Namespace) -> int:
 
 
 def cmd_export_onnx(args: argparse.Namespace) -> int:
-    from ..models.checkpoint import CheckpointError, load_checkpoint
     from ..models.onnx_export import write_onnx
 
-    try:
-        ckpt = load_checkpoint(args.checkpoint, with_optimizer=False)
-    except CheckpointError as exc:
-        raise UserError(str(exc)) from None
+    ckpt = _load_weights(args.checkpoint)
     paths = write_onnx(ckpt.networks, args.out, ckpt.model_id)
     print(json.dumps({"model_id": ckpt.model_id, **{k: str(v) for k, v in paths.items()}}))
     return 0
