@@ -64,6 +64,9 @@ def test_teacher_phase_trains_only_on_labels_then_the_paper_losses_join(tmp_path
     trainer = Trainer(tiny_config(root, tmp_path / "out", teacher=True, photometric_from_step=2, refine_from_step=3,
                                   steps=4, lr=1e-3))
     assert [trainer.phase(s) for s in range(4)] == ["teacher", "teacher", "base", "refinement"]
+    assert trainer.describe()["refine_from_step"] == 3
+    teacher_only = Trainer(tiny_config(root, tmp_path / "only", teacher=True, photometric_from_step=4, steps=4))
+    assert teacher_only.describe()["refine_from_step"] is None  # the paper's losses never start: no refinement
     summary = trainer.run()
     log = [json.loads(line) for line in (tmp_path / "out" / "train_log.jsonl").read_text().splitlines()]
     assert [r["phase"] for r in log] == ["teacher", "teacher", "base", "refinement"]

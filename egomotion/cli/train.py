@@ -162,6 +162,14 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
+    """The options every training command beside ``train`` takes: threads, seed, progress bar, output folder."""
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--out", type=output_folder, required=True, help="output folder")
+
+
 def register(parsers: CommandParsers) -> None:
     train = parsers.root.add_parser(
         "train", help="train the flow and disparity networks without labels (paper's losses + RANSAC refinement)",
@@ -239,10 +247,7 @@ def register(parsers: CommandParsers) -> None:
                         help="left-only sequences (e.g. 07) for the flow network in the teacher stages")
     recipe.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="training time of this call at most; run again to continue")
-    recipe.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    recipe.add_argument("--seed", type=int, default=0)
-    recipe.add_argument("--quiet", action="store_true", help="no progress bar")
-    recipe.add_argument("--out", type=output_folder, required=True, help="output folder")
+    _add_run_options(recipe)
     recipe.set_defaults(func=cmd_train_recipe)
 
     adapt = parsers.root.add_parser(
@@ -259,10 +264,7 @@ def register(parsers: CommandParsers) -> None:
     adapt.add_argument("--teacher-weight", type=float, default=0.1,
                        help="weight of the classical front end's pseudo-labels beside the paper's losses "
                             "(default 0.1, as the recipe's last stage; 0: the paper's losses alone)")
-    adapt.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    adapt.add_argument("--seed", type=int, default=0)
-    adapt.add_argument("--quiet", action="store_true", help="no progress bar")
-    adapt.add_argument("--out", type=output_folder, required=True, help="output folder")
+    _add_run_options(adapt)
     adapt.set_defaults(func=cmd_adapt)
 
     ship = parsers.root.add_parser(

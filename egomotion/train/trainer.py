@@ -210,6 +210,12 @@ class Trainer:
         """Whether the paper's base losses are on at ``step`` (before ``photometric_from_step``: the teacher alone)."""
         return not self.cfg.teacher or step >= self.cfg.photometric_from_step
 
+    def refine_from_step(self) -> int | None:
+        """The first step with the refinement losses, or None when this run never reaches one (refinement off,
+        or a teacher-only run)."""
+        first = max(self.refine_start, self.cfg.photometric_from_step if self.cfg.teacher else 0)
+        return None if math.isinf(first) or first >= self.total_steps else int(first)
+
     def phase(self, step: int) -> str:
         """``teacher``, ``base`` or ``refinement``: what the loss of ``step`` is made of."""
         if not self.photometric(step):
@@ -315,7 +321,7 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "sources": [{"name": s.name, "layout": s.layout, "frames": len(s)} for s in self.sources],
             "pairs": len(self.pairs), "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
-            "refine_from_step": None if math.isinf(self.refine_start) else int(self.refine_start),
+            "refine_from_step": self.refine_from_step(),
             "world_size": self.dist.world_size, "device": str(self.device), "amp": self.amp,
         }
 
