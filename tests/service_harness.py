@@ -104,6 +104,13 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             self.kill()
 
+    def __enter__(self) -> "ServiceProcess":
+        """``with ServiceProcess(...) as service:`` starts it and stops it at the end (a module fixture's body)."""
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
     def client(self, key: str = USER_KEY, timeout: float = 60.0) -> httpx.Client:
         return httpx.Client(base_url=self.url, headers=auth(key), timeout=timeout)
 

@@ -19,11 +19,9 @@ UPLOAD_LIMIT = 8 * 1024 * 1024
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("service"),
-                             env={"EGOMOTION_CONCURRENCY": "2", "EGOMOTION_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT)})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"),
+                        env={"EGOMOTION_CONCURRENCY": "2", "EGOMOTION_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT)}) as service:
+        yield service
 
 
 @pytest.fixture()

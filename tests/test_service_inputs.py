@@ -50,11 +50,9 @@ def data_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, data_root):
-    service = ServiceProcess(tmp_path_factory.mktemp("service"),
-                             env={"EGOMOTION_DATA_ROOT": str(data_root), "EGOMOTION_SAVE_FRAMES": "false"})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"),
+                        env={"EGOMOTION_DATA_ROOT": str(data_root), "EGOMOTION_SAVE_FRAMES": "false"}) as service:
+        yield service
 
 
 @pytest.fixture()

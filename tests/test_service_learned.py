@@ -18,11 +18,9 @@ def server(tmp_path_factory):
     torch.manual_seed(0)
     save_checkpoint(models / TINY_MODEL, Networks.build(NetworkConfig(image_channels=1, input_size=(112, 32),
                                                                       disparity_input="stereo")))
-    service = ServiceProcess(tmp_path_factory.mktemp("service"), env={"EGOMOTION_MODELS_DIR": str(models)})
-    service.models = models
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"), env={"EGOMOTION_MODELS_DIR": str(models)}) as service:
+        service.models = models
+        yield service
 
 
 def _submit(client, options: dict):
@@ -55,14 +53,9 @@ def test_adaptation_job_writes_a_model_that_later_jobs_use(server) -> None:
 
 
 def test_adaptation_needs_a_models_folder(tmp_path) -> None:
-    service = ServiceProcess(tmp_path / "bare")
-    service.start()
-    try:
-        with service.client() as client:
-            response = _submit(client, {"task": "adapt"})
-            assert response.status_code == 422 and "models folder" in response.text
-    finally:
-        service.stop()
+    with ServiceProcess(tmp_path / "bare") as service, service.client() as client:
+        response = _submit(client, {"task": "adapt"})
+        assert response.status_code == 422 and "models folder" in response.text
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="this checkout has no shipped model file")

@@ -40,12 +40,10 @@ def _job_pid(server: ServiceProcess, job_id: str, attempt: int) -> int:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("service"),
-                             env={"EGOMOTION_MAX_FRAME_PIXELS": str(MAX_PIXELS), "EGOMOTION_MAX_ATTEMPTS": "2",
-                                  "EGOMOTION_JOB_TIMEOUT_S": "4"})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"),
+                        env={"EGOMOTION_MAX_FRAME_PIXELS": str(MAX_PIXELS), "EGOMOTION_MAX_ATTEMPTS": "2",
+                             "EGOMOTION_JOB_TIMEOUT_S": "4"}) as service:
+        yield service
 
 
 @pytest.fixture()
