@@ -5,8 +5,8 @@
 
 Prints median and best wall time per call. Target (issue 2): RANSAC <= 15 ms for 57k points x 100
 hypotheses at 448x128 on the 2-core CPU. On a shared machine the wall-clock figures are noisy: compare
-the best ("min") column and, with ``--threads 1``, the CPU-time column; the load average is printed at
-the top.
+the best ("min") column and the CPU-time column; the load average is printed at the top. RANSAC and the exact
+refinement are numpy; ``--threads`` sets torch's threads for the batched refit (training's).
 
 ``--exact-study`` measures the exact refinement's options (weighting, depth caps, robust loss,
 re-selection, subsample size) on real KITTI: the bundled 06 sample and, when ``../shared/data`` is
@@ -28,7 +28,6 @@ from egomotion.data.synthetic import render_sequence
 from egomotion.geometry import (ExactRefinementConfig, RansacConfig, ransac_motion_field, refine_pose_exact,
                                 refit_motion, so3_exp)
 from egomotion.geometry import ransac as ransac_module
-from egomotion.geometry.refit import masked_least_squares
 
 from .common import REPO, SHARED_DATA
 
@@ -53,9 +52,9 @@ def _row(name: str, figures: tuple[float, float, float], note: str = "") -> None
     print(f"  {name:<54s} median {figures[0]:7.2f} ms  min {figures[1]:7.2f} ms  cpu {figures[2]:7.2f} ms  {note}")
 
 
-def _tensors(frame):
-    flow = torch.from_numpy(np.ascontiguousarray(frame.flow.transpose(2, 0, 1)))
-    return flow, torch.from_numpy(frame.disparity), torch.from_numpy(frame.flow_valid & frame.disparity_valid)
+def _arrays(frame):
+    flow = np.ascontiguousarray(frame.flow.transpose(2, 0, 1), dtype=np.float32)
+    return flow, frame.disparity.astype(np.float32), frame.flow_valid & frame.disparity_valid
 
 
 def _study_configs() -> list[tuple[str, ExactRefinementConfig | None]]:
@@ -104,8 +103,8 @@ def exact_study(size: str) -> None:
             if size != "native":
                 images = [resize(image, cam.width, cam.height) for image in images]
             out = frontend.predict(*images, cam)
-            flow = torch.from_numpy(np.ascontiguousarray(out.flow.transpose(2, 0, 1)))
-            disparity, valid = torch.from_numpy(out.disparity), torch.from_numpy(out.valid_mask())
+            flow = np.ascontiguousarray(out.flow.transpose(2, 0, 1), dtype=np.float32)
+            disparity, valid = out.disparity.astype(np.float32), out.valid_mask()
             steps.append((flow, disparity, valid, ransac_motion_field(flow, disparity, cam, valid=valid)))
         print(f"\nKITTI {name}, {len(steps)} steps at {cam.width}x{cam.height}, classical front end; "
               "t_rel/r_rel over 10-50 m segments (step 1)")
@@ -114,13 +113,13 @@ def exact_study(size: str) -> None:
             for (flow, disparity, valid, linear), k in zip(steps, range(len(steps))):
                 T = np.eye(4)
                 if config is None:
-                    T[:3, :3], T[:3, 3] = so3_exp(linear.w).numpy(), linear.v.numpy()
+                    T[:3, :3], T[:3, 3] = so3_exp(linear.w), linear.v
                 else:
                     start = time.perf_counter()
                     e = refine_pose_exact(flow, disparity, linear.inlier_mask, cam, so3_exp(linear.w), linear.v,
                                           config, valid=valid)
                     ms.append((time.perf_counter() - start) * 1e3)
-                    T[:3, :3], T[:3, 3] = e.rotation.numpy(), e.translation.numpy()
+                    T[:3, :3], T[:3, 3] = e.rotation, e.translation
                 poses.append(T)
                 t_err.append(np.linalg.norm(T[:3, 3] - (np.linalg.inv(gt[k]) @ gt[k + 1])[:3, 3]))
             seg = segment_errors(gt, accumulate(poses), lengths=[10, 20, 30, 40, 50], step=1)
@@ -148,12 +147,12 @@ def main(argv: list[str] | None = None) -> None:
     print(f"synthetic render 448x128: {(time.perf_counter() - start) / 2 * 1e3:.0f} ms/frame (incl. GT and occlusion casts)")
     frame = frames[0]
     cam = frame.camera
-    flow, disparity, valid = _tensors(frame)
+    flow, disparity, valid = _arrays(frame)
     # Every pixel valid (57344 points) with 30 % gross outliers, as in the issue's speed target.
-    g = torch.Generator().manual_seed(0)
-    dense_disp = torch.where(disparity > 0, disparity, torch.full_like(disparity, 1.0))
-    dense_flow = torch.where(torch.rand(disparity.shape, generator=g) < 0.3, flow + 15.0, flow)
-    n = dense_disp.numel()
+    rng = np.random.default_rng(0)
+    dense_disp = np.where(disparity > 0, disparity, np.float32(1.0))
+    dense_flow = np.where(rng.random(disparity.shape) < 0.3, flow + np.float32(15.0), flow)
+    n = dense_disp.size
 
     print(f"\nRANSAC, {n} points x 100 hypotheses (448x128, all pixels valid)")
     _row("ransac_motion_field (count, 2 refits)", _time(lambda: ransac_motion_field(dense_flow, dense_disp, cam),
@@ -165,11 +164,10 @@ def main(argv: list[str] | None = None) -> None:
 
     # Stage breakdown, calling the same internal steps ransac_motion_field runs.
     index = np.arange(n)
-    flow_np, disp_np = dense_flow.numpy(), dense_disp.numpy()
-    _row("  stage: per-point rows", _time(lambda: ransac_module._Points(index, flow_np, disp_np, cam, 448),
+    _row("  stage: per-point rows", _time(lambda: ransac_module._Points(index, dense_flow, dense_disp, cam),
                                           args.repeats))
-    points = ransac_module._Points(index, flow_np, disp_np, cam, 448)
-    samples = torch.randint(n, (150, 3), generator=g)
+    points = ransac_module._Points(index, dense_flow, dense_disp, cam)
+    samples = rng.integers(0, n, (150, 3))
     _row("  stage: 150 minimal 6x6 solves + conditioning", _time(
         lambda: ransac_module._minimal_solutions(points, samples, 1e6), args.repeats))
     theta, ok = ransac_module._minimal_solutions(points, samples, 1e6)
@@ -177,17 +175,16 @@ def main(argv: list[str] | None = None) -> None:
     _row("  stage: quadratic-form coefficients", _time(lambda: points.coefficients(1.0), args.repeats))
     coeff = points.coefficients(1.0)
     _row("  stage: scoring 100 hypotheses (fused matmul)", _time(
-        lambda: ransac_module._score(coeff, theta, 1.0, "count", 4096), args.repeats))
-    inliers = (points.squared_residuals(theta[0]) < 1.0).view(1, 1, 128, 448)
-    k1 = torch.tensor([[cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline]], dtype=torch.float64)
+        lambda: ransac_module._score(coeff, theta, "count", 4096), args.repeats))
+    inliers = points.squared_residuals(theta[0]) < 1.0
+    pixels = ransac_module._ValidPixels(index, dense_flow, dense_disp, cam, points=points)
     _row("  stage: one least-squares refit + re-threshold", _time(
-        lambda: points.squared_residuals(masked_least_squares(dense_flow[None], dense_disp[None, None], inliers,
-                                                              k1)[0]) < 1.0, args.repeats))
+        lambda: points.squared_residuals(pixels.least_squares(inliers)) < 1.0, args.repeats))
 
     print("\nrefit_motion, batch 4 at 128x448 (the trainer's refinement loss)")
-    flow4 = flow.expand(4, 2, 128, 448).contiguous()
-    disp4 = disparity.expand(4, 1, 128, 448).contiguous()
-    mask4 = valid.expand(4, 1, 128, 448).contiguous()
+    flow4 = torch.from_numpy(flow).expand(4, 2, 128, 448).contiguous()
+    disp4 = torch.from_numpy(disparity).expand(4, 1, 128, 448).contiguous()
+    mask4 = torch.from_numpy(valid).expand(4, 1, 128, 448).contiguous()
     k = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline]).expand(4, 5)
     with torch.no_grad():
         _row("float32 forward", _time(lambda: refit_motion(flow4, disp4, mask4, k), args.repeats))
@@ -215,11 +212,11 @@ def main(argv: list[str] | None = None) -> None:
                    ExactRefinementConfig(reselect_threshold_px=None, max_points=10000)):
         name = label(config)
         result = refine_pose_exact(flow, disparity, linear.inlier_mask, cam, R0, t0, config, valid=valid)
-        err = float((result.translation - torch.from_numpy(frame.pose[:3, 3])).norm())
+        err = float(np.linalg.norm(result.translation - frame.pose[:3, 3]))
         _row(name, _time(lambda: refine_pose_exact(flow, disparity, linear.inlier_mask, cam, R0, t0, config,
                                                    valid=valid), args.repeats),
              f"{result.iterations} it, t err {err:.1e} m ({n_in} linear inliers)")
-    t_lin = float((linear.v - torch.from_numpy(frame.pose[:3, 3])).norm())
+    t_lin = float(np.linalg.norm(linear.v - frame.pose[:3, 3]))
     print(f"  linear (motion-field) translation error on the same frame: {t_lin:.3f} m of {frame.pose[2, 3]:.2f} m")
 
 

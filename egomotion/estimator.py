@@ -9,11 +9,12 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 
 from .camera import Camera
 from .frontends.base import Frontend, FrontendOutput, uses_right_image
-from .geometry import ExactRefinementConfig, RansacConfig, ransac_motion_field, refine_pose_exact, so3_exp
+from .geometry.exact import ExactRefinementConfig, refine_pose_exact
+from .geometry.ransac import RansacConfig, ransac_motion_field
+from .geometry.so3 import so3_exp
 from .images import ImageError, normalize_image, resize
 from .motion import Motion
 from .estimator_options import MAX_SIZE_SIDE, parse_size  # noqa: F401  (re-exported: callers import it from here)
@@ -306,10 +307,9 @@ class Estimator:
         ident = {"frontend": self.frontend.name, "model_id": self.frontend.model_id}
 
         t0 = time.perf_counter()
-        flow = torch.from_numpy(np.ascontiguousarray(out.flow.transpose(2, 0, 1)))
-        disparity = torch.from_numpy(np.ascontiguousarray(out.disparity))
-        valid_np = out.valid_mask()
-        valid = torch.from_numpy(valid_np)
+        flow = np.ascontiguousarray(out.flow.transpose(2, 0, 1), dtype=np.float32)
+        disparity = np.ascontiguousarray(out.disparity, dtype=np.float32)
+        valid = out.valid_mask()
         ransac_config = self.config.ransac
         if not (self.config.linear_only or self.config.refit_before_exact):
             ransac_config = replace(ransac_config, refit_iterations=0)
@@ -324,18 +324,18 @@ class Estimator:
         if not result.ok:
             timings["total"] = total()
             return Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings, **ident,
-                                      valid_mask=valid_np)
+                                      valid_mask=valid)
 
-        rotation = so3_exp(result.w.double()).numpy()
-        translation = result.v.double().numpy()
+        rotation = so3_exp(result.w)
+        translation = result.v
         mask = result.inlier_mask
         if not self.config.linear_only:
             t0 = time.perf_counter()
-            refined = refine_pose_exact(flow, disparity, mask, cam, torch.from_numpy(rotation),
-                                        torch.from_numpy(translation), self.config.exact, valid=valid)
+            refined = refine_pose_exact(flow, disparity, mask, cam, rotation, translation, self.config.exact,
+                                        valid=valid)
             timings["exact"] = (time.perf_counter() - t0) * 1e3
             if refined.ok:
-                rotation, translation = refined.rotation.numpy(), refined.translation.numpy()
+                rotation, translation = refined.rotation, refined.translation
                 mask = refined.inlier_mask
             elif not ransac_config.test_all_points:  # the linear estimate stays: its mask over all valid pixels
                 full = ransac_motion_field(flow, disparity, cam, valid=valid,
@@ -343,11 +343,11 @@ class Estimator:
                 mask = full.inlier_mask if full.ok else mask
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rotation, translation
-        mask_np = mask.numpy().astype(bool)
+        mask_np = mask.astype(bool, copy=False)
         n_valid = max(int(valid.sum()), 1)
         timings["total"] = total()
         return Motion(
-            status="ok", pose=pose, v=result.v.double().numpy(), w=result.w.double().numpy(),
+            status="ok", pose=pose, v=result.v, w=result.w,
             inlier_mask=mask_np, depth=depth, inlier_ratio=float(mask_np.sum()) / n_valid,
-            timings_ms=timings, valid_mask=valid_np, **ident,
+            timings_ms=timings, valid_mask=valid, **ident,
         )

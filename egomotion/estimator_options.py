@@ -10,6 +10,7 @@ This module imports only pydantic: torch and the front ends are imported by the 
 from __future__ import annotations
 
 import re
+import sys
 from typing import TYPE_CHECKING, Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -142,6 +143,8 @@ class EstimatorOptions(EstimatorFields):
 
     def resolved_device(self) -> str:
         """The device to run on: ``auto`` resolved, CUDA availability checked (``EstimatorOptionsError``)."""
+        if self.device == "cpu":
+            return "cpu"  # nothing to check, and no reason to import torch
         import torch
 
         if self.device == "auto":
@@ -174,14 +177,15 @@ class EstimatorOptions(EstimatorFields):
 
     def build(self) -> "Estimator":
         """The Estimator these options describe."""
-        import torch
-
         from .estimator import Estimator, EstimatorConfig
         from .frontends import make_frontend
-        from .geometry import RansacConfig
+        from .geometry.ransac import RansacConfig
 
         device = self.resolved_device()
-        if self.torch_threads is not None:
+        # The classical estimator never imports torch (its start-up is the cost); set torch's threads where it runs.
+        if self.torch_threads is not None and (self.frontend == "learned" or "torch" in sys.modules):
+            import torch
+
             torch.set_num_threads(self.torch_threads)
         if self.opencv_threads is not None:
             import cv2

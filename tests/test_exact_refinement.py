@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from egomotion.camera import Camera
 from egomotion.data.synthetic import SyntheticFrame, render_sequence
@@ -18,22 +17,19 @@ def frames():
     return render_sequence(2, 448, 128, seed=0)
 
 
-def _tensors(frame: SyntheticFrame):
-    flow = torch.from_numpy(np.ascontiguousarray(frame.flow.transpose(2, 0, 1)))
-    disparity = torch.from_numpy(frame.disparity)
-    valid = torch.from_numpy(frame.flow_valid & frame.disparity_valid)
-    return flow, disparity, valid
+def _arrays(frame: SyntheticFrame):
+    flow = np.ascontiguousarray(frame.flow.transpose(2, 0, 1), dtype=np.float32)
+    return flow, frame.disparity.astype(np.float32), frame.flow_valid & frame.disparity_valid
 
 
-def _errors(rotation: torch.Tensor, translation: torch.Tensor, frame: SyntheticFrame) -> tuple[float, float]:
-    R = torch.from_numpy(frame.pose[:3, :3])
-    t = torch.from_numpy(frame.pose[:3, 3])
-    return float((translation - t).norm()), float(so3_log(rotation.T @ R).norm())
+def _errors(rotation: np.ndarray, translation: np.ndarray, frame: SyntheticFrame) -> tuple[float, float]:
+    R, t = frame.pose[:3, :3], frame.pose[:3, 3]
+    return float(np.linalg.norm(translation - t)), float(np.linalg.norm(so3_log(rotation.T @ R)))
 
 
 def test_exact_refinement_removes_the_linear_bias_and_keeps_the_van_out(frames):
     for frame in frames:
-        flow, disparity, valid = _tensors(frame)
+        flow, disparity, valid = _arrays(frame)
         linear = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
         assert linear.ok, linear.reason
         t_lin, r_lin = _errors(so3_exp(linear.w), linear.v, frame)
@@ -44,10 +40,10 @@ def test_exact_refinement_removes_the_linear_bias_and_keeps_the_van_out(frames):
         assert exact.ok, exact.reason
         t_err, r_err = _errors(exact.rotation, exact.translation, frame)
         assert t_err < 1e-5 and r_err < 1e-6, (t_err, r_err, t_lin, r_lin)
-        assert exact.rotation.dtype == torch.float64 and exact.translation.shape == (3,)
+        assert exact.rotation.dtype == np.float64 and exact.translation.shape == (3,)
         assert exact.rms_px < 0.05
         # re-selection with the exact model: the static world is in, the van is out
-        moving = torch.from_numpy(frame.moving_mask)
+        moving = frame.moving_mask
         static = valid & ~moving
         assert float((exact.inlier_mask & static).sum()) > 0.97 * float(static.sum())
         outlier, van = valid & ~exact.inlier_mask, valid & moving
@@ -56,11 +52,11 @@ def test_exact_refinement_removes_the_linear_bias_and_keeps_the_van_out(frames):
 
 def test_exact_refinement_is_robust_to_gross_outliers_and_noise(frames):
     frame = frames[0]
-    flow, disparity, valid = _tensors(frame)
-    g = torch.Generator().manual_seed(0)
-    flow = flow + 0.2 * torch.randn(flow.shape, generator=g)
-    corrupt = torch.rand(valid.shape, generator=g) < 0.3
-    flow = torch.where(corrupt, flow + 6.0 + 20.0 * torch.rand(flow.shape, generator=g), flow)
+    flow, disparity, valid = _arrays(frame)
+    rng = np.random.default_rng(0)
+    flow = (flow + 0.2 * rng.standard_normal(flow.shape)).astype(np.float32)
+    corrupt = rng.random(valid.shape) < 0.3
+    flow = np.where(corrupt, flow + 6.0 + 20.0 * rng.random(flow.shape), flow).astype(np.float32)
     linear = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
     assert linear.ok
     t_lin, _ = _errors(so3_exp(linear.w), linear.v, frame)
@@ -81,8 +77,8 @@ def test_levenberg_marquardt_stops_once_converged(frames):
     rounds (first refinement + 4 re-selections) of each frame, against 27 and 18 when those steps were tested."""
     config = ExactRefinementConfig()
     for frame in frames:
-        flow, disparity, valid = _tensors(frame)
-        flow = flow + 0.2 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0))
+        flow, disparity, valid = _arrays(frame)
+        flow = (flow + 0.2 * np.random.default_rng(0).standard_normal(flow.shape)).astype(np.float32)
         linear = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
         exact = refine_pose_exact(flow, disparity, linear.inlier_mask, frame.camera, so3_exp(linear.w), linear.v,
                                   config, valid=valid)
@@ -93,20 +89,20 @@ def test_levenberg_marquardt_stops_once_converged(frames):
 
 def test_degenerate_input_keeps_the_initial_pose_with_a_reason(frames):
     frame = frames[0]
-    flow, disparity, valid = _tensors(frame)
-    R0, t0 = torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    flow, disparity, valid = _arrays(frame)
+    R0, t0 = np.eye(3), np.array([0.0, 0.0, 1.0])
     cam = frame.camera
     cases = {
-        "empty mask": (flow, disparity, torch.zeros_like(valid), R0, t0),
-        "NaN flow": (torch.full_like(flow, float("nan")), disparity, valid, R0, t0),
-        "zero disparity": (flow, torch.zeros_like(disparity), valid, R0, t0),
-        "NaN initial pose": (flow, disparity, valid, R0, torch.tensor([float("nan"), 0.0, 1.0], dtype=torch.float64)),
+        "empty mask": (flow, disparity, np.zeros_like(valid), R0, t0),
+        "NaN flow": (np.full_like(flow, np.nan), disparity, valid, R0, t0),
+        "zero disparity": (flow, np.zeros_like(disparity), valid, R0, t0),
+        "NaN initial pose": (flow, disparity, valid, R0, np.array([np.nan, 0.0, 1.0])),
     }
     for name, (f, d, m, R, t) in cases.items():
         result = refine_pose_exact(f, d, m, cam, R, t, ExactRefinementConfig())
         assert not result.ok and result.reason, name
-        torch.testing.assert_close(result.rotation, R, rtol=0, atol=0, equal_nan=True, msg=name)
-        torch.testing.assert_close(result.translation, t, rtol=0, atol=0, equal_nan=True, msg=name)
+        np.testing.assert_array_equal(result.rotation, R, err_msg=name)
+        np.testing.assert_array_equal(result.translation, t, err_msg=name)
     with pytest.raises(ValueError, match="camera is"):
         refine_pose_exact(flow, disparity, valid, cam.scaled(224, 64), R0, t0)
 
@@ -143,7 +139,7 @@ def test_estimator_uses_exact_refinement_by_default_and_linear_only_skips_it(fra
 def test_ransac_threshold_config_reaches_the_estimator_result(frames):
     # A stricter RANSAC threshold keeps fewer linear inliers; exact re-selection still recovers them.
     frame = frames[0]
-    flow, disparity, valid = _tensors(frame)
+    flow, disparity, valid = _arrays(frame)
     strict = ransac_motion_field(flow, disparity, frame.camera, valid=valid, config=RansacConfig(threshold_px=0.3))
     loose = ransac_motion_field(flow, disparity, frame.camera, valid=valid, config=RansacConfig(threshold_px=1.0))
     assert strict.ok and loose.ok and strict.num_inliers < loose.num_inliers

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -38,7 +39,7 @@ def test_motion_field_is_the_first_order_expansion_of_rigid_motion():
     disparity, v, w = _random_scene(1, CAM.height, CAM.width)
     errors = []
     for scale in (1e-2, 1e-3, 1e-4):
-        exact = _exact_rigid_flow(disparity, so3_exp(w[0] * scale), v[0] * scale, CAM)
+        exact = _exact_rigid_flow(disparity, torch.from_numpy(so3_exp((w[0] * scale).numpy())), v[0] * scale, CAM)
         model = flow_from_disparity(disparity, v * scale, w * scale, CAM)[0]
         errors.append(float((exact - model).abs().max() / model.abs().max()))
     assert errors[2] < 1e-4
@@ -117,17 +118,18 @@ def test_wrong_shapes_and_camera_size_are_rejected():
 
 @pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 0.3, 2.0, math.pi - 1e-6])
 def test_so3_exp_log_roundtrip(angle):
-    axis = torch.tensor([0.3, -0.8, 0.5], dtype=torch.float64)
-    w = axis / axis.norm() * angle
+    axis = np.array([0.3, -0.8, 0.5])
+    w = axis / np.linalg.norm(axis) * angle
     R = so3_exp(w)
-    torch.testing.assert_close(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
-    assert float(torch.det(R)) == pytest.approx(1.0, abs=1e-12)
-    torch.testing.assert_close(so3_log(R), w, atol=1e-6 if angle > 3 else 1e-12, rtol=0)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12, rtol=0)
+    assert float(np.linalg.det(R)) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(so3_log(R), w, atol=1e-6 if angle > 3 else 1e-12, rtol=0)
 
 
 def test_so3_exp_matches_the_hat_map_to_first_order_and_is_batched():
-    w = torch.randn(4, 3, dtype=torch.float64) * 1e-4
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal((4, 3)) * 1e-4
     R = so3_exp(w)
     assert R.shape == (4, 3, 3)
-    x = torch.randn(3, dtype=torch.float64)
-    torch.testing.assert_close(R @ x, x + torch.linalg.cross(w, x.expand(4, 3)), atol=1e-7, rtol=0)
+    x = rng.standard_normal(3)
+    np.testing.assert_allclose(R @ x, x + np.cross(w, x), atol=1e-7, rtol=0)

@@ -13,7 +13,6 @@ from egomotion.frontends.classical import ClassicalFrontend
 from egomotion.geometry import rigid_flow, so3_exp
 from egomotion.motion import Motion
 
-import torch
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +35,7 @@ def test_rigid_flow_is_the_flow_of_the_static_scene(street):
 def test_rigid_flow_at_zero_disparity_is_the_rotation_alone(street):
     camera = street[0].camera
     pose = np.eye(4)
-    pose[:3, :3] = so3_exp(torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64)).numpy()
+    pose[:3, :3] = so3_exp(np.array([0.01, -0.02, 0.005]))
     pose[:3, 3] = [0.3, -0.1, 1.5]  # translation moves no point at infinity
     far = rigid_flow(np.zeros((camera.height, camera.width), np.float32), camera, pose)
     rotation_only = pose.copy()
@@ -164,7 +163,7 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
     fast[2, 3] = MAX_PRIOR_TRANSLATION_M + 1.0
     assert estimator.motion_prior(fast) is None
     spun = np.eye(4)
-    spun[:3, :3] = so3_exp(torch.tensor([0.0, 0.8, 0.0], dtype=torch.float64)).numpy()
+    spun[:3, :3] = so3_exp(np.array([0.0, 0.8, 0.0]))
     assert estimator.motion_prior(spun) is None
     off = EstimatorOptions(motion_prior=False).build()
     assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None

@@ -21,7 +21,7 @@ def _model_flow_scene(frame, outlier_fraction=0.3, noise_px=0.0, seed=0):
     disparity = torch.from_numpy(frame.disparity).double()
     valid = torch.from_numpy(frame.disparity > 0)
     v = torch.from_numpy(frame.pose[:3, 3]).double()
-    w = so3_log(torch.from_numpy(frame.pose[:3, :3]))
+    w = torch.from_numpy(so3_log(frame.pose[:3, :3]))
     v_obj = v + torch.tensor([0.45, 0.05, 0.5], dtype=torch.float64)
     w_obj = w + torch.tensor([0.0, 0.03, 0.0], dtype=torch.float64)
     flow = flow_from_disparity(disparity[None, None], v[None], w[None], cam)[0]
@@ -35,22 +35,24 @@ def _model_flow_scene(frame, outlier_fraction=0.3, noise_px=0.0, seed=0):
     gross = torch.stack((size * torch.cos(angle), size * torch.sin(angle)))
     flow = torch.where(injected, flow + gross, flow)
     flow = flow + noise_px * torch.randn(flow.shape, generator=g, dtype=torch.float64)
-    return flow.float(), disparity.float(), valid, v, w, moving, injected
+    return (flow.float().numpy(), disparity.float().numpy(), valid.numpy(), v.numpy(), w.numpy(), moving.numpy(),
+            injected.numpy())
 
 
-def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a - b).norm() / b.norm())
+def _relative(a, b) -> float:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
 def test_recovers_motion_with_30_percent_outliers_and_rejects_the_moving_object(frame):
     flow, disparity, valid, v, w, moving, injected = _model_flow_scene(frame)
-    assert 0.03 < float(moving.float().mean()) < 0.3  # the van is a sizeable part of the image
+    assert 0.03 < float(moving.mean()) < 0.3  # the van is a sizeable part of the image
     result = ransac_motion_field(flow, disparity, frame.camera, valid=valid, config=RansacConfig())
     assert result.ok, result.reason
     assert _relative(result.v, v) < 1e-3, (result.v, v)
     assert _relative(result.w, w) < 1e-3, (result.w, w)
-    assert result.v.dtype == torch.float64 and result.inlier_mask.shape == (128, 448)
-    assert result.inlier_mask.dtype == torch.bool
+    assert result.v.dtype == np.float64 and result.inlier_mask.shape == (128, 448)
+    assert result.inlier_mask.dtype == bool
     # Outliers among the pixels we did not corrupt on purpose are the moving van.
     clean = valid & ~injected
     outlier = clean & ~result.inlier_mask
@@ -66,8 +68,9 @@ def test_recovers_motion_with_30_percent_outliers_and_rejects_the_moving_object(
 def test_with_flow_noise_ransac_is_as_good_as_the_ideal_inlier_set(frame):
     # 0.3 px noise: no estimator reaches 1e-3 here; compare with least squares on the true static pixels.
     flow, disparity, valid, v, w, moving, injected = _model_flow_scene(frame, noise_px=0.3, seed=5)
-    ideal = (valid & ~injected & ~moving)[None, None]
-    v_ideal, w_ideal = refit_motion(flow[None].double(), disparity[None, None].double(), ideal, frame.camera)
+    ideal = torch.from_numpy(valid & ~injected & ~moving)[None, None]
+    v_ideal, w_ideal = refit_motion(torch.from_numpy(flow)[None].double(), torch.from_numpy(disparity)[None, None].double(),
+                                    ideal, frame.camera)
     result = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
     assert result.ok, result.reason
     assert _relative(result.v, v) < 2 * _relative(v_ideal[0], v) + 1e-3
@@ -94,7 +97,7 @@ def test_testing_only_the_searched_points_keeps_the_estimate(frame):
     searched = ransac_motion_field(flow, disparity, frame.camera, valid=valid,
                                    config=RansacConfig(max_points=5000, refit_iterations=0, test_all_points=False))
     assert searched.ok and everywhere.ok
-    assert torch.equal(searched.v, everywhere.v) and torch.equal(searched.w, everywhere.w)
+    assert np.array_equal(searched.v, everywhere.v) and np.array_equal(searched.w, everywhere.w)
     assert 0.6 * 5000 * 0.7 < searched.num_inliers <= 5000 < everywhere.num_inliers
     assert bool((searched.inlier_mask <= everywhere.inlier_mask).all())  # a subset of the full test
 
@@ -105,11 +108,11 @@ def test_seeded_ransac_is_deterministic(frame):
     a = ransac_motion_field(flow, disparity, frame.camera, valid=valid, config=config)
     b = ransac_motion_field(flow, disparity, frame.camera, valid=valid, config=config)
     assert a.ok and b.ok
-    assert torch.equal(a.v, b.v) and torch.equal(a.w, b.w) and torch.equal(a.inlier_mask, b.inlier_mask)
+    assert np.array_equal(a.v, b.v) and np.array_equal(a.w, b.w) and np.array_equal(a.inlier_mask, b.inlier_mask)
     # a different seed draws different samples: with only 20 hypotheses and no refit the winner differs
     others = [ransac_motion_field(flow, disparity, frame.camera, valid=valid,
                                   config=RansacConfig(hypotheses=20, seed=s, refit_iterations=0)) for s in (1, 2, 3)]
-    assert any(not torch.equal(o.v, a.v) for o in others)
+    assert any(not np.array_equal(o.v, a.v) for o in others)
 
 
 def test_degenerate_inputs_give_no_estimate_with_a_reason(frame):
@@ -127,7 +130,7 @@ def test_degenerate_inputs_give_no_estimate_with_a_reason(frame):
         result = ransac_motion_field(flow, disparity, cam, valid=valid)
         assert not result.ok, name
         assert result.reason and "valid pixels" in result.reason, (name, result.reason)
-        assert torch.isfinite(result.v).all() and torch.isfinite(result.w).all()
+        assert np.isfinite(result.v).all() and np.isfinite(result.w).all()
         assert not result.inlier_mask.any()
 
 
@@ -145,7 +148,7 @@ def test_all_samples_degenerate_or_no_consensus_is_reported(frame):
     result = ransac_motion_field(noise, 5.0 + 30.0 * torch.rand(h, w, generator=g), cam,
                                  config=RansacConfig(min_inliers=500))
     assert not result.ok and "inliers" in result.reason
-    assert torch.isfinite(result.v).all()
+    assert np.isfinite(result.v).all()
 
 
 def test_partial_nan_is_excluded_not_fatal(frame):
@@ -158,6 +161,16 @@ def test_partial_nan_is_excluded_not_fatal(frame):
     assert not result.inlier_mask[:40].any() and not result.inlier_mask[100:].any()
 
 
+def test_torch_tensors_are_taken_as_arrays(frame):
+    """Training hands RANSAC CPU tensors: they are read as arrays, with the same answer."""
+    flow, disparity, valid, v, w, *_ = _model_flow_scene(frame, seed=6)
+    as_arrays = ransac_motion_field(flow, disparity, frame.camera, valid=valid)
+    as_tensors = ransac_motion_field(torch.from_numpy(flow), torch.from_numpy(disparity), frame.camera,
+                                     valid=torch.from_numpy(valid))
+    assert as_arrays.ok and np.array_equal(as_arrays.v, as_tensors.v)
+    assert np.array_equal(as_arrays.inlier_mask, as_tensors.inlier_mask)
+
+
 def test_bad_shapes_raise_clear_errors(frame):
     cam = frame.camera
     with pytest.raises(ValueError, match="flow must be"):
@@ -166,5 +179,9 @@ def test_bad_shapes_raise_clear_errors(frame):
         ransac_motion_field(torch.zeros(2, 128, 448), torch.zeros(1, 128, 448), cam)
     with pytest.raises(ValueError, match="camera is"):
         ransac_motion_field(torch.zeros(2, 64, 224), torch.zeros(64, 224), cam)
+    with pytest.raises(ValueError, match="flow must be an array"):
+        ransac_motion_field("not an image", np.zeros((128, 448)), cam)
+    with pytest.raises(ValueError, match=r"valid must be \(128, 448\)"):
+        ransac_motion_field(np.zeros((2, 128, 448)), np.zeros((128, 448)), cam, valid=np.ones((128, 447), bool))
     with pytest.raises(ValueError, match="hypotheses"):
         RansacConfig(hypotheses=0)

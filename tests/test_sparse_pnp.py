@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from egomotion.data.synthetic import render_sequence
 from egomotion.geometry import so3_log
@@ -25,7 +24,7 @@ def test_the_sparse_step_recovers_the_street_s_motion(street):
     assert result.pose is not None, result.reason
     # measured: 2.1 cm of a 0.9 m step and 2.1 mrad, from 55 PnP inliers of 107 matches (a guess, not the estimate)
     assert np.linalg.norm(result.pose[:3, 3] - a.pose[:3, 3]) < 0.05
-    rotation_error = so3_log(torch.from_numpy(result.pose[:3, :3].T @ a.pose[:3, :3])).norm()
+    rotation_error = np.linalg.norm(so3_log(result.pose[:3, :3].T @ a.pose[:3, :3]))
     assert float(rotation_error) < 5e-3
     assert len(result.inlier_rows) >= SparsePnPConfig().min_inliers and result.matches >= len(result.inlier_rows)
     assert valid[result.inlier_rows, result.inlier_cols].all()  # inliers have a depth

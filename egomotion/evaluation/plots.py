@@ -1,7 +1,7 @@
 """Pictures for a sequence run: the top-down trajectory and inlier-mask overlays.
 
-Matplotlib is used through its object API on the Agg canvas (no pyplot state, no display), so
-the batch service and workers can plot from any thread. Overlays are pure numpy + one PNG write.
+Both are drawn with numpy and OpenCV (no plotting library, no global state), so the batch service and
+workers can draw from any thread.
 """
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-TRAJECTORY_SIZE_IN = (6.4, 6.4)
-TRAJECTORY_DPI = 100  # 640 x 640 px
 INLIER_RGB = (0, 200, 0)
 OUTLIER_RGB = (230, 0, 0)
 
@@ -27,36 +25,143 @@ def _positions(poses, name: str) -> np.ndarray:
 
 def plot_trajectory(path: str | Path, est, gt=None, title: str = "") -> Path:
     """Top-down view (x right, z forward, metres) of the estimate and, if given, the ground truth,
-    with start / end markers, a legend and equal axes. Writes a 640x640 PNG; returns its path."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    with start / end markers, a legend, a grid and equal axes. Writes a 640x640 PNG; returns its path."""
+    import cv2
 
     est_xyz = _positions(est, "est")
     gt_xyz = None if gt is None else _positions(gt, "gt")
-    fig = Figure(figsize=TRAJECTORY_SIZE_IN, dpi=TRAJECTORY_DPI)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    tracks = [est_xyz] if gt_xyz is None else [gt_xyz, est_xyz]
+    canvas = np.full((TRAJECTORY_PX, TRAJECTORY_PX, 3), 255, dtype=np.uint8)
+    frame = _PlotFrame.around(np.concatenate([t[:, [0, 2]] for t in tracks]))
+    frame.draw_axes(canvas, title)
     if gt_xyz is not None:
-        ax.plot(gt_xyz[:, 0], gt_xyz[:, 2], color="black", linewidth=1.5, label="ground truth")
-    ax.plot(est_xyz[:, 0], est_xyz[:, 2], color="tab:blue", linewidth=1.5, label="estimate")
-    ax.plot(est_xyz[0, 0], est_xyz[0, 2], "o", color="tab:green", markersize=7, label="start", linestyle="none")
-    ax.plot(est_xyz[-1, 0], est_xyz[-1, 2], "s", color="tab:red", markersize=7, label="end (estimate)",
-            linestyle="none")
+        cv2.polylines(canvas, [frame.pixels(gt_xyz)], False, _BLACK, 2, cv2.LINE_AA, _SHIFT)
+    cv2.polylines(canvas, [frame.pixels(est_xyz)], False, _BLUE, 2, cv2.LINE_AA, _SHIFT)
+    start, end = frame.pixels(est_xyz[:1])[0], frame.pixels(est_xyz[-1:])[0]
+    cv2.circle(canvas, tuple(int(v) for v in start), 6 << _SHIFT, _GREEN, -1, cv2.LINE_AA, _SHIFT)
+    _square(canvas, end, 6, _RED, -1)
+    legend = [("ground truth", _BLACK, "line")] if gt_xyz is not None else []
+    legend += [("estimate", _BLUE, "line"), ("start", _GREEN, "dot"), ("end (estimate)", _RED, "square")]
     if gt_xyz is not None:
-        ax.plot(gt_xyz[-1, 0], gt_xyz[-1, 2], "s", markerfacecolor="none", markeredgecolor="black",
-                markersize=8, label="end (ground truth)", linestyle="none")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
+        _square(canvas, frame.pixels(gt_xyz[-1:])[0], 7, _BLACK, 1)
+        legend.append(("end (ground truth)", _BLACK, "open square"))
+    _draw_legend(canvas, legend, np.concatenate([frame.pixels(t) >> _SHIFT for t in tracks]))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")  # fixed figure size: the PNG is always 640 x 640
+    if not cv2.imwrite(str(path), canvas[:, :, ::-1]):  # the canvas is RGB, OpenCV writes BGR
+        raise OSError(f"could not write {path}")
     return path
+
+
+# OpenCV rather than matplotlib: importing matplotlib and drawing one figure took about a second, longer than
+# a short run itself; this picture is a few lines, a grid and a legend.
+TRAJECTORY_PX = 640
+_SHIFT = 4  # sub-pixel bits of cv2's drawing coordinates: smooth lines at any scale
+_BLACK, _BLUE, _GREEN, _RED, _GRID = (0, 0, 0), (31, 119, 180), (44, 160, 44), (214, 39, 40), (225, 225, 225)
+_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
+_MARGIN = (70, 20, 40, 55)  # left, right, top, bottom: room for tick labels, the axis labels and the title
+
+
+class _PlotFrame:
+    """Data (x, z) metres -> canvas pixels, one scale for both axes (equal aspect), z up."""
+
+    def __init__(self, x0: float, z0: float, metres_per_px: float) -> None:
+        self.x0, self.z0, self.scale = x0, z0, metres_per_px
+
+    @classmethod
+    def around(cls, xz: np.ndarray) -> "_PlotFrame":
+        left, right, top, bottom = _MARGIN
+        width, height = TRAJECTORY_PX - left - right, TRAJECTORY_PX - top - bottom
+        low, high = xz.min(axis=0), xz.max(axis=0)
+        centre, span = (low + high) / 2, np.maximum(high - low, 1.0) * 1.08  # 4 % padding each side, >= 1 m
+        scale = max(span[0] / width, span[1] / height)
+        return cls(centre[0] - scale * (width / 2 + left), centre[1] - scale * (height / 2 + bottom), scale)
+
+    def pixels(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 2) int32 canvas coordinates with _SHIFT fractional bits of the positions (N, 3)."""
+        u = (xyz[:, 0] - self.x0) / self.scale
+        v = TRAJECTORY_PX - (xyz[:, 2] - self.z0) / self.scale
+        return np.rint(np.stack((u, v), axis=1) * (1 << _SHIFT)).astype(np.int32)
+
+    def draw_axes(self, canvas: np.ndarray, title: str) -> None:
+        import cv2
+
+        left, right, top, bottom = _MARGIN
+        x_low, x_high = self.x0 + self.scale * left, self.x0 + self.scale * (TRAJECTORY_PX - right)
+        z_low, z_high = self.z0 + self.scale * bottom, self.z0 + self.scale * (TRAJECTORY_PX - top)
+        step = _tick_step(max(x_high - x_low, z_high - z_low))
+        for value in np.arange(np.ceil(x_low / step) * step, x_high, step):
+            u = int(round((value - self.x0) / self.scale))
+            cv2.line(canvas, (u, top), (u, TRAJECTORY_PX - bottom), _GRID, 1)
+            _text(canvas, f"{_tick_label(value, step)}", (u, TRAJECTORY_PX - bottom + 16), centred=True)
+        for value in np.arange(np.ceil(z_low / step) * step, z_high, step):
+            v = int(round(TRAJECTORY_PX - (value - self.z0) / self.scale))
+            cv2.line(canvas, (left, v), (TRAJECTORY_PX - right, v), _GRID, 1)
+            _text(canvas, f"{_tick_label(value, step)}", (left - 6, v + 4), right_aligned=True)
+        cv2.rectangle(canvas, (left, top), (TRAJECTORY_PX - right, TRAJECTORY_PX - bottom), _BLACK, 1)
+        _text(canvas, "x (m)", ((left + TRAJECTORY_PX - right) // 2, TRAJECTORY_PX - 12), centred=True)
+        _text(canvas, "z (m)", (8, top - 10))
+        if title:
+            _text(canvas, title, (TRAJECTORY_PX // 2, 22), scale=0.6, centred=True)
+
+
+def _tick_step(span: float) -> float:
+    """A 1-2-5 step giving about 6 grid lines over ``span``."""
+    raw = span / 6
+    power = 10.0 ** np.floor(np.log10(raw))
+    return float(next(m * power for m in (1, 2, 5, 10) if m * power >= raw))
+
+
+def _tick_label(value: float, step: float) -> str:
+    return f"{round(value / step) * step + 0.0:g}"  # + 0.0: no "-0"
+
+
+def _text(canvas: np.ndarray, text: str, at: tuple[int, int], scale: float = 0.42, centred: bool = False,
+          right_aligned: bool = False) -> None:
+    import cv2
+
+    (width, _), _ = cv2.getTextSize(text, _FONT, scale, 1)
+    u = at[0] - width // 2 if centred else at[0] - width if right_aligned else at[0]
+    cv2.putText(canvas, text, (u, at[1]), _FONT, scale, _BLACK, 1, cv2.LINE_AA)
+
+
+def _square(canvas: np.ndarray, centre: np.ndarray, half: int, colour: tuple, thickness: int) -> None:
+    import cv2
+
+    c = centre >> _SHIFT
+    cv2.rectangle(canvas, (int(c[0]) - half, int(c[1]) - half), (int(c[0]) + half, int(c[1]) + half), colour,
+                  thickness, cv2.LINE_AA)
+
+
+def _draw_legend(canvas: np.ndarray, entries: list[tuple[str, tuple, str]], track_px: np.ndarray) -> None:
+    """A boxed legend in the corner of the plot area that hides the fewest track points (``track_px`` (N, 2))."""
+    import cv2
+
+    left, right, top, bottom = _MARGIN
+    row, width = 18, 170
+    height = row * len(entries) + 6
+    corners = [(TRAJECTORY_PX - right - 8 - width, top + 8), (left + 8, top + 8),
+               (TRAJECTORY_PX - right - 8 - width, TRAJECTORY_PX - bottom - 8 - height),
+               (left + 8, TRAJECTORY_PX - bottom - 8 - height)]
+
+    def hidden(corner: tuple[int, int]) -> int:
+        inside = ((track_px[:, 0] >= corner[0] - 4) & (track_px[:, 0] <= corner[0] + width + 4)
+                  & (track_px[:, 1] >= corner[1] - 4) & (track_px[:, 1] <= corner[1] + height + 4))
+        return int(inside.sum())
+
+    x0, y0 = min(corners, key=hidden)  # ties: the first, top-right as matplotlib's "best" often is
+    x1 = x0 + width
+    cv2.rectangle(canvas, (x0, y0), (x1, y0 + row * len(entries) + 6), (255, 255, 255), -1)
+    cv2.rectangle(canvas, (x0, y0), (x1, y0 + row * len(entries) + 6), (190, 190, 190), 1)
+    for i, (label, colour, kind) in enumerate(entries):
+        y = y0 + 14 + i * row
+        if kind == "line":
+            cv2.line(canvas, (x0 + 8, y - 4), (x0 + 34, y - 4), colour, 2, cv2.LINE_AA)
+        elif kind == "dot":
+            cv2.circle(canvas, (x0 + 21, y - 4), 5, colour, -1, cv2.LINE_AA)
+        else:
+            cv2.rectangle(canvas, (x0 + 16, y - 9), (x0 + 26, y + 1), colour, -1 if kind == "square" else 1)
+        _text(canvas, label, (x0 + 42, y))
 
 
 def _as_bool_mask(mask, name: str) -> np.ndarray:

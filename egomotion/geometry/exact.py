@@ -26,9 +26,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..camera import Camera
+from .arrays import as_array
+from .so3 import so3_exp
 
 
 @dataclass
@@ -83,9 +84,9 @@ class ExactResult:
     """Outcome of :func:`refine_pose_exact`; when not ``ok``, ``rotation``/``translation`` are the input pose."""
 
     ok: bool
-    rotation: torch.Tensor  # (3, 3) float64, R of T(t->t+1)
-    translation: torch.Tensor  # (3,) float64, t of T(t->t+1), metres
-    inlier_mask: torch.Tensor  # (H, W) bool
+    rotation: np.ndarray  # (3, 3) float64, R of T(t->t+1)
+    translation: np.ndarray  # (3,) float64, t of T(t->t+1), metres
+    inlier_mask: np.ndarray  # (H, W) bool
     reason: str | None = None
     iterations: int = 0  # LM iterations run, all rounds together
     num_inliers: int = 0
@@ -95,8 +96,7 @@ class ExactResult:
 class _Problem:
     """Back-projected points (3, N) and their matched pixels, numpy float64.
 
-    Numpy rather than torch: the refinement is a CPU loop of ~30 small vector ops per iteration on
-    ~10k points, where numpy's lower per-call overhead halves the run time.
+    Numpy: the refinement is a CPU loop of ~30 small vector ops per iteration on a few thousand points.
     """
 
     def __init__(self, camera: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray,
@@ -224,7 +224,7 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
             break
         if not np.isfinite(delta).all():
             break
-        dR = _so3_exp_np(delta[3:])
+        dR = so3_exp(delta[3:])
         R_new, t_new = dR @ Rp, dR @ tp + delta[:3]
         if float(np.linalg.norm(delta)) < config.tolerance:
             # Converged: a step this small is taken without testing it. Its cost change is rounding noise, and
@@ -245,18 +245,6 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
     return Rp, tp, iterations
 
 
-def _so3_exp_np(w: np.ndarray) -> np.ndarray:
-    """Rodrigues in numpy (a torch call costs more than the math for one 3-vector); same as so3_exp."""
-    theta2 = float(w @ w)
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta2 < 1e-8:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-    else:
-        theta = math.sqrt(theta2)
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def _subsample(positions: np.ndarray, max_points: int | None, rng: np.random.Generator) -> np.ndarray:
     """About ``max_points`` random entries of ``positions`` (draws with replacement, duplicates dropped: O(k))."""
     if max_points is None or positions.shape[0] <= max_points:
@@ -267,44 +255,43 @@ def _subsample(positions: np.ndarray, max_points: int | None, rng: np.random.Gen
     return positions[np.flatnonzero(drawn)]
 
 
-def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.Tensor, camera: Camera,
-                      R0: torch.Tensor, t0: torch.Tensor, config: ExactRefinementConfig | None = None,
-                      valid: torch.Tensor | None = None) -> ExactResult:
+def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: ExactRefinementConfig | None = None,
+                      valid=None) -> ExactResult:
     """Refine ``T(t->t+1) = [R0 | t0]`` on the pixels of ``mask`` by exact reprojection (see module doc).
 
     ``flow`` (2, H, W) pixels t->t+1, ``disparity`` (H, W) left at t, ``mask`` (H, W) bool (the RANSAC
-    inliers), ``valid`` (H, W) bool or None. Never raises on bad values: too few usable points or a
-    non-finite solution give ``ok=False`` with the input pose and a reason.
+    inliers), ``valid`` (H, W) bool or None; numpy arrays (or CPU tensors, converted). Never raises on bad
+    values: too few usable points or a non-finite solution give ``ok=False`` with the input pose and a reason.
     """
     config = config or ExactRefinementConfig()
-    if flow.dim() != 3 or flow.shape[0] != 2:
-        raise ValueError(f"flow must be (2, H, W), got {tuple(flow.shape)}")
+    flow = as_array(flow, "flow", (2, None, None))
     height, width = flow.shape[1:]
-    for name, t in (("disparity", disparity), ("mask", mask), ("valid", valid)):
-        if t is not None and tuple(t.shape) != (height, width):
-            raise ValueError(f"{name} must be ({height}, {width}), got {tuple(t.shape)}")
+    disparity = as_array(disparity, "disparity", (height, width))
+    mask = as_array(mask, "mask", (height, width), dtype=bool)
+    if valid is not None:
+        valid = as_array(valid, "valid", (height, width), dtype=bool)
     if (camera.height, camera.width) != (height, width):
         raise ValueError(f"camera is {camera.width}x{camera.height} but the flow is {width}x{height}")
-    R0 = R0.detach().to("cpu", torch.float64).reshape(3, 3)
-    t0 = t0.detach().to("cpu", torch.float64).reshape(3)
+    R0 = as_array(R0, "R0", (3, 3), dtype=np.float64)
+    t0 = as_array(t0, "t0", (3,), dtype=np.float64)
 
     def failure(reason: str) -> ExactResult:
-        return ExactResult(False, R0.clone(), t0.clone(), mask.detach().cpu().bool().clone(), reason)
+        return ExactResult(False, R0.copy(), t0.copy(), mask.copy(), reason)
 
-    if not (bool(torch.isfinite(R0).all()) and bool(torch.isfinite(t0).all())):
+    if not (np.isfinite(R0).all() and np.isfinite(t0).all()):
         return failure("initial pose is not finite")
-    flow_np = flow.detach().cpu().numpy().reshape(2, -1)
-    disp_np = disparity.detach().cpu().numpy().reshape(-1)
+    flow_np = flow.reshape(2, -1)
+    disp_np = disparity.reshape(-1)
     # One isfinite on the sum (a NaN or inf in any input survives it), before any float64 copy: the
-    # refinement converts only the pixels it uses (~1.5 ms less at native size).
+    # refinement converts only the pixels it uses.
     with np.errstate(invalid="ignore", over="ignore"):
         usable = np.isfinite(flow_np[0] + flow_np[1] + disp_np) & (disp_np > config.min_disparity)
         if config.max_depth_m is not None:
             usable &= disp_np >= camera.fx * camera.baseline / config.max_depth_m
     if valid is not None:
-        usable &= valid.detach().cpu().numpy().astype(bool, copy=False).reshape(-1)
+        usable &= valid.reshape(-1)
     usable_index = np.flatnonzero(usable)
-    mask_np = mask.detach().cpu().numpy().astype(bool, copy=False).reshape(-1)
+    mask_np = mask.reshape(-1)
     selected = np.flatnonzero(usable & mask_np)
     if selected.shape[0] < config.min_points:
         return failure(f"only {selected.shape[0]} usable inlier pixels (need {config.min_points})")
@@ -347,8 +334,7 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
         passed = np.flatnonzero((iz > 0) & (r2 < threshold * threshold))
         return (passed if tested is None else tested[passed]), r2, iz
 
-    R0n, t0n = R0.numpy(), t0.numpy()
-    Rp, tp = R0n.T.copy(), -(R0n.T @ t0n)  # the inverse pose maps X (frame t) to X' (frame t+1)
+    Rp, tp = R0.T.copy(), -(R0.T @ t0)  # the inverse pose maps X (frame t) to X' (frame t+1)
     total_iterations = 0
     for round_ in range(1 + (config.reselect_rounds if reselect else 0)):
         if round_ > 0:
@@ -380,6 +366,5 @@ def refine_pose_exact(flow: torch.Tensor, disparity: torch.Tensor, mask: torch.T
     t = -(R @ tp)
     out_mask = np.zeros(height * width, dtype=bool)
     out_mask[selected] = True
-    return ExactResult(True, torch.from_numpy(R.copy()), torch.from_numpy(t.copy()),
-                       torch.from_numpy(out_mask.reshape(height, width)), None, total_iterations,
+    return ExactResult(True, R.copy(), t.copy(), out_mask.reshape(height, width), None, total_iterations,
                        int(selected.shape[0]), rms)

@@ -80,10 +80,11 @@ def ransac_inliers(flow: torch.Tensor, disparity: torch.Tensor, intrinsics: torc
     ok = torch.zeros(batch, dtype=torch.bool)
     for b in range(batch):
         sample_config = config if seed_key is None else replace(config, seed=sample_seed(seed_key, b))
-        result = ransac_motion_field(flow_cpu[b], disp_cpu[b, 0], camera_from_row(intrinsics[b], height, width),
-                                     valid=valid[b], config=sample_config)
+        result = ransac_motion_field(flow_cpu[b].numpy(), disp_cpu[b, 0].numpy(),
+                                     camera_from_row(intrinsics[b], height, width), valid=valid[b].numpy(),
+                                     config=sample_config)
         if result.ok and int(result.num_inliers) >= min_inliers:
-            masks[b, 0] = result.inlier_mask
+            masks[b, 0] = torch.from_numpy(result.inlier_mask)
             ok[b] = True
     return masks.to(flow.device), ok.to(flow.device)
 
