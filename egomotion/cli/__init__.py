@@ -74,13 +74,19 @@ def main(argv: list[str] | None = None) -> int:
         import logging
 
         logging.basicConfig(level=args.log_level.upper())
+    return run_command(f"egomotion {args.command}", lambda: args.func(args))
+
+
+def run_command(name: str, command) -> int:
+    """Run ``command()`` as a program would: its exit code, or a one-line error (exit 2) for the user's
+    mistakes and missing files, 130 on Ctrl-C; a traceback only for a defect."""
     try:
-        return int(args.func(args) or 0)
+        return int(command() or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     except (UserError, ValueError, FileNotFoundError, OSError) as exc:
-        print(f"egomotion {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
 
 

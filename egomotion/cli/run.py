@@ -82,7 +82,9 @@ def sample_root() -> Path:
     return Path(__file__).resolve().parent.parent / "sample" / "kitti"
 
 
-def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | None:
+def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=None) -> dict | None:
+    """The main job: ``estimator`` (default: the one the estimator flags describe) over the sequence, results in
+    ``args.out``, one summary line on stderr; returns the metrics (None without ground truth)."""
     from tqdm import tqdm
 
     from ..data.kitti import open_kitti_sequence
@@ -91,7 +93,7 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
 
     sequence = open_kitti_sequence(data, sequence_name).truncated(args.max_frames)
     sequence.skip_unreadable = True  # one bad frame is reported and bridged over, not the end of the run
-    estimator = EstimatorOptions.from_args(args).build()
+    estimator = estimator or EstimatorOptions.from_args(args).build()
     bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence_name}", file=sys.stderr,
                disable=args.quiet)
 
@@ -119,8 +121,8 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str) -> dict | Non
     return result.metrics
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    metrics = _run(args, Path(args.data), args.sequence)
+def cmd_run(args: argparse.Namespace, estimator=None) -> int:
+    metrics = _run(args, Path(args.data), args.sequence, estimator)
     if metrics is not None:
         print(json.dumps({k: metrics[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m",
                                                   "path_length_ratio") if k in metrics}))
@@ -144,8 +146,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(parsers: CommandParsers) -> None:
-    run = parsers.root.add_parser("run", help="estimate the trajectory of a KITTI-layout sequence")
+def add_sequence_options(run: argparse.ArgumentParser) -> None:
+    """What ``egomotion run`` (and a baseline's command line) runs on and writes: data, sequence, output."""
     run.add_argument("--data", required=True, help="dataset ROOT (with sequences/SS and optional poses/SS.txt)")
     run.add_argument("--sequence", required=True, help="sequence name, e.g. 06")
     run.add_argument("--out", type=output_folder, required=True, help="output folder")
@@ -155,6 +157,11 @@ def register(parsers: CommandParsers) -> None:
                           "(10,...,50) or 'auto' (default: kitti for a ground-truth path of 200 m or more, else ours)")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     add_processes_option(run)
+
+
+def register(parsers: CommandParsers) -> None:
+    run = parsers.root.add_parser("run", help="estimate the trajectory of a KITTI-layout sequence")
+    add_sequence_options(run)
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 

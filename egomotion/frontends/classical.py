@@ -88,6 +88,7 @@ class ClassicalConfig:
     speckle_range: int = 2  # disparity levels (OpenCV multiplies by 16)
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
+    disparity_max_width: int | None = None
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
@@ -101,6 +102,8 @@ class ClassicalConfig:
             raise ValueError(f"sgbm_mode must be one of {sorted(SGBM_MODES)}, got {self.sgbm_mode!r}")
         if self.dis_preset not in DIS_PRESETS:
             raise ValueError(f"dis_preset must be one of {sorted(DIS_PRESETS)}, got {self.dis_preset!r}")
+        if self.disparity_max_width is not None and self.disparity_max_width < 16:
+            raise ValueError(f"disparity_max_width must be >= 16 or None, got {self.disparity_max_width}")
         if self.dis_finest_width < 16:
             raise ValueError(f"dis_finest_width must be >= 16, got {self.dis_finest_width}")
         if self.block_size < 1 or self.block_size % 2 == 0:
@@ -121,7 +124,9 @@ class ClassicalConfig:
             fb += f"s{self.fb_patch_stride}"
         return (f"sgbm-{self.sgbm_mode}-d{self.max_disparity:g}-b{self.block_size}-p{self.p1_factor}/{self.p2_factor}"
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
-                f"-c{self.pre_filter_cap}+dis-{self.dis_preset}-w{self.dis_finest_width}"
+                f"-c{self.pre_filter_cap}"
+                + (f"-w{self.disparity_max_width}" if self.disparity_max_width is not None else "")
+                + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else ""))
 
@@ -169,13 +174,19 @@ class ClassicalFrontend:
             scale += 1
         return scale
 
-    def _flow_engine(self, width: int, direction: str = "forward") -> cv2.DISOpticalFlow:
-        """The DIS engine for this width, one per direction so forward and backward may run at once."""
-        key = (self.dis_finest_scale(width), direction)
+    def flow_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) DIS works at: the image's, or halved :meth:`dis_finest_scale` times."""
+        scale = self.dis_finest_scale(width)
+        return (width, height) if scale == 0 else (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
+
+    def _flow_engine(self, direction: str, reduced: bool) -> cv2.DISOpticalFlow:
+        """The DIS engine, one per direction so forward and backward may run at once; ``reduced``: the images
+        were halved first (then the backward pass keeps the preset's patch stride)."""
+        key = (direction, reduced)
         if key not in self._dis:
             engine = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.dis_preset])
-            engine.setFinestScale(key[0])
-            if direction == "backward" and self.config.fb_patch_stride is not None and key[0] == 0:
+            engine.setFinestScale(0)
+            if direction == "backward" and self.config.fb_patch_stride is not None and not reduced:
                 engine.setPatchStride(self.config.fb_patch_stride)
             self._dis[key] = engine
         return self._dis[key]
@@ -188,8 +199,31 @@ class ClassicalFrontend:
         return self._grids
 
     # -- the stages ------------------------------------------------------------------------------
+    def disparity_scale(self, width: int) -> int:
+        """How many times SGBM's images are halved at this width: 0 unless wider than ``disparity_max_width``."""
+        scale = 0
+        while self.config.disparity_max_width is not None and width / 2 ** scale > self.config.disparity_max_width:
+            scale += 1
+        return scale
+
     def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Left disparity (float32 px, 0 where invalid) and its validity mask, from grey uint8 images."""
+        """Left disparity (float32 px, 0 where invalid) and its validity mask, from grey uint8 images: SGBM at
+        this size, or on the images halved :meth:`disparity_scale` times and brought back (valid where every
+        pixel it interpolates from is)."""
+        scale = self.disparity_scale(left.shape[1])
+        if scale == 0:
+            return self._sgbm(left, right)
+        height, width = left.shape
+        small = (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
+        disparity, valid = self._sgbm(cv2.resize(left, small, interpolation=cv2.INTER_AREA),
+                                      cv2.resize(right, small, interpolation=cv2.INTER_AREA))
+        weight = valid.astype(np.float32)
+        both = cv2.resize(cv2.merge((disparity * weight, weight)), (width, height), interpolation=cv2.INTER_LINEAR)
+        valid = both[..., 1] > 0.999
+        disparity = np.where(valid, both[..., 0] * np.float32(width / small[0]), np.float32(0.0))
+        return disparity.astype(np.float32, copy=False), valid
+
+    def _sgbm(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         height, width = left.shape
         matcher, num = self._matcher(width)
         # Pad on the left so SGBM also matches the first ``num`` columns (it leaves them invalid otherwise);
@@ -208,12 +242,36 @@ class ClassicalFrontend:
         """DIS flow t->t+1 (float32 HxWx2, px) and its validity mask: the flow stays inside the image and,
         unless ``fb_threshold`` is 0, the backward flow at the target brings it back within the threshold.
 
-        ``prior``: a flow guess (HxWx2, e.g. :func:`egomotion.geometry.rigid_flow` of the previous motion).
+        ``prior``: a flow guess (HxWx2 at the image's size or at :meth:`flow_size`, e.g. :meth:`prior_flow`).
         ``left_t1`` is then warped by it onto ``left_t`` and DIS (both passes, and the check) estimates only
         what the guess got wrong: the returned flow is that residual composed with the guess. Guided, DIS sees
-        only :meth:`flow_region` (outside it the flow is 0 and invalid)."""
+        only :meth:`flow_region` (outside it the flow is 0 and invalid).
+
+        Wider than ``dis_finest_width``, the images are halved first and everything (the warp, both passes, the
+        check) runs at that size, the flow brought back at the end: DIS's finest level is that size anyway, and
+        the full-size warps and checks cost a third of the flow's time at native size for nothing."""
         height, width = left_t.shape
-        rows, cols = self.flow_region(height, width, guided=prior is not None)
+        small = self.flow_size(width, height)
+        # the bound never drops below 0.25 px: DIS's own precision at small sizes
+        threshold = max(self.config.fb_threshold * self._scale(width), 0.25) if self.config.fb_threshold > 0 else 0.0
+        if small == (width, height):
+            return self._flow(left_t, left_t1, prior, threshold, reduced=False)
+        factor = np.array([width / small[0], height / small[1]], dtype=np.float32)
+        if prior is not None and prior.shape[:2] != (small[1], small[0]):
+            prior = cv2.resize(prior, small, interpolation=cv2.INTER_LINEAR) / factor
+        flow, valid = self._flow(cv2.resize(left_t, small, interpolation=cv2.INTER_AREA),
+                                 cv2.resize(left_t1, small, interpolation=cv2.INTER_AREA), prior,
+                                 threshold / float(factor[0]), reduced=True)
+        flow = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR) * factor
+        valid = cv2.resize(valid.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).view(bool)
+        return flow, valid
+
+    def _flow(self, left_t: np.ndarray, left_t1: np.ndarray, prior: np.ndarray | None, threshold: float,
+              reduced: bool) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`flow` at the images' own size (DIS's finest level); ``threshold``: the forward-backward bound
+        in px here (0: no check); ``reduced``: the images are the halved ones."""
+        height, width = left_t.shape
+        rows, cols = self.flow_region(height, width, guided=prior is not None and not reduced)
         whole = (rows.stop - rows.start, cols.stop - cols.start) == (height, width)
         grid_x, grid_y = self._grid(height, width)
         if not whole:
@@ -225,15 +283,15 @@ class ClassicalFrontend:
                                borderMode=cv2.BORDER_REPLICATE)
         else:
             target = left_t1 if whole else np.ascontiguousarray(left_t1[rows, cols])
-        forward_engine = self._flow_engine(width, "forward")
-        check = self.config.fb_threshold > 0
+        forward_engine = self._flow_engine("forward", reduced)
+        check = threshold > 0
         if check and self.config.concurrent:  # the backward pass on a helper thread while the forward runs here
-            backward_engine = self._flow_engine(width, "backward")
+            backward_engine = self._flow_engine("backward", reduced)
             backward, forward = concurrently(lambda: backward_engine.calc(target, source, None),
                                              lambda: forward_engine.calc(source, target, None))
         else:
             forward = forward_engine.calc(source, target, None)
-            backward = self._flow_engine(width, "backward").calc(target, source, None) if check else None
+            backward = self._flow_engine("backward", reduced).calc(target, source, None) if check else None
         # where each pixel lands in the images DIS saw (the region's own coordinates)
         map_x, map_y = grid_x + (forward[..., 0] - cols.start), grid_y + (forward[..., 1] - rows.start)
         seen_height, seen_width = source.shape
@@ -241,8 +299,7 @@ class ClassicalFrontend:
         if backward is not None:
             back_at = cv2.remap(backward, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             error = cv2.magnitude(forward[..., 0] + back_at[..., 0], forward[..., 1] + back_at[..., 1])
-            # the bound never drops below 0.25 px: DIS's own precision at small sizes
-            valid &= error <= max(self.config.fb_threshold * self._scale(width), 0.25)
+            valid &= error <= threshold
         if prior is not None:
             # x moves by the residual to x + r in the warped image, which is left_t1 at x + r + prior(x + r)
             forward += cv2.remap(prior, map_x + cols.start, map_y + rows.start, cv2.INTER_LINEAR,
@@ -270,9 +327,15 @@ class ClassicalFrontend:
 
     def prior_flow(self, disparity: np.ndarray, valid: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
         """The flow that ``pose`` (T(t->t+1)) gives the static scene at this disparity, for :meth:`flow`'s
-        ``prior``. Holes in the disparity take the mean of the valid disparity around them (a box of ~1/40 of
-        the width), or none (infinitely far: rotation only) where there is none: the guess only has to bring
-        DIS close, and it stays smooth across the holes instead of jumping to infinity."""
+        ``prior``, at :meth:`flow_size` (where DIS uses it). Holes in the disparity take the mean of the valid
+        disparity around them (a box of ~1/40 of the width), or none (infinitely far: rotation only) where there
+        is none: the guess only has to bring DIS close, and it stays smooth across the holes instead of jumping
+        to infinity."""
+        size = self.flow_size(camera.width, camera.height)
+        if size != camera.size:  # sampled at the flow's size (nearest: no blending across holes), in its pixels
+            disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * np.float32(size[0] / camera.width)
+            valid = cv2.resize(valid.view(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
+            camera = camera.scaled(*size)
         height, width = disparity.shape
         box = max(3, (width // 40) | 1)
         weight = valid.astype(np.float32)
