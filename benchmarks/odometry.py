@@ -1,5 +1,7 @@
 """Odometry benchmark: the motion-field pipeline (classical front end, linear and exact) against the
-textbook OpenCV stereo VO, on every KITTI stereo extract with ground truth under ``../shared/data``.
+textbook OpenCV stereo VO and ORB-SLAM3 stereo (``egomotion.baselines.orbslam3``, the ``baselines`` extra; median of
+``ORB_RUNS`` runs by t_rel, it is multithreaded and not deterministic), on every KITTI stereo extract with ground
+truth under ``../shared/data``.
 
     python -m benchmarks.odometry [--sizes 448x128,native] [--max-frames N] [--json OUT] [--data DIR]
 
@@ -27,7 +29,8 @@ from .common import (SHARED_DATA, StereoClip, discover_stereo_clips, format_tabl
                      segment_step, stage_means)
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
-METHODS = ("linear", "exact", "peer")
+METHODS = ("linear", "exact", "peer", "orbslam3")
+ORB_RUNS = 3  # ORB-SLAM3 runs a clip and size; the row is the median run by t_rel
 
 # The issue's targets for classical + exact (t_rel %, by KITTI sequence and size): reported, never tuned on.
 TARGETS = {("06", "native"): 0.8, ("00", "native"): 2.5, ("06", "448x128"): 2.0, ("00", "448x128"): 4.0}
@@ -56,6 +59,8 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
     from egomotion.evaluation.odometry import evaluate_odometry
     from egomotion.pipeline import run_sequence
 
+    if method == "orbslam3":
+        return run_orbslam3(clip, size, max_frames)
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
     sequence = sequence.window(0, len(sequence), frame_step)
     estimator = build(method, size, blas_threads, motion_prior)
@@ -79,6 +84,37 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
         "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None,
         "cpu_ms_per_frame": 1e3 * cpu_s / len(result.motions),
         "stage_ms": stages, "model_id": getattr(estimator.frontend, "model_id", ""),
+    }
+
+
+def run_orbslam3(clip: StereoClip, size: str, max_frames: int | None, runs: int = ORB_RUNS) -> dict:
+    """ORB-SLAM3 stereo on one clip at one size, ``runs`` times in child processes; the row of the median run by
+    t_rel (all runs' t_rel in ``runs_t_rel_percent``). Frames/s is the paced feeding loop's (at most the drive's
+    10 Hz, as upstream's stereo_kitti.cc), ``stage_ms`` the track call's own time, CPU ms all of ORB-SLAM3's
+    threads over the loop (not the vocabulary loading)."""
+    from egomotion.baselines.orbslam3 import run_isolated
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.evaluation.odometry import evaluate_odometry
+
+    sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
+    gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
+    done = []
+    with tempfile.TemporaryDirectory(prefix="bench-orbslam3-") as out:
+        for k in range(runs):
+            run = run_isolated(clip.root, clip.sequence, size, Path(out) / f"run{k}", max_frames)
+            done.append((evaluate_odometry(gt, run.poses, lengths=LENGTHS, step=segment_step(1)), run))
+    done.sort(key=lambda pair: pair[0].t_rel_percent)
+    odometry, run = done[len(done) // 2]
+    metrics, summary = odometry.to_dict(), run.summary
+    return {
+        "odometry": odometry, "poses": run.poses,
+        "clip": clip.name, "sequence": clip.sequence, "size": size, "method": "orbslam3",
+        "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"),
+        "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
+        "path_length_ratio": metrics.get("path_length_ratio"), "no_estimate_frames": summary["untracked_frames"],
+        "frames_per_second": summary["frames_per_second"], "cpu_ms_per_frame": summary["cpu_ms_per_frame"],
+        "stage_ms": {"track": summary["track_ms_mean"], "total": summary["track_ms_mean"]},
+        "model_id": "orbslam3-stereo+orbvoc-kitti07", "runs_t_rel_percent": [m.t_rel_percent for m, _ in done],
     }
 
 
@@ -107,16 +143,20 @@ def summary_tables(results: list[dict]) -> str:
         if method != "exact":
             continue
         peer = by_key.get((clip, size, "peer"))
+        orb = by_key.get((clip, size, "orbslam3"))
         ours, theirs = r["t_rel_percent"], peer and peer["t_rel_percent"]
         ratio = ours / theirs if ours is not None and theirs else None
+        orb_t_rel = orb and orb["t_rel_percent"]
         target = TARGETS.get((r["sequence"], size))
         fps_target = MIN_FPS.get(size)
         compare.append([clip, size, ours, theirs, ratio, "-" if ratio is None else ("yes" if ratio < 1 else "no"),
+                        orb_t_rel, ours / orb_t_rel if ours is not None and orb_t_rel else None,
                         target, "-" if target is None or ours is None else ("met" if ours <= target else "missed"),
                         r["frames_per_second"], peer and peer["frames_per_second"],
                         "-" if fps_target is None else ("met" if (r["frames_per_second"] or 0) >= fps_target else "missed")])
     side = format_table(["clip", "size", "ours exact t_rel %", "peer t_rel %", "ours/peer", "beats peer",
-                         "target %", "accuracy", "ours frames/s", "peer frames/s", "speed"], compare)
+                         "orbslam3 t_rel %", "ours/orbslam3", "target %", "accuracy", "ours frames/s",
+                         "peer frames/s", "speed"], compare)
     return main + "\n\n" + side + "\n\n" + pooled_table(results)
 
 
@@ -139,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(SHARED_DATA), help="folder holding the KITTI-layout extracts")
     parser.add_argument("--sizes", default="448x128,native", help="comma-separated processing sizes")
-    parser.add_argument("--methods", default=",".join(METHODS), help="subset of linear,exact,peer")
+    parser.add_argument("--methods", default=None,
+                        help=f"subset of {','.join(METHODS)} (default: all; orbslam3 where the baselines extra is "
+                             f"installed)")
     parser.add_argument("--clips", default=None, help="only clips whose folder name contains one of these (comma-separated)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each clip")
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")
@@ -157,10 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--frame-step must be >= 1")
 
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    from egomotion.baselines.orbslam3 import EXTRA_HINT, available
+
+    methods = list(METHODS) if args.methods is None else [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         parser.error(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
+    if "orbslam3" in methods and not available():
+        if args.methods is not None:
+            parser.error(f"orbslam3 needs pyorbslam3, the baselines extra: {EXTRA_HINT}")
+        print(f"orbslam3 skipped: pyorbslam3 is not installed ({EXTRA_HINT})", file=sys.stderr)
+        methods.remove("orbslam3")
+    if "orbslam3" in methods and args.frame_step != 1:
+        parser.error("orbslam3 runs every frame of a clip at the drive's rate: --frame-step must be 1 with it")
     clips = discover_stereo_clips(args.data)
     if args.clips:
         wanted = [w.strip() for w in args.clips.split(",") if w.strip()]

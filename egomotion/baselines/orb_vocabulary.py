@@ -35,6 +35,7 @@ DESCRIPTOR_BYTES = 32  # ORB: 256 bits
 SCORING_L1, WEIGHTING_TF_IDF = 0, 0  # DBoW2's ScoringType::L1_NORM, WeightingType::TF_IDF
 TRAINING_FOLDER = "kitti_odom_07_mono_f000-159"  # left-only frames: no stereo benchmark reads them
 TRAINING_SEQUENCE = "07"
+TRAINER_VERSION = 2  # part of the cache key: a change to how the tree is trained makes a new file
 
 
 class VocabularyError(ValueError):
@@ -56,7 +57,7 @@ class VocabularyConfig:
 
     def key(self) -> str:
         """A short stable name for the cache file of these settings."""
-        text = repr(sorted(self.__dict__.items()))
+        text = repr((TRAINER_VERSION, sorted(self.__dict__.items())))
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
@@ -103,16 +104,17 @@ def _majority(bits: np.ndarray) -> np.ndarray:
 
 
 def _kmeans_pp_seeds(descriptors: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """k-means++ seeding (as DBoW2's ``initiateClustersKMpp``) on Hamming distances."""
+    """k-means++ seeding (as DBoW2's ``initiateClustersKMpp``): each next seed drawn with probability D(x)^2,
+    D the Hamming distance to the nearest seed so far."""
     centers = [descriptors[rng.integers(len(descriptors))]]
-    closest = hamming(descriptors, centers[0][None]).ravel().astype(np.float64)
+    closest = hamming(descriptors, centers[0][None]).ravel().astype(np.float64) ** 2
     while len(centers) < k:
         total = closest.sum()
         if total == 0:  # every descriptor equals a center already: fewer clusters
             break
         pick = descriptors[rng.choice(len(descriptors), p=closest / total)]
         centers.append(pick)
-        closest = np.minimum(closest, hamming(descriptors, pick[None]).ravel())
+        closest = np.minimum(closest, hamming(descriptors, pick[None]).ravel().astype(np.float64) ** 2)
     return np.stack(centers)
 
 
