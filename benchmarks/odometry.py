@@ -107,7 +107,7 @@ def run_orbslam3(clip: StereoClip, size: str, max_frames: int | None, runs: int 
     odometry, run = done[len(done) // 2]
     metrics, summary = odometry.to_dict(), run.summary
     return {
-        "odometry": odometry, "poses": run.poses,
+        "odometry": odometry, "poses": run.poses, "odometry_gt": gt,
         "clip": clip.name, "sequence": clip.sequence, "size": size, "method": "orbslam3",
         "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"),
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
@@ -116,6 +116,31 @@ def run_orbslam3(clip: StereoClip, size: str, max_frames: int | None, runs: int 
         "stage_ms": {"track": summary["track_ms_mean"], "total": summary["track_ms_mean"]},
         "model_id": "orbslam3-stereo+orbvoc-kitti07", "runs_t_rel_percent": [m.t_rel_percent for m, _ in done],
     }
+
+
+# evo's published ORB-SLAM2 stereo trajectory of all of KITTI 00 (shared data): the check on the ORB-SLAM3 rows
+ORB_SLAM2_00 = Path("kitti_odom_metric_reference") / "evo_test_data" / "KITTI_00_ORB.txt"
+
+
+def reference_table(results: list[dict], data_root: Path) -> str:
+    """For each KITTI 00 clip with an orbslam3 row: evo's ORB-SLAM2 trajectory of the same frames (rebased to its
+    first pose) on the same metric, beside ours ORB-SLAM3 at each size. Empty without the reference file."""
+    from egomotion.evaluation.odometry import evaluate_odometry
+    from egomotion.poses import read_kitti_poses
+
+    path = Path(data_root) / ORB_SLAM2_00
+    rows = []
+    for r in results:
+        if r["method"] != "orbslam3" or r["sequence"] != "00" or not path.is_file():
+            continue
+        gt = r["odometry_gt"]
+        reference = read_kitti_poses(path)[: len(gt)]
+        published = evaluate_odometry(gt, np.linalg.inv(reference[0]) @ reference, lengths=LENGTHS)
+        rows.append([r["clip"], r["size"], r["t_rel_percent"], published.t_rel_percent,
+                     r["t_rel_percent"] / published.t_rel_percent])
+    if not rows:
+        return ""
+    return "\n\n" + format_table(["clip", "size", "orbslam3 t_rel %", "evo ORB-SLAM2 t_rel %", "ratio"], rows)
 
 
 def _process_cpu_s() -> float:
@@ -233,10 +258,10 @@ def main(argv: list[str] | None = None) -> int:
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)
     machine = (f"{machine_description()}, {args.processes} process(es) a run, pairs {args.frame_step} frame(s) "
                f"apart, motion prior {'on' if args.motion_prior else 'off'}")  # after the builds (thread counts)
-    print(summary_tables(results))
+    print(summary_tables(results) + reference_table(results, Path(args.data)))
     print(f"\n{len(results)} runs in {time.perf_counter() - started:.0f} s on {machine}")
     if args.json:
-        written = [{k: v for k, v in r.items() if k not in ("odometry", "poses")} for r in results]
+        written = [{k: v for k, v in r.items() if k not in ("odometry", "poses", "odometry_gt")} for r in results]
         Path(args.json).write_text(json.dumps({"machine": machine, "lengths_m": list(LENGTHS),
                                                "results": written}, indent=2) + "\n")
     return 0
