@@ -172,8 +172,8 @@ def test_bad_input_is_named(tmp_path, shared_data, vocabulary):
 @pytest.mark.slow
 def test_matches_the_published_orb_slam2_trajectory_of_00(tmp_path, shared_data, vocabulary):
     """One native run on KITTI 00 frames 0-99 against evo's ORB-SLAM2 stereo trajectory of the same frames
-    (rebased to its first pose), on the benchmark's metric. Measured 2.83 % (2.40-? over runs, see
-    docs/benchmarks.md) against 2.92 %; a single run of a nondeterministic system gets 25 % either way."""
+    (rebased to its first pose), on the benchmark's metric. Measured 2.74-2.85 % over six runs against 2.92 %
+    (docs/benchmarks.md); a single run of a nondeterministic system on a loaded machine gets 25 % either way."""
     sequence = open_kitti_sequence(shared_data / CLIP_00, "00")
     gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
     reference = read_kitti_poses(shared_data / ORB_SLAM2_00)[: len(sequence)]
