@@ -70,7 +70,13 @@ class ClassicalConfig:
 
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
-    cost 3-4 % pooled t_rel at native with pairs 4 frames apart, where native has speed to spare.
+    cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
+    pass stops ``fb_reduced_level`` pyramid levels coarser than the forward one instead: a quarter of its cost,
+    and pooled native t_rel the same (docs/benchmarks.md, "Native speed").
+
+    ``disparity_max_width``: SGBM runs on the images halved until they are at most this wide (None: at full
+    size), its disparity brought back to full size. At native size SGBM on the full images was the largest
+    stage; halved, it costs a fifth for 1.5 % pooled native t_rel (docs/benchmarks.md, "Native speed").
 
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
@@ -88,11 +94,12 @@ class ClassicalConfig:
     speckle_range: int = 2  # disparity levels (OpenCV multiplies by 16)
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
-    disparity_max_width: int | None = None
+    disparity_max_width: int | None = 640
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
     fb_patch_stride: int | None = 5
+    fb_reduced_level: int = 1
     border: float = 60.0
     guided_flow_margin: float | None = 32.0
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
@@ -114,6 +121,8 @@ class ClassicalConfig:
             raise ValueError("fb_threshold and border must be >= 0")
         if self.guided_flow_margin is not None and self.guided_flow_margin < 0:
             raise ValueError(f"guided_flow_margin must be >= 0 or None, got {self.guided_flow_margin}")
+        if self.fb_reduced_level < 0:
+            raise ValueError(f"fb_reduced_level must be >= 0, got {self.fb_reduced_level}")
         if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
             raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
@@ -122,6 +131,8 @@ class ClassicalConfig:
         fb = f"fb{self.fb_threshold:g}" if self.fb_threshold > 0 else "nofb"
         if self.fb_threshold > 0 and self.fb_patch_stride is not None:
             fb += f"s{self.fb_patch_stride}"
+        if self.fb_threshold > 0 and self.fb_reduced_level:
+            fb += f"r{self.fb_reduced_level}"
         return (f"sgbm-{self.sgbm_mode}-d{self.max_disparity:g}-b{self.block_size}-p{self.p1_factor}/{self.p2_factor}"
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
                 f"-c{self.pre_filter_cap}"
@@ -181,11 +192,12 @@ class ClassicalFrontend:
 
     def _flow_engine(self, direction: str, reduced: bool) -> cv2.DISOpticalFlow:
         """The DIS engine, one per direction so forward and backward may run at once; ``reduced``: the images
-        were halved first (then the backward pass keeps the preset's patch stride)."""
+        were halved first (then the backward pass stops ``fb_reduced_level`` levels coarser instead of taking a
+        longer patch stride)."""
         key = (direction, reduced)
         if key not in self._dis:
             engine = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.dis_preset])
-            engine.setFinestScale(0)
+            engine.setFinestScale(self.config.fb_reduced_level if direction == "backward" and reduced else 0)
             if direction == "backward" and self.config.fb_patch_stride is not None and not reduced:
                 engine.setPatchStride(self.config.fb_patch_stride)
             self._dis[key] = engine

@@ -94,9 +94,11 @@ class ExactResult:
 
 
 class _Problem:
-    """Back-projected points (3, N) and their matched pixels, numpy float64.
+    """Back-projected points (3, N) and their matched pixels, numpy, in the dtype of the inputs.
 
-    Numpy: the refinement is a CPU loop of ~30 small vector ops per iteration on a few thousand points.
+    Numpy: the refinement is a CPU loop of ~30 small vector ops per iteration on a few thousand points. Those
+    points are float64 (:meth:`subset`); the pool of every usable pixel, which is only thresholded (re-selection
+    and the final mask), is float32: at native size it holds ~200k points, and float32 halves its traffic.
     """
 
     def __init__(self, camera: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray,
@@ -112,19 +114,20 @@ class _Problem:
     def __len__(self) -> int:
         return self.d.shape[0]
 
-    def subset(self, positions: np.ndarray) -> "_Problem":
-        """The same problem restricted to some of its points (no recomputation from the images)."""
+    def subset(self, positions: np.ndarray, dtype: type = np.float64) -> "_Problem":
+        """The same problem restricted to some of its points, as ``dtype`` (no recomputation from the images)."""
         sub = object.__new__(_Problem)
         sub.fx, sub.fy, sub.cx, sub.cy = self.fx, self.fy, self.cx, self.cy
-        sub.X = self.X[:, positions]
-        sub.d, sub.tu, sub.tv = self.d[positions], self.tu[positions], self.tv[positions]
+        sub.X = self.X[:, positions].astype(dtype, copy=False)
+        sub.d, sub.tu, sub.tv = (a[positions].astype(dtype, copy=False) for a in (self.d, self.tu, self.tv))
         return sub
 
     def transform(self, Rp: np.ndarray, tp: np.ndarray) -> np.ndarray:
-        """``Rp X + tp`` (3, N). One BLAS matmul: 2.6x faster than the per-row form with numpy 2 (7.8 against
-        20 us at 3000 points, 25 against 64 us at 18000; the results differ by ~1e-15 m)."""
-        out = Rp @ self.X
-        out += tp[:, None]
+        """``Rp X + tp`` (3, N) in the points' dtype. One BLAS matmul: 2.6x faster than the per-row form with
+        numpy 2 (7.8 against 20 us at 3000 points, 25 against 64 us at 18000; the results differ by ~1e-15 m)."""
+        dtype = self.X.dtype
+        out = Rp.astype(dtype, copy=False) @ self.X
+        out += tp.astype(dtype, copy=False)[:, None]
         return out
 
     def residuals(self, Xp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -300,15 +303,15 @@ def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: Exa
     reselect = config.reselect_threshold_px is not None and config.reselect_rounds > 0
     # All usable pixels are back-projected once when inliers may be re-selected, else only the inliers.
     pool = usable_index if reselect else selected
-    f64 = np.float64
-    base = _Problem(camera, (pool % width).astype(f64), (pool // width).astype(f64), disp_np[pool].astype(f64),
-                    flow_np[0, pool].astype(f64), flow_np[1, pool].astype(f64))
+    f32 = np.float32  # the pool is only thresholded; the points each LM round fits are float64 subsets
+    base = _Problem(camera, (pool % width).astype(f32), (pool // width).astype(f32), disp_np[pool],
+                    flow_np[0, pool], flow_np[1, pool])
     chosen = np.flatnonzero(mask_np[pool]) if reselect else np.arange(pool.shape[0])  # positions in pool
 
     probe = None  # positions in pool tested by the intermediate re-selections (None: all)
     if reselect and config.reselect_points is not None and pool.shape[0] > config.reselect_points:
         probe = _subsample(np.arange(pool.shape[0]), config.reselect_points, rng)
-        probe_problem = base.subset(probe)
+        probe_problem = base.subset(probe, np.float32)
         probe_index = np.full(pool.shape[0], -1)  # pool position -> index in probe
         probe_index[probe] = np.arange(probe.shape[0])
 
