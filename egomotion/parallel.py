@@ -57,13 +57,15 @@ def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
 def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", processes: int,
                           progress: "ProgressCallback | None" = None,
                           should_cancel: Callable[[], bool] | None = None,
-                          keep_maps: Callable[[int], bool] | None = None) -> list["Motion"]:
+                          keep_maps: Callable[[int], bool] | None = None,
+                          send_maps: Callable[[int], bool] | None = None) -> list["Motion"]:
     """``estimate_sequence(sequence, estimator)`` on ``processes`` forked processes (see the module doc).
 
     ``progress(done, total, motion)`` is called as motions arrive (chunks interleave); ``should_cancel`` is
     polled while waiting and stops every child. An error is raised as a single process would raise it: the
     first in sequence order, once every chunk before it is done. Frames found unreadable are added to
-    ``sequence.unreadable``."""
+    ``sequence.unreadable``. ``send_maps(position)``: whether a child sends that motion's per-pixel maps at all
+    (None: every motion's, for a ``progress`` that uses them)."""
     from .pipeline import Cancelled
 
     total = len(sequence) - 1
@@ -82,7 +84,7 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     children = []
     for k, chunk in enumerate(chunks):
         receive, send = context.Pipe(duplex=False)
-        child = context.Process(target=_estimate_chunk, args=(send, sequence, estimator, chunk, len(chunks)),
+        child = context.Process(target=_estimate_chunk, args=(send, sequence, estimator, chunk, len(chunks), send_maps),
                                 name=f"egomotion-frames-{chunk.start}-{chunk.stop - 1}", daemon=True)
         child.start()
         send.close()  # the child holds the sending end: its exit ends the pipe
@@ -131,7 +133,7 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
 
 
 def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk,
-                    processes: int) -> None:
+                    processes: int, send_maps: Callable[[int], bool] | None = None) -> None:
     """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
     from .pipeline import estimate_sequence
 
@@ -149,7 +151,8 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
 
         def send(done: int, total: int, motion: "Motion") -> None:
             if done > earlier:
-                connection.send(("motion", motion))
+                position = chunk.start + done - earlier - 1  # in the whole run
+                connection.send(("motion", motion if send_maps is None or send_maps(position) else motion.without_maps()))
 
         # one pair at a time and the frames read in turn, on this one thread: the other processes keep the other
         # cores busy, and threads of its own only competed with them (448x128 CPU a frame, three alternated runs:

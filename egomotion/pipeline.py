@@ -66,11 +66,14 @@ def estimate_sequence(
     processes: int = 1,
     read_ahead: bool = True,
     keep_maps: Callable[[int], bool] | None = None,
+    progress_maps: bool = True,
 ) -> list[Motion]:
     """One Motion per consecutive frame pair; each image is decoded once.
 
     ``keep_maps(position)``: whether the motion at that position keeps its per-pixel maps once ``progress`` has
     seen it (else :meth:`Motion.without_maps`, which bounds a long run's memory); None keeps them all.
+    ``progress_maps=False``: ``progress`` does not need the maps where ``keep_maps`` drops them, so the processes
+    that share the pairs do not send them (~3 MB a pair at native size).
 
     ``processes`` > 1: the pairs are split over that many forked processes (``egomotion.parallel``; batch runs
     with a fork-safe front end only, else one process), which give the same motions.
@@ -91,7 +94,8 @@ def estimate_sequence(
 
     count = usable_processes(estimator, processes, len(sequence) - 1)
     if count > 1:
-        return estimate_in_processes(sequence, estimator, count, progress, should_cancel, keep_maps)
+        return estimate_in_processes(sequence, estimator, count, progress, should_cancel, keep_maps,
+                                     send_maps=None if progress_maps else keep_maps)
     motions: list[Motion] = []
     total = len(sequence) - 1
 
@@ -286,16 +290,18 @@ def run_sequence(
     plots: bool = True,
     processes: int = 1,
     keep_maps: Iterable[int] = (),
+    progress_maps: bool = True,
 ) -> SequenceResult:
     """The main job: estimate every frame pair of ``sequence`` (on ``processes`` processes where the front end
     allows: :func:`estimate_sequence`), then :func:`write_results`.
 
     The motions returned keep their per-pixel maps at the positions in ``keep_maps`` and where an overlay is
-    drawn, no others: ``progress`` sees every motion whole (the service saves each frame's maps there)."""
+    drawn, no others: ``progress`` sees every motion whole (the service saves each frame's maps there), unless
+    ``progress_maps`` is False (see :func:`estimate_sequence`)."""
     started = time.perf_counter()
     kept = set(keep_maps) | (set(overlay_positions(len(sequence) - 1, overlays)) if plots else set())
     motions = estimate_sequence(sequence, estimator, progress, should_cancel, processes=processes,
-                                keep_maps=kept.__contains__)
+                                keep_maps=kept.__contains__, progress_maps=progress_maps)
     wall = time.perf_counter() - started
     return write_results(sequence, motions, out_dir, config=estimator.config.describe(),
                          frontend=estimator.frontend.name, model_id=estimator.frontend.model_id, wall_s=wall,

@@ -58,21 +58,25 @@ def test_bad_parameters_are_rejected():
         ClassicalConfig(guided_flow_margin=-1)
 
 
-def test_motorcycle_disparity_against_ground_truth(shared_data, frontend):
+@pytest.mark.parametrize("max_width, max_median, max_bad", [(None, 0.3, 0.10), (640, 0.45, 0.13)])
+def test_motorcycle_disparity_against_ground_truth(shared_data, max_width, max_median, max_bad):
+    """SGBM on the full images, and (the default past 640 px) on the halved ones brought back: the speed costs
+    sub-pixel precision. Measured at 741x500: coverage 0.914 / 0.915, median 0.17 / 0.32 px, >2 px on 6.3 / 9.5 %."""
     folder = shared_data / "middlebury2014_motorcycle_quarter"
     left = to_gray(read_image(folder / "motorcycle_left.png"))
     right = to_gray(read_image(folder / "motorcycle_right.png"))
     gt = np.load(folder / "motorcycle_disp.npz")["arr_0"]
+    frontend = ClassicalFrontend(disparity_max_width=max_width)
+    assert frontend.disparity_scale(left.shape[1]) == (0 if max_width is None else 1)
     disparity, valid = frontend.disparity(left, right)
     assert disparity.dtype == np.float32 and disparity.shape == gt.shape
     assert np.all(disparity[~valid] == 0) and np.all(disparity[valid] > 0)
     known = np.isfinite(gt)
     both = known & valid
     error = np.abs(disparity - gt)[both]
-    # measured: coverage 0.914, median 0.17 px, >2 px on 6.2 %
     assert both.sum() / known.sum() > 0.85
-    assert np.median(error) < 0.3
-    assert np.mean(error > 2.0) < 0.10
+    assert np.median(error) < max_median
+    assert np.mean(error > 2.0) < max_bad
 
 
 @pytest.mark.parametrize("scene, max_epe", [("RubberWhale", 0.25), ("Grove3", 0.7)])

@@ -229,3 +229,26 @@ def test_a_run_keeps_the_maps_only_where_asked_and_progress_sees_them_all(sample
         np.testing.assert_array_equal(a.pose, b.pose)
     assert sorted(p.name for p in (tmp_path / "run").glob("inliers_*.png")) == ["inliers_000000.png",
                                                                                "inliers_000016.png"]
+
+
+def test_without_progress_maps_the_processes_send_only_the_kept_maps(sample_root, tmp_path):
+    """``progress_maps=False`` (egomotion run's bar): a motion whose maps the run drops crosses no process with
+    them; the kept ones arrive whole, and the poses are those of a run that sends everything."""
+    from egomotion.pipeline import run_sequence
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(18)
+    estimator = EstimatorOptions().build()
+    seen: dict[int, bool] = {}
+
+    def progress(done, total, motion):
+        seen[len(seen)] = motion.depth is not None
+
+    lean = run_sequence(sequence, estimator, tmp_path / "lean", overlays=2, keep_maps=[5], progress=progress,
+                        processes=2, progress_maps=False)
+    full = run_sequence(sequence, estimator, tmp_path / "full", overlays=2, keep_maps=[5], processes=2)
+    assert sum(seen.values()) == 3 and len(seen) == 17  # progress saw maps for the three kept motions only
+    assert [m.depth is not None for m in lean.motions] == [m.depth is not None for m in full.motions]
+    for a, b in zip(lean.motions, full.motions):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        if a.inlier_mask is not None:
+            np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)

@@ -103,7 +103,7 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=Non
 
     try:
         result = run_sequence(sequence, estimator, args.out, lengths=parse_lengths(args.lengths), progress=progress,
-                              processes=args.processes)
+                              processes=args.processes, progress_maps=False)  # the bar shows ratios only
     finally:
         bar.close()
     for index, problem in sorted(sequence.unreadable.items()):

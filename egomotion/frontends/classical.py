@@ -232,8 +232,10 @@ class ClassicalFrontend:
         weight = valid.astype(np.float32)
         both = cv2.resize(cv2.merge((disparity * weight, weight)), (width, height), interpolation=cv2.INTER_LINEAR)
         valid = both[..., 1] > 0.999
-        disparity = np.where(valid, both[..., 0] * np.float32(width / small[0]), np.float32(0.0))
-        return disparity.astype(np.float32, copy=False), valid
+        disparity = both[..., 0]
+        disparity *= np.float32(width / small[0])
+        disparity[~valid] = 0.0
+        return np.ascontiguousarray(disparity), valid
 
     def _sgbm(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         height, width = left.shape
@@ -274,7 +276,8 @@ class ClassicalFrontend:
         flow, valid = self._flow(cv2.resize(left_t, small, interpolation=cv2.INTER_AREA),
                                  cv2.resize(left_t1, small, interpolation=cv2.INTER_AREA), prior,
                                  threshold / float(factor[0]), reduced=True)
-        flow = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR) * factor
+        flow = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR)
+        flow *= factor
         valid = cv2.resize(valid.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).view(bool)
         return flow, valid
 
