@@ -22,6 +22,8 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     Uses the Taylor series below 1e-4 rad so tiny rotations (the usual per-frame case) stay exact.
     """
     w = np.asarray(w, dtype=np.float64)
+    if w.shape == (3,):  # one vector (every LM step): scalar math, a tenth of the batched form's overhead
+        return _so3_exp_one(w)
     theta2 = (w * w).sum(axis=-1)[..., None, None]
     small = theta2 < 1e-8
     safe2 = np.where(small, 1.0, theta2)
@@ -29,6 +31,17 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     a = np.where(small, 1 - theta2 / 6, np.sin(theta) / theta)
     b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(theta)) / safe2)
     K = hat(w)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def _so3_exp_one(w: np.ndarray) -> np.ndarray:
+    theta2 = float(w @ w)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta2 < 1e-8:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        theta = math.sqrt(theta2)
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
     return np.eye(3) + a * K + b * (K @ K)
 
 
