@@ -34,7 +34,8 @@ import numpy as np
 from .common import REPO, SHARED_DATA, StereoClip, discover_stereo_clips, format_table, segment_step
 
 LENGTHS = [10.0, 20.0, 30.0, 40.0, 50.0]  # the extracts are 28-84 m long (benchmarks.odometry's segments)
-SUMMARY = re.compile(r"frame pairs in [\d.]+ s \(([\d.]+) frames/s\)")
+SUMMARY = re.compile(r"frame pairs in [\d.]+ s \(([\d.]+) frames/s\)")  # egomotion run and the OpenCV peer
+TRACK = re.compile(r"([\d.]+) ms a track call")  # ORB-SLAM3's summary line
 SAMPLE = REPO / "egomotion" / "sample" / "kitti"
 
 
@@ -52,7 +53,7 @@ class Method:
 
 OURS = Method("ours", [sys.executable, "-m", "egomotion", "run", "--quiet"])
 PEER = Method("opencv-peer", [sys.executable, "-m", "egomotion.baselines.opencv_vo", "--quiet"])
-ORBSLAM3 = Method("orbslam3", [sys.executable, "-m", "egomotion.baselines.orbslam3"])
+ORBSLAM3 = Method("orbslam3", [sys.executable, "-m", "egomotion.baselines.orbslam3", "--no-pace"])  # as fast as it tracks
 
 
 @dataclass
@@ -84,8 +85,8 @@ def timed_process(argv: list[str], out: Path) -> Run:
     wall, cpu = time.perf_counter() - start, _children_cpu_s() - cpu_before
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed ({done.returncode}): {done.stderr.strip()[-800:]}")
-    match = SUMMARY.search(done.stderr)
-    rate = float(match.group(1)) if match else None
+    match, track = SUMMARY.search(done.stderr), TRACK.search(done.stderr)
+    rate = float(match.group(1)) if match else 1e3 / float(track.group(1)) if track and float(track.group(1)) else None
     poses_file = out / "poses.txt"
     poses = None
     if poses_file.is_file():
