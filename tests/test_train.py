@@ -129,8 +129,9 @@ def test_sampler_is_reproducible_and_splits_ranks():
 
 @pytest.mark.slow
 def test_overfitting_real_frames_lowers_photometric_loss(tmp_path, shared_data):
-    """Three real KITTI 06 frames (four stereo-pair samples): >= 30 % lower photometric loss within 2 minutes
-    on the CPU (one thread), measured on all four samples without augmentation."""
+    """Three real KITTI 06 frames (four stereo-pair samples): >= 30 % lower photometric loss within 600 steps
+    (a step budget, not a time one: a loaded machine takes longer for the same steps), measured on all four samples
+    without augmentation."""
     root = few_frames_root(tmp_path, shared_data, range(20, 23))
     trainer = Trainer(tiny_config(root, tmp_path / "out", size=(224, 64), steps=100_000, lr=1e-3, augment=False,
                                   refinement=False))
@@ -146,7 +147,7 @@ def test_overfitting_real_frames_lowers_photometric_loss(tmp_path, shared_data):
     before = photometric()
     started, after, steps = time.perf_counter(), before, 0
     loader = iter(trainer.loader())
-    while time.perf_counter() - started < 110:
+    while steps < 600:
         scalars, _ = trainer.train_step(next(loader))
         assert scalars["skipped"] == 0.0
         steps += 1
