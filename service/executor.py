@@ -73,6 +73,10 @@ class JobExecutor:
         if self._thread is not None:
             self._thread.join(timeout)
         self._pool.shutdown(wait=True, cancel_futures=True)
+        if self.settings.executor == "local":
+            from .job_process import close_standbys
+
+            close_standbys()
         if self.settings.executor == "ray" and self._started.is_set():
             from .ray_executor import disconnect
 
@@ -117,7 +121,7 @@ class JobExecutor:
         else:
             from .job_process import warm_up
 
-            warm_up()  # the first job starts as fast as the others
+            warm_up(self.settings)  # the first job starts as fast as the others
         self._started.set()
         return True
 

@@ -5,27 +5,29 @@ API process sees the pipe close, reports it, and carries on. The process also bo
 ``job_timeout_s`` it is killed. Processes are forked from a forkserver that has imported the pipeline once
 (``multiprocessing`` "forkserver": a clean, single-threaded parent, unlike the API process), so a job starts in
 milliseconds. Progress comes back over a pipe; a cancel goes in as an event the job checks at every frame.
+
+A fresh process is still cold (its first frame runs slower: thread pools, allocator, caches), so the next job's
+process is started ahead, when a slot goes idle: a *standby* that warms itself up on the bundled sample
+(``service.job_preload.warm_process``), then waits for its job. Each job still gets a process of its own, used
+once; a job that finds no standby ready starts a fresh one, as before.
 """
 from __future__ import annotations
 
 import logging
 import multiprocessing
 import signal
+import threading
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from egomotion.settings.service import ServiceSettings
 
 log = logging.getLogger(__name__)
 
-# imported once in the forkserver, so that no job pays for them (the front ends and matplotlib, which the
-# pipeline imports only to write the plots, are the slow ones: ~1 s a job on 2 cores otherwise)
-_PRELOAD = ["service.runner", "service.executor", "service.frames", "egomotion.pipeline",
-            "egomotion.estimator_options", "egomotion.estimator", "egomotion.frontends",
-            "egomotion.evaluation.odometry", "egomotion.evaluation.plots", "matplotlib.figure",
-            "matplotlib.backends.backend_agg"]
+# the forkserver imports and warms up what every job uses, once (see service.job_preload)
+_PRELOAD = ["service.job_preload"]
 _context: Any = None
 
 # (frames done, frames total, the frame's latency in seconds; None for an adaptation's seconds of training)
@@ -59,12 +61,28 @@ def context():
     return _context
 
 
-def warm_up() -> None:
-    """Start the forkserver now (in the dispatcher, before the first job) rather than in the first job's time."""
+def warm_up(settings: ServiceSettings) -> None:
+    """Start the forkserver now (in the dispatcher, before the first job) rather than in the first job's time,
+    and one standby job process per executor slot (``concurrency``) for the first jobs."""
     from multiprocessing import forkserver
 
     context()
     forkserver.ensure_running()
+    _standbys.open()
+    for _ in range(settings.concurrency):
+        _standbys.put(_JobProcess.start(warm=settings), settings.concurrency)
+
+
+def standby_pids() -> list[int]:
+    """The process ids of the job processes waiting for a job, oldest (the next to get one) first."""
+    with _standbys.lock:
+        return [job_process.process.pid for job_process in _standbys.waiting]
+
+
+def close_standbys() -> None:
+    """End the job processes waiting for a job (the executor is stopping)."""
+    for job_process in _standbys.close():
+        job_process.discard()
 
 
 @dataclass
@@ -78,21 +96,98 @@ class JobCall:
     settings: ServiceSettings
 
 
+@dataclass
+class _JobProcess:
+    """A job process and its pipes: ``calls`` takes its one :class:`JobCall`, ``results`` brings progress and
+    the outcome back."""
+
+    process: Any
+    calls: Any
+    results: Any
+    cancel: Any
+
+    @classmethod
+    def start(cls, warm: ServiceSettings | None) -> "_JobProcess":
+        """Start a job process; a standby, given the server's settings as ``warm``, warms itself up (for a job
+        with default options) before it reads its call."""
+        ctx = context()
+        results, results_end = ctx.Pipe(duplex=False)
+        calls_end, calls = ctx.Pipe(duplex=False)
+        cancel = ctx.Event()
+        process = ctx.Process(target=_child, args=(results_end, calls_end, cancel, warm),
+                              name="egomotion-job-standby" if warm is not None else "egomotion-job", daemon=True)
+        process.start()
+        results_end.close()  # only the child writes: its end closing is how a crash is seen
+        calls_end.close()
+        return cls(process, calls, results, cancel)
+
+    def discard(self) -> None:
+        """End a process that has no job (closing its call pipe ends it; killed if it is still warming up)."""
+        self.calls.close()
+        self.results.close()
+        self.process.join(1)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(5)
+
+
+@dataclass
+class _Standbys:
+    """Job processes started ahead, oldest first (thread-safe: every executor slot takes from here)."""
+
+    waiting: list[_JobProcess] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    closed: bool = False  # the executor stopped: no more standbys
+
+    def take(self) -> _JobProcess | None:
+        with self.lock:
+            while self.waiting:
+                job_process = self.waiting.pop(0)
+                if job_process.process.is_alive():
+                    return job_process
+                job_process.discard()  # died while waiting (killed by hand, out of memory): not for a job
+        return None
+
+    def put(self, job_process: _JobProcess, max_waiting: int) -> None:
+        with self.lock:
+            if not self.closed and len(self.waiting) < max_waiting:
+                self.waiting.append(job_process)
+                return
+        job_process.discard()
+
+    def wanted(self, max_waiting: int) -> bool:
+        with self.lock:
+            return not self.closed and len(self.waiting) < max_waiting
+
+    def open(self) -> None:
+        with self.lock:
+            self.closed = False
+
+    def close(self) -> list[_JobProcess]:
+        """Take no more standbys; returns those waiting."""
+        with self.lock:
+            waiting, self.waiting, self.closed = self.waiting, [], True
+        return waiting
+
+
+_standbys = _Standbys()
+
+
 def run_in_process(call: JobCall, progress: ProgressFn, should_cancel: Callable[[], bool],
                    on_start: Callable[[int], None] | None = None) -> dict:
-    """Run one attempt in a new process; returns its ``results`` record.
+    """Run one attempt in a process of its own (a standby if one is waiting); returns its ``results`` record.
 
     Raises ``egomotion.pipeline.Cancelled``, :class:`JobAttemptError` (the job's own failure),
     :class:`JobProcessDied` or :class:`JobTimedOut`."""
     from egomotion.pipeline import Cancelled
 
-    ctx = context()
-    receiver, sender = ctx.Pipe(duplex=False)
-    cancel = ctx.Event()
-    process = ctx.Process(target=_child, args=(sender, cancel, call), name=f"egomotion-job-{call.job_id[:8]}",
-                          daemon=True)
-    process.start()
-    sender.close()  # only the child writes: its end closing is how a crash is seen
+    job_process = _standbys.take() or _JobProcess.start(warm=None)
+    process, receiver, cancel = job_process.process, job_process.results, job_process.cancel
+    try:
+        job_process.calls.send(call)
+    except OSError:  # it died between the check and the call: its results pipe says so below
+        pass
+    job_process.calls.close()
     if on_start is not None:
         on_start(process.pid)
     timeout = call.settings.job_timeout_s
@@ -126,12 +221,25 @@ def run_in_process(call: JobCall, progress: ProgressFn, should_cancel: Callable[
         if process.is_alive():
             process.kill()
             process.join(5)
+        # the next job's process warms up now, while this slot is idle, not during this job
+        if _standbys.wanted(call.settings.concurrency):
+            _standbys.put(_JobProcess.start(warm=call.settings), call.settings.concurrency)
 
 
-def _child(sender, cancel, call: JobCall) -> None:
-    """In the job's process: run the attempt, sending progress and then one outcome."""
+def _child(sender, calls, cancel, warm: ServiceSettings | None) -> None:
+    """In the job's process: warm up if asked, wait for the attempt's call, run it, sending progress and then
+    one outcome."""
     # The API process decides when a job stops (cancel, shutdown): a terminal's Ctrl-C is not for this process.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if warm is not None:
+        from .job_preload import warm_process
+
+        warm_process(warm)
+    try:
+        call: JobCall = calls.recv()
+    except (EOFError, OSError):  # no job came: the executor stopped or the API process is gone
+        return
+    calls.close()
     from egomotion.logs import configure_logging, log_context
     from egomotion.pipeline import Cancelled
 
