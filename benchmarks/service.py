@@ -1,12 +1,15 @@
 """The batch service against the offline pipeline, on the bundled KITTI 06 sample.
 
-    python -m benchmarks.service [--frames 20] [--repeats 3] [--concurrent 4] [--concurrency 2]
+    python -m benchmarks.service [--frames 20] [--repeats 3] [--concurrent 4] [--concurrency 2] [--job-only]
 
 * one job through the API (``python -m service`` on loopback, SQLite, the SDK: submit, SSE wait) versus
   ``run_sequence`` with the same Estimator in this process, interleaved; the ratio is the service's cost
   (HTTP, database, per-frame mask/depth files, process hop). Path jobs and uploads (zip + safe extraction).
 * the job itself (its ``run_s``: its process, the estimation, every frame's mask and depth saved, the files)
-  against ``egomotion run --processes 1`` in this process on the same clip (issue 17: within 10 %).
+  against ``egomotion run --processes 1`` on the same clip (issue 17: within 10 %), alternated, each run
+  after a pause so that neither meets the other's leftovers (the next job's process warming up); the ratio
+  is the median of the per-round ratios. ``egomotion run`` runs twice a round: in this process, its imports
+  and first frames already paid (the strict baseline), and as the command a user types (a new process).
 * N jobs submitted at once to a server running ``--concurrency`` jobs in parallel: makespan and throughput.
 
 Times are wall-clock seconds; on a shared machine they are noisy (the load average is printed first):
@@ -15,6 +18,8 @@ compare medians.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import socket
 import statistics
@@ -31,6 +36,7 @@ from benchmarks.common import REPO, format_table, machine_description
 
 SAMPLE = REPO / "egomotion" / "sample"
 KEY = "benchmark-key"
+SETTLE_S = 1.5  # pause before each timed run of the job row: the previous run's leftovers finish first
 
 
 def _free_port() -> int:
@@ -85,14 +91,49 @@ def _offline(frames: int, out: Path) -> float:
     return time.perf_counter() - started
 
 
+def _cli_args(frames: int, out: Path) -> list[str]:
+    return ["run", "--data", str(SAMPLE / "kitti"), "--sequence", "06", "--max-frames", str(frames),
+            "--processes", "1", "--out", str(out), "--quiet"]
+
+
 def _cli_run(frames: int, out: Path) -> float:
     """``egomotion run --processes 1`` on the clip, in this process (imports already paid), in seconds."""
     from egomotion.cli import main as egomotion_main
 
     started = time.perf_counter()
-    assert egomotion_main(["run", "--data", str(SAMPLE / "kitti"), "--sequence", "06", "--max-frames", str(frames),
-                           "--processes", "1", "--out", str(out), "--quiet"]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert egomotion_main(_cli_args(frames, out)) == 0
     return time.perf_counter() - started
+
+
+def _cli_command(frames: int, out: Path) -> float:
+    """``egomotion run --processes 1`` on the clip as a new process (its start-up and imports included)."""
+    started = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import sys; from egomotion.cli import main; sys.exit(main())",
+                    *_cli_args(frames, out)], cwd=REPO, check=True,
+                   stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                       [str(REPO), os.environ.get("PYTHONPATH", "")])})
+    return time.perf_counter() - started
+
+
+def _job_row(client, frames: int, repeats: int, tmp: Path) -> str:
+    """The issue-17 row: a service job's ``run_s`` against ``egomotion run --processes 1``, frames saved."""
+    names = ("egomotion run --processes 1", "egomotion run (new process)", "service job run_s")
+    runs: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(repeats):  # alternated: load drifts hit every variant alike
+        time.sleep(SETTLE_S)
+        runs[names[0]].append(_cli_run(frames, tmp / f"cli{r}"))
+        time.sleep(SETTLE_S)
+        runs[names[1]].append(_cli_command(frames, tmp / f"cmd{r}"))
+        time.sleep(SETTLE_S)
+        _job_run_s.clear()
+        _api(client, frames, upload=False)
+        runs[names[2]].append(_job_run_s[0])
+    base = runs[names[0]]
+    pairs = frames - 1
+    return format_table(["same clip, frames saved", "median s", "min s", "frames/s", "x egomotion run (median)"],
+                        [[name, statistics.median(v), min(v), pairs / statistics.median(v),
+                          statistics.median([a / b for a, b in zip(v, base)])] for name, v in runs.items()])
 
 
 _job_run_s: list[float] = []  # the server's own run_s of each path job timed by _api
@@ -116,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--concurrent", type=int, default=4, help="jobs submitted at once")
     parser.add_argument("--concurrency", type=int, default=2, help="jobs the server runs in parallel")
+    parser.add_argument("--job-only", action="store_true", help="only the job row (issue 17: a job against "
+                                                                  "egomotion run)")
     args = parser.parse_args(argv)
 
     from clients.http import EgomotionClient
@@ -128,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
             with EgomotionClient(server.url, api_key=KEY, timeout=600) as client:
                 _api(client, 3, upload=False)  # warm up the server's imports and caches
                 _offline(3, Path(tmp) / "warm")
+                _cli_run(3, Path(tmp) / "warm-cli")
+                if args.job_only:
+                    print(_job_row(client, args.frames, args.repeats, Path(tmp)))
+                    return 0
                 times: dict[str, list[float]] = {"offline": [], "api (path)": [], "api (upload)": []}
                 for r in range(args.repeats):  # interleaved: load drifts hit every variant alike
                     times["offline"].append(_offline(args.frames, Path(tmp) / f"offline{r}"))
@@ -139,16 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                          statistics.median(v) / base] for name, v in times.items()]
                 print(format_table(["one job", "median s", "min s", "frames/s", "x offline"], rows))
 
-                _job_run_s.clear()
-                runs: dict[str, list[float]] = {"egomotion run --processes 1": [], "service job run_s": []}
-                for r in range(args.repeats):  # interleaved, as above
-                    runs["egomotion run --processes 1"].append(_cli_run(args.frames, Path(tmp) / f"cli{r}"))
-                    _api(client, args.frames, upload=False)
-                runs["service job run_s"] = list(_job_run_s)
-                cli = statistics.median(runs["egomotion run --processes 1"])
-                print(format_table(["same clip, frames saved", "median s", "min s", "frames/s", "x egomotion run"],
-                                   [[name, statistics.median(v), min(v), pairs / statistics.median(v),
-                                     statistics.median(v) / cli] for name, v in runs.items()]))
+                print(_job_row(client, args.frames, args.repeats, Path(tmp)))
 
                 started = time.perf_counter()
                 with ThreadPoolExecutor(args.concurrent) as pool:
