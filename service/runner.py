@@ -116,13 +116,9 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
 
     if settings.models_dir is None:
         raise ValueError("this server has no models folder (EGOMOTION_MODELS_DIR): an adaptation has nowhere to go")
-    # the trainer reads the frames itself: check up front that none of them leads out of the job's root (a link
-    # swapped between this check and the read is not caught here, unlike the estimation jobs' per-read check)
-    sequence = open_job_sequence(settings, job_id, data_path, sequence_name, None)
-    root = input_root(settings, job_id, data_path).resolve()
-    outside = [p for p in (*sequence.left_paths, *sequence.right_paths) if not Path(p).resolve().is_relative_to(root)]
-    if outside:
-        raise ValueError(f"{len(outside)} frame file(s) of sequence {sequence_name} lead outside the data root")
+    # opened as every job is (a bad sequence fails here, before any training); the trainer then reads each file
+    # itself, confined to the same root and bounded alike at the moment it opens it
+    open_job_sequence(settings, job_id, data_path, sequence_name, None)
     paths = job_paths(settings, job_id)
     shutil.rmtree(paths.output, ignore_errors=True)  # a restarted attempt starts clean
     total = max(1, round(options.adapt_minutes * 60))
@@ -138,7 +134,8 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
         return cancelled["asked"]
 
     result = adapt(data_path, sequence_name, paths.output, options.adapt_minutes,
-                   init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop)
+                   init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop,
+                   confine_to=input_root(settings, job_id, data_path), max_pixels=settings.max_frame_pixels)
     if cancelled["asked"]:
         raise Cancelled(f"job {job_id} cancelled during adaptation")
     name = adapted_model_name(options, job_id)

@@ -2,12 +2,15 @@
 later job names; a learned job without a checkpoint uses the model shipped in the package."""
 from __future__ import annotations
 
+import shutil
+
+import httpx
 import pytest
 import torch
 
 from egomotion.models import NetworkConfig, Networks, load_checkpoint, save_checkpoint
 from egomotion.models.default_model import DEFAULT_MODEL_PATH
-from service_harness import ServiceProcess, wait_job
+from service_harness import SAMPLE_DATA_ROOT, ServiceProcess, wait_for, wait_job
 
 TINY_MODEL = "tiny.ckpt"
 
@@ -50,6 +53,33 @@ def test_adaptation_job_writes_a_model_that_later_jobs_use(server) -> None:
         assert job["state"] == "succeeded", job.get("error")
         motion = client.get(f"/v1/jobs/{job['id']}/motion").json()
         assert len(motion) == 3
+
+
+def test_an_adaptation_refuses_a_frame_linked_out_of_the_root_after_it_started(server, tmp_path) -> None:
+    """Item 8 for adaptation jobs: the trainer's own reads are confined, at the moment each file is opened."""
+    data = tmp_path / "data"
+    shutil.copytree(SAMPLE_DATA_ROOT / "kitti", data / "kitti")
+    outside = tmp_path / "outside.png"
+    frame = data / "kitti" / "sequences" / "06" / "image_1" / "000050.png"  # read last: the pairs run in order
+    shutil.copyfile(frame, outside)  # a valid image: only the confinement can refuse it
+    env = {"EGOMOTION_MODELS_DIR": str(server.models), "EGOMOTION_DATA_ROOT": str(data)}
+    with ServiceProcess(tmp_path / "service", env=env) as service, service.client() as client:
+        response = _submit(client, {"task": "adapt", "checkpoint": TINY_MODEL, "adapt_minutes": 0.1,
+                                    "model_name": "never-written.ckpt"})
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        # counting seconds of training (6), not frames (50): the job's own open of the sequence is done, and
+        # the trainer's reads are still to come
+        wait_for(lambda: client.get(f"/v1/jobs/{job_id}").json()["frames_total"] == 6, 120, interval=0.05,
+                 what="the adaptation to start training")
+        frame.unlink()
+        frame.symlink_to(outside)
+        job = wait_job(client, job_id, timeout=300)
+        assert job["state"] == "failed", job
+        assert "links outside the data root" in job["error"], job["error"]
+        assert "<data root>/kitti/sequences/06/image_1/000050.png" in job["error"] and str(tmp_path) not in job["error"]
+        assert not (server.models / "never-written.ckpt").exists()
+        assert httpx.get(f"{service.url}/readyz").status_code == 200  # the service carries on
 
 
 def test_adaptation_needs_a_models_folder(tmp_path) -> None:

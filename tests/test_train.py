@@ -269,3 +269,41 @@ def test_bf16_autocast_where_the_cpu_computes_it(tmp_path, shared_data):
     assert seen == [torch.bfloat16]  # the network ran under autocast
     assert extras["flow"].dtype == torch.float32 and torch.isfinite(loss)  # the losses in float32
     assert all(p.dtype == torch.float32 for p in forced.flow_model.parameters())
+
+
+def _sample_copy(root: Path, sample_root: Path, frames: int) -> Path:
+    """``root/sequences/06``: the sample's first ``frames`` stereo frames and its calibration, copied."""
+    seq = root / "sequences" / "06"
+    for cam in ("image_0", "image_1"):
+        (seq / cam).mkdir(parents=True)
+        for i in range(frames):
+            shutil.copyfile(sample_root / "sequences" / "06" / cam / f"{i:06d}.png", seq / cam / f"{i:06d}.png")
+    shutil.copyfile(sample_root / "sequences" / "06" / "calib.txt", seq / "calib.txt")
+    return seq
+
+
+def test_confined_sources_check_every_frame_when_it_is_read(tmp_path, sample_root):
+    """The service's adaptation jobs: a frame linked out of the root after the sources were listed is refused by
+    the data loader and by the teacher when they open it, the file named (issue 17, item 8)."""
+    from egomotion.data.kitti import OutsideRootError
+    from egomotion.train.teacher import compute_teacher_labels
+
+    root = tmp_path / "root"
+    seq = _sample_copy(root, sample_root, 3)
+    sources = find_sources([root], ["06"], confine_to=root)
+    pairs = build_pairs(sources)
+    dataset = StereoPairDataset(sources, pairs, (112, 32), channels=1)
+    assert dataset[0]["left0"].shape == (1, 32, 112)  # inside the root: read as before
+    outside = tmp_path / "outside.png"
+    frame = seq / "image_0" / "000002.png"
+    shutil.move(frame, outside)
+    frame.symlink_to(outside)  # a valid image, but not the root's
+    late = next(k for k, p in enumerate(pairs) if 2 in (p.i0, p.i1))
+    with pytest.raises(OutsideRootError, match=r"image_0/000002\.png links outside the data root"):
+        dataset[late]
+    with pytest.raises(OutsideRootError, match=r"image_0/000002\.png links outside the data root"):
+        compute_teacher_labels(sources, pairs, (112, 32))
+    unconfined = find_sources([root], ["06"])  # `egomotion train` on one's own data: links are followed
+    assert StereoPairDataset(unconfined, build_pairs(unconfined), (112, 32), channels=1)[late]["left0"].numel() > 0
+    with pytest.raises(DatasetError, match="links outside the data root"):  # and listing it afterwards refuses it
+        find_sources([root], ["06"], confine_to=root)

@@ -67,11 +67,14 @@ def mean_photometric(trainer, indices: list[int]) -> float:
 
 def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init: str | Path | None = None,
           teacher_weight: float = 0.1, threads: int | None = None, seed: int = 0, progress: bool = False,
-          should_stop: Callable[[float], bool] | None = None) -> AdaptResult:
+          should_stop: Callable[[float], bool] | None = None, confine_to: str | Path | None = None,
+          max_pixels: int | None = None) -> AdaptResult:
     """Fine-tune ``init`` (default: the shipped model) on ``sequence`` under ``data`` for ``minutes``; see the
     module docstring. ``should_stop(seconds_trained)``, asked after every step, ends the training early when True
-    (the model so far is still written). Raises ``DatasetError`` for a missing sequence, ``CheckpointError`` for a
-    bad ``init``."""
+    (the model so far is still written). ``confine_to``, ``max_pixels``: every file of the sequence is checked
+    to lie inside that folder, and every frame's declared size, as it is opened (the service's adaptation jobs:
+    ``OutsideRootError`` / ``FrameTooLargeError`` naming the file). Raises ``DatasetError`` for a missing
+    sequence, ``CheckpointError`` for a bad ``init``."""
     from ..models.default_model import default_checkpoint
     from .trainer import Trainer
 
@@ -87,6 +90,7 @@ def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init
         steps=10 ** 9, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(), init=str(init),
         teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0, seed=seed, threads=threads,
         tensorboard=False, progress=progress, checkpoint_every=10 ** 9,
+        confine_to=None if confine_to is None else str(confine_to), max_pixels=max_pixels,
     )
     started = time.perf_counter()
     trainer = Trainer(config)

@@ -62,6 +62,8 @@ class TrainConfig(DictConfig):
     checkpoint_every: int = 500
     resume: bool = False
     init: str | None = None  # start from these weights (not their optimizer state)
+    confine_to: str | None = None  # every frame read must lie inside this folder (the service's adaptation jobs)
+    max_pixels: int | None = None  # frames declaring more pixels are refused (the service's max_frame_pixels)
     tensorboard: bool = True
     progress: bool = True
     ransac_hypotheses: int = 100

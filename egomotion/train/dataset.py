@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from ..images import read_image, to_gray
+from ..images import to_gray
 from .sources import StereoSource
 
 RESIZE_MODES = {"area": cv2.INTER_AREA, "bilinear": cv2.INTER_LINEAR}
@@ -87,12 +87,12 @@ class StereoPairDataset(Dataset):
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _image(self, path) -> np.ndarray:
+    def _image(self, source: StereoSource, path) -> np.ndarray:
         key = str(path)
         image = self._cache.get(key)
         if image is not None:
             return image
-        image = read_image(path)
+        image = source.read(path)
         if self.channels == 1:
             image = to_gray(image)
         width, height = self.size
@@ -113,7 +113,7 @@ class StereoPairDataset(Dataset):
         source = self.sources[pair.source]
 
         def tensor(path) -> torch.Tensor:
-            return torch.from_numpy(self._image(path)).float().div_(255.0)
+            return torch.from_numpy(self._image(source, path)).float().div_(255.0)
 
         item = {
             "left0": tensor(source.left[pair.i0]), "right0": tensor(source.right[pair.i0]),

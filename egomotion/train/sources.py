@@ -5,7 +5,9 @@
 * raw: ``ROOT/DATE/DATE_drive_NNNN_sync/image_02/data/*.png`` (+ ``image_03``; ``image_00/01`` grey) with
   ``ROOT/DATE/calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, or ``P_rect_00``/``P_rect_01``).
 
-A source is a list of frames (left path, right path, frame number) and its camera at native size.
+A source is a list of frames (left path, right path, frame number) and its camera at native size. Every frame is
+read through :meth:`StereoSource.read`: with ``confine_to`` (the service's adaptation jobs) each file is checked to
+lie inside that folder as it is opened, as :func:`egomotion.data.kitti.confined` does for the estimation.
 """
 from __future__ import annotations
 
@@ -13,8 +15,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..camera import Camera
-from ..data.kitti import DatasetError, open_kitti_sequence
+from ..data.kitti import DatasetError, confined, open_kitti_sequence
 
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _RAW_CAMERAS = {"color": ("image_02", "image_03", "P_rect_02", "P_rect_03"),
@@ -33,9 +37,19 @@ class StereoSource:
     frames: list[int]  # frame numbers (file indices), aligned with left/right
     camera: Camera  # at the images' native size
     stereo: bool = True  # False: a left-only sequence for the flow network (``right`` repeats ``left``)
+    confine_to: Path | None = None  # resolved folder every frame must lie in when it is read (None: no check)
+    max_pixels: int | None = None  # frames declaring more pixels are refused before decoding (None: no bound)
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def read(self, path: Path) -> np.ndarray:
+        """Decode one of this source's frames (``egomotion.images.read_image``), checked against ``confine_to``
+        at the moment it is opened (``OutsideRootError`` naming the file), so a link swapped in after the source
+        was listed is refused too."""
+        from ..images import read_image
+
+        return read_image(confined(path, self.confine_to), self.max_pixels)
 
 
 def detect_layout(root: Path) -> str:
@@ -47,7 +61,8 @@ def detect_layout(root: Path) -> str:
     raise DatasetError(f"{root}: neither a KITTI odometry root (sequences/) nor a KITTI raw root (YYYY_MM_DD/)")
 
 
-def _odometry_sources(root: Path, sequences: list[str] | None, cameras: str) -> list[StereoSource]:
+def _odometry_sources(root: Path, sequences: list[str] | None, cameras: str, confine_to: Path | None = None,
+                      max_pixels: int | None = None) -> list[StereoSource]:
     available = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
     wanted = available if sequences is None else [s for s in sequences if s in available]
     sources = []
@@ -58,9 +73,11 @@ def _odometry_sources(root: Path, sequences: list[str] | None, cameras: str) -> 
             if sequences is not None:
                 raise DatasetError(f"{seq_dir}: no right images (image_1 or image_3); stereo training needs both")
             continue  # a monocular extract when scanning everything: not usable, skip it
-        seq = open_kitti_sequence(root, name, cameras, ground_truth=False)  # no labels in training, ever
+        seq = open_kitti_sequence(root, name, cameras, ground_truth=False,  # no labels in training, ever
+                                  confine_to=confine_to, max_pixels=max_pixels)
         sources.append(StereoSource(name, "odometry", list(seq.left_paths), list(seq.right_paths),
-                                    list(seq.frame_indices), seq.camera))
+                                    list(seq.frame_indices), seq.camera, confine_to=seq.confine_to,
+                                    max_pixels=max_pixels))
     return sources
 
 
@@ -126,9 +143,13 @@ def find_flow_sources(roots: list[str | Path], sequences: list[str]) -> list[Ste
     return sources
 
 
-def find_sources(roots: list[str | Path], sequences: list[str] | None = None,
-                 cameras: str = "auto") -> list[StereoSource]:
+def find_sources(roots: list[str | Path], sequences: list[str] | None = None, cameras: str = "auto",
+                 confine_to: str | Path | None = None, max_pixels: int | None = None) -> list[StereoSource]:
     """All stereo sequences under ``roots`` (each odometry or raw), optionally only the named ones.
+
+    ``confine_to``: every file read, now and later (:meth:`StereoSource.read`), must lie inside this folder
+    (odometry layout only: the service's layout; a raw root is refused with it). ``max_pixels``: the frames'
+    size bound, as for :func:`egomotion.data.kitti.open_kitti_sequence`.
 
     Raises ``DatasetError`` when a named sequence is found under no root or nothing usable is found.
     """
@@ -138,7 +159,12 @@ def find_sources(roots: list[str | Path], sequences: list[str] | None = None,
         if not root.is_dir():
             raise DatasetError(f"data root not found: {root}")
         layout = detect_layout(root)
-        found = (_odometry_sources if layout == "odometry" else _raw_sources)(root, sequences, cameras)
+        if layout == "odometry":
+            found = _odometry_sources(root, sequences, cameras, confine_to, max_pixels)
+        elif confine_to is not None or max_pixels is not None:
+            raise DatasetError(f"{root}: a KITTI raw root cannot be read confined (only the odometry layout)")
+        else:
+            found = _raw_sources(root, sequences, cameras)
         sources.extend(found)
     if sequences is not None:
         missing = sorted(set(sequences) - {s.name for s in sources})

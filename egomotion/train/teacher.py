@@ -18,7 +18,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..images import read_image
 from .dataset import Pair
 from .sources import StereoSource
 
@@ -64,18 +63,20 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
     labels = TeacherLabels([], [], [], [])
     images: dict[str, np.ndarray] = {}
 
-    def image(path) -> np.ndarray:
+    def image(source: StereoSource, path) -> np.ndarray:
         key = str(path)
         if key not in images:
-            images[key] = read_image(path)
+            images[key] = source.read(path)
         return images[key]
 
     for pair in pairs:
         source = sources[pair.source]
         if not source.stereo:
-            _add_flow_only(labels, estimator.frontend, image(source.left[pair.i0]), image(source.left[pair.i1]), size)
+            _add_flow_only(labels, estimator.frontend, image(source, source.left[pair.i0]),
+                           image(source, source.left[pair.i1]), size)
             continue
-        left0, right0, left1 = image(source.left[pair.i0]), image(source.right[pair.i0]), image(source.left[pair.i1])
+        left0, right0 = image(source, source.left[pair.i0]), image(source, source.right[pair.i0])
+        left1 = image(source, source.left[pair.i1])
         motion = estimator.step(left0, right0, left1, source.camera)
         prior = motion.pose if motion.ok else None
         out = estimator.measure(left0, right0, left1, source.camera, prior=prior).output

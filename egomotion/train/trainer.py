@@ -23,7 +23,6 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from ..images import read_image
 from ..losses.unsupervised import StereoPairs, base_loss
 from ..models.checkpoint import load_checkpoint, save_checkpoint
 from ..models.networks import NetworkConfig, Networks, check_size
@@ -72,7 +71,7 @@ def choose_device(name: str, local_rank: int = 0) -> torch.device:
 
 
 def _is_grey(source: StereoSource) -> bool:
-    return read_image(source.left[0]).ndim == 2
+    return source.read(source.left[0]).ndim == 2
 
 
 def cpu_computes_bf16() -> bool:
@@ -110,7 +109,7 @@ class Trainer:
         self.out = Path(cfg.out)
 
         # Data.
-        self.sources = find_sources(cfg.data, cfg.sequences, cfg.cameras)
+        self.sources = find_sources(cfg.data, cfg.sequences, cfg.cameras, cfg.confine_to, cfg.max_pixels)
         if cfg.flow_sequences:
             if not cfg.teacher:
                 raise ValueError("flow_sequences (left-only) need the teacher: the paper's losses need stereo pairs")
