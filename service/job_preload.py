@@ -9,7 +9,6 @@ warm (its thread pools, its allocator's free memory, the front end's first calls
 from __future__ import annotations
 
 import importlib
-import io
 import logging
 from typing import TYPE_CHECKING
 
@@ -26,29 +25,18 @@ MODULES = (
     "egomotion.logs", "egomotion.pipeline", "egomotion.parallel", "egomotion.estimator_options",
     "egomotion.estimator", "egomotion.frontends", "egomotion.frontends.classical", "egomotion.data.kitti",
     "egomotion.protocol.codecs", "egomotion.evaluation.odometry", "egomotion.evaluation.plots",
-    "numpy.random", "threadpoolctl", "matplotlib.figure", "matplotlib.backends.backend_agg", "PIL.Image",
+    "numpy.random", "threadpoolctl", "PIL.Image",
 )
 
 
 def preload() -> None:
-    """Import :data:`MODULES` and do the first-use set-up of the plotting stack (PIL's format plugins, the
-    fonts and text metrics matplotlib loads for a job's first figure)."""
+    """Import :data:`MODULES` and register PIL's format plugins (a job's first PNG write would otherwise do it).
+    The trajectory plot is OpenCV drawing: it has no first-use set-up to do here."""
     for name in MODULES:
         importlib.import_module(name)
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
     from PIL import Image
 
-    Image.init()  # registers every plugin; a job's first PNG write would otherwise do it
-    figure = Figure(figsize=(2, 2), dpi=50)
-    FigureCanvasAgg(figure)
-    axes = figure.add_subplot(1, 1, 1)
-    axes.plot([0.0, 1.0], [0.0, 1.0], "o-", label="warm-up")
-    axes.set_xlabel("x (m)")
-    axes.set_title("warm-up")
-    axes.legend(loc="best", fontsize=8)
-    figure.tight_layout()
-    figure.savefig(io.BytesIO(), format="png")
+    Image.init()
 
 
 def warm_process(settings: "ServiceSettings") -> None:
