@@ -260,15 +260,23 @@ def write_results(
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         files["metrics.json"] = str(out / "metrics.json")
     if plots:
-        plot_trajectory(out / "trajectory.png", poses, gt, title=f"sequence {sequence.sequence}")
-        files["trajectory.png"] = str(out / "trajectory.png")
-        for k in overlay_positions(len(motions), overlays):
-            if sequence.frame_indices[k] in sequence.unreadable:
-                continue  # a skipped frame: no image to draw on
+        def overlay(k: int) -> tuple[str, Path]:
             name = f"inliers_{sequence.frame_indices[k]:06d}.png"
             save_inlier_overlay(out / name, sequence.frame(k).left, motions[k].inlier_mask,
                                 valid=motions[k].judged_mask())
-            files[name] = str(out / name)
+            return name, out / name
+
+        drawn = [k for k in overlay_positions(len(motions), overlays)
+                 if sequence.frame_indices[k] not in sequence.unreadable]  # a skipped frame: no image to draw on
+        # the overlays on threads beside the trajectory (decoding and PNG writes release the GIL): at native size
+        # they were most of the run's serial tail
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            pending = [pool.submit(overlay, k) for k in drawn]
+            plot_trajectory(out / "trajectory.png", poses, gt, title=f"sequence {sequence.sequence}")
+            files["trajectory.png"] = str(out / "trajectory.png")
+            for future in pending:
+                name, path = future.result()
+                files[name] = str(path)
     return SequenceResult(list(motions), poses, metrics, files, wall_s)
 
 
