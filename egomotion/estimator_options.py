@@ -83,7 +83,8 @@ class EstimatorFields(StageThreads):
                                                         "exact refinement, no motion prior)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
                                                          "(classical front end; false: every pair on its own)")
-    hypotheses: int = Field(default=100, ge=1, description="RANSAC hypotheses")
+    # bounded: the hypotheses are drawn and solved in one batch, so a huge count is a memory bomb, not more accuracy
+    hypotheses: int = Field(default=100, ge=1, le=10_000, description="RANSAC hypotheses (at most 10000)")
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
     seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")

@@ -31,6 +31,7 @@ def checkpoint(tmp_path_factory):
     ("size", "12x12", "too small"),
     ("size", "wide", "WIDTHxHEIGHT"),
     ("hypotheses", 0, "greater than or equal to 1"),
+    ("hypotheses", 10**9, "less than or equal to 10000"),  # one batch of draws: a memory bomb, refused
     ("threshold", 0.0, "greater than 0"),
     ("device", "gpu", "cuda:N"),
     ("device", "cuda:x", "cuda:N"),

@@ -17,7 +17,9 @@ import pytest
 from service_harness import FAST, USER_KEY, ServiceProcess, sample_entries, wait_for, wait_job, zip_bytes
 
 MAX_PIXELS = 500_000  # the sample's 1226x370 (453,620 pixels) passes
-LONG = {"size": "native", "hypotheses": 300}  # the whole sample at full size: several seconds, even on a fast machine
+# the whole sample at full size with 50x the hypotheses: well past 4 s even on a fast machine (a native frame with the
+# default 100 takes ~0.1 s of CPU now, so 300 no longer made the job long)
+LONG = {"size": "native", "hypotheses": 5000}
 
 
 def _png(width: int, height: int) -> bytes:

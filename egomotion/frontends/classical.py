@@ -349,7 +349,7 @@ class ClassicalFrontend:
         size = self.flow_size(camera.width, camera.height)
         if size != camera.size:  # sampled at the flow's size (nearest: no blending across holes), in its pixels
             disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * np.float32(size[0] / camera.width)
-            valid = cv2.resize(valid.view(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
+            valid = cv2.resize(valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
             camera = camera.scaled(*size)
         height, width = disparity.shape
         box = max(3, (width // 40) | 1)
