@@ -1,7 +1,7 @@
 """Speed as a user meets it: whole processes of ours and the peers, timed in alternation, with their accuracy.
 
     python -m benchmarks.speed [--repeats 3] [--sizes 448x128,native] [--clips 00,02,06] [--data DIR]
-                               [--skip-startup] [--json OUT]
+                               [--skip-startup] [--no-orbslam3] [--json OUT]
 
 Each row runs ``egomotion run --quiet`` (ours, default settings) and the OpenCV KLT + PnP peer
 (``python -m egomotion.baselines.opencv_vo``, the same outputs) as separate processes, A B A B ... ``--repeats``
