@@ -27,7 +27,7 @@ if CHROMIUM is None:
 SCREENSHOTS = os.environ.get("EGOMOTION_SCREENSHOTS")
 DESKTOP, PHONE = {"width": 1280, "height": 800}, {"width": 390, "height": 844}
 TIMEOUT_MS = 60_000
-SLOW = {"size": "native", "hypotheses": 20000}  # seconds a frame: still running when the test cancels it
+SLOW = {"size": "native", "hypotheses": 10000}  # the most allowed, at native: still running when the test cancels it
 
 
 @pytest.fixture(scope="module")
