@@ -72,11 +72,11 @@ class ClassicalConfig:
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
     pass stops ``fb_reduced_level`` pyramid levels coarser than the forward one instead: a quarter of its cost,
-    and pooled native t_rel the same (docs/benchmarks.md, "Native speed").
+    and pooled native t_rel the same (docs/benchmarks.md, "Speed as a user meets it").
 
     ``disparity_max_width``: SGBM runs on the images halved until they are at most this wide (None: at full
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
-    stage; halved, it costs a fifth for 1.5 % pooled native t_rel (docs/benchmarks.md, "Native speed").
+    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Speed as a user meets it").
 
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
@@ -263,7 +263,7 @@ class ClassicalFrontend:
 
         Wider than ``dis_finest_width``, the images are halved first and everything (the warp, both passes, the
         check) runs at that size, the flow brought back at the end: DIS's finest level is that size anyway, and
-        the full-size warps and checks cost a third of the flow's time at native size for nothing."""
+        the full-size warps and checks cost ~19 ms of a native frame's CPU for nothing."""
         height, width = left_t.shape
         small = self.flow_size(width, height)
         # the bound never drops below 0.25 px: DIS's own precision at small sizes
