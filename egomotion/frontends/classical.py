@@ -33,6 +33,19 @@ DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DI
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
 
+def halvings(width: int, max_width: int | None) -> int:
+    """How many times an image this wide is halved to be at most ``max_width`` wide (0 for None)."""
+    scale = 0
+    while max_width is not None and width / 2 ** scale > max_width:
+        scale += 1
+    return scale
+
+
+def halved_size(width: int, height: int, scale: int) -> tuple[int, int]:
+    """(width, height) of an image halved ``scale`` times (rounded)."""
+    return (width, height) if scale == 0 else (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
+
+
 def inside_border(height: int, width: int, margin: int) -> np.ndarray:
     """True at least ``margin`` pixels away from every image side (all False if nothing is)."""
     inside = np.zeros((height, width), dtype=bool)
@@ -180,15 +193,11 @@ class ClassicalFrontend:
 
     def dis_finest_scale(self, width: int) -> int:
         """DIS's finest pyramid level at this width: 0 (full resolution) unless wider than ``dis_finest_width``."""
-        scale = 0
-        while width / 2 ** scale > self.config.dis_finest_width:
-            scale += 1
-        return scale
+        return halvings(width, self.config.dis_finest_width)
 
     def flow_size(self, width: int, height: int) -> tuple[int, int]:
         """(width, height) DIS works at: the image's, or halved :meth:`dis_finest_scale` times."""
-        scale = self.dis_finest_scale(width)
-        return (width, height) if scale == 0 else (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
+        return halved_size(width, height, self.dis_finest_scale(width))
 
     def _flow_engine(self, direction: str, reduced: bool) -> cv2.DISOpticalFlow:
         """The DIS engine, one per direction so forward and backward may run at once; ``reduced``: the images
@@ -213,10 +222,7 @@ class ClassicalFrontend:
     # -- the stages ------------------------------------------------------------------------------
     def disparity_scale(self, width: int) -> int:
         """How many times SGBM's images are halved at this width: 0 unless wider than ``disparity_max_width``."""
-        scale = 0
-        while self.config.disparity_max_width is not None and width / 2 ** scale > self.config.disparity_max_width:
-            scale += 1
-        return scale
+        return halvings(width, self.config.disparity_max_width)
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Left disparity (float32 px, 0 where invalid) and its validity mask, from grey uint8 images: SGBM at
@@ -226,7 +232,7 @@ class ClassicalFrontend:
         if scale == 0:
             return self._sgbm(left, right)
         height, width = left.shape
-        small = (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
+        small = halved_size(width, height, scale)
         disparity, valid = self._sgbm(cv2.resize(left, small, interpolation=cv2.INTER_AREA),
                                       cv2.resize(right, small, interpolation=cv2.INTER_AREA))
         weight = valid.astype(np.float32)
