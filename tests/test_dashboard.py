@@ -14,10 +14,8 @@ from service_harness import ADMIN_KEY, FAST, OTHER_KEY, USER_KEY, ServiceProcess
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("dashboard"), env={"EGOMOTION_SESSION_TTL_S": "600"})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("dashboard"), env={"EGOMOTION_SESSION_TTL_S": "600"}) as service:
+        yield service
 
 
 @pytest.fixture(scope="module")

@@ -32,10 +32,8 @@ SLOW = {"size": "native", "hypotheses": 10000}  # the most allowed, at native: s
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("dashboard-browser"))
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("dashboard-browser")) as service:
+        yield service
 
 
 @pytest.fixture(scope="module")

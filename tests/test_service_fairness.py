@@ -17,10 +17,8 @@ SHORT = {**FAST, "max_frames": 3}
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("service"), env={"EGOMOTION_MAX_ACTIVE_PER_USER": "4"})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"), env={"EGOMOTION_MAX_ACTIVE_PER_USER": "4"}) as service:
+        yield service
 
 
 def _submit(client, options: dict):

@@ -27,12 +27,10 @@ def _raw(server: ServiceProcess, head: str, body: bytes = b"", wait_s: float = 1
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    service = ServiceProcess(tmp_path_factory.mktemp("service"), env={
-        "EGOMOTION_API_KEYS": f"{USER_KEY},{OTHER_KEY},alice:{ALICE_OLD},alice:{ALICE_NEW}",
-        "EGOMOTION_REQUEST_READ_TIMEOUT_S": "1"})
-    service.start()
-    yield service
-    service.stop()
+    with ServiceProcess(tmp_path_factory.mktemp("service"), env={
+            "EGOMOTION_API_KEYS": f"{USER_KEY},{OTHER_KEY},alice:{ALICE_OLD},alice:{ALICE_NEW}",
+            "EGOMOTION_REQUEST_READ_TIMEOUT_S": "1"}) as service:
+        yield service
 
 
 def test_a_huge_declared_body_is_refused_at_once(server) -> None:
