@@ -73,6 +73,15 @@ def stage_means(timings: Iterable[dict[str, float]]) -> dict[str, float]:
     return {key: float(np.mean(values)) for key, values in sums.items()}
 
 
+def cpu_seconds(children_only: bool = False) -> float:
+    """CPU seconds (user + system, all threads) this process and its ended child processes have used, or the
+    children alone: what a benchmark's work cost on the cores, waiting for one excluded."""
+    import resource
+
+    who = (resource.RUSAGE_CHILDREN,) if children_only else (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+    return sum(usage.ru_utime + usage.ru_stime for usage in map(resource.getrusage, who))
+
+
 def machine_description() -> str:
     """A one-line description of where the figures were measured, with the thread settings in force now
     (building an Estimator sets them: call this after building one)."""

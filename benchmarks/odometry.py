@@ -25,7 +25,7 @@ import numpy as np
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 from egomotion.parallel import default_processes
 
-from .common import (SHARED_DATA, StereoClip, discover_stereo_clips, format_table, machine_description,
+from .common import (SHARED_DATA, StereoClip, cpu_seconds, discover_stereo_clips, format_table, machine_description,
                      segment_step, stage_means)
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
@@ -65,10 +65,10 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
     sequence = sequence.window(0, len(sequence), frame_step)
     estimator = build(method, size, blas_threads, motion_prior)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
-        cpu_before = _process_cpu_s()
+        cpu_before = cpu_seconds()
         result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False,
                               processes=processes)
-        cpu_s = _process_cpu_s() - cpu_before  # all threads and processes: what the stages cost on the cores
+        cpu_s = cpu_seconds() - cpu_before  # all threads and processes: what the stages cost on the cores
     metrics, odometry = result.metrics or {}, None
     if sequence.gt_poses is not None:  # segments start every 10 frames of the drive (every 10/K pairs)
         gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
@@ -141,14 +141,6 @@ def reference_table(results: list[dict], data_root: Path) -> str:
     if not rows:
         return ""
     return "\n\n" + format_table(["clip", "size", "orbslam3 t_rel %", "evo ORB-SLAM2 t_rel %", "ratio"], rows)
-
-
-def _process_cpu_s() -> float:
-    """CPU seconds this process and its ended child processes have used, user + system, all threads."""
-    import resource
-
-    return sum(usage.ru_utime + usage.ru_stime
-               for usage in (resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def _stage_text(stages: dict[str, float]) -> str:

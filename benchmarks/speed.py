@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import re
-import resource
 import statistics
 import subprocess
 import sys
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import REPO, SHARED_DATA, StereoClip, discover_stereo_clips, format_table, segment_step
+from .common import REPO, SHARED_DATA, StereoClip, cpu_seconds, discover_stereo_clips, format_table, segment_step
 
 LENGTHS = [10.0, 20.0, 30.0, 40.0, 50.0]  # the extracts are 28-84 m long (benchmarks.odometry's segments)
 SUMMARY = re.compile(r"frame pairs in [\d.]+ s \(([\d.]+) frames/s\)")  # egomotion run and the OpenCV peer
@@ -73,16 +72,11 @@ class Row:
     runs: dict[str, list[Run]] = field(default_factory=dict)
 
 
-def _children_cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
-
-
 def timed_process(argv: list[str], out: Path) -> Run:
     """Run ``argv`` to the end; its wall and CPU time, its printed rate and the poses it wrote."""
-    cpu_before, start = _children_cpu_s(), time.perf_counter()
+    cpu_before, start = cpu_seconds(children_only=True), time.perf_counter()
     done = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=1800)
-    wall, cpu = time.perf_counter() - start, _children_cpu_s() - cpu_before
+    wall, cpu = time.perf_counter() - start, cpu_seconds(children_only=True) - cpu_before
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed ({done.returncode}): {done.stderr.strip()[-800:]}")
     match, track = SUMMARY.search(done.stderr), TRACK.search(done.stderr)
