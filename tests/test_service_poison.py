@@ -42,9 +42,9 @@ def _job_pid(server: ServiceProcess, job_id: str, attempt: int) -> int:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
+    # No job time limit here: a kill test that reached its job late (a loaded machine) must not find it timed out.
     with ServiceProcess(tmp_path_factory.mktemp("service"),
-                        env={"EGOMOTION_MAX_FRAME_PIXELS": str(MAX_PIXELS), "EGOMOTION_MAX_ATTEMPTS": "2",
-                             "EGOMOTION_JOB_TIMEOUT_S": "4"}) as service:
+                        env={"EGOMOTION_MAX_FRAME_PIXELS": str(MAX_PIXELS), "EGOMOTION_MAX_ATTEMPTS": "2"}) as service:
         yield service
 
 
@@ -84,11 +84,14 @@ def test_a_killed_job_process_is_retried_then_failed_and_the_api_carries_on(serv
     assert wait_job(client, short.json()["id"])["state"] == "succeeded"
 
 
-def test_a_job_past_its_time_limit_is_stopped(server, client) -> None:
-    job = wait_job(client, client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": LONG})
-                   .json()["id"])
-    assert job["state"] == "failed" and "job_timeout_s 4 s" in job["error"], job
-    assert 0 < job["frames_done"] < job["frames_total"]
+def test_a_job_past_its_time_limit_is_stopped(tmp_path) -> None:
+    with ServiceProcess(tmp_path / "state", env={"EGOMOTION_JOB_TIMEOUT_S": "4"}) as service:
+        with service.client(USER_KEY) as client:
+            job_id = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": LONG}).json()["id"]
+            job = wait_job(client, job_id)
+            assert job["state"] == "failed" and "job_timeout_s 4 s" in job["error"], job
+            assert 0 < job["frames_done"] < job["frames_total"]
+            assert service.proc.poll() is None and httpx.get(f"{service.url}/readyz").status_code == 200
 
 
 def test_a_job_that_keeps_killing_the_server_is_not_queued_forever(tmp_path) -> None:
