@@ -5,15 +5,17 @@ Default deny. Every vehicle ``v`` (certificate CN ``v``) may only
   subscribe to its own results ``.../v/motion`` and ``.../v/errors``, and follow the worker tokens;
 and receive only those results, the worker tokens and the subscriptions to its frames (so that it sees that a
 worker serves it). Workers (their CNs) may subscribe to every vehicle's frames, publish results, declare worker
-tokens, follow the vehicle tokens and answer status queries. Nobody else gets anything, the admin space (``@/**``)
-included: it is not in any rule.
+tokens, follow the vehicle tokens and answer status queries. The other routers of a deployment of several (their
+CNs) carry everything under the protocol's prefix both ways: each router enforces the rules of its own clients, and
+what reaches it from a linked router was admitted by that router's. Nobody else gets anything, the admin space
+(``@/**``) included: it is not in any rule.
 """
 from __future__ import annotations
 
+from itertools import combinations
 from typing import Iterable
 
 from ..protocol import keys
-
 
 
 def _rule(rule_id: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
@@ -38,6 +40,18 @@ def worker_rules() -> list[dict]:
         _rule("workers-status-in", "ingress", ["declare_queryable", "reply", "query"], [keys.ALL_WORKER_STATUS]),
         _rule("workers-status-out", "egress", ["declare_queryable", "query", "reply"], [keys.ALL_WORKER_STATUS]),
     ]
+
+
+# every message kind of zenoh's ACL: a router link forwards all of them
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                 "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def router_rules() -> list[dict]:
+    """What a linked router may send and receive: anything on the protocol's keys (not the admin space)."""
+    protocol = [f"{keys.PREFIX}/**"]
+    return [_rule("routers-in", "ingress", _ALL_MESSAGES, protocol),
+            _rule("routers-out", "egress", _ALL_MESSAGES, protocol)]
 
 
 def _vehicle_rules(name: str, chunk: str) -> list[dict]:
@@ -74,17 +88,25 @@ def embedded_acl(protocols: Iterable[str] = ("tcp",)) -> dict:
             "policies": [{"id": "clients", "rules": [r["id"] for r in rules], "subjects": ["clients"]}]}
 
 
-def fleet_acl(vehicles: Iterable[str], workers: Iterable[str]) -> dict:
-    """The ``access_control`` section: ``workers`` and ``vehicles`` are certificate common names (vehicle CN =
-    vehicle id); a worker's id is free (workers are trusted alike)."""
-    vehicles, workers = sorted(set(vehicles)), sorted(set(workers))
+def fleet_acl(vehicles: Iterable[str], workers: Iterable[str], routers: Iterable[str] = ()) -> dict:
+    """The ``access_control`` section: ``workers``, ``vehicles`` and the linked ``routers`` (the deployment's other
+    routers; none for a single router) are certificate common names (vehicle CN = vehicle id); a worker's id is
+    free (workers are trusted alike)."""
+    vehicles, workers, routers = sorted(set(vehicles)), sorted(set(workers)), sorted(set(routers))
     if not workers:
         raise ValueError("a fleet needs at least one worker certificate name")
-    if set(vehicles) & set(workers):
-        raise ValueError(f"names both a vehicle and a worker: {sorted(set(vehicles) & set(workers))}")
+    groups = {"vehicle": set(vehicles), "worker": set(workers), "router": set(routers)}
+    for (a, names_a), (b, names_b) in combinations(groups.items(), 2):
+        if names_a & names_b:
+            raise ValueError(f"names both a {a} and a {b}: {sorted(names_a & names_b)}")
     rules = worker_rules()
     subjects = [{"id": "workers", "cert_common_names": workers}]
     policies = [{"id": "workers", "rules": [r["id"] for r in rules], "subjects": ["workers"]}]
+    if routers:
+        linked = router_rules()
+        rules += linked
+        subjects.append({"id": "routers", "cert_common_names": routers})
+        policies.append({"id": "routers", "rules": [r["id"] for r in linked], "subjects": ["routers"]})
     for vehicle in vehicles:
         own = vehicle_rules(vehicle)
         rules += own

@@ -31,22 +31,29 @@ def _link(tls: dict) -> dict:
             "rx": {"buffer_size": defaults.zenoh_rx_buffer_size, "max_message_size": defaults.zenoh_max_message_size}}
 
 
-def router_config(tls: TlsFiles, acl: dict, listen: list[str] | None = None, rest_port: str | None = None) -> dict:
+def router_config(tls: TlsFiles, acl: dict, listen: list[str] | None = None, rest_port: str | None = None,
+                  peers: list[str] | None = None) -> dict:
     """A zenohd / ``egomotion router --zenoh-config`` configuration: TLS-only listeners, mTLS, the ACL.
 
     ``rest_port`` (e.g. ``"127.0.0.1:8000"``) adds zenohd's REST plugin for a container health check; keep it on
-    loopback: it is plain HTTP, not behind the TLS listener and its client certificates.
+    loopback: it is plain HTTP, not behind the TLS listener and its client certificates. ``peers``: the ``tls/``
+    endpoints of other routers of the deployment this one connects to, showing its own certificate and checking
+    theirs (name and CA), as clients do.
     """
-    listen = listen or ["tls/0.0.0.0:7447"]
-    if any(not endpoint.startswith("tls/") for endpoint in listen):
-        raise ValueError(f"a secure router listens on tls/ endpoints only, not {listen}")
+    listen, peers = listen or ["tls/0.0.0.0:7447"], peers or []
+    if any(not endpoint.startswith("tls/") for endpoint in [*listen, *peers]):
+        raise ValueError(f"a secure router listens on and connects to tls/ endpoints only, not {[*listen, *peers]}")
+    link_tls = {"root_ca_certificate": tls.ca, "listen_certificate": tls.certificate,
+                "listen_private_key": tls.private_key, "enable_mtls": True}
+    if peers:
+        link_tls.update(connect_certificate=tls.certificate, connect_private_key=tls.private_key,
+                        verify_name_on_connect=True)
     config = {
         "mode": "router",
         "listen": {"endpoints": listen},
-        "connect": {"endpoints": []},
+        "connect": {"endpoints": peers},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"link": _link({"root_ca_certificate": tls.ca, "listen_certificate": tls.certificate,
-                                     "listen_private_key": tls.private_key, "enable_mtls": True})},
+        "transport": {"link": _link(link_tls)},
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
         "access_control": acl,
     }

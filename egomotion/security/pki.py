@@ -1,7 +1,8 @@
 """A certificate authority and certificates for the streaming plane, made with the ``openssl`` command.
 
-For tests and a first deployment: one CA, the router's certificate (its host names and addresses as subject
-alternative names: clients check the name they connect to), and one client certificate per worker and vehicle
+For tests and a first deployment: one CA, a certificate per router (CN = its name, its host names and addresses
+as subject alternative names: clients and the other routers check the name they connect to; valid both to serve
+and to connect, since linked routers connect to each other), and one client certificate per worker and vehicle
 name (CN = the name the ACL knows it by). Keys are EC P-256, written with mode 600. Run again with more names to
 add vehicles: an existing CA and existing certificates are kept. A production CA belongs in your own PKI; the
 configs only need the PEM paths.
@@ -13,12 +14,12 @@ import os
 import shutil
 import subprocess
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Mapping
 
 from ..protocol import keys
 from .configs import TlsFiles
 
-ROUTER = "router"
+ROUTER = "router"  # the one router's name (and files) when a deployment has one
 
 
 class PkiError(RuntimeError):
@@ -59,15 +60,23 @@ def files(folder: Path, name: str) -> TlsFiles:
                     private_key=str(folder / f"{name}-key.pem"))
 
 
-def make_pki(folder: Path, router_hosts: Iterable[str], clients: Iterable[str], days: int = 825) -> dict[str, TlsFiles]:
-    """Make (or complete) the CA, the router certificate for ``router_hosts`` and a certificate per client name.
+def make_pki(folder: Path, routers: Mapping[str, Iterable[str]], clients: Iterable[str],
+             days: int = 825) -> dict[str, TlsFiles]:
+    """Make (or complete) the CA, a certificate per router (``routers``: name -> the host names and addresses it is
+    reached by) and a certificate per client name.
 
-    Returns the files by name (``"router"`` and each client)."""
-    clients = list(clients)
-    for name in clients:
+    Returns the files by name (each router and each client)."""
+    clients, routers = list(clients), {name: list(hosts) for name, hosts in routers.items()}
+    for name in [*routers, *clients]:
         keys.check_id(name, "certificate name")
-        if name in (ROUTER, "ca"):
-            raise ValueError(f"{name!r} is the name of the router's or the CA's own files: choose another")
+    for name in clients:
+        if name in routers or name in (ROUTER, "ca"):
+            raise ValueError(f"{name!r} is the name of a router's or the CA's own files: choose another")
+    if "ca" in routers:
+        raise ValueError("'ca' is the name of the CA's own files: choose another router name")
+    for name, hosts in routers.items():
+        if not hosts:
+            raise ValueError(f"router {name!r} needs at least one host name or address for its certificate")
     folder.mkdir(parents=True, exist_ok=True)
     if not (folder / "ca.pem").is_file():
         _key(folder, "ca")
@@ -75,8 +84,7 @@ def make_pki(folder: Path, router_hosts: Iterable[str], clients: Iterable[str], 
                  "-subj", "/CN=egomotion streaming CA", "-addext", "basicConstraints=critical,CA:TRUE",
                  "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=folder)
     out: dict[str, TlsFiles] = {}
-    router_hosts = list(router_hosts)
-    for name, usage, hosts in [(ROUTER, "serverAuth,clientAuth", router_hosts),
+    for name, usage, hosts in [*((r, "serverAuth,clientAuth", h) for r, h in routers.items()),
                                *((c, "clientAuth", [c]) for c in clients)]:
         if not (folder / f"{name}.pem").is_file():
             _key(folder, name)
