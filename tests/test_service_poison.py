@@ -36,8 +36,11 @@ def _upload(client, entries: dict[str, bytes], options: dict | None = None):
 def _job_pid(server: ServiceProcess, job_id: str, attempt: int) -> int:
     """The process running ``attempt`` of the job, as the service logs it."""
     pattern = re.compile(rf"job {job_id} attempt {attempt} runs in process (\d+)")
-    return int(wait_for(lambda: (m := pattern.search(server.log_tail(10**7))) and m.group(1), 120,
-                        what=f"attempt {attempt} of job {job_id} to start").strip())
+    try:
+        return int(wait_for(lambda: (m := pattern.search(server.log_tail(10**7))) and m.group(1), 120,
+                            what=f"attempt {attempt} of job {job_id} to start").strip())
+    except AssertionError as exc:  # say what the service did instead
+        raise AssertionError(f"{exc}; the service's log ends:\n{server.log_tail(3000)}") from None
 
 
 @pytest.fixture(scope="module")
