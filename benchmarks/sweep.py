@@ -22,7 +22,8 @@ import numpy as np
 
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
-from .common import SHARED_DATA, discover_stereo_clips, format_table, guided_motions, machine_description, segment_step
+from .common import (SHARED_DATA, cpu_seconds, discover_stereo_clips, format_table, guided_motions, machine_description,
+                     segment_step)
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
@@ -72,13 +73,16 @@ def build_estimator(size: str, overrides: dict[tuple[str, str], object]):
 
 
 def run_clip(estimator, sequence, frames) -> tuple[np.ndarray, dict[str, float]]:
-    """Poses (first = identity) and the median time per stage over the clip."""
+    """Poses (first = identity) and the median time per stage over the clip, with ``cpu`` the CPU ms a pair (all
+    threads: what the machine's load does to wall time does not enter it)."""
     from egomotion.poses import accumulate
 
+    cpu_before = cpu_seconds()
     motions = guided_motions(estimator, frames, sequence.camera, [frame.index for frame in frames])
+    cpu_ms = (cpu_seconds() - cpu_before) * 1e3 / max(len(motions), 1)
     stages = sorted({k for m in motions for k in m.timings_ms})
     medians = {k: float(np.median([m.timings_ms[k] for m in motions if k in m.timings_ms])) for k in stages}
-    return accumulate([m.pose for m in motions]), medians
+    return accumulate([m.pose for m in motions]), {**medians, "cpu": cpu_ms}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,10 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         stage_ms = {k: float(np.mean([s.get(k, 0.0) for s in stage_rows])) for k in stage_rows[0]}
         rows.append([label, *(per_clip[c.name].t_rel_percent for c, *_ in loaded), pooled.t_rel_percent,
                      pooled.r_rel_deg_per_100m, stage_ms.get("flow"), stage_ms.get("ransac"),
-                     stage_ms.get("exact"), stage_ms.get("total")])
+                     stage_ms.get("exact"), stage_ms.get("total"), stage_ms.get("cpu")])
         print(f"  {label}: pooled t_rel {pooled.t_rel_percent:.3f} %", file=sys.stderr, flush=True)
     header = ["setting", *(f"{c.sequence} t_rel %" for c, *_ in loaded), "pooled t_rel %", "pooled r_rel",
-              "flow ms", "ransac ms", "exact ms", "total ms"]
+              "flow ms", "ransac ms", "exact ms", "total ms", "CPU ms a pair"]
     print(f"sweep at {args.size}, pairs {args.frame_step} frame(s) apart, on {machine_description()}; segments "
           f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
     print(format_table(header, rows))

@@ -8,6 +8,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 
 from .camera import Camera
@@ -297,10 +298,16 @@ class Estimator:
 
         Stateless: safe to run on another thread than :meth:`measure`."""
         started = time.perf_counter()
-        out, cam, timings = measurement.output, measurement.camera, dict(measurement.timings_ms)
+        out, timings = measurement.output, dict(measurement.timings_ms)
+        cam = map_camera(measurement.camera, out)  # the front end's maps may be at a working size below it
 
         def total() -> float:  # the time this step cost, both halves, whichever threads ran them
             return measurement.measure_ms + (time.perf_counter() - started) * 1e3
+
+        def finished(motion: Motion) -> Motion:  # its maps at the processing size, whatever size they were made at
+            motion = to_processing_size(motion, measurement.camera)
+            motion.timings_ms["total"] = total()
+            return motion
 
         depth = cam.depth_from_disparity(out.disparity)
         shape = out.disparity.shape
@@ -322,9 +329,8 @@ class Estimator:
         result = ransac_motion_field(flow, disparity, cam, valid=valid, config=ransac_config)
         timings["ransac"] = (time.perf_counter() - t0) * 1e3
         if not result.ok:
-            timings["total"] = total()
-            return Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings, **ident,
-                                      valid_mask=valid)
+            return finished(Motion.no_estimate(result.reason or "RANSAC found no estimate", shape, depth, timings,
+                                               **ident, valid_mask=valid))
 
         rotation = so3_exp(result.w)
         translation = result.v
@@ -345,9 +351,32 @@ class Estimator:
         pose[:3, :3], pose[:3, 3] = rotation, translation
         mask_np = mask.astype(bool, copy=False)
         n_valid = max(int(valid.sum()), 1)
-        timings["total"] = total()
-        return Motion(
+        return finished(Motion(
             status="ok", pose=pose, v=result.v, w=result.w,
             inlier_mask=mask_np, depth=depth, inlier_ratio=float(mask_np.sum()) / n_valid,
             timings_ms=timings, valid_mask=valid, **ident,
-        )
+        ))
+
+
+def map_camera(camera: Camera, output: FrontendOutput) -> Camera:
+    """The camera of the front end's maps: ``camera`` (the processing size), or scaled to the smaller size the
+    front end made its maps at (``ClassicalConfig.maps_at_working_size``)."""
+    height, width = output.disparity.shape
+    return camera if (width, height) == camera.size else camera.scaled(width, height)
+
+
+def to_processing_size(motion: Motion, camera: Camera) -> Motion:
+    """``motion`` with its maps brought to ``camera``'s size where they were made smaller (nearest neighbour: a
+    depth is never blended with an invalid 0, a mask stays a mask); the inlier ratio stays the working size's."""
+    maps = [m for m in (motion.inlier_mask, motion.depth, motion.valid_mask) if m is not None]
+    if not maps or (maps[0].shape[1], maps[0].shape[0]) == camera.size:
+        return motion
+
+    def up(image: np.ndarray | None) -> np.ndarray | None:
+        if image is None:
+            return None
+        if image.dtype == bool:
+            return cv2.resize(image.view(np.uint8), camera.size, interpolation=cv2.INTER_NEAREST).view(bool)
+        return cv2.resize(image, camera.size, interpolation=cv2.INTER_NEAREST)
+
+    return replace(motion, inlier_mask=up(motion.inlier_mask), depth=up(motion.depth), valid_mask=up(motion.valid_mask))

@@ -110,7 +110,12 @@ def test_kitti_frame_at_both_sizes(sample_root, frontend, size, max_median_epe):
     images = [img if size is None else resize(img, *size) for img in (a.left, a.right, b.left)]
     out = frontend.predict(*images, camera)
     valid = out.valid_mask()
-    assert out.disparity.shape == (camera.height, camera.width)
+    # native: the maps come at the front end's working size (maps_at_working_size), in its pixels
+    width, height = frontend.map_size(*camera.size)
+    assert out.disparity.shape == out.flow.shape[:2] == (height, width)
+    assert (width < camera.width) == (size is None)
+    max_median_epe *= width / camera.width
+    camera = camera.scaled(width, height)
     assert {"disparity", "flow"} <= set(out.timings_ms)
     assert valid.mean() > 0.18  # measured 0.26 at 448x128 (the 5 % border takes a quarter of the image)
     # Ground-truth motion: ~1.2 m forward. The rigid flow it implies from our disparity agrees with DIS.
@@ -184,6 +189,31 @@ def test_native_size_keeps_the_preset_backward_pass_and_the_whole_image(sample_r
         theirs = preset.predict(left, right, nxt, camera, motion_prior=guide)
         np.testing.assert_array_equal(ours.flow, theirs.flow)
         np.testing.assert_array_equal(ours.flow_valid, theirs.flow_valid)
+
+def test_native_maps_at_the_working_size_give_the_full_size_motion(sample_root):
+    """At native size SGBM and DIS both work on halved images: the maps stay at that size and the geometry runs
+    there, and the estimator's motion is that of full-size maps, with its maps at the processing size."""
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.estimator import Estimator, EstimatorConfig
+
+    sequence = open_kitti_sequence(sample_root, "06")
+    frames = [sequence.frame(i) for i in (30, 31)]
+    motions = {}
+    for working in (True, False):
+        estimator = Estimator(ClassicalFrontend(maps_at_working_size=working), EstimatorConfig(size=None))
+        motions[working] = estimator.step(frames[0].left, frames[0].right, frames[1].left, sequence.camera)
+    for motion in motions.values():
+        assert motion.ok
+        for name in ("inlier_mask", "depth", "valid_mask"):
+            assert getattr(motion, name).shape == (sequence.camera.height, sequence.camera.width), name
+    truth = np.linalg.inv(sequence.gt_poses[30]) @ sequence.gt_poses[31]
+    step = float(np.linalg.norm(truth[:3, 3]))
+    for motion in motions.values():  # each within 3 % of the true ~1.2 m step
+        assert np.linalg.norm(motion.pose[:3, 3] - truth[:3, 3]) < 0.03 * step
+    assert np.linalg.norm(motions[True].pose[:3, 3] - motions[False].pose[:3, 3]) < 0.01 * step
+    depth, inliers = motions[True].depth, motions[True].inlier_mask
+    assert inliers.mean() > 0.15 and (depth[inliers] > 0).all()  # the upsampled maps still agree with each other
+
 
 def test_bad_input_raises_a_clear_image_error(frontend):
     camera = dummy_camera(64, 48)

@@ -46,6 +46,19 @@ def halved_size(width: int, height: int, scale: int) -> tuple[int, int]:
     return (width, height) if scale == 0 else (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
 
 
+def resize_disparity(disparity: np.ndarray, valid: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A disparity map and its validity brought to ``size`` (width, height), in that size's pixels: bilinear over
+    the valid pixels only, valid where every pixel it interpolates from is."""
+    width = size[0]
+    weight = valid.astype(np.float32)
+    both = cv2.resize(cv2.merge((disparity * weight, weight)), size, interpolation=cv2.INTER_LINEAR)
+    resized_valid = both[..., 1] > 0.999
+    resized = both[..., 0]
+    resized *= np.float32(width / disparity.shape[1])
+    resized[~resized_valid] = 0.0
+    return np.ascontiguousarray(resized), resized_valid
+
+
 def inside_border(height: int, width: int, margin: int) -> np.ndarray:
     """True at least ``margin`` pixels away from every image side (all False if nothing is)."""
     inside = np.zeros((height, width), dtype=bool)
@@ -91,6 +104,13 @@ class ClassicalConfig:
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
     stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Speed as a user meets it").
 
+    ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
+    ``predict`` returns the flow and disparity at that working size instead of bringing them back to the
+    image's, and the geometry runs there (``Estimator``: its camera scaled, the depth and masks brought back to the
+    processing size at the end). The maps carry nothing more at full size (they were interpolated up), and the
+    geometry on a quarter of the pixels costs about half of a native pair (docs/benchmarks.md, "Native at the
+    working size"). False: full-size maps, the geometry at full size.
+
     ``border`` (px at the reference width, ~5 % of the width) drops the image margins: there DIS patches
     lose support, SGBM's left columns match against padding, and the rectification residual is largest
     (the KITTI stereo pairs here are up to 0.5 px out of vertical alignment at the image sides). Pooled over
@@ -108,6 +128,7 @@ class ClassicalConfig:
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
     disparity_max_width: int | None = 640
+    maps_at_working_size: bool = True
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
     fb_threshold: float = 1.0
@@ -150,6 +171,7 @@ class ClassicalConfig:
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
                 f"-c{self.pre_filter_cap}"
                 + (f"-w{self.disparity_max_width}" if self.disparity_max_width is not None else "")
+                + ("" if self.maps_at_working_size else "-fullmaps")
                 + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else ""))
@@ -199,6 +221,13 @@ class ClassicalFrontend:
         """(width, height) DIS works at: the image's, or halved :meth:`dis_finest_scale` times."""
         return halved_size(width, height, self.dis_finest_scale(width))
 
+    def map_size(self, width: int, height: int) -> tuple[int, int]:
+        """(width, height) of the maps :meth:`predict` returns for images this size: the image's, or with
+        ``maps_at_working_size`` the larger of DIS's and SGBM's working sizes when both are halved."""
+        if not self.config.maps_at_working_size:
+            return width, height
+        return halved_size(width, height, min(self.dis_finest_scale(width), self.disparity_scale(width)))
+
     def _flow_engine(self, direction: str, reduced: bool) -> cv2.DISOpticalFlow:
         """The DIS engine, one per direction so forward and backward may run at once; ``reduced``: the images
         were halved first (then the backward pass stops ``fb_reduced_level`` levels coarser instead of taking a
@@ -224,24 +253,20 @@ class ClassicalFrontend:
         """How many times SGBM's images are halved at this width: 0 unless wider than ``disparity_max_width``."""
         return halvings(width, self.config.disparity_max_width)
 
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Left disparity (float32 px, 0 where invalid) and its validity mask, from grey uint8 images: SGBM at
-        this size, or on the images halved :meth:`disparity_scale` times and brought back (valid where every
-        pixel it interpolates from is)."""
-        scale = self.disparity_scale(left.shape[1])
-        if scale == 0:
-            return self._sgbm(left, right)
+    def disparity(self, left: np.ndarray, right: np.ndarray,
+                  size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Left disparity (float32 px, 0 where invalid) and its validity mask, from grey uint8 images, at ``size``
+        (width, height; None: the images'): SGBM at this size, or on the images halved :meth:`disparity_scale`
+        times and brought to ``size`` (valid where every pixel it interpolates from is)."""
         height, width = left.shape
+        size = size or (width, height)
+        scale = self.disparity_scale(width)
+        if scale == 0 and size == (width, height):
+            return self._sgbm(left, right)
         small = halved_size(width, height, scale)
         disparity, valid = self._sgbm(cv2.resize(left, small, interpolation=cv2.INTER_AREA),
                                       cv2.resize(right, small, interpolation=cv2.INTER_AREA))
-        weight = valid.astype(np.float32)
-        both = cv2.resize(cv2.merge((disparity * weight, weight)), (width, height), interpolation=cv2.INTER_LINEAR)
-        valid = both[..., 1] > 0.999
-        disparity = both[..., 0]
-        disparity *= np.float32(width / small[0])
-        disparity[~valid] = 0.0
-        return np.ascontiguousarray(disparity), valid
+        return (disparity, valid) if small == size else resize_disparity(disparity, valid, size)
 
     def _sgbm(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         height, width = left.shape
@@ -257,8 +282,8 @@ class ClassicalFrontend:
         disparity[~valid] = 0.0
         return disparity, valid
 
-    def flow(self, left_t: np.ndarray, left_t1: np.ndarray,
-             prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def flow(self, left_t: np.ndarray, left_t1: np.ndarray, prior: np.ndarray | None = None,
+             size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """DIS flow t->t+1 (float32 HxWx2, px) and its validity mask: the flow stays inside the image and,
         unless ``fb_threshold`` is 0, the backward flow at the target brings it back within the threshold.
 
@@ -268,23 +293,28 @@ class ClassicalFrontend:
         only :meth:`flow_region` (outside it the flow is 0 and invalid).
 
         Wider than ``dis_finest_width``, the images are halved first and everything (the warp, both passes, the
-        check) runs at that size, the flow brought back at the end: DIS's finest level is that size anyway, and
-        the full-size warps and checks cost ~19 ms of a native frame's CPU for nothing."""
+        check) runs at that size, the flow brought to ``size`` (width, height; None: the images') at the end, in
+        its pixels: DIS's finest level is that size anyway, and full-size warps and checks cost ~19 ms of a native
+        frame's CPU for nothing."""
         height, width = left_t.shape
         small = self.flow_size(width, height)
+        out_size = size or (width, height)
         # the bound never drops below 0.25 px: DIS's own precision at small sizes
         threshold = max(self.config.fb_threshold * self._scale(width), 0.25) if self.config.fb_threshold > 0 else 0.0
         if small == (width, height):
-            return self._flow(left_t, left_t1, prior, threshold, reduced=False)
-        factor = np.array([width / small[0], height / small[1]], dtype=np.float32)
-        if prior is not None and prior.shape[:2] != (small[1], small[0]):
-            prior = cv2.resize(prior, small, interpolation=cv2.INTER_LINEAR) / factor
-        flow, valid = self._flow(cv2.resize(left_t, small, interpolation=cv2.INTER_AREA),
-                                 cv2.resize(left_t1, small, interpolation=cv2.INTER_AREA), prior,
-                                 threshold / float(factor[0]), reduced=True)
-        flow = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR)
-        flow *= factor
-        valid = cv2.resize(valid.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).view(bool)
+            flow, valid = self._flow(left_t, left_t1, prior, threshold, reduced=False)
+        else:
+            factor = np.array([width / small[0], height / small[1]], dtype=np.float32)
+            if prior is not None and prior.shape[:2] != (small[1], small[0]):
+                prior = cv2.resize(prior, small, interpolation=cv2.INTER_LINEAR) / factor
+            flow, valid = self._flow(cv2.resize(left_t, small, interpolation=cv2.INTER_AREA),
+                                     cv2.resize(left_t1, small, interpolation=cv2.INTER_AREA), prior,
+                                     threshold / float(factor[0]), reduced=True)
+        if out_size == small:  # at DIS's size: the image's, or the working size (maps_at_working_size)
+            return flow, valid
+        flow = cv2.resize(flow, out_size, interpolation=cv2.INTER_LINEAR)
+        flow *= np.array([out_size[0] / small[0], out_size[1] / small[1]], dtype=np.float32)
+        valid = cv2.resize(valid.view(np.uint8), out_size, interpolation=cv2.INTER_NEAREST).view(bool)
         return flow, valid
 
     def _flow(self, left_t: np.ndarray, left_t1: np.ndarray, prior: np.ndarray | None, threshold: float,
@@ -351,12 +381,13 @@ class ClassicalFrontend:
         ``prior``, at :meth:`flow_size` (where DIS uses it). Holes in the disparity take the mean of the valid
         disparity around them (a box of ~1/40 of the width), or none (infinitely far: rotation only) where there
         is none: the guess only has to bring DIS close, and it stays smooth across the holes instead of jumping
-        to infinity."""
+        to infinity. ``disparity`` and ``valid`` at the image's size (the camera's) or at :meth:`map_size`."""
         size = self.flow_size(camera.width, camera.height)
-        if size != camera.size:  # sampled at the flow's size (nearest: no blending across holes), in its pixels
-            disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * np.float32(size[0] / camera.width)
+        given = (disparity.shape[1], disparity.shape[0])  # the image's size or the map size
+        if given != size:  # sampled at the flow's size (nearest: no blending across holes), in its pixels
+            disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * np.float32(size[0] / given[0])
             valid = cv2.resize(valid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
-            camera = camera.scaled(*size)
+        camera = camera.scaled(*size)
         height, width = disparity.shape
         box = max(3, (width // 40) | 1)
         weight = valid.astype(np.float32)
@@ -371,8 +402,11 @@ class ClassicalFrontend:
         disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step), or None: the
         guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
-        return sparse_pnp_motion(prepared.grey_left, following, camera.depth_from_disparity(prepared.disparity),
-                                 prepared.valid, camera, GUIDE_PNP).pose
+        disparity, valid = prepared.disparity, prepared.valid
+        if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
+            disparity, valid = resize_disparity(disparity, valid, camera.size)
+        return sparse_pnp_motion(prepared.grey_left, following, camera.depth_from_disparity(disparity), valid, camera,
+                                 GUIDE_PNP).pose
 
     def _border_px(self, width: int) -> int:
         """``border`` in pixels at this width."""
@@ -398,7 +432,7 @@ class ClassicalFrontend:
         left image exists (the SGBM half of the work; ``Estimator.prepare`` calls it between frames)."""
         started = time.perf_counter()
         grey_left, grey_right = self._grey((left_t, right_t), ("left_t", "right_t"), camera)
-        disparity, valid = self.disparity(grey_left, grey_right)
+        disparity, valid = self.disparity(grey_left, grey_right, self.map_size(*camera.size))
         return PreparedDisparity(left_t, right_t, grey_left, disparity, valid, (time.perf_counter() - started) * 1e3)
 
     def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray,
@@ -423,18 +457,18 @@ class ClassicalFrontend:
         else:
             grey = [prepared.grey_left, None, *self._grey((prepared.grey_left, left_t1), ("left_t", "left_t1"), camera)[1:]]
         timings["frontend_prep"] = (time.perf_counter() - started) * 1e3
-        height, width = grey[0].shape
+        maps = self.map_size(*camera.size)  # the size of the flow and disparity it returns
 
         def timed_disparity() -> tuple[np.ndarray, np.ndarray]:
             t0 = time.perf_counter()
-            result = self.disparity(grey[0], grey[1])
+            result = self.disparity(grey[0], grey[1], maps)
             timings["disparity"] = (time.perf_counter() - t0) * 1e3
             return result
 
         def timed_flow(prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
             t0 = time.perf_counter()
-            flow, valid = self.flow(grey[0], grey[2], prior)
-            valid &= self.border_mask(height, width)
+            flow, valid = self.flow(grey[0], grey[2], prior, maps)
+            valid &= self.border_mask(*valid.shape)
             timings["flow"] = (time.perf_counter() - t0) * 1e3
             return flow, valid
 

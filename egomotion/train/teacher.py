@@ -58,7 +58,8 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
     from ..estimator import Estimator, EstimatorConfig
     from ..frontends.classical import ClassicalFrontend
 
-    estimator = Estimator(ClassicalFrontend(), EstimatorConfig(size=tuple(size)))
+    # labels at the training size itself, however wide (not at a front end's working size)
+    estimator = Estimator(ClassicalFrontend(maps_at_working_size=False), EstimatorConfig(size=tuple(size)))
     started = time.perf_counter()
     labels = TeacherLabels([], [], [], [])
     images: dict[str, np.ndarray] = {}
