@@ -83,6 +83,7 @@ def exact_study(size: str) -> None:
     """Exact refinement options on real KITTI clips with the classical front end (see the module doc)."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import segment_errors
+    from egomotion.estimator import map_camera
     from egomotion.frontends.classical import ClassicalFrontend
     from egomotion.images import resize
     from egomotion.poses import accumulate
@@ -105,7 +106,8 @@ def exact_study(size: str) -> None:
             out = frontend.predict(*images, cam)
             flow = np.ascontiguousarray(out.flow.transpose(2, 0, 1), dtype=np.float32)
             disparity, valid = out.disparity.astype(np.float32), out.valid_mask()
-            steps.append((flow, disparity, valid, ransac_motion_field(flow, disparity, cam, valid=valid)))
+            steps.append((flow, disparity, valid, ransac_motion_field(flow, disparity, map_camera(cam, disparity),
+                                                                      valid=valid)))
         print(f"\nKITTI {name}, {len(steps)} steps at {cam.width}x{cam.height}, classical front end; "
               "t_rel/r_rel over 10-50 m segments (step 1)")
         for label, config in _study_configs():
@@ -116,8 +118,8 @@ def exact_study(size: str) -> None:
                     T[:3, :3], T[:3, 3] = so3_exp(linear.w), linear.v
                 else:
                     start = time.perf_counter()
-                    e = refine_pose_exact(flow, disparity, linear.inlier_mask, cam, so3_exp(linear.w), linear.v,
-                                          config, valid=valid)
+                    e = refine_pose_exact(flow, disparity, linear.inlier_mask, map_camera(cam, disparity),
+                                          so3_exp(linear.w), linear.v, config, valid=valid)
                     ms.append((time.perf_counter() - start) * 1e3)
                     T[:3, :3], T[:3, 3] = e.rotation, e.translation
                 poses.append(T)

@@ -299,7 +299,7 @@ class Estimator:
         Stateless: safe to run on another thread than :meth:`measure`."""
         started = time.perf_counter()
         out, timings = measurement.output, dict(measurement.timings_ms)
-        cam = map_camera(measurement.camera, out)  # the front end's maps may be at a working size below it
+        cam = map_camera(measurement.camera, out.disparity)  # the front end's maps may be at a working size below it
 
         def total() -> float:  # the time this step cost, both halves, whichever threads ran them
             return measurement.measure_ms + (time.perf_counter() - started) * 1e3
@@ -358,10 +358,11 @@ class Estimator:
         ))
 
 
-def map_camera(camera: Camera, output: FrontendOutput) -> Camera:
-    """The camera of the front end's maps: ``camera`` (the processing size), or scaled to the smaller size the
-    front end made its maps at (``ClassicalConfig.maps_at_working_size``)."""
-    height, width = output.disparity.shape
+def map_camera(camera: Camera, disparity: np.ndarray) -> Camera:
+    """The camera of a front end's maps (its ``disparity``, or any map of the same size): ``camera`` (the
+    processing size), or scaled to the smaller size the front end made them at (``ClassicalConfig.
+    maps_at_working_size``)."""
+    height, width = disparity.shape[:2]
     return camera if (width, height) == camera.size else camera.scaled(width, height)
 
 
