@@ -218,7 +218,8 @@ def test_classical_front_end_disparity_scored_like_plain_numpy(shared_data):
     root = shared_data / "middlebury2014_motorcycle_quarter"
     left, right = read_image(root / "motorcycle_left.png"), read_image(root / "motorcycle_right.png")
     camera = Camera(F, F, CX, CY, B, left.shape[1], left.shape[0])
-    out = classical.ClassicalFrontend().predict(left, right, left, camera)
+    # maps at the image's size (741 px wide is past the front end's 640 px working width)
+    out = classical.ClassicalFrontend(maps_at_working_size=False).predict(left, right, left, camera)
     pred_valid = out.valid_mask()
     with np.load(root / "motorcycle_disp.npz") as archive:
         gt = archive["arr_0"].astype(np.float64)
