@@ -51,13 +51,34 @@ class Box:
     surface: int
 
 
+@dataclass(frozen=True)
+class TurnPath:
+    """The rig's path through a right turn: straight along +z to ``start_z``, an arc of ``radius`` through
+    ``angle`` radians (yaw grows: the heading swings from +z towards +x), then straight on the new heading."""
+
+    start_z: float
+    radius: float
+    angle: float
+
+    def at(self, distance: float) -> tuple[np.ndarray, float]:
+        """(position (3,), heading in radians) after ``distance`` metres along the path."""
+        if distance <= self.start_z:
+            return np.array([0.0, 0.0, distance]), 0.0
+        arc = self.radius * self.angle
+        theta = min(distance - self.start_z, arc) / self.radius
+        position = np.array([self.radius * (1.0 - math.cos(theta)), 0.0, self.start_z + self.radius * math.sin(theta)])
+        beyond = max(distance - self.start_z - arc, 0.0)
+        position += beyond * np.array([math.sin(theta), 0.0, math.cos(theta)])
+        return position, theta
+
+
 @dataclass
 class Scene:
-    """A street corridor, the rig's trajectory and the moving van (see the module doc)."""
+    """A street corridor (or a turning street), the rig's trajectory and the moving van (see the module doc)."""
 
     seed: int
     ground_y: float  # the ground plane y (metres, world = camera 0 frame)
-    walls_x: tuple[float, float]  # left and right wall x
+    walls_x: tuple[float, float] | None  # left and right wall x (None: no walls, the buildings are boxes)
     wall_top_y: float  # walls span wall_top_y <= y <= ground_y
     boxes: list[Box]  # static boxes, world axis-aligned
     van: Box  # the moving box, in its own frame (centred at the origin)
@@ -68,21 +89,27 @@ class Scene:
     tile: np.ndarray = field(repr=False)  # (TILE, TILE) float32 random texture tile
     offsets: np.ndarray = field(repr=False)  # (n_surfaces, 2) tile offsets per surface
     albedo: np.ndarray = field(repr=False)  # (n_surfaces,) base brightness per surface
+    turn: TurnPath | None = None  # None: straight down the corridor
 
     def camera_pose(self, i: float) -> np.ndarray:
         """4x4 pose of the left camera at frame ``i`` in the world (= camera 0) frame."""
         p = self.rig_phase
-        position = np.array([
-            0.6 * (math.sin(0.11 * i + p[0]) - math.sin(p[0])),  # lateral sway
+        sway = 0.6 if self.turn is None else 0.15  # a turning car keeps to its lane
+        offset = np.array([
+            sway * (math.sin(0.11 * i + p[0]) - math.sin(p[0])),  # lateral sway
             0.03 * (math.sin(0.7 * i + p[1]) - math.sin(p[1])),  # suspension bounce
-            self.speed * i,
+            0.0,
         ])
+        if self.turn is None:
+            centre, heading = np.array([0.0, 0.0, self.speed * i]), 0.0
+        else:
+            centre, heading = self.turn.at(self.speed * i)
         yaw = 0.05 * (math.sin(0.13 * i + p[2]) - math.sin(p[2]))
         pitch = 0.01 * (math.sin(0.5 * i + p[3]) - math.sin(p[3]))
         roll = 0.006 * (math.sin(0.4 * i + p[4]) - math.sin(p[4]))
         pose = np.eye(4)
-        pose[:3, :3] = _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll)
-        pose[:3, 3] = position
+        pose[:3, :3] = _rot_y(heading + yaw) @ _rot_x(pitch) @ _rot_z(roll)
+        pose[:3, 3] = centre + _rot_y(heading) @ offset
         return pose
 
     def van_pose(self, i: float) -> np.ndarray:
@@ -165,6 +192,81 @@ def make_scene(seed: int = 0) -> Scene:
         van_speed=float(rng.uniform(1.25, 1.45)) * 1.0,
         tile=tile, offsets=rng.uniform(0, _TILE, (n_surfaces, 2)),
         albedo=rng.uniform(0.45, 1.0, n_surfaces),
+    )
+
+
+def make_turning_scene(seed: int = 0, frames_before_turn: float = 8.0, speed: float | None = None,
+                       radius: float | None = None) -> Scene:
+    """A street that meets a cross street at a T junction, and a rig that turns right into it: ``speed`` metres a
+    frame (None: 0.85-1.15), straight for ``frames_before_turn`` frames, then a 90 degree arc of ``radius`` metres
+    (None: 9-13 m, a yaw rate of 4-7 degrees a frame), then down the cross street. Buildings are boxes of random
+    length, depth and height lining both streets, parked cars along the kerbs, the van driving on down the main
+    street (deterministic in ``seed``)."""
+    rng = np.random.default_rng(seed + 7919)
+    ground_y = 1.65
+    drawn_speed, drawn_radius = float(rng.uniform(0.85, 1.15)), float(rng.uniform(9.0, 13.0))
+    speed = drawn_speed if speed is None else float(speed)
+    radius = drawn_radius if radius is None else float(radius)
+    left, right, half_cross = (float(rng.uniform(7.0, 9.0)), float(rng.uniform(6.0, 7.5)),
+                               float(rng.uniform(6.5, 8.0)))
+    start_z = speed * frames_before_turn
+    cross_z = start_z + radius  # the cross street's centre line: where the arc ends
+    end = 160.0
+    boxes: list[Box] = []
+    surface = 4  # 0 ground, 1-2 unused (no walls), 3 van, then the boxes
+
+    def add(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> None:
+        nonlocal surface
+        boxes.append(Box(np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64), surface))
+        surface += 1
+
+    def facade(axis: int, face: float, side: float, start: float, stop: float) -> None:
+        """Buildings along a street: their fronts at ``face`` on ``axis`` (0: x, 2: z), backs away by ``side``."""
+        along = start
+        while along < stop:
+            length = min(float(rng.uniform(8.0, 22.0)), stop - along)
+            depth, top = float(rng.uniform(10.0, 16.0)), ground_y - float(rng.uniform(8.0, 15.0))
+            a, b = sorted((face, face + side * depth))
+            if axis == 0:
+                add((a, top, along), (b, ground_y, along + length))
+            else:
+                add((along, top, a), (along + length, ground_y, b))
+            along += length
+
+    def cars(axis: int, kerb: float, side: float, start: float, stop: float) -> None:
+        """Parked cars along a kerb: ``kerb`` is the coordinate on ``axis`` of their inner side."""
+        along = start + float(rng.uniform(0.0, 6.0))
+        while along < stop:
+            length, width, height = (float(rng.uniform(3.5, 5.0)), float(rng.uniform(1.6, 2.0)),
+                                     float(rng.uniform(1.3, 2.2)))
+            inner = kerb + side * float(rng.uniform(0.0, 0.8))
+            a, b = sorted((inner, inner + side * width))
+            if axis == 0:
+                add((a, ground_y - height, along), (b, ground_y, along + length))
+            else:
+                add((along, ground_y - height, a), (along + length, ground_y, b))
+            along += length + float(rng.uniform(1.5, 12.0))
+
+    facade(0, -left, -1.0, -30.0, end)  # the main street's left side, past the junction
+    facade(0, right, 1.0, -30.0, cross_z - half_cross)  # its right side up to the corner
+    facade(0, right, 1.0, cross_z + half_cross, end)  # and beyond the junction
+    facade(2, cross_z - half_cross, -1.0, right, end)  # the cross street's two sides
+    facade(2, cross_z + half_cross, 1.0, right, end)
+    add((-60.0, ground_y - 25.0, end), (60.0, ground_y, end + 10.0))  # the far ends of both streets
+    add((end, ground_y - 25.0, cross_z - 60.0), (end + 10.0, ground_y, cross_z + 60.0))
+    cars(0, 3.6, 1.0, -20.0, cross_z - half_cross - 3.0)
+    cars(0, -3.6, -1.0, -20.0, end - 10.0)
+    cars(0, 3.6, 1.0, cross_z + half_cross + 3.0, end - 10.0)
+    cars(2, cross_z - 3.6, -1.0, right + 3.0, end - 10.0)
+    cars(2, cross_z + 3.6, 1.0, right + 3.0, end - 10.0)
+    van = Box(np.array([-1.1, -2.3, -2.6]), np.array([1.1, 0.0, 2.6]), 3)
+    return Scene(
+        seed=seed, ground_y=ground_y, walls_x=None, wall_top_y=ground_y, boxes=boxes, van=van, speed=speed,
+        rig_phase=rng.uniform(0, 2 * math.pi, 5),
+        van_start=np.array([float(rng.uniform(-1.2, 1.2)), float(rng.uniform(11.0, 14.0))]),
+        van_speed=float(rng.uniform(1.25, 1.45)), tile=rng.random((_TILE, _TILE), dtype=np.float32),
+        offsets=rng.uniform(0, _TILE, (surface, 2)), albedo=rng.uniform(0.45, 1.0, surface),
+        turn=TurnPath(start_z=start_z, radius=radius, angle=math.pi / 2),
     )
 
 
@@ -273,7 +375,7 @@ def _cast(scene: Scene, camera: Camera, pose: np.ndarray, van_pose: np.ndarray) 
     origin = pose[:3, 3]
     hits = _Hits(shape)
     _plane(hits, origin, rays, 1, scene.ground_y, 0, None, (0, 2))
-    for side, surface in ((0, 1), (1, 2)):
+    for side, surface in (((0, 1), (1, 2)) if scene.walls_x is not None else ()):
         _plane(hits, origin, rays, 0, scene.walls_x[side], surface, (1, scene.wall_top_y, scene.ground_y), (2, 1))
     cam_from_world = np.linalg.inv(pose)
     for box in scene.boxes:
