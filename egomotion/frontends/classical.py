@@ -46,6 +46,30 @@ def halved_size(width: int, height: int, scale: int) -> tuple[int, int]:
     return (width, height) if scale == 0 else (int(round(width / 2 ** scale)), int(round(height / 2 ** scale)))
 
 
+def dis_coarsest_scale(width: int, height: int, patch_size: int) -> int:
+    """The coarsest pyramid level OpenCV's DIS starts from on an image this size (its ``calc``: the level where
+    the longer side still spans about 4 patches, and the shorter one at least one patch). Large residual flows are
+    found there: each level fewer halves the largest displacement DIS recovers."""
+    return min(int(math.log(max(width, height) / (4.0 * patch_size)) / math.log(2.0) + 0.5),
+               int(math.log(min(width, height) / patch_size) / math.log(2.0)))
+
+
+def inset_keeping_pyramid(width: int, height: int, inset: int, patch_size: int) -> tuple[int, int]:
+    """(rows, columns) to leave out on each side, at most ``inset``, of a crop on which DIS keeps the whole image's
+    coarsest pyramid level: the shorter side's inset shrinks first (at 448x128 the 128 rows are exactly 16 patches
+    of 8, the least that level needs), then the longer side's."""
+    full = dis_coarsest_scale(width, height, patch_size)
+    insets = [inset, inset]  # rows, columns
+
+    def level() -> int:
+        return dis_coarsest_scale(width - 2 * insets[1], height - 2 * insets[0], patch_size)
+
+    for side in ((0, 1) if height <= width else (1, 0)):
+        while insets[side] > 0 and level() < full:
+            insets[side] -= 1
+    return insets[0], insets[1]
+
+
 def inside_border(height: int, width: int, margin: int) -> np.ndarray:
     """True at least ``margin`` pixels away from every image side (all False if nothing is)."""
     inside = np.zeros((height, width), dtype=bool)
@@ -79,7 +103,10 @@ class ClassicalConfig:
     that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
     support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
     same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, session 5).
-    Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
+    Unguided pairs keep the whole image: their large flows near the bottom leave such a region. The crop never
+    costs DIS its coarsest pyramid level (:func:`inset_keeping_pyramid`; at 448x128 it keeps every row): that
+    level is where a stale prior's error is recovered, as at the onset of a sharp turn (docs/benchmarks.md,
+    "Turns at 448x128").
 
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
@@ -338,13 +365,18 @@ class ClassicalFrontend:
     def flow_region(self, height: int, width: int, guided: bool) -> tuple[slice, slice]:
         """(rows, columns) that DIS sees: the whole image, or for a guided pair with ``guided_flow_margin`` set
         and DIS's finest level at full resolution, what the border keeps widened by that margin (scaled with the
-        width)."""
+        width), less cropped where that crop would lower DIS's coarsest pyramid level
+        (:func:`inset_keeping_pyramid`)."""
         margin = self._border_px(width)
         if (not guided or self.config.guided_flow_margin is None or self.dis_finest_scale(width) > 0
                 or 2 * margin >= min(height, width)):
             return slice(0, height), slice(0, width)
         inner = max(0, margin - int(round(self.config.guided_flow_margin * self._scale(width))))
-        return slice(inner, height - inner), slice(inner, width - inner)
+        # A crop must not cost DIS its coarsest level: there it recovers what a stale prior got wrong (a sharp
+        # turn's change of yaw rate), and one level fewer halves that reach (docs/classical-frontend.md).
+        row_inset, column_inset = inset_keeping_pyramid(width, height, inner,
+                                                        self._flow_engine("forward", False).getPatchSize())
+        return slice(row_inset, height - row_inset), slice(column_inset, width - column_inset)
 
     def prior_flow(self, disparity: np.ndarray, valid: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
         """The flow that ``pose`` (T(t->t+1)) gives the static scene at this disparity, for :meth:`flow`'s

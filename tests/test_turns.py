@@ -1,0 +1,80 @@
+"""Sharp turns at 448x128: the turning synthetic street, and a guided DIS that keeps the reach of its pyramid when
+the motion prior is stale (a turn's change of yaw rate). Bounds come from measurements noted inline."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from egomotion.data.synthetic import make_turning_scene, render_sequence
+from egomotion.estimator import Estimator, EstimatorConfig
+from egomotion.frontends.classical import ClassicalFrontend, dis_coarsest_scale
+from egomotion.geometry import so3_exp
+
+
+SCENE = dict(seed=1, frames_before_turn=-4.0)  # the rig is 4 frames into the turn at frame 0
+
+
+@pytest.fixture(scope="module")
+def turning():
+    """Seven frames at 448x128 inside the turn of a turning street."""
+    return render_sequence(7, 448, 128, seed=SCENE["seed"], scene=make_turning_scene(**SCENE))
+
+
+def _yaw_deg(pose: np.ndarray) -> float:
+    return float(np.degrees(np.arctan2(pose[0, 2], pose[2, 2])))
+
+
+def _angle_deg(rotation: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def test_the_turning_street_turns_and_its_ground_truth_holds(turning):
+    scene = make_turning_scene(**SCENE)
+    rate = np.degrees(scene.speed / scene.turn.radius)
+    assert 4.0 < rate < 7.5  # 9-13 m of radius at 0.85-1.15 m a frame
+    for f, g in zip(turning, turning[1:]):
+        assert abs(_yaw_deg(f.pose) - rate) < 0.6  # the rig's small yaw oscillation rides on the turn
+        np.testing.assert_allclose(f.pose_world @ f.pose, g.pose_world, atol=1e-12)
+        # the next image sampled at x + flow is this image on the static pixels the flow reaches
+        h, w = f.left.shape
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        warped = cv2.remap(g.left.astype(np.float32), u + f.flow[..., 0], v + f.flow[..., 1], cv2.INTER_LINEAR)
+        static = f.flow_valid & ~f.moving_mask
+        assert static.mean() > 0.4
+        assert np.median(np.abs(warped - f.left)[static]) < 2.0
+    # the whole path: 90 degrees of heading from the main street into the cross street
+    assert abs(np.degrees(scene.turn.angle) - 90.0) < 1e-9
+    end = scene.camera_pose(60.0)
+    assert abs(_yaw_deg(end) - 90.0) < 4.0 and end[0, 3] > scene.turn.radius
+
+
+def test_a_guided_crop_keeps_dis_coarsest_pyramid_level():
+    """At 448x128 the 128 rows are exactly the 16 patches of 8 px that DIS's coarsest level (4) needs, so the
+    guided crop keeps every row and crops only columns; larger sizes are cropped on every side."""
+    frontend = ClassicalFrontend()
+    patch = 8  # the ULTRAFAST preset's
+    for width, height in ((448, 128), (512, 160), (640, 192), (320, 96)):
+        rows, cols = frontend.flow_region(height, width, guided=True)
+        assert (dis_coarsest_scale(cols.stop - cols.start, rows.stop - rows.start, patch)
+                == dis_coarsest_scale(width, height, patch))
+        assert cols.start > 0
+    assert frontend.flow_region(128, 448, guided=True) == (slice(0, 128), slice(10, 438))
+    assert dis_coarsest_scale(448, 128, patch) == 4 and dis_coarsest_scale(428, 108, patch) == 3
+    assert frontend.flow_region(160, 512, guided=True)[0].start > 0
+
+
+def test_a_stale_prior_in_a_sharp_turn_still_finds_the_rotation(turning):
+    """Each pair guided by its true motion with 10 degrees less yaw (a prior from before the turn): DIS must
+    recover a ~45 px residual at 448x128. Measured on these six pairs: with the guided crop that cost DIS its
+    coarsest level, two pairs stayed near the prior (rotation errors 4.1 and 4.8 degrees); keeping the level, the
+    largest error is 0.04 degrees (on 15 pairs of seed 0's turn: 5 above 0.3 degrees, up to 9.3, against at most
+    0.08)."""
+    estimator = Estimator(ClassicalFrontend(), EstimatorConfig(size=None))
+    errors = []
+    for f, g in zip(turning, turning[1:]):
+        stale = f.pose.copy()
+        stale[:3, :3] = so3_exp(np.array([0.0, -np.radians(10.0), 0.0])) @ f.pose[:3, :3]
+        motion = estimator.step(f.left, f.right, g.left, f.camera, prior=stale)
+        errors.append(_angle_deg(f.pose[:3, :3].T @ motion.pose[:3, :3]))
+    assert max(errors) < 0.5, errors
