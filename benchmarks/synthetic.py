@@ -2,11 +2,14 @@
 prior) against the OpenCV KLT+PnP peer.
 
     python -m benchmarks.synthetic [--seeds 0,1,2] [--frames 31] [--frame-steps 1,2] [--size 448x128]
+                                   [--scene street|turn] [--render-size WIDTHxHEIGHT]
 
 KITTI's t_rel mixes the estimator's errors with each sequence's calibration and ground-truth scale (docs/benchmarks.md,
 "What limits the accuracy"); on the renders of ``egomotion.data.synthetic`` (a KITTI-like street, ~1 m a frame, a
 moving van) the camera is exactly known, so a scale bias here is the estimator's own. Printed per seed and frame
 step: t_rel (%) and r_rel (deg/100 m) over 5-20 m segments, and the median ratio of estimated to true step length.
+``--scene turn``: the turning street (``make_turning_scene``: a 90 degree right turn at 4-7 degrees a frame);
+``--render-size``: render at this size (e.g. 1241x376, KITTI's) and let the estimators resize to ``--size``.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import argparse
 
 import numpy as np
 
-from egomotion.data.synthetic import render_sequence
+from egomotion.data.synthetic import make_turning_scene, render_sequence
 from egomotion.evaluation.odometry import evaluate_odometry
 from egomotion.poses import accumulate
 
@@ -38,13 +41,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0,1,2", help="scene seeds (comma-separated)")
     parser.add_argument("--frames", type=int, default=31, help="frames rendered per scene")
     parser.add_argument("--frame-steps", default="1,2", help="pair every K-th frame (comma-separated Ks)")
-    parser.add_argument("--size", default="448x128", help="render and processing size WIDTHxHEIGHT")
+    parser.add_argument("--size", default="448x128", help="processing size WIDTHxHEIGHT")
+    parser.add_argument("--scene", choices=("street", "turn"), default="street",
+                        help="the straight street corridor or the turning street")
+    parser.add_argument("--render-size", default=None, help="render size WIDTHxHEIGHT (default: the processing size)")
     args = parser.parse_args(argv)
-    width, height = (int(v) for v in args.size.split("x"))
-    methods = estimators("native")  # the renders are made at the processing size
+    width, height = (int(v) for v in (args.render_size or args.size).split("x"))
+    # rendered at the processing size, the estimators keep it; else they resize like on KITTI
+    methods = estimators("native" if args.render_size in (None, args.size) else args.size)
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        rendered = render_sequence(args.frames, width, height, seed=seed)
+        scene = make_turning_scene(seed) if args.scene == "turn" else None
+        rendered = render_sequence(args.frames, width, height, seed=seed, scene=scene)
         camera = rendered[0].camera
         truth = accumulate([f.pose for f in rendered[:-1]])
         for step in (int(k) for k in args.frame_steps.split(",")):
@@ -57,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                                             step=max(1, 5 // step))
                 rows.append([seed, step, name, metrics.t_rel_percent, metrics.r_rel_deg_per_100m,
                              float(np.median(steps))])
-    print(f"synthetic streets at {args.size} on {machine_description()}; segments "
+    rendered_at = f", rendered at {args.render_size}" if args.render_size else ""
+    print(f"synthetic {args.scene} scenes at {args.size}{rendered_at} on {machine_description()}; segments "
           f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
     print(format_table(["seed", "frame step", "method", "t_rel %", "r_rel deg/100m", "step length / true"], rows))
     return 0
