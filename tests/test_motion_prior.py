@@ -75,16 +75,15 @@ def test_an_identity_prior_gives_the_unguided_flow_exactly(street):
 
 
 def test_guided_flow_is_measured_on_the_kept_region_only(street):
-    """Guided, DIS sees what the border keeps plus ``guided_flow_margin`` (at 448x128 every row: fewer would cost
-    DIS its coarsest pyramid level, tests/test_turns.py): outside that the flow is 0 and invalid; inside the border
-    it is as good as the whole image's (measured on the synthetic street, static pixels: valid 71.4 against 70.1 %,
-    median error 0.298 against 0.296 px, 90th percentile 0.714 against 0.711 px), and unguided pairs are not
-    cropped at all."""
+    """Guided, DIS sees what the border keeps plus ``guided_flow_margin``: outside that the flow is 0 and invalid;
+    inside the border it is as good as the whole image's (measured on the synthetic street, static pixels: valid
+    69.4 against 70.1 %, median error 0.291 against 0.296 px, 90th percentile 0.70 against 0.71 px), and unguided
+    pairs are not cropped at all."""
     cropped, whole = ClassicalFrontend(), ClassicalFrontend(guided_flow_margin=None)
     a, b = street[0], street[1]
     height, width = a.left.shape[:2]
     rows, cols = cropped.flow_region(height, width, guided=True)
-    assert (rows.start, rows.stop, cols.start, cols.stop) == (0, height, 10, width - 10)  # 22 px border - 12
+    assert (rows.start, rows.stop, cols.start, cols.stop) == (10, height - 10, 10, width - 10)  # 22 px border - 12
     assert cropped.flow_region(height, width, guided=False) == (slice(0, height), slice(0, width))
     guided = cropped.predict(a.left, a.right, b.left, a.camera, motion_prior=a.pose)
     outside = np.ones((height, width), bool)

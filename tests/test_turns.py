@@ -49,32 +49,51 @@ def test_the_turning_street_turns_and_its_ground_truth_holds(turning):
     assert abs(_yaw_deg(end) - 90.0) < 4.0 and end[0, 3] > scene.turn.radius
 
 
-def test_a_guided_crop_keeps_dis_coarsest_pyramid_level():
-    """At 448x128 the 128 rows are exactly the 16 patches of 8 px that DIS's coarsest level (4) needs, so the
-    guided crop keeps every row and crops only columns; larger sizes are cropped on every side."""
+def test_the_second_guided_pass_keeps_dis_coarsest_pyramid_level():
+    """At 448x128 the 128 rows are exactly the 16 patches of 8 px that DIS's coarsest level (4) needs: the guided
+    crop (rows 10-118) drops it to 3; the crop of the second pass (``guided_retry_valid``) keeps every row and
+    crops only columns. Larger sizes keep the level with the crop on every side, so they need no second pass."""
     frontend = ClassicalFrontend()
     patch = 8  # the ULTRAFAST preset's
+    assert frontend.flow_region(128, 448, guided=True) == (slice(10, 118), slice(10, 438))
+    assert frontend.flow_region(128, 448, guided=True, keep_pyramid=True) == (slice(0, 128), slice(10, 438))
+    assert dis_coarsest_scale(448, 128, patch) == 4 and dis_coarsest_scale(428, 108, patch) == 3
     for width, height in ((448, 128), (512, 160), (640, 192), (320, 96)):
-        rows, cols = frontend.flow_region(height, width, guided=True)
+        rows, cols = frontend.flow_region(height, width, guided=True, keep_pyramid=True)
         assert (dis_coarsest_scale(cols.stop - cols.start, rows.stop - rows.start, patch)
                 == dis_coarsest_scale(width, height, patch))
         assert cols.start > 0
-    assert frontend.flow_region(128, 448, guided=True) == (slice(0, 128), slice(10, 438))
-    assert dis_coarsest_scale(448, 128, patch) == 4 and dis_coarsest_scale(428, 108, patch) == 3
-    assert frontend.flow_region(160, 512, guided=True)[0].start > 0
+    assert frontend.flow_region(160, 512, guided=True, keep_pyramid=True) == frontend.flow_region(160, 512, guided=True)
+    with pytest.raises(ValueError, match="guided_retry_valid"):
+        ClassicalFrontend(guided_retry_valid=1.5)
 
 
 def test_a_stale_prior_in_a_sharp_turn_still_finds_the_rotation(turning):
     """Each pair guided by its true motion with 10 degrees less yaw (a prior from before the turn): DIS must
-    recover a ~45 px residual at 448x128. Measured on these six pairs: with the guided crop that cost DIS its
-    coarsest level, two pairs stayed near the prior (rotation errors 4.1 and 4.8 degrees); keeping the level, the
-    largest error is 0.04 degrees (on 15 pairs of seed 0's turn: 5 above 0.3 degrees, up to 9.3, against at most
-    0.08)."""
-    estimator = Estimator(ClassicalFrontend(), EstimatorConfig(size=None))
-    errors = []
-    for f, g in zip(turning, turning[1:]):
-        stale = f.pose.copy()
-        stale[:3, :3] = so3_exp(np.array([0.0, -np.radians(10.0), 0.0])) @ f.pose[:3, :3]
-        motion = estimator.step(f.left, f.right, g.left, f.camera, prior=stale)
-        errors.append(_angle_deg(f.pose[:3, :3].T @ motion.pose[:3, :3]))
-    assert max(errors) < 0.5, errors
+    recover a ~45 px residual at 448x128, beyond the cropped pyramid's reach. Measured on these six pairs: without
+    the second pass two pairs stayed near the prior (rotation errors 4.1 and 4.8 degrees), with it the largest
+    error is 0.04 degrees (on 15 pairs of seed 0's turn: 5 above 0.3 degrees, up to 9.3, against at most 0.08).
+    The guided flow that failed passed the checks on 0-4 % of the pixels; with the prior right, on 36-44 %."""
+    errors = {}
+    for retry in (None, 0.15):
+        estimator = Estimator(ClassicalFrontend(guided_retry_valid=retry), EstimatorConfig(size=None))
+        errors[retry] = []
+        for f, g in zip(turning, turning[1:]):
+            stale = f.pose.copy()
+            stale[:3, :3] = so3_exp(np.array([0.0, -np.radians(10.0), 0.0])) @ f.pose[:3, :3]
+            motion = estimator.step(f.left, f.right, g.left, f.camera, prior=stale)
+            errors[retry].append(_angle_deg(f.pose[:3, :3].T @ motion.pose[:3, :3]))
+    assert max(errors[0.15]) < 0.5, errors
+    assert max(errors[None]) > 2.0, errors  # the failure the second pass is for (the default before it)
+
+
+def test_a_good_prior_needs_no_second_pass(turning):
+    """With the true motion as the prior the guided flow passes the checks on far more than
+    ``guided_retry_valid`` of the region, so the flow is exactly the single pass's."""
+    once, twice = ClassicalFrontend(guided_retry_valid=None), ClassicalFrontend()
+    f, g = turning[0], turning[1]
+    a = once.predict(f.left, f.right, g.left, f.camera, motion_prior=f.pose)
+    b = twice.predict(f.left, f.right, g.left, f.camera, motion_prior=f.pose)
+    np.testing.assert_array_equal(a.flow, b.flow)
+    rows, cols = twice.flow_region(*f.left.shape, guided=True)
+    assert a.flow_valid[rows, cols].mean() > 2 * twice.config.guided_retry_valid

@@ -103,10 +103,16 @@ class ClassicalConfig:
     that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
     support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
     same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, session 5).
-    Unguided pairs keep the whole image: their large flows near the bottom leave such a region. The crop never
-    costs DIS its coarsest pyramid level (:func:`inset_keeping_pyramid`; at 448x128 it keeps every row): that
-    level is where a stale prior's error is recovered, as at the onset of a sharp turn (docs/benchmarks.md,
-    "Turns at 448x128").
+    Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
+
+    ``guided_retry_valid``: at 448x128 that crop (108 of 128 rows) costs DIS its coarsest pyramid level, which
+    halves the residual it recovers; a prior off by more (a sharp turn's onset, pairs far apart, a bad previous
+    estimate) then fails the forward-backward check almost everywhere. A guided pair whose flow passes the checks
+    on fewer than this fraction of the pixels DIS saw is measured again on the crop that keeps the level
+    (:func:`inset_keeping_pyramid`: every row at 448x128), and the result with more valid pixels is kept. KITTI's
+    guided pairs pass on 46-60 % of the region, pairs 8 degrees or more off on 0-10 % (docs/benchmarks.md, "Turns
+    at 448x128"); None: no second pass. Always cropping so lost 8-10 % t_rel and r_rel on synthetic turns whose
+    prior is good: DIS's extra coarse level costs accuracy where the residual is small.
 
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
@@ -142,6 +148,7 @@ class ClassicalConfig:
     fb_reduced_level: int = 1
     border: float = 60.0
     guided_flow_margin: float | None = 32.0
+    guided_retry_valid: float | None = 0.15
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
@@ -163,6 +170,8 @@ class ClassicalConfig:
             raise ValueError(f"guided_flow_margin must be >= 0 or None, got {self.guided_flow_margin}")
         if self.fb_reduced_level < 0:
             raise ValueError(f"fb_reduced_level must be >= 0, got {self.fb_reduced_level}")
+        if self.guided_retry_valid is not None and not 0 <= self.guided_retry_valid <= 1:
+            raise ValueError(f"guided_retry_valid must be in [0, 1] or None, got {self.guided_retry_valid}")
         if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
             raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
@@ -179,7 +188,8 @@ class ClassicalConfig:
                 + (f"-w{self.disparity_max_width}" if self.disparity_max_width is not None else "")
                 + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"
-                + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else ""))
+                + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else "")
+                + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else ""))
 
 
 class ClassicalFrontend:
@@ -302,7 +312,12 @@ class ClassicalFrontend:
         # the bound never drops below 0.25 px: DIS's own precision at small sizes
         threshold = max(self.config.fb_threshold * self._scale(width), 0.25) if self.config.fb_threshold > 0 else 0.0
         if small == (width, height):
-            return self._flow(left_t, left_t1, prior, threshold, reduced=False)
+            flow, valid = self._flow(left_t, left_t1, prior, threshold, reduced=False)
+            if prior is not None and self._retry_with_pyramid(valid):
+                again = self._flow(left_t, left_t1, prior, threshold, reduced=False, keep_pyramid=True)
+                if again[1].sum() > valid.sum():
+                    flow, valid = again
+            return flow, valid
         factor = np.array([width / small[0], height / small[1]], dtype=np.float32)
         if prior is not None and prior.shape[:2] != (small[1], small[0]):
             prior = cv2.resize(prior, small, interpolation=cv2.INTER_LINEAR) / factor
@@ -314,12 +329,24 @@ class ClassicalFrontend:
         valid = cv2.resize(valid.view(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).view(bool)
         return flow, valid
 
+    def _retry_with_pyramid(self, valid: np.ndarray) -> bool:
+        """Whether a guided flow at full resolution (``valid``: its mask) lost so many pixels that the prior was
+        likely off by more than the cropped pyramid reaches, and a crop keeping DIS's coarsest level differs."""
+        fraction = self.config.guided_retry_valid
+        height, width = valid.shape
+        rows, cols = self.flow_region(height, width, guided=True)
+        if fraction is None or (rows, cols) == self.flow_region(height, width, guided=True, keep_pyramid=True):
+            return False
+        return int(np.count_nonzero(valid)) < fraction * (rows.stop - rows.start) * (cols.stop - cols.start)
+
     def _flow(self, left_t: np.ndarray, left_t1: np.ndarray, prior: np.ndarray | None, threshold: float,
-              reduced: bool) -> tuple[np.ndarray, np.ndarray]:
+              reduced: bool, keep_pyramid: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`flow` at the images' own size (DIS's finest level); ``threshold``: the forward-backward bound
-        in px here (0: no check); ``reduced``: the images are the halved ones."""
+        in px here (0: no check); ``reduced``: the images are the halved ones; ``keep_pyramid``: see
+        :meth:`flow_region`."""
         height, width = left_t.shape
-        rows, cols = self.flow_region(height, width, guided=prior is not None and not reduced)
+        rows, cols = self.flow_region(height, width, guided=prior is not None and not reduced,
+                                      keep_pyramid=keep_pyramid)
         whole = (rows.stop - rows.start, cols.stop - cols.start) == (height, width)
         grid_x, grid_y = self._grid(height, width)
         if not whole:
@@ -362,20 +389,20 @@ class ClassicalFrontend:
         full_flow[rows, cols], full_valid[rows, cols] = forward, valid
         return full_flow, full_valid
 
-    def flow_region(self, height: int, width: int, guided: bool) -> tuple[slice, slice]:
+    def flow_region(self, height: int, width: int, guided: bool, keep_pyramid: bool = False) -> tuple[slice, slice]:
         """(rows, columns) that DIS sees: the whole image, or for a guided pair with ``guided_flow_margin`` set
         and DIS's finest level at full resolution, what the border keeps widened by that margin (scaled with the
-        width), less cropped where that crop would lower DIS's coarsest pyramid level
-        (:func:`inset_keeping_pyramid`)."""
+        width); ``keep_pyramid``: less cropped where that crop would lower DIS's coarsest pyramid level
+        (:func:`inset_keeping_pyramid`; the second pass of ``guided_retry_valid``)."""
         margin = self._border_px(width)
         if (not guided or self.config.guided_flow_margin is None or self.dis_finest_scale(width) > 0
                 or 2 * margin >= min(height, width)):
             return slice(0, height), slice(0, width)
         inner = max(0, margin - int(round(self.config.guided_flow_margin * self._scale(width))))
-        # A crop must not cost DIS its coarsest level: there it recovers what a stale prior got wrong (a sharp
-        # turn's change of yaw rate), and one level fewer halves that reach (docs/classical-frontend.md).
-        row_inset, column_inset = inset_keeping_pyramid(width, height, inner,
-                                                        self._flow_engine("forward", False).getPatchSize())
+        row_inset = column_inset = inner
+        if keep_pyramid:  # DIS recovers what a stale prior got wrong at its coarsest level: keep that reach
+            row_inset, column_inset = inset_keeping_pyramid(width, height, inner,
+                                                            self._flow_engine("forward", False).getPatchSize())
         return slice(row_inset, height - row_inset), slice(column_inset, width - column_inset)
 
     def prior_flow(self, disparity: np.ndarray, valid: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
