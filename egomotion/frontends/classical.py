@@ -110,9 +110,10 @@ class ClassicalConfig:
     estimate) then fails the forward-backward check almost everywhere. A guided pair whose flow passes the checks
     on fewer than this fraction of the pixels DIS saw is measured again on the crop that keeps the level
     (:func:`inset_keeping_pyramid`: every row at 448x128), and the result with more valid pixels is kept. KITTI's
-    guided pairs pass on 46-60 % of the region, pairs 8 degrees or more off on 0-10 % (docs/benchmarks.md, "Turns
-    at 448x128"); None: no second pass. Always cropping so lost 8-10 % t_rel and r_rel on synthetic turns whose
-    prior is good: DIS's extra coarse level costs accuracy where the residual is small.
+    guided pairs pass on at least 46 % of the region, synthetic turn pairs 10 degrees off on 0-5 %
+    (docs/benchmarks.md, "Turns at 448x128"); None: no second pass. Always cropping so lost 8-10 % t_rel and
+    r_rel on synthetic turns whose prior is good: DIS's extra coarse level costs accuracy where the residual is
+    small.
 
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
