@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import cv2
 import numpy as np
@@ -16,9 +16,13 @@ from .frontends.base import Frontend, FrontendOutput, uses_right_image
 from .geometry.exact import ExactRefinementConfig, refine_pose_exact
 from .geometry.ransac import RansacConfig, ransac_motion_field
 from .geometry.so3 import so3_exp
+from .geometry.window import WindowConfig
 from .images import ImageError, normalize_image, resize
 from .motion import Motion
 from .estimator_options import MAX_SIZE_SIDE, parse_size  # noqa: F401  (re-exported: callers import it from here)
+
+if TYPE_CHECKING:
+    from .windowed import PoseWindow
 
 PAPER_SIZE = (448, 128)  # (width, height), the paper's processing size
 # A motion prior beyond these is no guess worth warping by (KITTI's fastest frames: ~3 m and ~0.1 rad).
@@ -62,10 +66,17 @@ class EstimatorConfig:
     # ~0.5 ms more CPU a pair on average (docs/benchmarks.md, session 5). It uses the pair's own frames only, so
     # split runs still give one process's motions.
     sparse_guided_restarts: bool = True
+    # Windowed refinement (egomotion.windowed): each pair's pose refined with the pairs after it over the dense
+    # inliers' tracks, this many pairs together; 0 (or 1) is off. Off by default: it did not lower the pooled
+    # t_rel (docs/benchmarks.md, "Windowed refinement"). Needs the exact refinement (not linear_only).
+    window: int = 0
+    window_config: WindowConfig = field(default_factory=WindowConfig)
 
     def __post_init__(self) -> None:
         if self.motion_prior_block < 1:
             raise ValueError(f"motion_prior_block must be >= 1, got {self.motion_prior_block}")
+        if self.window < 0:
+            raise ValueError(f"window must be >= 0, got {self.window}")
 
     def describe(self) -> dict:
         """A JSON-able summary, recorded with every result."""
@@ -79,6 +90,8 @@ class EstimatorConfig:
             "motion_prior": self.motion_prior,
             "motion_prior_block": self.motion_prior_block,
             "sparse_guided_restarts": self.sparse_guided_restarts,
+            "window": self.window,
+            **({"window_config": vars(self.window_config).copy()} if self.window > 1 else {}),
         }
 
 
@@ -189,6 +202,20 @@ class Estimator:
         if np.linalg.norm(pose[:3, 3]) > MAX_PRIOR_TRANSLATION_M or cos_angle < np.cos(MAX_PRIOR_ROTATION_RAD):
             return None
         return pose
+
+    @property
+    def window_pairs(self) -> int:
+        """How many pairs the windowed refinement refines together (``config.window``); 0 when it is off (also
+        for ``linear_only``, whose motions are not refined at all)."""
+        return self.config.window if self.config.window > 1 and not self.config.linear_only else 0
+
+    def pose_window(self) -> "PoseWindow | None":
+        """A new :class:`egomotion.windowed.PoseWindow` for one chain of pairs, or None when the window is off."""
+        if not self.window_pairs:
+            return None
+        from .windowed import PoseWindow
+
+        return PoseWindow(self.window_pairs, self.config.window_config)
 
     @property
     def uses_right_image(self) -> bool:

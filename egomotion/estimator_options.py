@@ -83,6 +83,9 @@ class EstimatorFields(StageThreads):
                                                         "exact refinement, no motion prior)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
                                                          "(classical front end; false: every pair on its own)")
+    window: int = Field(default=0, ge=0, le=16, description="windowed refinement: refine each pair's pose with the "
+                                                            "pairs after it over the dense inliers' tracks, this "
+                                                            "many pairs together (0: off; at most 16)")
     # bounded: the hypotheses are drawn and solved in one batch, so a huge count is a memory bomb, not more accuracy
     hypotheses: int = Field(default=100, ge=1, le=10_000, description="RANSAC hypotheses (at most 10000)")
     threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
@@ -201,6 +204,7 @@ class EstimatorOptions(EstimatorFields):
             ransac=RansacConfig(hypotheses=self.hypotheses, threshold_px=self.threshold, seed=self.seed),
             linear_only=self.linear_only,
             motion_prior=self.motion_prior,
+            window=self.window,
         )
         frontend = make_frontend(self.frontend, checkpoint=self.checkpoint, **self.frontend_options(device))
         return Estimator(frontend, config)

@@ -3,7 +3,8 @@
 Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
 boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
 the parent's Estimator (``estimate_sequence`` one pair at a time on one thread) and send every motion
-back through a pipe as it is done. The result is the list a single process gives, in sequence order. With a
+back through a pipe as it is done (with the windowed refinement, once final: each chunk then also estimates the
+window's size - 1 pairs after it, so that its last pairs' windows are whole). The result is the list a single process gives, in sequence order. With a
 motion prior (``Estimator.uses_motion_prior``: each pair's flow guided by the pair before) the chunks start where
 the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide.
 
@@ -146,21 +147,25 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
             # a single run pairs the chunk's first pair with the last readable frame before it: so does this one
             while start > 0 and not _readable(sequence, start, estimator.uses_right_image):
                 start -= 1
-        window = sequence.window(start, chunk.stop)
+        # with the windowed refinement a pair's final pose needs the window's pairs after it: the chunk also
+        # estimates that many of the next chunk's pairs (which start a prior chain, so they come out as that
+        # chunk's own) and sends none of them
+        later = max(0, getattr(estimator, "window_pairs", 0) - 1)
+        frames = sequence.window(start, min(len(sequence), chunk.stop + later))
         earlier = chunk.start - start  # pairs before the chunk's own: the previous chunk's, not sent
 
         def send(done: int, total: int, motion: "Motion") -> None:
-            if done > earlier:
-                position = chunk.start + done - earlier - 1  # in the whole run
+            position = chunk.start + done - earlier - 1  # in the whole run
+            if done > earlier and position < chunk.stop - 1:
                 connection.send(("motion", motion if send_maps is None or send_maps(position) else motion.without_maps()))
 
         # one pair at a time and the frames read in turn, on this one thread: the other processes keep the other
         # cores busy, and threads of its own only competed with them (448x128 CPU a frame, three alternated runs:
         # median 49.5 against 53.8 ms with a frame-reading thread)
         # each motion's maps go to the parent: this process keeps none (a long chunk's would fill the memory)
-        estimate_sequence(window, estimator, progress=send, overlap=False, read_ahead=False,
+        estimate_sequence(frames, estimator, progress=send, overlap=False, read_ahead=False,
                           keep_maps=lambda position: False)
-        connection.send(("done", window.unreadable))
+        connection.send(("done", frames.unreadable))
     except BaseException as error:  # noqa: BLE001 - everything goes to the parent, which raises it in order
         connection.send(("error", _picklable(error)))
     finally:

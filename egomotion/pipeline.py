@@ -19,6 +19,7 @@ from .estimator import Estimator, Measurement, PreparedFrame
 from .images import ImageError
 from .motion import Motion
 from .poses import accumulate, write_kitti_poses
+from .windowed import FinalMotions
 
 ProgressCallback = Callable[[int, int, Motion], None]  # (frames done, frames total, last motion)
 
@@ -87,7 +88,10 @@ def estimate_sequence(
     GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). With a motion
     prior the front end of a pair must wait for the motion before it, so the front-end thread does the next
     frame's own work instead (``Estimator.prepare``: resize, SGBM) while this pair's flow and geometry run.
-    The motions are exactly those of calling ``estimator.step`` pair by pair (with the prior); ``overlap=False``
+    With the windowed refinement on (``Estimator.pose_window``) each motion's pose is that of the last window that
+    held it (``egomotion.windowed.FinalMotions``), and ``progress`` sees it once final, the window's size - 1
+    pairs later; the priors are the two-frame motions, as without it.
+    The two-frame motions are exactly those of calling ``estimator.step`` pair by pair (with the prior); ``overlap=False``
     does just that (one pair at a time, decoding still ahead unless ``read_ahead=False``). An error in any pair
     is raised in sequence order."""
     from .parallel import estimate_in_processes, usable_processes
@@ -98,16 +102,30 @@ def estimate_sequence(
                                      send_maps=None if progress_maps else keep_maps)
     motions: list[Motion] = []
     total = len(sequence) - 1
+    latest: list[Motion] = []  # the last pair's two-frame motion: the next pair's prior
 
     def finish(measurement: Measurement) -> None:
-        add(estimator.solve(measurement))
+        add(estimator.solve(measurement), measurement)
 
-    def add(motion: Motion) -> None:
+    def emit(motion: Motion) -> None:
         motions.append(motion)
         if progress is not None:
             progress(len(motions), total, motion)
         if keep_maps is not None and not keep_maps(len(motions) - 1):
-            motions[-1] = motion.without_maps()  # the next pair's prior needs its pose only
+            motions[-1] = motion.without_maps()
+
+    # with the windowed refinement a motion is handed on once final, the window's size - 1 pairs later
+    window = estimator.pose_window() if hasattr(estimator, "pose_window") else None  # duck-typed ones have none
+    final = None if window is None else FinalMotions(window, emit)
+
+    def add(motion: Motion, measurement: Measurement | None = None) -> None:
+        latest[:] = [motion]
+        if final is None:
+            emit(motion)
+        elif measurement is None:  # a skipped pair: the chain breaks
+            final.add(motion)
+        else:
+            final.add(motion, measurement.output.flow, measurement.output.disparity, measurement.camera)
 
     with_right = estimator.uses_right_image  # the learned front end reads the left images only
     skipped_shape = estimator.processing_camera(sequence.camera).size[::-1]  # (h, w) of a skipped pair's mask
@@ -121,10 +139,10 @@ def estimate_sequence(
     def prior(start, end) -> np.ndarray | None:
         """The motion of the pair that ended at ``start``, if it spanned as many frames as (start, end): after a
         skipped frame the bridging pair's motion covers two frames and is no guess for one (the worker's rule)."""
-        if not (with_prior and motions and last_pair is not None and last_pair[1] == start.index
+        if not (with_prior and latest and last_pair is not None and last_pair[1] == start.index
                 and last_pair[1] - last_pair[0] == end.index - start.index):
             return None
-        return estimator.motion_prior(motions[-1], start.index)
+        return estimator.motion_prior(latest[0], start.index)
 
     def prepared_for(frame) -> PreparedFrame | None:
         """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
@@ -183,6 +201,8 @@ def estimate_sequence(
                 previous = frame
         if measuring is not None:
             finish(measuring.result())
+    if final is not None:
+        final.flush()
     return motions
 
 

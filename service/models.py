@@ -41,6 +41,8 @@ class JobOptions(BaseModel):
     linear_only: bool = Field(default=False, description="first-order motion field only (no exact refinement)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
                                                          "(false: egomotion run --no-motion-prior)")
+    window: int = Field(default=0, ge=0, le=16, description="windowed refinement: pairs refined together (0: off; "
+                                                            "egomotion run --window)")
     hypotheses: int = Field(default=100, ge=1, le=100000, description="RANSAC hypotheses")
     threshold: float = Field(default=1.0, gt=0, le=1000, description="RANSAC inlier threshold (px)")
     seed: int = Field(default=0, ge=0, le=2**31 - 1, description="RANSAC seed")

@@ -26,6 +26,9 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
     parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
                         help="estimate every frame pair on its own (by default the classical front end's flow is "
                              "guided by the previous pair's motion)")
+    parser.add_argument("--window", type=int, default=default["window"],
+                        help="windowed refinement: refine each pair's pose together with the pairs after it over "
+                             f"the dense inliers' tracks, this many pairs (0: off; default {default['window']})")
     parser.add_argument("--hypotheses", type=int, default=default["hypotheses"],
                         help=f"RANSAC hypotheses (default {default['hypotheses']})")
     parser.add_argument("--threshold", type=float, default=default["threshold"],

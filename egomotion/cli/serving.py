@@ -90,7 +90,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from service.models import JobOptions
 
     options = JobOptions(frontend=args.frontend, checkpoint=args.checkpoint, size=args.size,
-                         linear_only=args.linear_only, motion_prior=args.motion_prior, hypotheses=args.hypotheses, threshold=args.threshold,
+                         linear_only=args.linear_only, motion_prior=args.motion_prior, window=args.window, hypotheses=args.hypotheses, threshold=args.threshold,
                          seed=args.seed, max_frames=args.max_frames, lengths=parse_lengths(args.lengths))
     key = args.idempotency_key or uuid.uuid4().hex  # a retried submit (network error) never runs twice
     try:

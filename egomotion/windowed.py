@@ -1,0 +1,109 @@
+"""The windowed refinement over a stream of pairs: the last ``N`` two-frame motions refined together.
+
+:class:`PoseWindow` keeps what the refinement (:mod:`egomotion.geometry.window`) needs of the last ``N`` pairs
+of an unbroken chain (flow, disparity, inlier and valid masks, the two-frame pose) and refines them each time a
+pair is added: the streaming worker's use, where each answer can update the poses of the pairs before it.
+:class:`FinalMotions` turns that into a sequence's motions: a motion is handed on once no later window can change
+it (``N - 1`` pairs later, or at the end of the chain), with the pose of the last window that held it.
+
+Every window starts from the two-frame poses (never from an earlier window's result), so a pair's final pose
+depends only on the ``N`` pairs from it on: a sequence split into chunks gives a one-process run's poses as long
+as each chunk also estimates the ``N - 1`` pairs after its own (``egomotion.parallel``). The two-frame motions
+themselves, and so the motion priors that chain them, are those of a run without the window.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from .camera import Camera
+from .geometry.window import WindowConfig, chain_tracks, refine_window
+from .motion import Motion
+
+
+@dataclass
+class _Pair:
+    flow: np.ndarray  # (H, W, 2) float32
+    disparity: np.ndarray  # (H, W) float32
+    inliers: np.ndarray  # (H, W) bool
+    valid: np.ndarray | None
+    pose: np.ndarray  # (4, 4) the two-frame T(k -> k+1)
+
+
+class PoseWindow:
+    """The last ``pairs`` pairs of a chain of ok motions, refined together each time one is added."""
+
+    def __init__(self, pairs: int, config: WindowConfig | None = None) -> None:
+        if pairs < 2:
+            raise ValueError(f"a window needs at least 2 pairs, got {pairs}")
+        self.pairs = pairs
+        self.config = config or WindowConfig()
+        self._window: deque[_Pair] = deque(maxlen=pairs)
+        self._camera: Camera | None = None
+
+    def __len__(self) -> int:
+        return len(self._window)
+
+    def clear(self) -> None:
+        """Break the chain: the next pair starts a new window."""
+        self._window.clear()
+        self._camera = None
+
+    def push(self, flow: np.ndarray, disparity: np.ndarray, motion: Motion, camera: Camera
+             ) -> tuple[np.ndarray | None, float]:
+        """Add the pair (its front end's ``flow`` (H, W, 2) and ``disparity`` (H, W), its two-frame ``motion``,
+        ``camera`` at the processing size) and refine the window. Returns the refined ``T(k -> k+1)`` of the
+        window's pairs, oldest first and this one last (None: nothing refined, the two-frame poses stand: a
+        window of one pair, a failed refinement, or a motion that is no estimate, which also breaks the chain),
+        and the time it took in ms."""
+        started = time.perf_counter()
+        if not motion.ok or motion.inlier_mask is None:
+            self.clear()
+            return None, 0.0
+        if self._camera is not None and camera != self._camera:
+            self.clear()
+        self._camera = camera
+        self._window.append(_Pair(flow, disparity, motion.inlier_mask, motion.valid_mask, motion.pose))
+        if len(self._window) < 2:
+            return None, (time.perf_counter() - started) * 1e3
+        pairs = list(self._window)
+        tracks = chain_tracks([p.flow for p in pairs], [p.disparity for p in pairs], [p.inliers for p in pairs],
+                              [p.valid for p in pairs], self.config)
+        result = refine_window(tracks, np.stack([p.pose for p in pairs]), camera, self.config)
+        return (result.relative if result.ok else None), (time.perf_counter() - started) * 1e3
+
+
+class FinalMotions:
+    """A sequence's motions through a :class:`PoseWindow`: ``emit`` gets each motion, in order, once final."""
+
+    def __init__(self, window: PoseWindow, emit: Callable[[Motion], None]) -> None:
+        self.window = window
+        self.emit = emit
+        self._pending: deque[Motion] = deque()
+
+    def add(self, motion: Motion, flow: np.ndarray | None = None, disparity: np.ndarray | None = None,
+            camera: Camera | None = None) -> None:
+        """The next pair's two-frame ``motion`` with its front end's maps (None for a pair that was not
+        estimated, a skipped frame: it breaks the chain)."""
+        if flow is None or disparity is None or camera is None or not motion.ok:
+            self.window.clear()
+            self.flush()
+            self.emit(motion)
+            return
+        refined, took_ms = self.window.push(flow, disparity, motion, camera)
+        self._pending.append(replace(motion, timings_ms={**motion.timings_ms, "window": took_ms}))
+        if refined is not None:
+            first = len(self._pending) - refined.shape[0]
+            for k, pose in enumerate(refined):
+                self._pending[first + k] = replace(self._pending[first + k], pose=pose)
+        if len(self._pending) >= self.window.pairs:  # its last window: no later one holds it
+            self.emit(self._pending.popleft())
+
+    def flush(self) -> None:
+        """The end of the chain: every motion still held is final."""
+        while self._pending:
+            self.emit(self._pending.popleft())
