@@ -113,6 +113,13 @@ class StreamResult:
         return self.message.accumulated_pose
 
     @property
+    def refined_poses(self) -> list[tuple[int, int, np.ndarray]]:
+        """``(prev_seq, seq, T(prev_seq -> seq))`` of earlier pairs as the worker's windowed refinement now has
+        them, each replacing that pair's earlier pose (empty unless the worker refines: its ``window`` setting;
+        :class:`RefinedTrajectory` applies them)."""
+        return self.message.refined_poses
+
+    @property
     def inlier_mask(self) -> np.ndarray | None:
         return self.message.inlier_mask
 
@@ -130,6 +137,37 @@ class StreamResult:
         if self.status == "error":
             raise FrameRejected(self)
         return self
+
+
+class RefinedTrajectory:
+    """One vehicle's trajectory from its results, with the windowed refinement's later updates applied: each
+    answer's ``pose`` enters as it comes, each ``refined_poses`` entry replaces its pair's pose. Chains restart at a
+    ``reset`` answer, as ``accumulated_pose`` does."""
+
+    def __init__(self) -> None:
+        self._pairs: dict[tuple[int, int], np.ndarray] = {}  # (prev_seq, seq) -> T(prev_seq -> seq), this chain
+        self.origin_seq: int | None = None
+
+    def add(self, result: "StreamResult") -> None:
+        """Take one result of the vehicle (in the order received)."""
+        header = result.header
+        for prev_seq, seq, pose in result.refined_poses:
+            if (prev_seq, seq) in self._pairs:  # a pair of an earlier chain is no part of this one
+                self._pairs[(prev_seq, seq)] = pose
+        if header.reset:
+            self._pairs, self.origin_seq = {}, header.seq
+        elif header.prev_seq is not None and header.seq is not None and result.pose is not None:
+            self._pairs[(header.prev_seq, header.seq)] = result.pose
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """The pose of every frame of the current chain in the camera frame of ``origin_seq``, by ``seq``."""
+        if self.origin_seq is None:
+            return {}
+        poses = {self.origin_seq: np.eye(4)}
+        for (prev_seq, seq), pose in sorted(self._pairs.items(), key=lambda item: item[0][1]):
+            if prev_seq in poses:
+                poses[seq] = poses[prev_seq] @ pose
+        return poses
 
 
 def _settings(settings: StreamSettings | None) -> StreamSettings:

@@ -8,6 +8,7 @@ after the estimator failed on the previous frame.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,6 +50,39 @@ class VehicleState:
     pending_reset: str | None = None
     # Received frames back in sequence order (duplicates dropped, a frame after a hole held a moment): reorder.py
     order: Reorder = field(default_factory=lambda: Reorder(window=64, wait_s=0.05))
+    # The windowed refinement of this chain (egomotion.windowed.PoseWindow, None: off), the (prev_seq, seq) of
+    # the pairs it holds, oldest first, and what its last refinement changed, for the next answer (take_refined)
+    window: Any = None
+    window_pairs: deque = field(default_factory=deque)
+    refined: list = field(default_factory=list)
+
+    def refine(self, prev_seq: int, seq: int, flow: np.ndarray, disparity: np.ndarray, motion: Any,
+               camera: Camera) -> None:
+        """Add the pair (``prev_seq``, ``seq``) (its front end's maps and two-frame ``motion``) to the window and
+        refine it; ``take_refined`` then gives the ``(prev_seq, seq, T(prev_seq -> seq))`` of the window's pairs as
+        refined (nothing when the window is off, holds one pair, or the motion is no estimate, which breaks the
+        chain)."""
+        if self.window is None:
+            return
+        refined, _ = self.window.push(flow, disparity, motion, camera)
+        if not len(self.window):
+            self.window_pairs.clear()
+            return
+        self.window_pairs.append((prev_seq, seq))
+        while len(self.window_pairs) > len(self.window):
+            self.window_pairs.popleft()
+        if refined is not None:
+            self.refined = [(a, b, pose) for (a, b), pose in zip(self.window_pairs, refined)]
+
+    def take_refined(self) -> list[tuple[int, int, np.ndarray]]:
+        """The pairs the last ``refine`` changed, once: the next answer carries them."""
+        refined, self.refined = self.refined, []
+        return refined
+
+    def _break_window(self) -> None:
+        if self.window is not None:
+            self.window.clear()
+        self.window_pairs.clear()
 
     def observe(self, seq: int) -> None:
         """Note a frame's sequence number (processed, skipped or rejected); a discontinuity forces a reset."""
@@ -85,6 +119,7 @@ class VehicleState:
         self.accumulated = np.eye(4)
         self.origin_seq = seq
         self.pending_reset = None
+        self._break_window()
 
     def advance(self, seq: int, left: np.ndarray, right: np.ndarray, camera: Camera, pose: np.ndarray,
                 estimated: bool = True) -> None:
@@ -100,3 +135,4 @@ class VehicleState:
         """The estimator failed on a frame: the next frame must restart the pairing."""
         self.previous = None
         self.pending_reset = reason
+        self._break_window()

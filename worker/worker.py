@@ -36,6 +36,7 @@ from egomotion.protocol import (
     FrameHeader,
     FrameLimits,
     ProtocolError,
+    RefinedPose,
     ResultHeader,
     decode_frame,
     EncodedDepth,
@@ -508,7 +509,8 @@ class Worker:
             self.stats["reset"] += 1
             result = ResultHeader(status="no_estimate", reason=f"no previous frame to pair with ({reason})",
                                   reset=True, reset_reason=reason, accumulated_pose=pose_list(state.accumulated),
-                                  origin_seq=state.origin_seq, timings_ms=self._finish(timings, started), **base)
+                                  origin_seq=state.origin_seq, timings_ms=self._finish(timings, started),
+                                  refined_poses=self._refined_poses(state), **base)
             self._publish(vehicle, result)
             return
         previous = state.previous
@@ -535,10 +537,22 @@ class Worker:
             status=motion.status, reason=motion.reason, prev_seq=previous.seq, pose=pose_list(motion.pose),
             v=[float(x) for x in motion.v], w=[float(x) for x in motion.w],
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
-            inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started), **base,
+            inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started),
+            refined_poses=self._refined_poses(state), **base,
         )
         self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                       motion.valid_mask if self.settings.send_valid_mask else None)
+        # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
+        if state.window is None:
+            state.window = self.estimator.pose_window()  # None when the window is off
+        state.refine(previous.seq, header.seq, measurement.output.flow, measurement.output.disparity, motion,
+                     measurement.camera)
+
+    @staticmethod
+    def _refined_poses(state: VehicleState) -> list[RefinedPose] | None:
+        """The poses the vehicle's window refined after its previous answer, for this answer (None: none)."""
+        refined = state.take_refined()
+        return [RefinedPose(prev_seq=a, seq=b, pose=pose_list(pose)) for a, b, pose in refined] or None
 
     @staticmethod
     def _finish(timings: dict[str, float], started: float) -> dict[str, float]:

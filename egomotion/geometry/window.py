@@ -209,6 +209,7 @@ class _Window:
         self.at_d = np.flatnonzero(~np.isnan(d_obs[later]))  # later observations with a disparity
         self.d_l = d_obs[later][self.at_d]
         self.sigma_f, self.sigma_d = config.flow_noise_px, config.disparity_noise_px
+        self.min_disparity = config.min_disparity * 0.5  # a point's disparity stays positive: in front of frame 0
         inverse = np.linalg.inv(_chain(relative))  # camera-from-oldest: the initial guess
         self.R0, self.t0 = inverse[1:, :3, :3], inverse[1:, :3, 3]
         self.observations = len(track)
@@ -225,7 +226,7 @@ class _Window:
 
     def _points(self, x: np.ndarray):
         R, t, phi = self.poses(x)
-        disparity = x[6 * self.pairs:]
+        disparity = np.maximum(x[6 * self.pairs:], self.min_disparity)
         X = self.ray[self.track_l] * (self.fb / disparity[self.track_l])[:, None]  # in the oldest frame
         Xk = np.einsum("nij,nj->ni", R[self.frame_l], X) + t[self.frame_l]
         return R, t, phi, disparity, X, Xk, np.maximum(Xk[:, 2], 1e-3)
@@ -293,12 +294,13 @@ def refine_window(tracks: Tracks, relative: np.ndarray, camera: Camera,
     if problem.count < config.min_tracks:
         return WindowResult(False, relative.copy(), f"only {problem.count} tracks reach a second frame",
                             problem.count, problem.observations)
-    floor = config.min_disparity * 0.5  # a track's disparity stays positive (its point in front of the camera)
-    lower = np.concatenate((np.full(6 * pairs, -np.inf), np.full(problem.count, floor)))
-    x0 = np.concatenate((np.zeros(6 * pairs), np.maximum(problem.d0, floor + 1e-6)))
+    x0 = np.concatenate((np.zeros(6 * pairs), problem.d0))
+    # No bounds (a point stays in front of the cameras through the residuals' clamps): bounds switch trf to its
+    # reflective variant, whose steps converged too slowly here. lsmr's tolerances tight: its inexact steps were
+    # the other cause of slow convergence.
     solution = least_squares(problem.residuals, x0, jac=problem.jacobian, loss=config.loss,
                              f_scale=config.loss_scale, x_scale="jac", method="trf", tr_solver="lsmr",
-                             bounds=(lower, np.full(lower.shape, np.inf)), max_nfev=config.max_iterations)
+                             tr_options={"atol": 1e-10, "btol": 1e-10}, max_nfev=config.max_iterations)
     if not np.isfinite(solution.x).all():
         return WindowResult(False, relative.copy(), "the window refinement diverged", problem.count,
                             problem.observations)

@@ -15,6 +15,7 @@ from .messages import (
     FrameHeader,
     FrameLimits,
     ImageInfo,
+    RefinedPose,
     ResultHeader,
     ResultMessage,
     decode_frame,
@@ -30,6 +31,6 @@ PROTOCOL_VERSION = VERSION
 
 __all__ = [
     "ArrayInfo", "CameraModel", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits", "ImageInfo", "MAGIC",
-    "PROTOCOL_VERSION", "ProtocolError", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
+    "PROTOCOL_VERSION", "ProtocolError", "RefinedPose", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
     "decode_frame_header", "decode_result", "encode_depth_blob", "encode_frame", "encode_result", "keys", "pose_list",
 ]

@@ -98,12 +98,26 @@ class FrameHeader(_Model):
         return self
 
 
+class RefinedPose(_Model):
+    """An earlier pair's pose as the worker's windowed refinement now has it: ``pose`` is ``T(prev_seq -> seq)``,
+    replacing what that pair's own answer (and any earlier refinement of it) said."""
+
+    prev_seq: Annotated[int, Field(ge=0)]
+    seq: Annotated[int, Field(ge=0)]
+    pose: Pose
+
+
 class ResultHeader(_Model):
     """The answer to one frame. ``pose`` is ``T(prev_seq -> seq)`` (4x4, row-major, KITTI axes, metres).
 
     ``accumulated_pose`` is the pose of frame ``seq`` in the camera frame of ``origin_seq`` (the first frame this
     worker paired for the vehicle since the last reset). ``reset`` says the pairing restarted at this frame
     (``reset_reason``: start, sequence gap, calibration change, new owner after a worker change).
+
+    ``refined_poses``, only from a worker with the windowed refinement on (``window``): the earlier pairs of this
+    frame's window, oldest first, with the poses the window refined them to (``RefinedPose``). ``pose`` stays this
+    pair's two-frame estimate, sent at once; ``accumulated_pose`` chains the answers' ``pose``s, not the refined
+    ones (docs/protocol.md, "Refined poses").
     """
 
     version: Literal[1] = 1
@@ -127,6 +141,8 @@ class ResultHeader(_Model):
     # still read every result.
     valid_mask: ArrayInfo | None = None
     depth: ArrayInfo | None = None
+    # absent from the header unless sent, as valid_mask, so that older receivers still read every result
+    refined_poses: list[RefinedPose] | None = None
     timings_ms: dict[str, float] = Field(default_factory=dict)
     worker_id: str
     frontend: str | None = None
@@ -137,10 +153,11 @@ class ResultHeader(_Model):
     published_time: float | None = None  # worker clock (UNIX seconds)
 
     @model_serializer(mode="wrap")
-    def _without_unsent_valid_mask(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+    def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
-        if data.get("valid_mask", 0) is None:  # a header without it is exactly the one of before the field
-            del data["valid_mask"]
+        for name in ("valid_mask", "refined_poses"):
+            if name in data and data[name] is None:  # a header without it is exactly the one of before the field
+                del data[name]
         return data
 
 
@@ -279,6 +296,12 @@ class ResultMessage:
     def pose(self) -> np.ndarray | None:
         """``T(prev_seq -> seq)`` as a 4x4 float64 array (identity for ``no_estimate``)."""
         return None if self.header.pose is None else np.array(self.header.pose, dtype=np.float64)
+
+    @property
+    def refined_poses(self) -> list[tuple[int, int, np.ndarray]]:
+        """``(prev_seq, seq, T(prev_seq -> seq))`` of the earlier pairs this answer's window refined (empty when
+        the worker does not refine)."""
+        return [(r.prev_seq, r.seq, np.array(r.pose, dtype=np.float64)) for r in self.header.refined_poses or ()]
 
     @property
     def accumulated_pose(self) -> np.ndarray | None:
