@@ -45,15 +45,31 @@ def discover_stereo_clips(data_root: str | Path = SHARED_DATA) -> list[StereoCli
 def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) -> list:
     """``estimator.step`` on each consecutive pair of ``frames`` (frame indices ``indices``), each pair guided by the
     motion of the one before where the estimator takes a prior (``Estimator.motion_prior``), as ``egomotion run``
-    does; estimators without priors (the OpenCV peer) step every pair on its own."""
+    does; estimators without priors (the OpenCV peer) step every pair on its own. With the windowed refinement on
+    (``Estimator.pose_window``), the motions' poses are its final ones, as in ``egomotion run``."""
     uses_prior = getattr(estimator, "uses_motion_prior", False)
+    window = estimator.pose_window() if hasattr(estimator, "pose_window") else None
     motions: list = []
+    final = None
+    if window is not None:
+        from egomotion.windowed import FinalMotions
+
+        final = FinalMotions(window, motions.append)
+    latest = None  # the last two-frame motion: the next pair's prior
     for (a, b), index in zip(zip(frames, frames[1:]), indices):
-        if uses_prior:
-            prior = estimator.motion_prior(motions[-1] if motions else None, index)
-            motions.append(estimator.step(a.left, a.right, b.left, camera, prior=prior))
+        if not uses_prior and final is None:
+            latest = estimator.step(a.left, a.right, b.left, camera)
+            motions.append(latest)
+            continue
+        prior = estimator.motion_prior(latest, index) if uses_prior else None
+        measurement = estimator.measure(a.left, a.right, b.left, camera, prior=prior)
+        latest = estimator.solve(measurement)
+        if final is None:
+            motions.append(latest)
         else:
-            motions.append(estimator.step(a.left, a.right, b.left, camera))
+            final.add(latest, measurement.output.flow, measurement.output.disparity, measurement.camera)
+    if final is not None:
+        final.flush()
     return motions
 
 

@@ -133,13 +133,13 @@ def main(argv: list[str] | None = None) -> int:
             stage_rows.append(stages)
         pooled = pool_sequences(per_clip)
         label = ", ".join(f"{g}.{f}={v!r}" for (g, f), v in overrides.items()) or "defaults"
-        stage_ms = {k: float(np.mean([s.get(k, 0.0) for s in stage_rows])) for k in stage_rows[0]}
+        stage_ms = {k: float(np.mean([s.get(k, 0.0) for s in stage_rows])) for k in set().union(*stage_rows)}
         rows.append([label, *(per_clip[c.name].t_rel_percent for c, *_ in loaded), pooled.t_rel_percent,
                      pooled.r_rel_deg_per_100m, stage_ms.get("flow"), stage_ms.get("ransac"),
-                     stage_ms.get("exact"), stage_ms.get("total"), stage_ms.get("cpu")])
+                     stage_ms.get("exact"), stage_ms.get("total"), stage_ms.get("cpu"), stage_ms.get("window")])
         print(f"  {label}: pooled t_rel {pooled.t_rel_percent:.3f} %", file=sys.stderr, flush=True)
     header = ["setting", *(f"{c.sequence} t_rel %" for c, *_ in loaded), "pooled t_rel %", "pooled r_rel",
-              "flow ms", "ransac ms", "exact ms", "total ms", "CPU ms a pair"]
+              "flow ms", "ransac ms", "exact ms", "total ms", "CPU ms a pair", "window ms"]
     print(f"sweep at {args.size}, pairs {args.frame_step} frame(s) apart, on {machine_description()}; segments "
           f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
     print(format_table(header, rows))

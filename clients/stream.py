@@ -116,7 +116,7 @@ class StreamResult:
     def refined_poses(self) -> list[tuple[int, int, np.ndarray]]:
         """``(prev_seq, seq, T(prev_seq -> seq))`` of earlier pairs as the worker's windowed refinement now has
         them, each replacing that pair's earlier pose (empty unless the worker refines: its ``window`` setting;
-        :class:`RefinedTrajectory` applies them)."""
+        :class:`Trajectory` applies them)."""
         return self.message.refined_poses
 
     @property
@@ -137,37 +137,6 @@ class StreamResult:
         if self.status == "error":
             raise FrameRejected(self)
         return self
-
-
-class RefinedTrajectory:
-    """One vehicle's trajectory from its results, with the windowed refinement's later updates applied: each
-    answer's ``pose`` enters as it comes, each ``refined_poses`` entry replaces its pair's pose. Chains restart at a
-    ``reset`` answer, as ``accumulated_pose`` does."""
-
-    def __init__(self) -> None:
-        self._pairs: dict[tuple[int, int], np.ndarray] = {}  # (prev_seq, seq) -> T(prev_seq -> seq), this chain
-        self.origin_seq: int | None = None
-
-    def add(self, result: "StreamResult") -> None:
-        """Take one result of the vehicle (in the order received)."""
-        header = result.header
-        for prev_seq, seq, pose in result.refined_poses:
-            if (prev_seq, seq) in self._pairs:  # a pair of an earlier chain is no part of this one
-                self._pairs[(prev_seq, seq)] = pose
-        if header.reset:
-            self._pairs, self.origin_seq = {}, header.seq
-        elif header.prev_seq is not None and header.seq is not None and result.pose is not None:
-            self._pairs[(header.prev_seq, header.seq)] = result.pose
-
-    def poses(self) -> dict[int, np.ndarray]:
-        """The pose of every frame of the current chain in the camera frame of ``origin_seq``, by ``seq``."""
-        if self.origin_seq is None:
-            return {}
-        poses = {self.origin_seq: np.eye(4)}
-        for (prev_seq, seq), pose in sorted(self._pairs.items(), key=lambda item: item[0][1]):
-            if prev_seq in poses:
-                poses[seq] = poses[prev_seq] @ pose
-        return poses
 
 
 def _settings(settings: StreamSettings | None) -> StreamSettings:
@@ -557,14 +526,19 @@ class Trajectory:
 
     A result with a motion chains ``pose[prev_seq] @ T(prev_seq -> seq)`` (the same product as
     ``egomotion.poses.accumulate``); a frame without one (reset, skipped, error, never answered) holds the
-    last known pose, as ``egomotion run`` does with an identity for a frame pair without an estimate.
+    last known pose, as ``egomotion run`` does with an identity for a frame pair without an estimate. A pair that a
+    later result's ``refined_poses`` refined (a worker with the windowed refinement on) uses its latest refined pose
+    instead of its answer's, as ``egomotion run``'s trajectory uses the refined poses.
     """
 
     results: dict[int, StreamResult] = field(default_factory=dict)
+    refined: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)  # (prev_seq, seq) -> latest refinement
 
     def add(self, result: StreamResult) -> None:
         if result.seq is not None and result.seq not in self.results:  # the first answer wins
             self.results[result.seq] = result
+            for prev_seq, seq, pose in result.refined_poses:  # results come in order: a later one supersedes
+                self.refined[(prev_seq, seq)] = pose
 
     def poses(self, count: int) -> np.ndarray:
         """``count`` poses, for seqs ``0 .. count-1``."""
@@ -576,7 +550,8 @@ class Trajectory:
                 absolute.append(np.eye(4))
             elif result is not None and result.pose is not None and result.header.prev_seq is not None \
                     and result.header.prev_seq < seq:
-                absolute.append(absolute[result.header.prev_seq] @ result.pose)
+                pose = self.refined.get((result.header.prev_seq, seq), result.pose)
+                absolute.append(absolute[result.header.prev_seq] @ pose)
             else:
                 absolute.append(previous)
         return np.stack(absolute)

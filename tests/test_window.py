@@ -131,7 +131,7 @@ def test_a_result_without_refined_poses_has_no_such_key_and_one_with_them_round_
 
 
 def test_a_windowed_worker_answers_every_frame_at_once_and_sends_the_refined_poses_with_the_next(sample_root):
-    from clients.stream import RefinedTrajectory, VehicleClient
+    from clients.stream import Trajectory, VehicleClient
     from egomotion.images import resize
     from egomotion.settings.streaming import StreamSettings, WorkerSettings
     from egomotion.transport import start_router
@@ -156,12 +156,26 @@ def test_a_windowed_worker_answers_every_frame_at_once_and_sends_the_refined_pos
     # each answer carries what the window refined after the one before: nothing until it held two pairs
     assert [[(a, b) for a, b, _ in r.refined_poses] for r in results] == [
         [], [], [], [(0, 1), (1, 2)], [(0, 1), (1, 2), (2, 3)]]
-    trajectory = RefinedTrajectory()
+    trajectory = Trajectory()
     for result in results:
         trajectory.add(result)
-    poses = trajectory.poses()
-    assert sorted(poses) == [0, 1, 2, 3, 4]
+    poses = trajectory.poses(5)
     # the refined pose of (2, 3) replaced its answer's; the newest pair keeps its answer until refined
     np.testing.assert_array_equal(poses[3], poses[2] @ results[4].refined_poses[2][2])
     assert not np.array_equal(results[4].refined_poses[2][2], results[3].pose)
     np.testing.assert_array_equal(poses[4], poses[3] @ results[4].pose)
+
+
+def test_the_analytic_jacobian_matches_finite_differences(street):
+    from egomotion.geometry.window import _Window
+
+    flows, disparities, inliers, valids = _inputs(street, disparity_noise=0.3)
+    config = WindowConfig(tracks=100)
+    problem = _Window(chain_tracks(flows, disparities, inliers, valids, config),
+                      _perturbed(np.stack([f.pose for f in street[:-1]])), street[0].camera, config)
+    x = np.concatenate((np.random.default_rng(0).normal(0, 0.01, 6 * PAIRS), problem.d0 + 0.1))
+    analytic = problem.jacobian(x).toarray()
+    steps = 1e-6 * np.maximum(1.0, np.abs(x))
+    numeric = np.stack([(problem.residuals(x + h * e) - problem.residuals(x - h * e)) / (2 * h)
+                        for h, e in zip(steps, np.eye(x.size))], axis=1)  # central differences
+    assert np.abs(analytic - numeric).max() < 1e-6 * np.abs(numeric).max()

@@ -49,6 +49,10 @@ class WindowConfig:
     border_px: float = 1.0  # a track stops this close to the image border
     min_tracks: int = 30  # fewer tracks reaching the second frame: keep the two-frame poses
     max_iterations: int = 30  # least_squares' max_nfev (evaluations of the residuals)
+    # least_squares' ftol: stop when a step lowers the cost by less than this fraction. At native size the cost is
+    # flat along a depth-and-translation direction, where scipy's default (1e-8) took 50-100 evaluations for
+    # sub-millimetre moves
+    cost_tolerance: float = 1e-5
     seed: int = 0  # the choice of pixel in each grid cell
 
     def __post_init__(self) -> None:
@@ -79,7 +83,8 @@ def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarr
     (4, K, ...), for points with 0 <= u < W-1, 0 <= v < H-1."""
     u0, v0 = np.floor(u).astype(np.intp), np.floor(v).astype(np.intp)
     au, av = u - u0, v - v0
-    corners = np.stack((image[v0, u0], image[v0, u0 + 1], image[v0 + 1, u0], image[v0 + 1, u0 + 1]))
+    # the corners gathered first, then float64: converting the whole map cost more than the lookups at native size
+    corners = np.stack((image[v0, u0], image[v0, u0 + 1], image[v0 + 1, u0], image[v0 + 1, u0 + 1])).astype(np.float64)
     weights = np.stack(((1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av))
     if corners.ndim == 3:
         weights = weights[..., None]
@@ -129,7 +134,7 @@ def chain_tracks(flows: Sequence[np.ndarray], disparities: Sequence[np.ndarray],
         if k == pairs or ids.size == 0:
             parts.append((ids, np.full_like(ids, k), u, v, np.full(ids.size, np.nan)))
             break
-        d, corners = _bilinear(disparities[k].astype(np.float64), u, v)
+        d, corners = _bilinear(disparities[k], u, v)
         ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
         usable = inliers[k][vi, ui] & (corners.min(axis=0) > config.min_disparity)
         usable &= (corners.max(axis=0) - corners.min(axis=0)) <= config.max_disparity_step_px
@@ -138,7 +143,7 @@ def chain_tracks(flows: Sequence[np.ndarray], disparities: Sequence[np.ndarray],
         # the position at k came from a trusted flow: it is kept; the disparity and what follows only where usable
         parts.append((ids, np.full_like(ids, k), u, v, np.where(usable, d, np.nan)))
         ids, u, v = ids[usable], u[usable], v[usable]
-        flow_uv, _ = _bilinear(flows[k].astype(np.float64), u, v)
+        flow_uv, _ = _bilinear(flows[k], u, v)
     track, frame, uu, vv, dd = (np.concatenate(column) for column in zip(*parts))
     return Tracks(track, frame, uu, vv, dd, int(start.size), pairs + 1)
 
@@ -300,7 +305,8 @@ def refine_window(tracks: Tracks, relative: np.ndarray, camera: Camera,
     # the other cause of slow convergence.
     solution = least_squares(problem.residuals, x0, jac=problem.jacobian, loss=config.loss,
                              f_scale=config.loss_scale, x_scale="jac", method="trf", tr_solver="lsmr",
-                             tr_options={"atol": 1e-10, "btol": 1e-10}, max_nfev=config.max_iterations)
+                             tr_options={"atol": 1e-10, "btol": 1e-10}, ftol=config.cost_tolerance,
+                             max_nfev=config.max_iterations)
     if not np.isfinite(solution.x).all():
         return WindowResult(False, relative.copy(), "the window refinement diverged", problem.count,
                             problem.observations)
