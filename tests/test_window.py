@@ -179,3 +179,21 @@ def test_the_analytic_jacobian_matches_finite_differences(street):
     numeric = np.stack([(problem.residuals(x + h * e) - problem.residuals(x - h * e)) / (2 * h)
                         for h, e in zip(steps, np.eye(x.size))], axis=1)  # central differences
     assert np.abs(analytic - numeric).max() < 1e-6 * np.abs(numeric).max()
+
+
+def test_the_cli_and_a_service_job_build_the_window_and_the_run_writes_the_refined_trajectory(sample_root, tmp_path):
+    from egomotion.cli import main
+    from egomotion.poses import accumulate, read_kitti_poses
+    from egomotion.settings.service import ServiceSettings
+    from service.models import JobOptions
+    from service.runner import build_estimator
+
+    assert build_estimator(JobOptions(window=PAIRS), ServiceSettings()).window_pairs == PAIRS
+    assert build_estimator(JobOptions(), ServiceSettings()).window_pairs == 0  # off by default
+    out = tmp_path / "run"
+    code = main(["run", "--data", str(sample_root), "--sequence", "06", "--out", str(out), "--max-frames", "6",
+                 "--window", str(PAIRS), "--processes", "1", "--quiet"])
+    assert code == 0
+    sequence = open_kitti_sequence(sample_root, "06").truncated(6)
+    motions = estimate_sequence(sequence, EstimatorOptions(window=PAIRS).build())
+    np.testing.assert_allclose(read_kitti_poses(out / "poses.txt"), accumulate([m.pose for m in motions]), atol=1e-6)
