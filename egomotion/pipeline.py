@@ -88,9 +88,9 @@ def estimate_sequence(
     GIL-free) and the geometry of pair (i, i+1) (``Estimator.solve``, on the calling thread). With a motion
     prior the front end of a pair must wait for the motion before it, so the front-end thread does the next
     frame's own work instead (``Estimator.prepare``: resize, SGBM) while this pair's flow and geometry run.
-    With the windowed refinement on (``Estimator.pose_window``) each motion's pose is that of the last window that
-    held it (``egomotion.windowed.FinalMotions``), and ``progress`` sees it once final, the window's size - 1
-    pairs later; the priors are the two-frame motions, as without it.
+    With the windowed refinement on (``Estimator.pose_window``) each motion's pose is the refinement of the window
+    of pairs from it on (``egomotion.windowed.FinalMotions``), and ``progress`` sees it once final, the window's
+    size - 1 pairs later; the priors are the two-frame motions, as without it.
     The two-frame motions are exactly those of calling ``estimator.step`` pair by pair (with the prior); ``overlap=False``
     does just that (one pair at a time, decoding still ahead unless ``read_ahead=False``). An error in any pair
     is raised in sequence order."""

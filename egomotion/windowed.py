@@ -3,13 +3,14 @@
 :class:`PoseWindow` keeps what the refinement (:mod:`egomotion.geometry.window`) needs of the last ``N`` pairs
 of an unbroken chain (flow, disparity, inlier and valid masks, the two-frame pose) and refines them each time a
 pair is added: the streaming worker's use, where each answer can update the poses of the pairs before it.
-:class:`FinalMotions` turns that into a sequence's motions: a motion is handed on once no later window can change
-it (``N - 1`` pairs later, or at the end of the chain), with the pose of the last window that held it.
+:class:`FinalMotions` turns that into a sequence's motions: a pair's final pose is the refinement of the window
+of the ``N`` pairs from it on (fewer at the end of a chain: from it to the end), handed on ``N - 1`` pairs later
+(or at the end of the chain).
 
 Every window starts from the two-frame poses (never from an earlier window's result), so a pair's final pose
-depends only on the ``N`` pairs from it on: a sequence split into chunks gives a one-process run's poses as long
-as each chunk also estimates the ``N - 1`` pairs after its own (``egomotion.parallel``). The two-frame motions
-themselves, and so the motion priors that chain them, are those of a run without the window.
+depends only on the pairs from it on: a sequence split into chunks gives a one-process run's poses as long as
+each chunk also estimates the ``N - 1`` pairs after its own (``egomotion.parallel``, the Ray executor). The
+two-frame motions themselves, and so the motion priors that chain them, are those of a run without the window.
 """
 from __future__ import annotations
 
@@ -48,6 +49,15 @@ class PoseWindow:
     def __len__(self) -> int:
         return len(self._window)
 
+    def two_frame_pose(self, position: int) -> np.ndarray:
+        """The two-frame ``T(k -> k+1)`` of the window's pair at ``position`` (0: the oldest)."""
+        return self._window[position].pose
+
+    @property
+    def camera(self) -> Camera | None:
+        """The camera of the pairs held (None when empty)."""
+        return self._camera
+
     def clear(self) -> None:
         """Break the chain: the next pair starts a new window."""
         self._window.clear()
@@ -64,17 +74,22 @@ class PoseWindow:
         if not motion.ok or motion.inlier_mask is None:
             self.clear()
             return None, 0.0
-        if self._camera is not None and camera != self._camera:
+        if camera != self._camera:
             self.clear()
         self._camera = camera
         self._window.append(_Pair(flow, disparity, motion.inlier_mask, motion.valid_mask, motion.pose))
-        if len(self._window) < 2:
-            return None, (time.perf_counter() - started) * 1e3
-        pairs = list(self._window)
+        return self.refine_from(0), (time.perf_counter() - started) * 1e3
+
+    def refine_from(self, position: int) -> np.ndarray | None:
+        """The refined ``T(k -> k+1)`` of the window's pairs from ``position`` on (0: the oldest), refined together
+        from their two-frame poses; None when that leaves fewer than 2 pairs or the refinement failed."""
+        pairs = list(self._window)[position:]
+        if len(pairs) < 2 or self._camera is None:
+            return None
         tracks = chain_tracks([p.flow for p in pairs], [p.disparity for p in pairs], [p.inliers for p in pairs],
                               [p.valid for p in pairs], self.config)
-        result = refine_window(tracks, np.stack([p.pose for p in pairs]), camera, self.config)
-        return (result.relative if result.ok else None), (time.perf_counter() - started) * 1e3
+        result = refine_window(tracks, np.stack([p.pose for p in pairs]), self._camera, self.config)
+        return result.relative if result.ok else None
 
 
 class FinalMotions:
@@ -88,22 +103,29 @@ class FinalMotions:
     def add(self, motion: Motion, flow: np.ndarray | None = None, disparity: np.ndarray | None = None,
             camera: Camera | None = None) -> None:
         """The next pair's two-frame ``motion`` with its front end's maps (None for a pair that was not
-        estimated, a skipped frame: it breaks the chain)."""
+        estimated, a skipped frame: it breaks the chain, as a motion that is no estimate or another camera does)."""
         if flow is None or disparity is None or camera is None or not motion.ok:
-            self.window.clear()
             self.flush()
             self.emit(motion)
             return
+        if self.window.camera is not None and camera != self.window.camera:
+            self.flush()
         refined, took_ms = self.window.push(flow, disparity, motion, camera)
         self._pending.append(replace(motion, timings_ms={**motion.timings_ms, "window": took_ms}))
-        if refined is not None:
-            first = len(self._pending) - refined.shape[0]
-            for k, pose in enumerate(refined):
-                self._pending[first + k] = replace(self._pending[first + k], pose=pose)
-        if len(self._pending) >= self.window.pairs:  # its last window: no later one holds it
-            self.emit(self._pending.popleft())
+        if len(self._pending) == self.window.pairs:  # the window from the oldest held pair is whole: its final pose
+            self._final(0, refined)
+
+    def _final(self, position: int, refined: np.ndarray | None) -> None:
+        """Hand on the oldest motion held, the window's pair at ``position``, with the first pose of ``refined``
+        (the refinement of the window's pairs from it on; None: failed, the two-frame pose stands)."""
+        motion = self._pending.popleft()
+        pose = self.window.two_frame_pose(position) if refined is None else refined[0]
+        self.emit(replace(motion, pose=pose))
 
     def flush(self) -> None:
-        """The end of the chain: every motion still held is final."""
+        """The end of the chain: every motion still held is final, each with the refinement of the window's pairs
+        from it to the end (a pair's pose depends on the pairs from it on only, at a chain's end too)."""
         while self._pending:
-            self.emit(self._pending.popleft())
+            position = len(self.window) - len(self._pending)
+            self._final(position, self.window.refine_from(position))
+        self.window.clear()

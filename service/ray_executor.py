@@ -5,7 +5,9 @@ Chunks share ``overlap`` frames. Every frame pair inside an overlap is estimated
 stitched trajectory takes the earlier chunk's motion before the middle of the overlap and the later chunk's
 after it (with the motion prior, chunks start where its chain restarts, every 8 frames, and each chunk's
 motions are used up to the next chunk's start: then they are a local run's), then chains the relative
-motions, which is the same as aligning each chunk's trajectory to the previous one at a shared frame. The pipeline then writes the files exactly as ``egomotion run`` does (the
+motions, which is the same as aligning each chunk's trajectory to the previous one at a shared frame. With the
+windowed refinement the overlap grows to what the window needs (``estimate_on_ray``), so that the pairs each chunk
+owns have their whole windows. The pipeline then writes the files exactly as ``egomotion run`` does (the
 stitched motions are written by ``egomotion.pipeline.write_results``, as a local run's are).
 
 Actors read the frames themselves, so the data (upload folder or data root) must be visible at the same path
@@ -175,6 +177,11 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
     from egomotion.pipeline import Cancelled
 
     aligned = estimator_options.uses_motion_prior
+    window = estimator_options.window if estimator_options.window > 1 and not estimator_options.linear_only else 0
+    if window:
+        # the windowed refinement: a pair's final pose needs the window - 1 pairs after it, so a chunk reaches that
+        # far past the last pair it owns (the next chunk's start, or the middle of the overlap)
+        overlap = max(overlap, min(window if aligned else 2 * window - 1, chunk_frames - 2))
     if aligned:  # chunks start where the chain of motion priors restarts: a local run's motions, exactly
         from egomotion.estimator import prior_chain_starts
 
