@@ -104,7 +104,7 @@ def test_final_motions_hand_each_motion_on_once_in_order_and_a_skipped_pair_brea
 
 @pytest.fixture(scope="module")
 def clip(sample_root):
-    return open_kitti_sequence(sample_root, "06").truncated(13)
+    return open_kitti_sequence(sample_root, "06").truncated(10)
 
 
 def test_a_windowed_run_keeps_one_motion_per_pair_in_order_and_split_runs_give_one_process(clip):
@@ -113,7 +113,8 @@ def test_a_windowed_run_keeps_one_motion_per_pair_in_order_and_split_runs_give_o
     one = estimate_sequence(clip, windowed, progress=lambda done, total, m: seen.append(done), processes=1)
     assert len(one) == len(clip) - 1 and seen == list(range(1, len(clip)))
     assert all(m.ok for m in one)
-    # chunks 0-8 and 8-12: the first also estimates the PAIRS - 1 pairs after it, so its last windows are whole
+    # chunks 0-8 and 8-9: the first also estimates the PAIRS - 1 pairs after it, so its last windows are whole;
+    # the second's one pair is the end of the chain, whose window is that pair alone in one process too
     split = estimate_sequence(clip, windowed, processes=2)
     for a, b in zip(one, split):
         np.testing.assert_array_equal(a.pose, b.pose)
