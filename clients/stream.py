@@ -532,13 +532,15 @@ class Trajectory:
     """
 
     results: dict[int, StreamResult] = field(default_factory=dict)
-    refined: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)  # (prev_seq, seq) -> latest refinement
+    # (prev_seq, seq) -> (seq of the result that carried it, pose): the latest refinement of each pair
+    refined: dict[tuple[int, int], tuple[int, np.ndarray]] = field(default_factory=dict)
 
     def add(self, result: StreamResult) -> None:
         if result.seq is not None and result.seq not in self.results:  # the first answer wins
             self.results[result.seq] = result
-            for prev_seq, seq, pose in result.refined_poses:  # results come in order: a later one supersedes
-                self.refined[(prev_seq, seq)] = pose
+            for prev_seq, seq, pose in result.refined_poses:  # a later answer's refinement supersedes, in any order
+                if (prev_seq, seq) not in self.refined or self.refined[(prev_seq, seq)][0] < result.seq:
+                    self.refined[(prev_seq, seq)] = (result.seq, pose)
 
     def poses(self, count: int) -> np.ndarray:
         """``count`` poses, for seqs ``0 .. count-1``."""
@@ -550,7 +552,7 @@ class Trajectory:
                 absolute.append(np.eye(4))
             elif result is not None and result.pose is not None and result.header.prev_seq is not None \
                     and result.header.prev_seq < seq:
-                pose = self.refined.get((result.header.prev_seq, seq), result.pose)
+                pose = self.refined.get((result.header.prev_seq, seq), (seq, result.pose))[1]
                 absolute.append(absolute[result.header.prev_seq] @ pose)
             else:
                 absolute.append(previous)

@@ -165,6 +165,10 @@ def test_a_windowed_worker_answers_every_frame_at_once_and_sends_the_refined_pos
     np.testing.assert_array_equal(poses[3], poses[2] @ results[4].refined_poses[2][2])
     assert not np.array_equal(results[4].refined_poses[2][2], results[3].pose)
     np.testing.assert_array_equal(poses[4], poses[3] @ results[4].pose)
+    backwards = Trajectory()
+    for result in reversed(results):  # the latest refinement wins in whatever order the results are added
+        backwards.add(result)
+    np.testing.assert_array_equal(backwards.poses(5), poses)
 
 
 def test_the_analytic_jacobian_matches_finite_differences(street):
