@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from .camera import Camera
+from .estimator import map_camera
 from .geometry.window import WindowConfig, chain_tracks, refine_window
 from .motion import Motion
 
@@ -33,6 +34,17 @@ class _Pair:
     inliers: np.ndarray  # (H, W) bool
     valid: np.ndarray | None
     pose: np.ndarray  # (4, 4) the two-frame T(k -> k+1)
+
+
+def _at_size(mask: np.ndarray | None, camera: Camera) -> np.ndarray | None:
+    """``mask`` at ``camera``'s (smaller) size, undoing the estimator's enlargement of it exactly: OpenCV's nearest
+    neighbour gives enlarged pixel x the value of floor(x * small / large), so small pixel x' is at large pixel
+    ceil(x' * large / small)."""
+    if mask is None or (mask.shape[1], mask.shape[0]) == camera.size:
+        return mask
+    rows = np.ceil(np.arange(camera.height) * mask.shape[0] / camera.height).astype(np.intp)
+    cols = np.ceil(np.arange(camera.width) * mask.shape[1] / camera.width).astype(np.intp)
+    return mask[np.ix_(np.minimum(rows, mask.shape[0] - 1), np.minimum(cols, mask.shape[1] - 1))]
 
 
 class PoseWindow:
@@ -55,7 +67,7 @@ class PoseWindow:
 
     @property
     def camera(self) -> Camera | None:
-        """The camera of the pairs held (None when empty)."""
+        """The camera of the pairs held, at their maps' size (None when empty)."""
         return self._camera
 
     def clear(self) -> None:
@@ -65,8 +77,8 @@ class PoseWindow:
 
     def push(self, flow: np.ndarray, disparity: np.ndarray, motion: Motion, camera: Camera
              ) -> tuple[np.ndarray | None, float]:
-        """Add the pair (its front end's ``flow`` (H, W, 2) and ``disparity`` (H, W), its two-frame ``motion``,
-        ``camera`` at the processing size) and refine the window. Returns the refined ``T(k -> k+1)`` of the
+        """Add the pair (its front end's ``flow`` (H, W, 2) and ``disparity`` (H, W), at the processing size or the
+        front end's working size, its two-frame ``motion``, ``camera`` at the processing size) and refine the window. Returns the refined ``T(k -> k+1)`` of the
         window's pairs, oldest first and this one last (None: nothing refined, the two-frame poses stand: a
         window of one pair, a failed refinement, or a motion that is no estimate, which also breaks the chain),
         and the time it took in ms."""
@@ -74,10 +86,14 @@ class PoseWindow:
         if not motion.ok or motion.inlier_mask is None:
             self.clear()
             return None, 0.0
+        # the front end may make its maps at a working size below the processing size (the geometry then ran there,
+        # and the estimator brought the motion's masks up to the processing size): the window works at the maps' size
+        camera = map_camera(camera, disparity)
+        inliers, valid = _at_size(motion.inlier_mask, camera), _at_size(motion.valid_mask, camera)
         if camera != self._camera:
             self.clear()
         self._camera = camera
-        self._window.append(_Pair(flow, disparity, motion.inlier_mask, motion.valid_mask, motion.pose))
+        self._window.append(_Pair(flow, disparity, inliers, valid, motion.pose))
         return self.refine_from(0), (time.perf_counter() - started) * 1e3
 
     def refine_from(self, position: int) -> np.ndarray | None:
@@ -108,8 +124,8 @@ class FinalMotions:
             self.flush()
             self.emit(motion)
             return
-        if self.window.camera is not None and camera != self.window.camera:
-            self.flush()
+        if self.window.camera is not None and map_camera(camera, disparity) != self.window.camera:
+            self.flush()  # another camera: the chain ends
         refined, took_ms = self.window.push(flow, disparity, motion, camera)
         self._pending.append(replace(motion, timings_ms={**motion.timings_ms, "window": took_ms}))
         if len(self._pending) == self.window.pairs:  # the window from the oldest held pair is whole: its final pose

@@ -220,3 +220,23 @@ def test_ray_chunks_reach_far_enough_for_the_window_to_give_the_local_run(tmp_pa
         disconnect()
     assert remote.metrics["ray"]["chunks"][0] == [0, 8 + PAIRS]  # the overlap grew from 2 frames to the window's
     np.testing.assert_allclose(remote.poses, local.poses, atol=1e-9)
+
+
+def test_at_native_size_the_window_works_on_the_front_ends_working_size_maps(sample_root):
+    """The classical front end makes its native maps at a working size (620x188) and the estimator enlarges the
+    motion's masks to native: the window takes them back to the maps' size exactly and refines there."""
+    import cv2
+
+    from egomotion.camera import Camera
+    from egomotion.windowed import _at_size
+
+    small = np.random.default_rng(0).random((188, 620)) > 0.5
+    large = cv2.resize(small.view(np.uint8), (1241, 376), interpolation=cv2.INTER_NEAREST).view(bool)
+    np.testing.assert_array_equal(_at_size(large, Camera(700.0, 700.0, 310.0, 94.0, 0.5, 620, 188)), small)
+
+    sequence = open_kitti_sequence(sample_root, "06").truncated(4)
+    windowed = estimate_sequence(sequence, EstimatorOptions(size="native", window=PAIRS).build())
+    plain = estimate_sequence(sequence, EstimatorOptions(size="native").build())
+    assert all(m.ok for m in windowed) and windowed[0].inlier_mask.shape == sequence.camera.size[::-1]
+    moved = [float(np.linalg.norm(a.pose[:3, 3] - b.pose[:3, 3])) for a, b in zip(windowed, plain)]
+    assert 0 < max(moved) < 0.1
