@@ -67,8 +67,8 @@ class EstimatorConfig:
     # split runs still give one process's motions.
     sparse_guided_restarts: bool = True
     # Windowed refinement (egomotion.windowed): each pair's pose refined with the pairs after it over the dense
-    # inliers' tracks, this many pairs together; 0 (or 1) is off. Off by default: it did not lower the pooled
-    # t_rel (docs/benchmarks.md, "Windowed refinement"). Needs the exact refinement (not linear_only).
+    # inliers' tracks, this many pairs together; 0 (or 1) is off. Off by default: what it gained in the pooled
+    # t_rel did not pay for its cost (docs/benchmarks.md, "Windowed refinement"). Not with linear_only.
     window: int = 0
     window_config: WindowConfig = field(default_factory=WindowConfig)
 

@@ -50,8 +50,8 @@ class WindowConfig:
     min_tracks: int = 30  # fewer tracks reaching the second frame: keep the two-frame poses
     max_iterations: int = 30  # least_squares' max_nfev (evaluations of the residuals)
     # least_squares' ftol: stop when a step lowers the cost by less than this fraction. At native size the cost is
-    # flat along a depth-and-translation direction, where scipy's default (1e-8) took 50-100 evaluations for
-    # sub-millimetre moves
+    # flat along a depth-and-translation direction, where scipy's default spent many evaluations on
+    # sub-millimetre moves (docs/geometry.md)
     cost_tolerance: float = 1e-5
     seed: int = 0  # the choice of pixel in each grid cell
 
