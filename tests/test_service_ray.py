@@ -96,27 +96,47 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     assert {"poses.txt", "motion.csv", "metrics.json", "trajectory.png"} <= set(remote.files)
 
 
-@pytest.mark.slow
-def test_local_ray_matches_the_local_executor_with_the_motion_prior(tmp_path: Path, sample_root: Path) -> None:
-    """With the motion prior (the default), chunks start where its chain restarts (every 8 frames), so the
-    stitched trajectory is still the local run's."""
-    pytest.importorskip("ray")
+def _local_and_ray(options, sample_root: Path, tmp_path: Path, frames: int = 19):
+    """The sample's first ``frames`` frames run locally in one process and on a local Ray (2 actors, chunks of 8
+    frames overlapping by 2): (local, remote) results."""
     from egomotion.data.kitti import open_kitti_sequence
-    from egomotion.estimator_options import EstimatorOptions
     from egomotion.pipeline import run_sequence
     from egomotion.settings.service import ServiceSettings
     from service.ray_executor import disconnect, run_sequence_on_ray
 
-    options = EstimatorOptions(size="224x64", hypotheses=30)
-    assert options.uses_motion_prior and options.build().uses_motion_prior
-    sequence = open_kitti_sequence(sample_root, "06").truncated(19)
+    sequence = open_kitti_sequence(sample_root, "06").truncated(frames)
     local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False, processes=1)
     settings = ServiceSettings(ray_actors=2, ray_chunk_frames=8, ray_overlap_frames=2, state_dir=tmp_path)
     try:
         remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings)
     finally:
         disconnect()
+    return local, remote
+
+
+@pytest.mark.slow
+def test_local_ray_matches_the_local_executor_with_the_motion_prior(tmp_path: Path, sample_root: Path) -> None:
+    """With the motion prior (the default), chunks start where its chain restarts (every 8 frames), so the
+    stitched trajectory is still the local run's."""
+    pytest.importorskip("ray")
+    from egomotion.estimator_options import EstimatorOptions
+
+    options = EstimatorOptions(size="224x64", hypotheses=30)
+    assert options.uses_motion_prior and options.build().uses_motion_prior
+    local, remote = _local_and_ray(options, sample_root, tmp_path)
     assert remote.metrics["ray"]["chunks"] == [[0, 10], [8, 18], [16, 19]]
     assert np.abs(remote.poses[:, :3, 3] - local.poses[:, :3, 3]).max() <= TRANSLATION_TOL_M
     assert np.abs(remote.poses[:, :3, :3] - local.poses[:, :3, :3]).max() <= ROTATION_TOL
     assert remote.metrics["ray"]["overlap_max_translation_gap_m"] <= TRANSLATION_TOL_M
+
+
+@pytest.mark.slow
+def test_ray_chunks_reach_far_enough_for_the_window_to_give_the_local_run(tmp_path: Path, sample_root: Path) -> None:
+    """With the windowed refinement a pair's pose needs the window's later pairs: each chunk reaches that far."""
+    pytest.importorskip("ray")
+    from egomotion.estimator_options import EstimatorOptions
+
+    pairs = 3
+    local, remote = _local_and_ray(EstimatorOptions(size="224x64", hypotheses=30, window=pairs), sample_root, tmp_path)
+    assert remote.metrics["ray"]["chunks"][0] == [0, 8 + pairs]  # the overlap grew from 2 frames to the window's
+    np.testing.assert_allclose(remote.poses, local.poses, atol=1e-9)

@@ -204,24 +204,6 @@ def test_the_cli_and_a_service_job_build_the_window_and_the_run_writes_the_refin
     np.testing.assert_allclose(read_kitti_poses(out / "poses.txt"), accumulate([m.pose for m in motions]), atol=1e-6)
 
 
-def test_ray_chunks_reach_far_enough_for_the_window_to_give_the_local_run(tmp_path, sample_root):
-    pytest.importorskip("ray")
-    from egomotion.pipeline import run_sequence
-    from egomotion.settings.service import ServiceSettings
-    from service.ray_executor import disconnect, run_sequence_on_ray
-
-    options = EstimatorOptions(size="224x64", hypotheses=30, window=PAIRS)
-    sequence = open_kitti_sequence(sample_root, "06").truncated(19)
-    local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False, processes=1)
-    settings = ServiceSettings(ray_actors=2, ray_chunk_frames=8, ray_overlap_frames=2, state_dir=tmp_path)
-    try:
-        remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings)
-    finally:
-        disconnect()
-    assert remote.metrics["ray"]["chunks"][0] == [0, 8 + PAIRS]  # the overlap grew from 2 frames to the window's
-    np.testing.assert_allclose(remote.poses, local.poses, atol=1e-9)
-
-
 def test_at_native_size_the_window_works_on_the_front_ends_working_size_maps(sample_root):
     """The classical front end makes its native maps at a working size (620x188) and the estimator enlarges the
     motion's masks to native: the window takes them back to the maps' size exactly and refines there."""
