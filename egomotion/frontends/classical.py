@@ -18,6 +18,7 @@ import numpy as np
 from ..camera import REFERENCE_WIDTH, Camera  # the size-dependent defaults below are for it
 from ..concurrency import concurrently
 from ..geometry.rigid_flow import rigid_flow
+from ..geometry.rotation_search import search_yaw
 from ..geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from ..images import ImageError, normalize_image, to_gray
 from .base import FrontendOutput
@@ -128,6 +129,14 @@ class ClassicalConfig:
     r_rel on synthetic turns whose prior is good: DIS's extra coarse level costs accuracy where the residual is
     small.
 
+    ``sparse_yaw_search``: when the sparse guide of a pair without a prior (:meth:`ClassicalFrontend.sparse_motion`)
+    tracks too few corners, it searches the yaw whose rotation homography best maps the next image onto this one
+    (:func:`egomotion.geometry.rotation_search.search_yaw`), tracks again from where that rotation takes each
+    corner, and if PnP still finds nothing guides the pair by the rotation alone. In a sharp turn (11 degrees a
+    pair is ~140 px at KITTI's width) KLT's pyramid loses every corner and unguided DIS at native's working size
+    does not converge either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such
+    a pair runs unguided.
+
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
@@ -171,6 +180,7 @@ class ClassicalConfig:
     border: float = 60.0
     guided_flow_margin: float | None = 32.0
     guided_retry_valid: float | None = 0.15
+    sparse_yaw_search: bool = True
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
@@ -212,7 +222,8 @@ class ClassicalConfig:
                 + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else "")
-                + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else ""))
+                + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else "")
+                + ("" if self.sparse_yaw_search else "-noyaw"))
 
 
 class ClassicalFrontend:
@@ -458,14 +469,25 @@ class ClassicalFrontend:
 
     def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera) -> np.ndarray | None:
         """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` (KLT, then PnP on this
-        disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step), or None: the
-        guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
+        disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step; where KLT loses
+        the corners, tracked again from a yaw search's rotation, or that rotation alone: ``sparse_yaw_search``), or
+        None: the guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
         disparity, valid = prepared.disparity, prepared.valid
         if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
             disparity, valid = resize_disparity(disparity, valid, camera.size)
-        return sparse_pnp_motion(prepared.grey_left, following, camera.depth_from_disparity(disparity), valid, camera,
-                                 GUIDE_PNP).pose
+        depth = camera.depth_from_disparity(disparity)
+        sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP)
+        if sparse.pose is not None or not self.config.sparse_yaw_search:
+            return sparse.pose
+        # a turn beyond KLT's reach: the images say which yaw it was; track again from where it takes each corner
+        rotation = search_yaw(prepared.grey_left, following, camera)
+        sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
+        if sparse.pose is not None:
+            return sparse.pose
+        pose = np.eye(4)
+        pose[:3, :3] = rotation  # no translation: DIS still measures it, as it would unguided
+        return pose
 
     def _border_px(self, width: int) -> int:
         """``border`` in pixels at this width."""

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..camera import REFERENCE_WIDTH, Camera
+from .rotation_search import rotation_homography
 
 
 @dataclass
@@ -48,10 +49,13 @@ class SparseMotion:
 
 
 def sparse_pnp_motion(left: np.ndarray, following: np.ndarray, depth: np.ndarray, depth_valid: np.ndarray,
-                      camera: Camera, config: SparsePnPConfig | None = None) -> SparseMotion:
+                      camera: Camera, config: SparsePnPConfig | None = None,
+                      initial_rotation: np.ndarray | None = None) -> SparseMotion:
     """``T(t->t+1)`` from grey uint8 ``left`` (t) and ``following`` (t+1) and the metric ``depth`` at t (with
-    ``depth_valid``), all at the camera's size. Never raises on content: too few corners, tracks or inliers give
-    a result without a pose and a reason."""
+    ``depth_valid``), all at the camera's size. ``initial_rotation``: a guess of the motion's rotation (3x3, e.g.
+    :func:`egomotion.geometry.rotation_search.search_yaw`); KLT then starts each corner where that rotation alone
+    would take it, and measures only what it got wrong (a sharp turn moves corners beyond KLT's pyramid). Never
+    raises on content: too few corners, tracks or inliers give a result without a pose and a reason."""
     c = config or SparsePnPConfig()
     scale = camera.width / REFERENCE_WIDTH
     timings: dict[str, float] = {}
@@ -68,8 +72,15 @@ def sparse_pnp_motion(left: np.ndarray, following: np.ndarray, depth: np.ndarray
     window = max(5, int(round(c.klt_window * scale)) | 1)
     lk = dict(winSize=(window, window), maxLevel=c.klt_levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    tracked, status, _ = cv2.calcOpticalFlowPyrLK(left, following, corners, None, **lk)
-    back, status_back, _ = cv2.calcOpticalFlowPyrLK(following, left, tracked, None, **lk)
+    if initial_rotation is None:
+        tracked, status, _ = cv2.calcOpticalFlowPyrLK(left, following, corners, None, **lk)
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(following, left, tracked, None, **lk)
+    else:  # both directions start from the rotation's guess (the backward one: at the corners themselves)
+        start = cv2.perspectiveTransform(corners.astype(np.float32), rotation_homography(camera, initial_rotation))
+        tracked, status, _ = cv2.calcOpticalFlowPyrLK(left, following, corners, start,
+                                                      flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        back, status_back, _ = cv2.calcOpticalFlowPyrLK(following, left, tracked, corners.copy(),
+                                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
     fb_error = np.linalg.norm((back - corners).reshape(-1, 2), axis=1)
     keep = (status.ravel() == 1) & (status_back.ravel() == 1) & (fb_error <= max(0.25, c.klt_fb_threshold * scale))
     p0, p1 = corners.reshape(-1, 2)[keep], tracked.reshape(-1, 2)[keep]
