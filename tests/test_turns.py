@@ -1,5 +1,6 @@
-"""Sharp turns at 448x128: the turning synthetic street, and a guided DIS that keeps the reach of its pyramid when
-the motion prior is stale (a turn's change of yaw rate). Bounds come from measurements noted inline."""
+"""Sharp turns: the turning synthetic street; at 448x128 a guided DIS that keeps the reach of its pyramid when the
+motion prior is stale (a turn's change of yaw rate); at native a sparse guide that finds the turn's yaw where KLT
+loses every corner. Bounds come from measurements noted inline."""
 from __future__ import annotations
 
 import cv2
@@ -10,6 +11,7 @@ from egomotion.data.synthetic import make_turning_scene, render_sequence
 from egomotion.estimator import Estimator, EstimatorConfig
 from egomotion.frontends.classical import ClassicalFrontend, dis_coarsest_scale
 from egomotion.geometry import so3_exp
+from egomotion.geometry.rotation_search import rotation_homography, search_yaw
 
 
 SCENE = dict(seed=1, frames_before_turn=-4.0)  # the rig is 4 frames into the turn at frame 0
@@ -97,3 +99,48 @@ def test_a_good_prior_needs_no_second_pass(turning):
     np.testing.assert_array_equal(a.flow, b.flow)
     rows, cols = twice.flow_region(*f.left.shape, guided=True)
     assert a.flow_valid[rows, cols].mean() > 2 * twice.config.guided_retry_valid
+
+
+# -- native: a pair without a prior deep in the turn, beyond KLT's reach ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def sharp_pair():
+    """Two frames 11.3 degrees apart inside the turn (seed 0's turn at twice its speed: pairs two frames apart),
+    rendered at 620x188, the size native KITTI's DIS and SGBM work at."""
+    base = make_turning_scene(0)
+    scene = make_turning_scene(0, frames_before_turn=-4.0, speed=2 * base.speed)
+    return render_sequence(2, 620, 188, seed=0, scene=scene)
+
+
+def test_the_yaw_search_finds_a_pure_rotation(sharp_pair):
+    """``left`` turned by an exact yaw (its rotation homography): the search recovers it to a fraction of its
+    1-degree grid, in either direction."""
+    f = sharp_pair[0]
+    for degrees in (-12.0, 7.5):
+        rotation = so3_exp(np.array([0.0, np.radians(degrees), 0.0]))
+        homography = rotation_homography(f.camera, rotation)
+        following = cv2.warpPerspective(f.left, homography, f.camera.size, flags=cv2.INTER_LINEAR)  # left at H^-1 x
+        found = search_yaw(f.left, following, f.camera)
+        assert abs(_yaw_deg(found) - degrees) < 0.3, (_yaw_deg(found), degrees)
+
+
+def test_a_sharp_turn_without_a_prior_gets_a_sparse_guide(sharp_pair):
+    """KLT's pyramid loses every corner of this pair (the rotation moves them ~70 px at 620 px wide): the sparse
+    guide found nothing and the pair ran unguided (at native on the synthetic turn two frames apart, unguided DIS
+    then passed the checks on 0.3 % of the pixels and the pose was 8.4 degrees off). With the yaw search KLT tracks
+    again from the rotation's guess, the guide is within half a degree, and the guided pair keeps more valid flow."""
+    f, g = sharp_pair
+    truth = f.pose[:3, :3]
+    assert _angle_deg(truth) > 10.0
+    results = {}
+    for search in (False, True):
+        estimator = Estimator(ClassicalFrontend(sparse_yaw_search=search), EstimatorConfig(size=None))
+        prepared = estimator.prepare(f.left, f.right, f.camera)
+        guide = estimator.frontend.sparse_motion(prepared.frontend_state, g.left, f.camera)
+        motion = estimator.step(f.left, f.right, g.left, f.camera)  # no prior: the chain's first pair
+        results[search] = (guide, motion)
+    assert results[False][0] is None  # the failure the search is for (the default before it)
+    guide, motion = results[True]
+    assert guide is not None and _angle_deg(truth.T @ guide[:3, :3]) < 0.5
+    assert _angle_deg(truth.T @ motion.pose[:3, :3]) < 0.1
+    assert motion.valid_mask.mean() > results[False][1].valid_mask.mean()
