@@ -137,6 +137,12 @@ class ClassicalConfig:
     does not converge either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such
     a pair runs unguided.
 
+    ``unguided_retry_valid``: a pair measured without a prior (``--no-motion-prior``, ``linear_only``, or a guide
+    the estimator found implausible) whose flow passes the checks on fewer than this fraction of the pixels inside
+    the border is measured again guided by the rotation of a yaw search (as ``sparse_yaw_search``), and the result
+    with more valid pixels is kept: in a sharp turn unguided DIS does not converge and keeps almost nothing, where
+    an ordinary unguided pair keeps far more than this (docs/benchmarks.md, "Turns at native"). None: no retry.
+
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
@@ -181,6 +187,7 @@ class ClassicalConfig:
     guided_flow_margin: float | None = 32.0
     guided_retry_valid: float | None = 0.15
     sparse_yaw_search: bool = True
+    unguided_retry_valid: float | None = 0.05
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
@@ -204,6 +211,8 @@ class ClassicalConfig:
             raise ValueError(f"fb_reduced_level must be >= 0, got {self.fb_reduced_level}")
         if self.guided_retry_valid is not None and not 0 <= self.guided_retry_valid <= 1:
             raise ValueError(f"guided_retry_valid must be in [0, 1] or None, got {self.guided_retry_valid}")
+        if self.unguided_retry_valid is not None and not 0 <= self.unguided_retry_valid <= 1:
+            raise ValueError(f"unguided_retry_valid must be in [0, 1] or None, got {self.unguided_retry_valid}")
         if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
             raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
@@ -223,7 +232,8 @@ class ClassicalConfig:
                 f"-{fb}-m{self.border:g}"
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else "")
                 + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else "")
-                + ("" if self.sparse_yaw_search else "-noyaw"))
+                + ("" if self.sparse_yaw_search else "-noyaw")
+                + (f"-ur{self.unguided_retry_valid:g}" if self.unguided_retry_valid is not None else ""))
 
 
 class ClassicalFrontend:
@@ -369,6 +379,30 @@ class ClassicalFrontend:
         flow *= np.array([out_size[0] / small[0], out_size[1] / small[1]], dtype=np.float32)
         valid = cv2.resize(valid.view(np.uint8), out_size, interpolation=cv2.INTER_NEAREST).view(bool)
         return flow, valid
+
+    def _retry_unguided(self, valid: np.ndarray) -> bool:
+        """Whether an unguided flow (``valid``: its mask, border applied) kept so few pixels that DIS likely did not
+        converge (``unguided_retry_valid``)."""
+        fraction = self.config.unguided_retry_valid
+        if fraction is None:
+            return False
+        inside = max(1, int(np.count_nonzero(self.border_mask(*valid.shape))))
+        return int(np.count_nonzero(valid)) < fraction * inside
+
+    def _rotation_guided_retry(self, left_t: np.ndarray, left_t1: np.ndarray, camera: Camera,
+                               disparity: np.ndarray, disparity_valid: np.ndarray,
+                               first: tuple[np.ndarray, np.ndarray], timed_flow, timings: dict[str, float]
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """The flow again, guided by a yaw search's rotation (a sharp turn's flow beyond DIS's reach unguided);
+        whichever of it and ``first`` keeps more valid pixels. Timing ``unguided_retry`` (the flow's included)."""
+        t0 = time.perf_counter()
+        first_flow_ms = timings.get("flow", 0.0)
+        pose = np.eye(4)
+        pose[:3, :3] = search_yaw(left_t, left_t1, camera)
+        again = timed_flow(self.prior_flow(disparity, disparity_valid, camera, pose))
+        timings["flow"] = first_flow_ms + timings.get("flow", 0.0)
+        timings["unguided_retry"] = (time.perf_counter() - t0) * 1e3
+        return again if np.count_nonzero(again[1]) > np.count_nonzero(first[1]) else first
 
     def _retry_with_pyramid(self, valid: np.ndarray) -> bool:
         """Whether a guided flow at full resolution (``valid``: its mask) lost so many pixels that the prior was
@@ -568,6 +602,9 @@ class ClassicalFrontend:
             (disparity, disparity_valid), (flow, flow_valid) = concurrently(timed_disparity, timed_flow)
         else:
             (disparity, disparity_valid), (flow, flow_valid) = timed_disparity(), timed_flow()
+        if motion_prior is None and self._retry_unguided(flow_valid):
+            flow, flow_valid = self._rotation_guided_retry(grey[0], grey[2], camera, disparity, disparity_valid,
+                                                           (flow, flow_valid), timed_flow, timings)
         return FrontendOutput(flow=flow, disparity=disparity, flow_valid=flow_valid,
                               disparity_valid=disparity_valid, timings_ms=timings)
 
