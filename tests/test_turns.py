@@ -149,8 +149,8 @@ def test_a_sharp_turn_without_a_prior_gets_a_sparse_guide(sharp_pair):
 def test_an_unguided_pair_that_keeps_almost_no_flow_is_measured_again_from_the_turns_yaw():
     """Without priors (the paper's pipeline, ``motion_prior=False``) a pair 17.6 degrees apart: unguided DIS did
     not converge (flow valid on 0.2 % of the image, the pose 18 degrees off); measured again guided by the yaw
-    search's rotation (``unguided_retry_valid``) it keeps ~11 % and is within 0.11 degrees. On the synthetic turn
-    rendered at 1241x376 every unguided pair that converged kept at least 9 % of the image."""
+    search's rotation (``unguided_retry_valid``) it keeps ~11 % and is within 0.11 degrees. Unguided pairs that
+    converge keep far more than the 5 % that triggers the retry (docs/benchmarks.md, "Turns at native")."""
     base = make_turning_scene(0)
     f, g = render_sequence(2, 448, 128, seed=0, scene=make_turning_scene(0, frames_before_turn=-3.0,
                                                                           speed=3 * base.speed))
@@ -158,7 +158,8 @@ def test_an_unguided_pair_that_keeps_almost_no_flow_is_measured_again_from_the_t
     assert _angle_deg(truth) > 15.0
     errors, kept = {}, {}
     for retry in (None, 0.05):
-        estimator = Estimator(ClassicalFrontend(unguided_retry_valid=retry), EstimatorConfig(size=None, motion_prior=False))
+        estimator = Estimator(ClassicalFrontend(unguided_retry_valid=retry),
+                              EstimatorConfig(size=None, motion_prior=False))
         motion = estimator.step(f.left, f.right, g.left, f.camera)
         errors[retry], kept[retry] = _angle_deg(truth.T @ motion.pose[:3, :3]), motion.valid_mask.mean()
         assert ("unguided_retry" in motion.timings_ms) == (retry is not None)

@@ -505,7 +505,8 @@ class ClassicalFrontend:
         """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` (KLT, then PnP on this
         disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step; where KLT loses
         the corners, tracked again from a yaw search's rotation, or that rotation alone: ``sparse_yaw_search``), or
-        None: the guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
+        None: the guide of a pair that has no previous motion (``Estimator``,
+        ``EstimatorConfig.sparse_guided_restarts``)."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
         disparity, valid = prepared.disparity, prepared.valid
         if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
