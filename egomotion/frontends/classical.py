@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -27,6 +28,8 @@ from .base import FrontendOutput
 # The sparse estimate that guides a pair without a previous motion only has to bring DIS close: a quarter of the
 # peer's corners, whose KLT cost goes with them (500 and 250 gave the pooled t_rel of 2000; docs/benchmarks.md)
 GUIDE_PNP = SparsePnPConfig(max_corners=500)
+# Below this a yaw search's rotation alone is no guide worth warping by: unguided DIS follows small turns
+YAW_GUIDE_MIN_DEG = 1.0
 
 SGBM_MODES = {"sgbm": cv2.StereoSGBM_MODE_SGBM, "3way": cv2.StereoSGBM_MODE_SGBM_3WAY,
               "hh": cv2.StereoSGBM_MODE_HH, "hh4": cv2.StereoSGBM_MODE_HH4}
@@ -130,12 +133,13 @@ class ClassicalConfig:
     small.
 
     ``sparse_yaw_search``: when the sparse guide of a pair without a prior (:meth:`ClassicalFrontend.sparse_motion`)
-    tracks too few corners, it searches the yaw whose rotation homography best maps the next image onto this one
-    (:func:`egomotion.geometry.rotation_search.search_yaw`), tracks again from where that rotation takes each
-    corner, and if PnP still finds nothing guides the pair by the rotation alone. In a sharp turn (11 degrees a
-    pair is ~140 px at KITTI's width) KLT's pyramid loses every corner and unguided DIS at native's working size
-    does not converge either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such
-    a pair runs unguided.
+    gets no pose (too few corners tracked, or no consistent PnP), it searches the yaw whose rotation homography
+    best maps the next image onto this one (:func:`egomotion.geometry.rotation_search.search_yaw`), tracks again
+    from where that rotation takes each corner, and if PnP still finds nothing guides the pair by the rotation
+    alone (where it turns by at least ``YAW_GUIDE_MIN_DEG``). In a sharp turn (11 degrees a pair is ~140 px at
+    KITTI's width) KLT's pyramid loses every corner and unguided DIS at native's working size does not converge
+    either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such a pair runs
+    unguided.
 
     ``unguided_retry_valid``: a pair measured without a prior (``--no-motion-prior``, ``linear_only``, or a guide
     the estimator found implausible) whose flow passes the checks on fewer than this fraction of the pixels inside
@@ -391,8 +395,9 @@ class ClassicalFrontend:
 
     def _rotation_guided_retry(self, left_t: np.ndarray, left_t1: np.ndarray, camera: Camera,
                                disparity: np.ndarray, disparity_valid: np.ndarray,
-                               first: tuple[np.ndarray, np.ndarray], timed_flow, timings: dict[str, float]
-                               ) -> tuple[np.ndarray, np.ndarray]:
+                               first: tuple[np.ndarray, np.ndarray],
+                               timed_flow: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                               timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """The flow again, guided by a yaw search's rotation (a sharp turn's flow beyond DIS's reach unguided);
         whichever of it and ``first`` keeps more valid pixels. Timing ``unguided_retry`` (the flow's included)."""
         t0 = time.perf_counter()
@@ -520,6 +525,8 @@ class ClassicalFrontend:
         sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
         if sparse.pose is not None:
             return sparse.pose
+        if np.trace(rotation) > 1.0 + 2.0 * math.cos(math.radians(YAW_GUIDE_MIN_DEG)):
+            return None  # about no turn: what unguided DIS handles anyway
         pose = np.eye(4)
         pose[:3, :3] = rotation  # no translation: DIS still measures it, as it would unguided
         return pose
