@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -18,6 +19,7 @@ import numpy as np
 from ..camera import REFERENCE_WIDTH, Camera  # the size-dependent defaults below are for it
 from ..concurrency import concurrently
 from ..geometry.rigid_flow import rigid_flow
+from ..geometry.rotation_search import search_yaw
 from ..geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from ..images import ImageError, normalize_image, to_gray
 from .base import FrontendOutput
@@ -26,6 +28,8 @@ from .base import FrontendOutput
 # The sparse estimate that guides a pair without a previous motion only has to bring DIS close: a quarter of the
 # peer's corners, whose KLT cost goes with them (500 and 250 gave the pooled t_rel of 2000; docs/benchmarks.md)
 GUIDE_PNP = SparsePnPConfig(max_corners=500)
+# Below this a yaw search's rotation alone is no guide worth warping by: unguided DIS follows small turns
+YAW_GUIDE_MIN_DEG = 1.0
 
 SGBM_MODES = {"sgbm": cv2.StereoSGBM_MODE_SGBM, "3way": cv2.StereoSGBM_MODE_SGBM_3WAY,
               "hh": cv2.StereoSGBM_MODE_HH, "hh4": cv2.StereoSGBM_MODE_HH4}
@@ -128,6 +132,21 @@ class ClassicalConfig:
     r_rel on synthetic turns whose prior is good: DIS's extra coarse level costs accuracy where the residual is
     small.
 
+    ``sparse_yaw_search``: when the sparse guide of a pair without a prior (:meth:`ClassicalFrontend.sparse_motion`)
+    gets no pose (too few corners tracked, or no consistent PnP), it searches the yaw whose rotation homography
+    best maps the next image onto this one (:func:`egomotion.geometry.rotation_search.search_yaw`), tracks again
+    from where that rotation takes each corner, and if PnP still finds nothing guides the pair by the rotation
+    alone (where it turns by at least ``YAW_GUIDE_MIN_DEG``). In a sharp turn (11 degrees a pair is ~140 px at
+    KITTI's width) KLT's pyramid loses every corner and unguided DIS at native's working size does not converge
+    either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such a pair runs
+    unguided.
+
+    ``unguided_retry_valid``: a pair measured without a prior (``--no-motion-prior``, ``linear_only``, or a guide
+    the estimator found implausible) whose flow passes the checks on fewer than this fraction of the pixels inside
+    the border is measured again guided by the rotation of a yaw search (as ``sparse_yaw_search``), and the result
+    with more valid pixels is kept: in a sharp turn unguided DIS does not converge and keeps almost nothing, where
+    an ordinary unguided pair keeps far more than this (docs/benchmarks.md, "Turns at native"). None: no retry.
+
     ``fb_patch_stride`` and ``guided_flow_margin`` apply only where DIS's finest level is the full image (448x128;
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
@@ -171,6 +190,8 @@ class ClassicalConfig:
     border: float = 60.0
     guided_flow_margin: float | None = 32.0
     guided_retry_valid: float | None = 0.15
+    sparse_yaw_search: bool = True
+    unguided_retry_valid: float | None = 0.05
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
     def __post_init__(self) -> None:
@@ -194,6 +215,8 @@ class ClassicalConfig:
             raise ValueError(f"fb_reduced_level must be >= 0, got {self.fb_reduced_level}")
         if self.guided_retry_valid is not None and not 0 <= self.guided_retry_valid <= 1:
             raise ValueError(f"guided_retry_valid must be in [0, 1] or None, got {self.guided_retry_valid}")
+        if self.unguided_retry_valid is not None and not 0 <= self.unguided_retry_valid <= 1:
+            raise ValueError(f"unguided_retry_valid must be in [0, 1] or None, got {self.unguided_retry_valid}")
         if self.fb_patch_stride is not None and self.fb_patch_stride < 1:
             raise ValueError(f"fb_patch_stride must be >= 1 or None, got {self.fb_patch_stride}")
 
@@ -212,7 +235,9 @@ class ClassicalConfig:
                 + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else "")
-                + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else ""))
+                + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else "")
+                + ("" if self.sparse_yaw_search else "-noyaw")
+                + (f"-ur{self.unguided_retry_valid:g}" if self.unguided_retry_valid is not None else ""))
 
 
 class ClassicalFrontend:
@@ -359,6 +384,31 @@ class ClassicalFrontend:
         valid = cv2.resize(valid.view(np.uint8), out_size, interpolation=cv2.INTER_NEAREST).view(bool)
         return flow, valid
 
+    def _retry_unguided(self, valid: np.ndarray) -> bool:
+        """Whether an unguided flow (``valid``: its mask, border applied) kept so few pixels that DIS likely did not
+        converge (``unguided_retry_valid``)."""
+        fraction = self.config.unguided_retry_valid
+        if fraction is None:
+            return False
+        inside = max(1, int(np.count_nonzero(self.border_mask(*valid.shape))))
+        return int(np.count_nonzero(valid)) < fraction * inside
+
+    def _rotation_guided_retry(self, left_t: np.ndarray, left_t1: np.ndarray, camera: Camera,
+                               disparity: np.ndarray, disparity_valid: np.ndarray,
+                               first: tuple[np.ndarray, np.ndarray],
+                               timed_flow: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                               timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """The flow again, guided by a yaw search's rotation (a sharp turn's flow beyond DIS's reach unguided);
+        whichever of it and ``first`` keeps more valid pixels. Timing ``unguided_retry`` (the flow's included)."""
+        t0 = time.perf_counter()
+        first_flow_ms = timings.get("flow", 0.0)
+        pose = np.eye(4)
+        pose[:3, :3] = search_yaw(left_t, left_t1, camera)
+        again = timed_flow(self.prior_flow(disparity, disparity_valid, camera, pose))
+        timings["flow"] = first_flow_ms + timings.get("flow", 0.0)
+        timings["unguided_retry"] = (time.perf_counter() - t0) * 1e3
+        return again if np.count_nonzero(again[1]) > np.count_nonzero(first[1]) else first
+
     def _retry_with_pyramid(self, valid: np.ndarray) -> bool:
         """Whether a guided flow at full resolution (``valid``: its mask) lost so many pixels that the prior was
         likely off by more than the cropped pyramid reaches, and a crop keeping DIS's coarsest level differs."""
@@ -458,14 +508,28 @@ class ClassicalFrontend:
 
     def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera) -> np.ndarray | None:
         """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` (KLT, then PnP on this
-        disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step), or None: the
-        guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``)."""
+        disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step; where KLT loses
+        the corners, tracked again from a yaw search's rotation, or that rotation alone: ``sparse_yaw_search``), or
+        None: the guide of a pair that has no previous motion (``Estimator``,
+        ``EstimatorConfig.sparse_guided_restarts``)."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
         disparity, valid = prepared.disparity, prepared.valid
         if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
             disparity, valid = resize_disparity(disparity, valid, camera.size)
-        return sparse_pnp_motion(prepared.grey_left, following, camera.depth_from_disparity(disparity), valid, camera,
-                                 GUIDE_PNP).pose
+        depth = camera.depth_from_disparity(disparity)
+        sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP)
+        if sparse.pose is not None or not self.config.sparse_yaw_search:
+            return sparse.pose
+        # a turn beyond KLT's reach: the images say which yaw it was; track again from where it takes each corner
+        rotation = search_yaw(prepared.grey_left, following, camera)
+        sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
+        if sparse.pose is not None:
+            return sparse.pose
+        if np.trace(rotation) > 1.0 + 2.0 * math.cos(math.radians(YAW_GUIDE_MIN_DEG)):
+            return None  # about no turn: what unguided DIS handles anyway
+        pose = np.eye(4)
+        pose[:3, :3] = rotation  # no translation: DIS still measures it, as it would unguided
+        return pose
 
     def _border_px(self, width: int) -> int:
         """``border`` in pixels at this width."""
@@ -546,6 +610,9 @@ class ClassicalFrontend:
             (disparity, disparity_valid), (flow, flow_valid) = concurrently(timed_disparity, timed_flow)
         else:
             (disparity, disparity_valid), (flow, flow_valid) = timed_disparity(), timed_flow()
+        if motion_prior is None and self._retry_unguided(flow_valid):
+            flow, flow_valid = self._rotation_guided_retry(grey[0], grey[2], camera, disparity, disparity_valid,
+                                                           (flow, flow_valid), timed_flow, timings)
         return FrontendOutput(flow=flow, disparity=disparity, flow_valid=flow_valid,
                               disparity_valid=disparity_valid, timings_ms=timings)
 
