@@ -11,7 +11,9 @@ from ..camera import Camera
 
 @dataclass
 class FrontendOutput:
-    """Dense predictions at the processing resolution (H x W of the input images).
+    """Dense predictions at the processing resolution (H x W of the input images), or at a smaller working size
+    of the front end's (``ClassicalConfig.maps_at_working_size``: the geometry then runs there, its camera scaled
+    by ``egomotion.estimator.map_camera``; every map of one output has the same size).
 
     ``flow``: float32 HxWx2, pixels, left image t -> t+1 (``(du, dv)``).
     ``disparity``: float32 HxW, pixels, left image at t, positive (KITTI: ``left[y,x] <-> right[y,x-d]``).
