@@ -28,6 +28,9 @@ PAPER_SIZE = (448, 128)  # (width, height), the paper's processing size
 # A motion prior beyond these is no guess worth warping by (KITTI's fastest frames: ~3 m and ~0.1 rad).
 MAX_PRIOR_TRANSLATION_M = 10.0
 MAX_PRIOR_ROTATION_RAD = 0.5
+# A motion judged on almost no pixels (the flow failed nearly everywhere, e.g. DIS lost a sharp turn) guides no
+# pair: its pose is a guess from a few scattered pixels, and warping the next pair by it only carries the error on.
+MIN_PRIOR_JUDGED_FRACTION = 0.02
 
 
 @dataclass
@@ -183,7 +186,8 @@ class Estimator:
     def motion_prior(self, previous: Motion | np.ndarray | None, start_index: int | None = None) -> np.ndarray | None:
         """The ``prior`` for the step that follows ``previous`` (the Motion, or the 4x4 pose of an estimated one,
         of the pair ending at this step's ``left_t``, whose frame index or sequence number is ``start_index``):
-        its pose, or None when priors are off, the front end takes none, ``start_index`` is a multiple of
+        its pose, or None when priors are off, the front end takes none, ``previous`` may not guide
+        (:meth:`may_guide`: judged on almost no pixels), ``start_index`` is a multiple of
         ``config.motion_prior_block`` (where the chain restarts), or ``previous`` is missing, no estimate, or
         implausible (more than ``MAX_PRIOR_TRANSLATION_M`` or ``MAX_PRIOR_ROTATION_RAD`` a frame: a bad guess
         would only mislead the flow)."""
@@ -192,7 +196,7 @@ class Estimator:
         if start_index is not None and starts_prior_chain(start_index, self.config.motion_prior_block):
             return None
         if isinstance(previous, Motion):
-            if not previous.ok:
+            if not self.may_guide(previous):
                 return None
             previous = previous.pose
         pose = np.asarray(previous, dtype=np.float64)
@@ -202,6 +206,13 @@ class Estimator:
         if np.linalg.norm(pose[:3, 3]) > MAX_PRIOR_TRANSLATION_M or cos_angle < np.cos(MAX_PRIOR_ROTATION_RAD):
             return None
         return pose
+
+    @staticmethod
+    def may_guide(motion: Motion) -> bool:
+        """Whether ``motion`` may be the next pair's prior: an estimate judged on at least
+        ``MIN_PRIOR_JUDGED_FRACTION`` of the image (where that is known). The worker asks this too."""
+        fraction = motion.judged_fraction
+        return motion.ok and (fraction is None or fraction >= MIN_PRIOR_JUDGED_FRACTION)
 
     @property
     def window_pairs(self) -> int:
@@ -332,7 +343,7 @@ class Estimator:
             return measurement.measure_ms + (time.perf_counter() - started) * 1e3
 
         def finished(motion: Motion) -> Motion:  # its maps at the processing size, whatever size they were made at
-            motion = to_processing_size(motion, measurement.camera)
+            motion = to_processing_size(replace(motion, judged_fraction=float(valid.mean())), measurement.camera)
             motion.timings_ms["total"] = total()
             return motion
 

@@ -30,7 +30,8 @@ class Motion:
     ``valid_mask`` (bool, same size) holds the pixels the geometry judged: valid flow and disparity inside
     the front end's border. The inliers are among them; ``valid_mask & ~inlier_mask`` are the pixels it
     rejected (moving objects, bad predictions), and pixels outside it were never judged. ``inlier_ratio``
-    is inliers over valid pixels. None where the estimator does not say (the OpenCV peer).
+    is inliers over valid pixels. None where the estimator does not say (the OpenCV peer). ``judged_fraction`` is
+    the valid pixels' share of the image (a scalar, kept when the maps are dropped; None where unknown).
 
     A long run keeps the per-pixel maps (``inlier_mask``, ``depth``, ``valid_mask``) only of the motions it
     still needs them of (:meth:`without_maps`, ``estimate_sequence(keep_maps=...)``): elsewhere they are None.
@@ -48,6 +49,7 @@ class Motion:
     frontend: str = ""
     model_id: str = ""
     valid_mask: np.ndarray | None = None
+    judged_fraction: float | None = None
 
     @property
     def ok(self) -> bool:

@@ -3,11 +3,13 @@ classical front end's DIS on the next image pre-warped by it, and the Estimator'
 previous motion guides the next pair. Bounds come from measurements on the synthetic street (noted inline)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from egomotion.data.synthetic import render_sequence
-from egomotion.estimator import MAX_PRIOR_TRANSLATION_M, Estimator, EstimatorConfig
+from egomotion.estimator import MAX_PRIOR_TRANSLATION_M, MIN_PRIOR_JUDGED_FRACTION, Estimator, EstimatorConfig
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.frontends.classical import ClassicalFrontend
 from egomotion.geometry import rigid_flow, so3_exp
@@ -165,6 +167,10 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
     spun = np.eye(4)
     spun[:3, :3] = so3_exp(np.array([0.0, 0.8, 0.0]))
     assert estimator.motion_prior(spun) is None
+    # a motion judged on almost no pixels (the flow failed nearly everywhere) guides nothing
+    blind = replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10)
+    assert estimator.motion_prior(blind, 3) is None and not estimator.may_guide(blind)
+    np.testing.assert_array_equal(estimator.motion_prior(replace(moved, judged_fraction=0.3), 3), pose)
     off = EstimatorOptions(motion_prior=False).build()
     assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None
     assert not EstimatorOptions(linear_only=True).build().uses_motion_prior  # the paper's pipeline: pairs alone

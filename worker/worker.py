@@ -530,7 +530,7 @@ class Worker:
             state.fail("the estimator failed on the previous frame")
             self._publish_error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
             return
-        state.advance(header.seq, frame.left, frame.right, camera, motion.pose, motion.ok)
+        state.advance(header.seq, frame.left, frame.right, camera, motion.pose, self.estimator.may_guide(motion))
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(
