@@ -127,10 +127,9 @@ class ClassicalConfig:
     estimate) then fails the forward-backward check almost everywhere. A guided pair whose flow passes the checks
     on fewer than this fraction of the pixels DIS saw is measured again on the crop that keeps the level
     (:func:`inset_keeping_pyramid`: every row at 448x128), and the result with more valid pixels is kept. KITTI's
-    guided pairs pass on at least 46 % of the region, synthetic turn pairs 10 degrees off on 0-5 %
-    (docs/benchmarks.md, "Turns at 448x128"); None: no second pass. Always cropping so lost 8-10 % t_rel and
-    r_rel on synthetic turns whose prior is good: DIS's extra coarse level costs accuracy where the residual is
-    small.
+    guided pairs stay far above the bound and pairs whose prior is far off far below it (docs/benchmarks.md,
+    "Turns at 448x128"); None: no second pass. The crop is not always used: DIS's extra coarse level costs
+    accuracy where the residual is small (synthetic turns with a good prior, same section).
 
     ``sparse_yaw_search``: when the sparse guide of a pair without a prior (:meth:`ClassicalFrontend.sparse_motion`)
     gets no pose (too few corners tracked, or no consistent PnP), it searches the yaw whose rotation homography
