@@ -343,7 +343,8 @@ class Estimator:
             return measurement.measure_ms + (time.perf_counter() - started) * 1e3
 
         def finished(motion: Motion) -> Motion:  # its maps at the processing size, whatever size they were made at
-            motion = to_processing_size(replace(motion, judged_fraction=float(valid.mean())), measurement.camera)
+            judged = float(motion.valid_mask.mean())  # at the size it was judged at, before the enlargement
+            motion = to_processing_size(replace(motion, judged_fraction=judged), measurement.camera)
             motion.timings_ms["total"] = total()
             return motion
 
