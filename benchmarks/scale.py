@@ -6,10 +6,12 @@ need opposite corrections, no setting of a stereo method can meet every clip's t
 tuned to one clip; this prints the evidence. The factor scales every estimated step's translation (rotations
 kept), which is what a change of the baseline, the focal length or a relative disparity bias would do.
 
-    python -m benchmarks.scale [--sizes 448x128,native] [--factors 0.99,0.995,1,1.005] [--skip-first 15]
+    python -m benchmarks.scale [--sizes 448x128,native] [--factors 0.99,0.995,1,1.005] [--skip-first 15] [--no-orbslam3]
 
 ``--skip-first N`` adds the length ratio from frame N on (KITTI 00's first frames are 10-20 % short against its
-ground truth for every method, which hides the rest of the clip's scale in the whole-clip ratio).
+ground truth for every method, which hides the rest of the clip's scale in the whole-clip ratio). ORB-SLAM3
+(the ``baselines`` extra, median run of 3 as in benchmarks.odometry) joins the length ratios where it is installed:
+whether its scale, too, differs between the clips and between the sizes.
 """
 from __future__ import annotations
 
@@ -44,7 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--factors", default=DEFAULT_FACTORS, help="comma-separated step-length factors for ours")
     parser.add_argument("--skip-first", type=int, default=15, help="also give the length ratio from this frame on")
     parser.add_argument("--processes", type=int, default=None, help="as benchmarks.odometry (default: one per core)")
+    parser.add_argument("--no-orbslam3", action="store_true", help="leave ORB-SLAM3 out even where installed")
     args = parser.parse_args(argv)
+    from egomotion.baselines.orbslam3 import available
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry
 
@@ -57,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from egomotion.parallel import default_processes
 
     processes = args.processes or default_processes()
+    methods = ("peer", "exact") + (("orbslam3",) if available() and not args.no_orbslam3 else ())
     ratio_rows, sweep_rows = [], []
     for size in sizes:
         per_factor: dict[float, list] = {f: [] for f in factors}  # t_rel of each clip
@@ -67,14 +72,15 @@ def main(argv: list[str] | None = None) -> int:
             sequence = open_kitti_sequence(clip.root, clip.sequence)
             gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
             later = np.arange(args.skip_first, len(gt))  # the same metric over the frames from skip_first on
-            for method in ("peer", "exact"):
+            for method in methods:
                 result = run_one(clip, size, method, None, processes=processes)
                 later_ratio = evaluate_odometry(gt, result["poses"][later], lengths=LENGTHS,
                                                 est_frames=later).path_length_ratio
-                ratio_rows.append([clip.name, size, "ours" if method == "exact" else "peer", result["t_rel_percent"],
+                ratio_rows.append([clip.name, size, {"exact": "ours"}.get(method, method), result["t_rel_percent"],
                                    result["path_length_ratio"], later_ratio])
-                if method == "peer":
-                    peer_t_rel[clip.name] = result["t_rel_percent"]
+                if method != "exact":
+                    if method == "peer":
+                        peer_t_rel[clip.name] = result["t_rel_percent"]
                     continue
                 for factor in factors:
                     t_rel = evaluate_odometry(gt, scaled_steps(result["poses"], factor), lengths=LENGTHS).t_rel_percent

@@ -26,3 +26,14 @@ def test_pairwise_ratio_is_the_median_of_round_ratios():
 def test_the_worker_reports_ready_against_a_router():
     (seconds,) = worker_ready_s(1)
     assert 0 < seconds < 60
+
+
+def test_the_floor_times_every_stage_it_names_on_real_frames():
+    from benchmarks.common import discover_stereo_clips
+    from benchmarks.floor import stage_floor
+
+    (clip,) = [c for c in discover_stereo_clips(SAMPLE.parent) if c.sequence == "06"]
+    small, native = stage_floor("448x128", clip, pairs=2), stage_floor("native", clip, pairs=2)
+    assert set(small) == {"decode", "resize", "disparity", "flow"}
+    assert all(small[k] > 0 for k in ("decode", "resize", "disparity", "flow"))
+    assert native["disparity"] > small["disparity"]  # SGBM on 620x188 against 448x128: more pixels, more CPU
