@@ -2,13 +2,16 @@
 prior) against the OpenCV KLT+PnP peer.
 
     python -m benchmarks.synthetic [--seeds 0,1,2] [--frames 31] [--frame-steps 1,2] [--size 448x128]
-                                   [--scene street|turn] [--render-size WIDTHxHEIGHT]
+                                   [--scene street|turn|follow] [--render-size WIDTHxHEIGHT]
 
 KITTI's t_rel mixes the estimator's errors with each sequence's calibration and ground-truth scale (docs/benchmarks.md,
 "What limits the accuracy"); on the renders of ``egomotion.data.synthetic`` (a KITTI-like street, ~1 m a frame, a
 moving van) the camera is exactly known, so a scale bias here is the estimator's own. Printed per seed and frame
 step: t_rel (%) and r_rel (deg/100 m) over 5-20 m segments, and the median ratio of estimated to true step length.
 ``--scene turn``: the turning street (``make_turning_scene``: a 90 degree right turn at 4-7 degrees a frame);
+``--scene follow``: the street with a truck ahead in the lane at the rig's speed (``make_following_scene``: about a
+third of the image, moving far less than the world; ``--lead-weave`` metres of sideways weave, ``--lead-speed`` its speed against
+the rig's); the last column then gives the share of our inliers on the truck;
 ``--render-size``: render at this size (e.g. 1241x376, KITTI's) and let the estimators resize to ``--size``.
 """
 from __future__ import annotations
@@ -17,7 +20,7 @@ import argparse
 
 import numpy as np
 
-from egomotion.data.synthetic import make_turning_scene, render_sequence
+from egomotion.data.synthetic import make_following_scene, make_turning_scene, render_sequence
 from egomotion.evaluation.odometry import evaluate_odometry
 from egomotion.poses import accumulate
 
@@ -36,14 +39,30 @@ def estimators(size: str) -> dict:
             "peer": build("peer", size)}
 
 
+def mover_share(motions: list, frames: list) -> float | None:
+    """The share of the inliers, over all pairs, on the independently moving object (None: no dense inlier masks,
+    as the peer has none)."""
+    on_mover = total = 0
+    for motion, frame in zip(motions, frames):
+        mask = getattr(motion, "inlier_mask", None)
+        if mask is None or mask.shape != frame.moving_mask.shape:
+            return None
+        on_mover += int(np.count_nonzero(mask & frame.moving_mask))
+        total += int(np.count_nonzero(mask))
+    return on_mover / total if total else None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", default="0,1,2", help="scene seeds (comma-separated)")
     parser.add_argument("--frames", type=int, default=31, help="frames rendered per scene")
     parser.add_argument("--frame-steps", default="1,2", help="pair every K-th frame (comma-separated Ks)")
     parser.add_argument("--size", default="448x128", help="processing size WIDTHxHEIGHT")
-    parser.add_argument("--scene", choices=("street", "turn"), default="street",
-                        help="the straight street corridor or the turning street")
+    parser.add_argument("--scene", choices=("street", "turn", "follow"), default="street",
+                        help="the straight street corridor, the turning street, or the street behind a truck")
+    parser.add_argument("--lead-weave", type=float, default=0.5, help="--scene follow: the truck's weave, metres")
+    parser.add_argument("--lead-speed", type=float, default=1.0,
+                        help="--scene follow: the truck's speed as a multiple of the rig's")
     parser.add_argument("--render-size", default=None, help="render size WIDTHxHEIGHT (default: the processing size)")
     args = parser.parse_args(argv)
     width, height = (int(v) for v in (args.render_size or args.size).split("x"))
@@ -51,7 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     methods = estimators("native" if args.render_size in (None, args.size) else args.size)
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        scene = make_turning_scene(seed) if args.scene == "turn" else None
+        scene = {"turn": lambda: make_turning_scene(seed), "street": lambda: None,
+                 "follow": lambda: make_following_scene(seed, relative_speed=args.lead_speed, weave=args.lead_weave),
+                 }[args.scene]()
         rendered = render_sequence(args.frames, width, height, seed=seed, scene=scene)
         camera = rendered[0].camera
         truth = accumulate([f.pose for f in rendered[:-1]])
@@ -64,11 +85,12 @@ def main(argv: list[str] | None = None) -> int:
                 metrics = evaluate_odometry(gt, accumulate([m.pose for m in motions]), lengths=LENGTHS,
                                             step=max(1, 5 // step))
                 rows.append([seed, step, name, metrics.t_rel_percent, metrics.r_rel_deg_per_100m,
-                             float(np.median(steps))])
+                             float(np.median(steps)), mover_share(motions, frames)])
     rendered_at = f", rendered at {args.render_size}" if args.render_size else ""
     print(f"synthetic {args.scene} scenes at {args.size}{rendered_at} on {machine_description()}; segments "
           f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
-    print(format_table(["seed", "frame step", "method", "t_rel %", "r_rel deg/100m", "step length / true"], rows))
+    print(format_table(["seed", "frame step", "method", "t_rel %", "r_rel deg/100m", "step length / true",
+                        "inliers on the mover"], rows))
     return 0
 
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from egomotion.data.synthetic import render_sequence
+from egomotion.data.synthetic import make_following_scene, render_sequence
 from egomotion.estimator import MAX_PRIOR_TRANSLATION_M, MIN_PRIOR_JUDGED_FRACTION, Estimator, EstimatorConfig
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.frontends.classical import ClassicalFrontend
@@ -196,3 +196,17 @@ def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
             previous = motion
         errors[use_prior] = float(np.mean(gaps[1:]))
     assert errors[True] < 0.8 * errors[False], errors
+
+
+def test_guided_by_the_prior_a_truck_ahead_at_the_rigs_speed_is_not_taken_for_the_world():
+    """The lead vehicle (synthetic street, a truck 8 m ahead at the rig's speed over a third of the image): unguided
+    DIS measures the truck's small flow well and the world's poorly, and a largest-consensus RANSAC then sees the
+    truck (measured: ~95 % of the no-prior inliers on it, each step ~0.3 of the true one). Guided, DIS measures the
+    world, and every pair's motion is the rig's (measured: within 1.2 cm, no inlier on the truck)."""
+    frames = render_sequence(11, 448, 128, seed=1, scene=make_following_scene(1, weave=0.0))
+    estimator, motion = EstimatorOptions(size="native").build(), None
+    for index, (frame, following) in enumerate(zip(frames, frames[1:])):
+        prior = estimator.motion_prior(motion, index)  # as egomotion run chains them (a sparse guide at restarts)
+        motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, prior=prior))
+        assert np.linalg.norm(motion.pose[:3, 3] - frame.pose[:3, 3]) < 0.05
+        assert np.count_nonzero(motion.inlier_mask & frame.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)

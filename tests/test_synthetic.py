@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from egomotion.data.synthetic import make_scene, render_sequence
+from egomotion.data.synthetic import make_following_scene, make_scene, render_sequence
 
 
 @pytest.fixture(scope="module")
@@ -107,3 +107,15 @@ def test_scene_has_an_independent_mover():
     cam_a, cam_b = scene.camera_pose(0), scene.camera_pose(1)
     # the van's motion differs from the rig's
     assert np.linalg.norm((b[:3, 3] - a[:3, 3]) - (cam_b[:3, 3] - cam_a[:3, 3])) > 0.2
+
+
+def test_the_following_scene_puts_a_truck_ahead_whose_image_moves_far_less_than_the_world():
+    frames = render_sequence(2, 448, 128, seed=0, scene=make_following_scene(0, weave=0.0))
+    f = frames[0]
+    assert 0.25 < f.moving_mask.mean() < 0.45  # a lead vehicle filling about a third of the frame
+    speed = np.linalg.norm(f.flow, axis=-1)
+    static = f.flow_valid & ~f.moving_mask
+    truck = f.flow_valid & f.moving_mask
+    # it drives at the rig's speed: what moves it in the image is the rig's sway and yaw (measured: 0.28 of the
+    # world's median flow)
+    assert np.median(speed[truck]) < 0.5 * np.median(speed[static])

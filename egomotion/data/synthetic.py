@@ -29,7 +29,7 @@ Rendering costs ~0.1-0.3 s per frame at 448x128 on one core (two textured casts 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,6 +90,7 @@ class Scene:
     offsets: np.ndarray = field(repr=False)  # (n_surfaces, 2) tile offsets per surface
     albedo: np.ndarray = field(repr=False)  # (n_surfaces,) base brightness per surface
     turn: TurnPath | None = None  # None: straight down the corridor
+    van_weave: float = 1.4  # amplitude (metres) of the van's sideways weave; its heading follows it
 
     def camera_pose(self, i: float) -> np.ndarray:
         """4x4 pose of the left camera at frame ``i`` in the world (= camera 0) frame."""
@@ -114,10 +115,11 @@ class Scene:
 
     def van_pose(self, i: float) -> np.ndarray:
         """4x4 pose of the van's frame at frame ``i`` in the world frame (it weaves while driving)."""
-        x = self.van_start[0] + 1.4 * math.sin(0.35 * i)
+        x = self.van_start[0] + self.van_weave * math.sin(0.35 * i)
         z = self.van_start[1] + self.van_speed * i
         pose = np.eye(4)
-        pose[:3, :3] = _rot_y(0.35 * 1.4 * math.cos(0.35 * i) / max(self.van_speed, 0.3))  # heading follows the weave
+        # the heading follows the weave
+        pose[:3, :3] = _rot_y(0.35 * self.van_weave * math.cos(0.35 * i) / max(self.van_speed, 0.3))
         pose[:3, 3] = (x, self.ground_y, z)  # the van's frame sits on the ground (its box spans y <= 0)
         return pose
 
@@ -193,6 +195,19 @@ def make_scene(seed: int = 0) -> Scene:
         tile=tile, offsets=rng.uniform(0, _TILE, (n_surfaces, 2)),
         albedo=rng.uniform(0.45, 1.0, n_surfaces),
     )
+
+
+def make_following_scene(seed: int = 0, distance: float = 8.0, relative_speed: float = 1.0,
+                         weave: float = 0.5) -> Scene:
+    """:func:`make_scene`'s street with a truck ahead in the rig's lane instead of the van: a 2.5 x 3.2 x 6 m box
+    whose centre is ``distance`` metres ahead at frame 0, driving at ``relative_speed`` times the rig's speed and
+    weaving ``weave`` metres sideways. At the rig's own speed its image moves far less than the world's (only the
+    rig's sway and yaw move it) while it covers about a third of the frame: the lead vehicle in traffic, which a largest-consensus estimator fed unguided flow takes for the
+    world (docs/benchmarks.md, "A lead vehicle")."""
+    scene = make_scene(seed)
+    truck = Box(np.array([-1.25, -3.2, -3.0]), np.array([1.25, 0.0, 3.0]), scene.van.surface)
+    return replace(scene, van=truck, van_start=np.array([0.0, float(distance)]),
+                   van_speed=scene.speed * float(relative_speed), van_weave=float(weave))
 
 
 def make_turning_scene(seed: int = 0, frames_before_turn: float = 8.0, speed: float | None = None,
