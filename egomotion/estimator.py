@@ -58,7 +58,7 @@ class EstimatorConfig:
     motion_prior: bool = True
     # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a
     # sequence split into chunks at those frames (processes, Ray actors) gives one process's motions exactly, on
-    # any number of cores. 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of
+    # any number of cores (but where a chunk's first pair needs Estimator.restart_fallback, which it cannot have). 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of
     # two processes stay within 4 pairs of each other.
     motion_prior_block: int = 8
     # A pair that gets no prior although the estimator uses priors (a chain's first pair, the first after a skipped
@@ -191,9 +191,24 @@ class Estimator:
         ``config.motion_prior_block`` (where the chain restarts), or ``previous`` is missing, no estimate, or
         implausible (more than ``MAX_PRIOR_TRANSLATION_M`` or ``MAX_PRIOR_ROTATION_RAD`` a frame: a bad guess
         would only mislead the flow)."""
-        if previous is None or not self.uses_motion_prior:
-            return None
         if start_index is not None and starts_prior_chain(start_index, self.config.motion_prior_block):
+            return None
+        return self._guiding_pose(previous)
+
+    def restart_fallback(self, previous: Motion | np.ndarray | None, start_index: int | None) -> np.ndarray | None:
+        """Where the chain restarts (``start_index`` a multiple of ``config.motion_prior_block``), ``previous``'s
+        pose under :meth:`motion_prior`'s other rules: what :meth:`measure` guides the restart's pair by when its
+        sparse estimate finds no pose (``restart_fallback``). None at every other pair, and where ``previous``
+        may not guide. Why: a restart without a guide is measured as if unguided, and unguided a lead vehicle's
+        small flow outweighs the world's (docs/benchmarks.md, "A lead vehicle"); the previous motion is the guess
+        every other pair gets."""
+        if start_index is None or not starts_prior_chain(start_index, self.config.motion_prior_block):
+            return None
+        return self._guiding_pose(previous)
+
+    def _guiding_pose(self, previous: Motion | np.ndarray | None) -> np.ndarray | None:
+        """``previous``'s pose if it may guide a pair: :meth:`motion_prior`'s rules but the chain's restarts."""
+        if previous is None or not self.uses_motion_prior:
             return None
         if isinstance(previous, Motion):
             if not self.may_guide(previous):
@@ -247,20 +262,22 @@ class Estimator:
 
     def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
                 camera: Camera, prepared: PreparedFrame | None = None,
-                prior: np.ndarray | None = None) -> Measurement:
+                prior: np.ndarray | None = None, restart_fallback: np.ndarray | None = None) -> Measurement:
         """The first half of :meth:`step`: validate and resize the images, run the front end.
 
         ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (by identity; any other
         prepared frame is ignored), whose work is then not repeated. ``prior``: a guess of ``T(t->t+1)``
         (:meth:`motion_prior` of the previous pair's motion) for front ends that take one (ignored by the
         others and when ``config.motion_prior`` is off). Without one, an estimator that uses priors guides the
-        pair by a sparse estimate of its own motion (:attr:`sparse_guides`; timing ``sparse_guide``). Calls must
+        pair by a sparse estimate of its own motion (:attr:`sparse_guides`; timing ``sparse_guide``), or where that
+        finds no pose by ``restart_fallback`` (:meth:`restart_fallback` of the previous motion, at a chain's
+        restart) rather than by a yaw search's rotation alone or by nothing. Calls must
         come in sequence order from one thread at a time (the resize cache and the front end's buffers are per
         estimator); :meth:`solve` may run on another thread meanwhile, which is how
         :func:`egomotion.pipeline.estimate_sequence` overlaps the front end of one pair with the geometry of the
         previous one."""
         if prior is None and self.sparse_guides:
-            return self._sparse_guided_measure(left_t, right_t, left_t1, camera, prepared)
+            return self._sparse_guided_measure(left_t, right_t, left_t1, camera, prepared, restart_fallback)
         return self._measure(left_t, right_t, left_t1, camera, prepared, prior)
 
     @property
@@ -271,9 +288,11 @@ class Estimator:
                 and hasattr(self.frontend, "sparse_motion") and hasattr(self.frontend, "prepare"))
 
     def _sparse_guided_measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                               camera: Camera, prepared: PreparedFrame | None) -> Measurement:
+                               camera: Camera, prepared: PreparedFrame | None,
+                               fallback: np.ndarray | None = None) -> Measurement:
         """The pair's disparity (prepared ahead, or here), a sparse estimate of its motion on it, then the front
-        end guided by that estimate when it is plausible (:meth:`motion_prior`'s rules), else unguided."""
+        end guided by that estimate when it is plausible (:meth:`motion_prior`'s rules), else by ``fallback``
+        where there is one, else unguided."""
         started = time.perf_counter()
         made_here = prepared is None or not prepared.belongs_to(left_t, right_t, camera)
         if made_here:
@@ -281,8 +300,11 @@ class Estimator:
         guiding = time.perf_counter()
         cam = self.processing_camera(camera)
         following = self._prepare(left_t1, "left_t1", camera)  # resized once, for the guess and the front end
-        guess = self.frontend.sparse_motion(prepared.frontend_state, following, cam)
+        # with a fallback, a pair whose corners give no pose takes it rather than a yaw search's rotation alone
+        guess = self.frontend.sparse_motion(prepared.frontend_state, following, cam, rotation_alone=fallback is None)
         prior = self.motion_prior(guess)  # None: no estimate, or an implausible one
+        if prior is None:
+            prior = fallback
         guide_ms = (time.perf_counter() - guiding) * 1e3
         measurement = self._measure(left_t, right_t, left_t1, camera, prepared, prior, following)
         timings = measurement.timings_ms

@@ -6,7 +6,10 @@ the parent's Estimator (``estimate_sequence`` one pair at a time on one thread) 
 back through a pipe as it is done (with the windowed refinement, once final: each chunk then also estimates the
 window's size - 1 pairs after it, so that its last pairs' windows are whole). The result is the list a single process gives, in sequence order. With a
 motion prior (``Estimator.uses_motion_prior``: each pair's flow guided by the pair before) the chunks start where
-the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide.
+the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide. A chunk's
+first pair only lacks the previous motion that a restart falls back on where its sparse guide finds no pose
+(``Estimator.restart_fallback``): there alone a split run can differ from one process (never on the shared KITTI
+clips, whose sparse guide always finds a pose).
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
 process hinder each other. At 448x128 on two cores the threaded pipeline spent 54-59 ms of CPU a frame, two

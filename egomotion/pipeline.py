@@ -81,7 +81,8 @@ def estimate_sequence(
 
     Each pair gets the motion of the pair before it as its ``prior`` (``Estimator.motion_prior``: the classical
     front end's flow guess) when the estimator uses one, except where the chain restarts (the first pair, after a
-    skipped frame, and every ``config.motion_prior_block`` frames by frame index).
+    skipped frame, and every ``config.motion_prior_block`` frames by frame index). At those restarts it is the
+    fallback of the pair's sparse guide instead (``Estimator.restart_fallback``).
 
     Three stages run at once, each on its own thread: decoding frame i+3 (PNG decoding releases the GIL;
     ~6 ms a frame), the front end of pair (i+1, i+2) (``Estimator.measure``: OpenCV or onnxruntime, also
@@ -136,13 +137,15 @@ def estimate_sequence(
 
     last_pair: tuple[int, int] | None = None  # frame indices of the last pair estimated
 
-    def prior(start, end) -> np.ndarray | None:
-        """The motion of the pair that ended at ``start``, if it spanned as many frames as (start, end): after a
-        skipped frame the bridging pair's motion covers two frames and is no guess for one (the worker's rule)."""
+    def guides(start, end) -> dict[str, np.ndarray | None]:
+        """``measure``'s guides of the pair (start, end) from the motion of the pair that ended at ``start``, if it
+        spanned as many frames: after a skipped frame the bridging pair's motion covers two frames and is no guess
+        for one (the worker's rule). At a chain's restart that motion is only the fallback of its sparse guide."""
         if not (with_prior and latest and last_pair is not None and last_pair[1] == start.index
                 and last_pair[1] - last_pair[0] == end.index - start.index):
-            return None
-        return estimator.motion_prior(latest[0], start.index)
+            return {"prior": None}
+        return {"prior": estimator.motion_prior(latest[0], start.index),
+                "restart_fallback": estimator.restart_fallback(latest[0], start.index)}
 
     def prepared_for(frame) -> PreparedFrame | None:
         """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
@@ -186,10 +189,10 @@ def estimate_sequence(
                     if i + 1 < len(sequence):
                         preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready,
-                                             prior(previous, frame)))
+                                             **guides(previous, frame)))
                     last_pair = (previous.index, frame.index)
                 elif not overlap:
-                    guide = {"prior": prior(previous, frame)} if with_prior else {}  # duck-typed ones take none
+                    guide = guides(previous, frame) if with_prior else {}  # duck-typed ones take none
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, **guide))
                     last_pair = (previous.index, frame.index)
                 else:

@@ -180,6 +180,21 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
         EstimatorConfig(motion_prior_block=0)
 
 
+def test_the_previous_motion_is_a_restarts_fallback_only_where_the_chain_restarts():
+    estimator = EstimatorOptions().build()
+    shape = (128, 448)
+    pose = np.eye(4)
+    pose[2, 3] = 1.1
+    moved = Motion(status="ok", pose=pose, v=pose[:3, 3], w=np.zeros(3), inlier_mask=np.ones(shape, bool),
+                   depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
+    np.testing.assert_array_equal(estimator.restart_fallback(moved, 8), pose)  # a restart: no prior, this fallback
+    assert estimator.restart_fallback(moved, 3) is None  # inside a chain the motion is the prior itself
+    assert estimator.restart_fallback(moved, None) is None  # a single step has no chain to restart
+    assert estimator.restart_fallback(replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10), 8) is None
+    assert estimator.restart_fallback(Motion.no_estimate("no", shape), 8) is None
+    assert EstimatorOptions(motion_prior=False).build().restart_fallback(moved, 8) is None
+
+
 def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
     """Pairs two frames apart (~2 m a pair) through the whole estimator, each guided by the pair before (the
     first has none): measured translation error of the three guided pairs 2.53 / 1.64 / 3.21 cm unguided against
@@ -210,3 +225,22 @@ def test_guided_by_the_prior_a_truck_ahead_at_the_rigs_speed_is_not_taken_for_th
         motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, prior=prior))
         assert np.linalg.norm(motion.pose[:3, 3] - frame.pose[:3, 3]) < 0.05
         assert np.count_nonzero(motion.inlier_mask & frame.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)
+
+
+def test_a_restart_whose_corners_give_no_pose_is_guided_by_the_previous_motion_not_taken_by_a_lead_vehicle():
+    """The lead vehicle weaving 0.2 m (seed 1): the chain restarts at frame 8, where the renders' few corners give
+    KLT + PnP no pose. Measured as if unguided, that pair was the truck's (0.95 m off, every inlier on it) and so was
+    the chain up to frame 15; guided by the previous pair's motion it is the rig's (measured: 0.6 cm off, no inlier
+    on the truck)."""
+    frames = render_sequence(10, 448, 128, seed=1, scene=make_following_scene(1, weave=0.2))
+    estimator = EstimatorOptions(size="native").build()
+    start, following, camera = frames[8], frames[9], frames[8].camera
+    prepared = estimator.prepare(start.left, start.right, camera)
+    # the premise: this restart's sparse guide finds nothing (else the scene no longer tests the fallback)
+    assert estimator.frontend.sparse_motion(prepared.frontend_state, following.left, camera,
+                                            rotation_alone=False) is None
+    fallback = estimator.restart_fallback(frames[7].pose, 8)  # the previous pair's motion, as a run would have it
+    motion = estimator.solve(estimator.measure(start.left, start.right, following.left, camera, prepared,
+                                               restart_fallback=fallback))
+    assert np.linalg.norm(motion.pose[:3, 3] - start.pose[:3, 3]) < 0.05
+    assert np.count_nonzero(motion.inlier_mask & start.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)

@@ -505,12 +505,14 @@ class ClassicalFrontend:
         filled = np.where(valid, disparity, mean).astype(np.float32, copy=False)
         return rigid_flow(filled, camera, pose)
 
-    def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera) -> np.ndarray | None:
+    def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera,
+                      rotation_alone: bool = True) -> np.ndarray | None:
         """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` (KLT, then PnP on this
         disparity: :func:`egomotion.geometry.sparse_pnp.sparse_pnp_motion`, the OpenCV peer's step; where KLT loses
-        the corners, tracked again from a yaw search's rotation, or that rotation alone: ``sparse_yaw_search``), or
-        None: the guide of a pair that has no previous motion (``Estimator``,
-        ``EstimatorConfig.sparse_guided_restarts``)."""
+        the corners, tracked again from a yaw search's rotation, or, with ``rotation_alone``, that rotation alone:
+        ``sparse_yaw_search``), or None: the guide of a pair that has no previous motion (``Estimator``,
+        ``EstimatorConfig.sparse_guided_restarts``; it passes ``rotation_alone=False`` where it has a better
+        fallback, the previous motion at a chain's restart)."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
         disparity, valid = prepared.disparity, prepared.valid
         if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
@@ -522,7 +524,7 @@ class ClassicalFrontend:
         # a turn beyond KLT's reach: the images say which yaw it was; track again from where it takes each corner
         rotation = search_yaw(prepared.grey_left, following, camera)
         sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
-        if sparse.pose is not None:
+        if sparse.pose is not None or not rotation_alone:
             return sparse.pose
         if np.trace(rotation) > 1.0 + 2.0 * math.cos(math.radians(YAW_GUIDE_MIN_DEG)):
             return None  # about no turn: what unguided DIS handles anyway
