@@ -1,4 +1,5 @@
-"""Streaming the bundled sample through a real router + worker gives exactly what ``egomotion run`` gives."""
+"""Streaming through a real router + worker gives exactly what ``egomotion run`` gives (the bundled sample; a synthetic
+lead vehicle for the restart fallback)."""
 from __future__ import annotations
 
 import csv
@@ -91,3 +92,34 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
     # request() waits for each answer, so the worker had time to prepare the next step ahead (its SGBM
     # disparity; unless the next frame beat it to the queue): the identity above holds for prepared steps
     assert any("estimator_prepared_ahead" in r.header.timings_ms for r in rest)
+
+
+def test_a_worker_guides_a_restart_without_a_sparse_pose_by_the_vehicles_previous_motion():
+    """The synthetic lead vehicle (tests/test_motion_prior.py): the chain restarts at seq 8, where KLT + PnP find no
+    pose. The worker guides that pair by the vehicle's previous motion, as ``egomotion run`` does, so its answer is
+    the offline one and the rig's motion, not the truck's."""
+    from egomotion.data.synthetic import make_following_scene, render_sequence
+
+    frames = render_sequence(10, 448, 128, seed=1, scene=make_following_scene(1, weave=0.2))
+    camera = frames[0].camera
+    settings = dict(size="native")  # the renders are at the processing size already; defaults otherwise
+    offline, expected = estimator_from_settings(WorkerSettings(**settings)), []
+    for index, (a, b) in enumerate(zip(frames, frames[1:])):
+        previous = expected[-1] if expected else None
+        expected.append(offline.solve(offline.measure(
+            a.left, a.right, b.left, camera, prior=offline.motion_prior(previous, index),
+            restart_fallback=offline.restart_fallback(previous, index))))
+    endpoint = free_endpoint()
+    with start_router(endpoint):
+        worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-restart", **settings)).start()
+        try:
+            with VehicleClient("car-restart", camera, StreamSettings(zenoh_connect=[endpoint])) as client:
+                client.wait_for_worker(10)
+                results = [client.request(f.left, f.right, timeout=60) for f in frames]
+        finally:
+            worker.stop()
+    restart = results[9]  # the pair (8, 9)
+    assert restart.header.prev_seq == 8 and not restart.reset
+    np.testing.assert_array_equal(restart.pose, expected[8].pose)
+    assert np.linalg.norm(restart.pose[:3, 3] - frames[8].pose[:3, 3]) < 0.05
+    assert np.count_nonzero(restart.inlier_mask & frames[8].moving_mask) < 0.01 * np.count_nonzero(restart.inlier_mask)
