@@ -149,13 +149,19 @@ def test_a_pair_without_a_prior_is_guided_by_its_own_sparse_estimate(street):
         a.left, a.right, c.left, a.camera, prior=a.pose @ street[1].pose)
     assert "sparse_guide" not in guided.timings_ms and "flow_prior" in guided.timings_ms
 
-def test_the_previous_motion_guides_the_next_pair_by_these_rules():
-    estimator = EstimatorOptions().build()
-    shape = (128, 448)
+
+def _forward_motion(shape: tuple[int, int] = (128, 448)) -> Motion:
+    """An estimated motion 1.1 m straight ahead."""
     pose = np.eye(4)
     pose[2, 3] = 1.1
-    moved = Motion(status="ok", pose=pose, v=pose[:3, 3], w=np.zeros(3), inlier_mask=np.ones(shape, bool),
-                   depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
+    return Motion(status="ok", pose=pose, v=pose[:3, 3], w=np.zeros(3), inlier_mask=np.ones(shape, bool),
+                  depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
+
+
+def test_the_previous_motion_guides_the_next_pair_by_these_rules():
+    estimator = EstimatorOptions().build()
+    shape, moved = (128, 448), _forward_motion()
+    pose = moved.pose
     np.testing.assert_array_equal(estimator.motion_prior(moved, 3), pose)
     np.testing.assert_array_equal(estimator.motion_prior(pose), pose)  # a pose will do too
     assert estimator.motion_prior(None) is None
@@ -182,11 +188,8 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
 
 def test_the_previous_motion_is_a_restarts_fallback_only_where_the_chain_restarts():
     estimator = EstimatorOptions().build()
-    shape = (128, 448)
-    pose = np.eye(4)
-    pose[2, 3] = 1.1
-    moved = Motion(status="ok", pose=pose, v=pose[:3, 3], w=np.zeros(3), inlier_mask=np.ones(shape, bool),
-                   depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
+    shape, moved = (128, 448), _forward_motion()
+    pose = moved.pose
     np.testing.assert_array_equal(estimator.restart_fallback(moved, 8), pose)  # a restart: no prior, this fallback
     assert estimator.restart_fallback(moved, 3) is None  # inside a chain the motion is the prior itself
     assert estimator.restart_fallback(moved, None) is None  # a single step has no chain to restart
