@@ -50,8 +50,9 @@ def stage_floor(size: str, clip, pairs: int) -> dict[str, float]:
         times["resize"].append(sum(thread_ms(lambda im=im: grey.append(resize(to_gray(im), width, height)))
                                    for im in images[:2]))
         following = resize(to_gray(images[2]), width, height)
-        times["disparity"].append(thread_ms(lambda: frontend.disparity(grey[0], grey[1], frontend.map_size(width, height))))
-        times["flow"].append(thread_ms(lambda: frontend.flow(grey[0], following, None, frontend.map_size(width, height))))
+        maps = frontend.map_size(width, height)
+        times["disparity"].append(thread_ms(lambda: frontend.disparity(grey[0], grey[1], maps)))
+        times["flow"].append(thread_ms(lambda: frontend.flow(grey[0], following, None, maps)))
     return {stage: statistics.median(values) for stage, values in times.items()}
 
 
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.peer_fps:
             row.append(cores * 1e3 / (1.8 * args.peer_fps))
         rows.append(row)
-    header = ["size", "decode ms", "resize ms", "SGBM ms", "DIS + check ms", "floor ms", f"bound frames/s ({cores} cores)"]
+    header = ["size", "decode ms", "resize ms", "SGBM ms", "DIS + check ms", "floor ms",
+              f"bound frames/s ({cores} cores)"]
     if args.peer_fps:
         header.append(f"CPU ms a frame at 1.8x {args.peer_fps:g} frames/s")
     print(f"CPU a pair, one thread a stage, median of {args.pairs} pairs of {args.clip}, on {machine_description()}")

@@ -10,8 +10,8 @@ moving van) the camera is exactly known, so a scale bias here is the estimator's
 step: t_rel (%) and r_rel (deg/100 m) over 5-20 m segments, and the median ratio of estimated to true step length.
 ``--scene turn``: the turning street (``make_turning_scene``: a 90 degree right turn at 4-7 degrees a frame);
 ``--scene follow``: the street with a truck ahead in the lane at the rig's speed (``make_following_scene``: about a
-third of the image, moving far less than the world; ``--lead-weave`` metres of sideways weave, ``--lead-speed`` its speed against
-the rig's); the last column then gives the share of our inliers on the truck;
+third of the image, moving far less than the world; ``--lead-weave`` metres of sideways weave, ``--lead-speed``
+its speed against the rig's). The last column is the share of the inliers on the moving object (the van, the truck);
 ``--render-size``: render at this size (e.g. 1241x376, KITTI's) and let the estimators resize to ``--size``.
 """
 from __future__ import annotations

@@ -58,8 +58,9 @@ class EstimatorConfig:
     motion_prior: bool = True
     # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a
     # sequence split into chunks at those frames (processes, Ray actors) gives one process's motions exactly, on
-    # any number of cores (but where a chunk's first pair needs Estimator.restart_fallback, which it cannot have). 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of
-    # two processes stay within 4 pairs of each other.
+    # any number of cores (but where a chunk's first pair needs Estimator.restart_fallback, which it cannot have).
+    # 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of two processes stay
+    # within 4 pairs of each other.
     motion_prior_block: int = 8
     # A pair that gets no prior although the estimator uses priors (a chain's first pair, the first after a skipped
     # frame, a single step) is guided by a sparse estimate of its own motion instead (the front end's

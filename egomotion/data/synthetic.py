@@ -202,8 +202,8 @@ def make_following_scene(seed: int = 0, distance: float = 8.0, relative_speed: f
     """:func:`make_scene`'s street with a truck ahead in the rig's lane instead of the van: a 2.5 x 3.2 x 6 m box
     whose centre is ``distance`` metres ahead at frame 0, driving at ``relative_speed`` times the rig's speed and
     weaving ``weave`` metres sideways. At the rig's own speed its image moves far less than the world's (only the
-    rig's sway and yaw move it) while it covers about a third of the frame: the lead vehicle in traffic, which a largest-consensus estimator fed unguided flow takes for the
-    world (docs/benchmarks.md, "A lead vehicle")."""
+    rig's sway and yaw move it) while it covers about a third of the frame: the lead vehicle in traffic, which a
+    largest-consensus estimator fed unguided flow takes for the world (docs/benchmarks.md, "A lead vehicle")."""
     scene = make_scene(seed)
     truck = Box(np.array([-1.25, -3.2, -3.0]), np.array([1.25, 0.0, 3.0]), scene.van.surface)
     return replace(scene, van=truck, van_start=np.array([0.0, float(distance)]),
