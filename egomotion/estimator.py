@@ -58,7 +58,8 @@ class EstimatorConfig:
     motion_prior: bool = True
     # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a
     # sequence split into chunks at those frames (processes, Ray actors) gives one process's motions exactly, on
-    # any number of cores (but where a chunk's first pair needs Estimator.restart_fallback, which it cannot have).
+    # any number of cores (a chunk whose first pair needs Estimator.restart_fallback starts earlier, unsent:
+    # egomotion.pipeline.warm_start_position).
     # 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of two processes stay
     # within 4 pairs of each other.
     motion_prior_block: int = 8
@@ -299,11 +300,9 @@ class Estimator:
         if made_here:
             prepared = self.prepare(left_t, right_t, camera)
         guiding = time.perf_counter()
-        cam = self.processing_camera(camera)
         following = self._prepare(left_t1, "left_t1", camera)  # resized once, for the guess and the front end
         # with a fallback, a pair whose corners give no pose takes it rather than a yaw search's rotation alone
-        guess = self.frontend.sparse_motion(prepared.frontend_state, following, cam, rotation_alone=fallback is None)
-        prior = self.motion_prior(guess)  # None: no estimate, or an implausible one
+        prior = self._own_guide(prepared, following, camera, rotation_alone=fallback is None)
         if prior is None:
             prior = fallback
         guide_ms = (time.perf_counter() - guiding) * 1e3
@@ -315,6 +314,26 @@ class Estimator:
             timings["disparity"] = getattr(prepared.frontend_state, "prepare_ms", prepared.prepare_ms)
         measurement.measure_ms = (time.perf_counter() - started) * 1e3
         return measurement
+
+    def _own_guide(self, prepared: PreparedFrame, following: np.ndarray, camera: Camera,
+                   rotation_alone: bool) -> np.ndarray | None:
+        """The sparse estimate of the pair's motion that guides it (``following``: ``left_t1`` prepared), or None
+        where there is none or it is implausible (:meth:`motion_prior`'s rules)."""
+        guess = self.frontend.sparse_motion(prepared.frontend_state, following, self.processing_camera(camera),
+                                            rotation_alone=rotation_alone)
+        return self.motion_prior(guess)
+
+    def guides_itself(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
+                      camera: Camera) -> bool:
+        """Whether this pair, at a chain's restart, is guided by its own sparse estimate whatever came before it,
+        i.e. needs no :meth:`restart_fallback` (True too for estimators without sparse guides, which have no
+        fallback). A run that starts at such a restart gives one process's motions from there on
+        (:func:`egomotion.pipeline.warm_start_position`)."""
+        if not self.sparse_guides:
+            return True
+        prepared = self.prepare(left_t, right_t, camera)
+        following = self._prepare(left_t1, "left_t1", camera)
+        return self._own_guide(prepared, following, camera, rotation_alone=False) is not None
 
     def _measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
                  prepared: PreparedFrame | None, prior: np.ndarray | None,

@@ -8,8 +8,8 @@ window's size - 1 pairs after it, so that its last pairs' windows are whole). Th
 motion prior (``Estimator.uses_motion_prior``: each pair's flow guided by the pair before) the chunks start where
 the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide. A chunk's
 first pair only lacks the previous motion that a restart falls back on where its sparse guide finds no pose
-(``Estimator.restart_fallback``): there alone a split run can differ from one process (never on the shared KITTI
-clips, whose sparse guide always finds a pose).
+(``Estimator.restart_fallback``): such a chunk first estimates, without sending them, the pairs from the restart
+where that motion's chain began (``pipeline.warm_start_position``), so its motions are still one process's.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
 process hinder each other. At 448x128 on two cores the threaded pipeline spent 54-59 ms of CPU a frame, two
@@ -139,13 +139,15 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
 def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk,
                     processes: int, send_maps: Callable[[int], bool] | None = None) -> None:
     """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
-    from .pipeline import estimate_sequence
+    from .pipeline import estimate_sequence, warm_start_position
 
     try:
         after_fork = getattr(estimator.frontend, "after_fork", None)
         if after_fork is not None:
             after_fork(processes)
-        start = chunk.start
+        # a restart that finds no guide of its own falls back on the previous motion in one process: then the chunk
+        # estimates from where that motion's chain began, as one process did (warm_start_position)
+        start = warm_start_position(sequence, estimator, chunk.start)
         if sequence.skip_unreadable:
             # a single run pairs the chunk's first pair with the last readable frame before it: so does this one
             while start > 0 and not _readable(sequence, start, estimator.uses_right_image):

@@ -147,14 +147,16 @@ def _actor():
                           confine_to: str | None = None, skip_unreadable: bool = False,
                           max_pixels: int | None = None) -> list:
                 from egomotion.data.kitti import open_kitti_sequence
-                from egomotion.pipeline import estimate_sequence
+                from egomotion.pipeline import estimate_sequence, warm_start_position
 
                 # the driver's confinement and unreadable-frame policy, on every file the actor opens
-                window = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to,
-                                             max_pixels=max_pixels).window(start, stop)
-                window.skip_unreadable = skip_unreadable
+                whole = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to, max_pixels=max_pixels)
+                whole.skip_unreadable = skip_unreadable
+                # a restart that falls back on the previous motion in a local run: from where that motion's chain began
+                begin = warm_start_position(whole, self.estimator, start)
+                window = whole.window(begin, stop)
                 # one pair at a time on the actor's one CPU, motion priors as in a local run
-                return estimate_sequence(window, self.estimator, overlap=False, read_ahead=False)
+                return estimate_sequence(window, self.estimator, overlap=False, read_ahead=False)[start - begin:]
 
         _actor_class = EstimatorActor
     return _actor_class

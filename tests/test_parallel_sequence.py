@@ -252,3 +252,37 @@ def test_without_progress_maps_the_processes_send_only_the_kept_maps(sample_root
         np.testing.assert_array_equal(a.pose, b.pose)
         if a.inlier_mask is not None:
             np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+
+
+def _write_synthetic(tmp_path, frames) -> None:
+    """``frames`` (egomotion.data.synthetic renders) as KITTI sequence 00: grey PNGs and a calib.txt."""
+    import cv2
+
+    seq_dir = tmp_path / "sequences" / "00"
+    for cam, image in (("image_0", "left"), ("image_1", "right")):
+        (seq_dir / cam).mkdir(parents=True)
+        for i, frame in enumerate(frames):
+            cv2.imwrite(str(seq_dir / cam / f"{i:06d}.png"), getattr(frame, image))
+    c = frames[0].camera
+    rows = {"P0": [c.fx, 0, c.cx, 0, 0, c.fy, c.cy, 0, 0, 0, 1, 0],
+            "P1": [c.fx, 0, c.cx, -c.fx * c.baseline, 0, c.fy, c.cy, 0, 0, 0, 1, 0]}
+    (seq_dir / "calib.txt").write_text("".join(f"{k}: {' '.join(f'{v:.12e}' for v in r)}\n" for k, r in rows.items()))
+
+
+def test_a_chunk_whose_restart_falls_back_on_the_previous_motion_first_estimates_that_motions_chain(tmp_path):
+    """The synthetic lead vehicle (tests/test_motion_prior.py): the restart at frame 8, where the two processes'
+    chunks meet, finds no sparse pose, so one process guides it by pair 7's motion. The second chunk has no pair 7 of
+    its own: it estimates pairs 0-7 first without sending them (``warm_start_position``), and the split run gives
+    one process's motions exactly, the rig's at the restart."""
+    from egomotion.data.synthetic import make_following_scene, render_sequence
+    from egomotion.pipeline import warm_start_position
+
+    frames = render_sequence(18, 448, 128, seed=1, scene=make_following_scene(1, weave=0.2))
+    _write_synthetic(tmp_path, frames)
+    sequence = open_kitti_sequence(tmp_path, "00")
+    estimator = EstimatorOptions(size="native").build()  # the renders are at the processing size
+    assert not estimator.guides_itself(frames[8].left, frames[8].right, frames[9].left, sequence.camera)
+    assert warm_start_position(sequence, estimator, 8) == 0 and warm_start_position(sequence, estimator, 16) == 16
+    single = estimate_sequence(sequence, estimator, processes=1)
+    assert np.linalg.norm(single[8].pose[:3, 3] - frames[8].pose[:3, 3]) < 0.05  # the fallback: the rig's motion
+    _same_motions(estimate_sequence(sequence, estimator, processes=2), single)  # chunks 0-8 and 8-17
