@@ -9,7 +9,7 @@ from clients.http import EgomotionClient
 
 from egomotion.cli import main as egomotion_main
 from service.store import JobStore
-from service_harness import FAST, SAMPLE_DATA_ROOT, USER_KEY, ServiceProcess, sample_entries, wait_for, wait_job, zip_bytes
+from service_harness import SAMPLE_DATA_ROOT, USER_KEY, ServiceProcess, sample_entries, wait_for, wait_job, zip_bytes
 
 
 def _records(service: ServiceProcess):
@@ -26,19 +26,19 @@ def test_sigkill_mid_job_then_restart_finishes_every_accepted_job(tmp_path: Path
     service.start()
     try:
         with service.client() as client:
-            running = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06",
-                                                    "options": {**FAST, "max_frames": 24}})
+            # the whole sample at 448x128 (~2 s of pairs; at 224x64 the job could finish before the kill landed)
+            running = client.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": {}})
             queued = client.post("/v1/jobs", files={"archive": ("s.zip", zip_bytes(sample_entries(3)))},
                                  data={"options": '{"size": "224x64", "hypotheses": 30}'})
             assert running.status_code == queued.status_code == 202
             running_id, queued_id = running.json()["id"], queued.json()["id"]
-            wait_for(lambda: client.get(f"/v1/jobs/{running_id}").json()["frames_done"] >= 2, 120,
+            wait_for(lambda: client.get(f"/v1/jobs/{running_id}").json()["frames_done"] >= 2, 120, interval=0.05,
                      what="the first job to be mid-run")
             waiter = ThreadPoolExecutor(1)  # an SDK client following the queued job across the crash
             followed = waiter.submit(EgomotionClient(service.url, api_key=USER_KEY).wait, queued_id, timeout=240)
             service.kill()  # SIGKILL: no shutdown handler, no commit of anything in flight
         jobs = {j.id: j for j in _records(service)}
-        assert jobs[running_id].state == "running" and 2 <= jobs[running_id].frames_done < 23  # killed mid-job
+        assert jobs[running_id].state == "running" and 2 <= jobs[running_id].frames_done < 50  # killed mid-job
         assert jobs[queued_id].state == "queued"
         orphan = service.state_dir / "jobs" / ("f" * 32) / "input"  # an upload killed before its commit
         orphan.mkdir(parents=True)
@@ -49,7 +49,7 @@ def test_sigkill_mid_job_then_restart_finishes_every_accepted_job(tmp_path: Path
             first = wait_job(client, running_id, timeout=180)
             second = wait_job(client, queued_id, timeout=180)
             assert first["state"] == "succeeded" and first["attempts"] == 2 and first["restarted"] is True
-            assert first["frames_done"] == first["frames_total"] == 23
+            assert first["frames_done"] == first["frames_total"] == 50
             assert second["state"] == "succeeded" and second["attempts"] == 1 and second["restarted"] is False
             assert followed.result(timeout=60).state == "succeeded"  # the SDK's wait survived the restart
             waiter.shutdown()
@@ -62,8 +62,7 @@ def test_sigkill_mid_job_then_restart_finishes_every_accepted_job(tmp_path: Path
 
     out = tmp_path / "cli"
     assert egomotion_main(["run", "--data", str(SAMPLE_DATA_ROOT / "kitti"), "--sequence", "06",
-                           "--out", str(out), "--max-frames", "24", "--size", FAST["size"],
-                           "--hypotheses", str(FAST["hypotheses"]), "--quiet"]) == 0
+                           "--out", str(out), "--quiet"]) == 0
     assert poses == (out / "poses.txt").read_text()  # the restarted run is the same run
 
 
