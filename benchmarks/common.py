@@ -61,8 +61,7 @@ def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) 
             latest = estimator.step(a.left, a.right, b.left, camera)
             motions.append(latest)
             continue
-        guides = ({"prior": estimator.motion_prior(latest, index),
-                   "restart_fallback": estimator.restart_fallback(latest, index)} if uses_prior else {})
+        guides = estimator.guides(latest, index) if uses_prior else {}
         measurement = estimator.measure(a.left, a.right, b.left, camera, **guides)
         latest = estimator.solve(measurement)
         if final is None:

@@ -78,9 +78,9 @@ def main(argv: list[str] | None = None) -> int:
                                                 est_frames=later).path_length_ratio
                 ratio_rows.append([clip.name, size, {"exact": "ours"}.get(method, method), result["t_rel_percent"],
                                    result["path_length_ratio"], later_ratio])
-                if method != "exact":
-                    if method == "peer":
-                        peer_t_rel[clip.name] = result["t_rel_percent"]
+                if method == "peer":
+                    peer_t_rel[clip.name] = result["t_rel_percent"]
+                if method != "exact":  # the factors scale ours only
                     continue
                 for factor in factors:
                     t_rel = evaluate_odometry(gt, scaled_steps(result["poses"], factor), lengths=LENGTHS).t_rel_percent

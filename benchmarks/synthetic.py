@@ -70,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     methods = estimators("native" if args.render_size in (None, args.size) else args.size)
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        scene = {"turn": lambda: make_turning_scene(seed), "street": lambda: None,
-                 "follow": lambda: make_following_scene(seed, relative_speed=args.lead_speed, weave=args.lead_weave),
-                 }[args.scene]()
+        scene = None  # the street: render_sequence's own
+        if args.scene == "turn":
+            scene = make_turning_scene(seed)
+        elif args.scene == "follow":
+            scene = make_following_scene(seed, relative_speed=args.lead_speed, weave=args.lead_weave)
         rendered = render_sequence(args.frames, width, height, seed=seed, scene=scene)
         camera = rendered[0].camera
         truth = accumulate([f.pose for f in rendered[:-1]])

@@ -208,6 +208,12 @@ class Estimator:
             return None
         return self._guiding_pose(previous)
 
+    def guides(self, previous: Motion | np.ndarray | None, start_index: int | None) -> dict[str, np.ndarray | None]:
+        """:meth:`measure`'s ``prior`` and ``restart_fallback`` for the pair that follows ``previous`` (starting at
+        ``start_index``): what a sequence passes each pair (``egomotion run``, the worker, the benchmarks)."""
+        return {"prior": self.motion_prior(previous, start_index),
+                "restart_fallback": self.restart_fallback(previous, start_index)}
+
     def _guiding_pose(self, previous: Motion | np.ndarray | None) -> np.ndarray | None:
         """``previous``'s pose if it may guide a pair: :meth:`motion_prior`'s rules but the chain's restarts."""
         if previous is None or not self.uses_motion_prior:

@@ -144,8 +144,7 @@ def estimate_sequence(
         if not (with_prior and latest and last_pair is not None and last_pair[1] == start.index
                 and last_pair[1] - last_pair[0] == end.index - start.index):
             return {"prior": None}
-        return {"prior": estimator.motion_prior(latest[0], start.index),
-                "restart_fallback": estimator.restart_fallback(latest[0], start.index)}
+        return estimator.guides(latest[0], start.index)
 
     def prepared_for(frame) -> PreparedFrame | None:
         """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
@@ -242,7 +241,7 @@ def warm_start_position(sequence: KittiSequence, estimator: Estimator, position:
                 if 0 < p <= position and p + 1 < len(sequence)]
     for candidate in reversed(restarts):
         try:
-            start, following = sequence.frame(candidate), sequence.frame(candidate + 1, estimator.uses_right_image)
+            start, following = sequence.frame(candidate), sequence.frame(candidate + 1, right=False)
         except ImageError:  # no pair there: a skipped frame restarts the chain without a fallback anyway
             return candidate
         if estimator.guides_itself(start.left, start.right, following.left, sequence.camera):

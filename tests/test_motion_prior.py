@@ -196,6 +196,10 @@ def test_the_previous_motion_is_a_restarts_fallback_only_where_the_chain_restart
     assert estimator.restart_fallback(replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10), 8) is None
     assert estimator.restart_fallback(Motion.no_estimate("no", shape), 8) is None
     assert EstimatorOptions(motion_prior=False).build().restart_fallback(moved, 8) is None
+    at_restart, inside = estimator.guides(moved, 8), estimator.guides(moved, 3)  # what a sequence passes measure()
+    assert at_restart["prior"] is None and inside["restart_fallback"] is None
+    np.testing.assert_array_equal(at_restart["restart_fallback"], pose)
+    np.testing.assert_array_equal(inside["prior"], pose)
 
 
 def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
@@ -224,8 +228,8 @@ def test_guided_by_the_prior_a_truck_ahead_at_the_rigs_speed_is_not_taken_for_th
     frames = render_sequence(11, 448, 128, seed=1, scene=make_following_scene(1, weave=0.0))
     estimator, motion = EstimatorOptions(size="native").build(), None
     for index, (frame, following) in enumerate(zip(frames, frames[1:])):
-        prior = estimator.motion_prior(motion, index)  # as egomotion run chains them (a sparse guide at restarts)
-        motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, prior=prior))
+        guides = estimator.guides(motion, index)  # as egomotion run chains them (a sparse guide at restarts)
+        motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, **guides))
         assert np.linalg.norm(motion.pose[:3, 3] - frame.pose[:3, 3]) < 0.05
         assert np.count_nonzero(motion.inlier_mask & frame.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)
 

@@ -106,9 +106,8 @@ def test_a_worker_guides_a_restart_without_a_sparse_pose_by_the_vehicles_previou
     offline, expected = estimator_from_settings(WorkerSettings(**settings)), []
     for index, (a, b) in enumerate(zip(frames, frames[1:])):
         previous = expected[-1] if expected else None
-        expected.append(offline.solve(offline.measure(
-            a.left, a.right, b.left, camera, prior=offline.motion_prior(previous, index),
-            restart_fallback=offline.restart_fallback(previous, index))))
+        expected.append(offline.solve(offline.measure(a.left, a.right, b.left, camera,
+                                                      **offline.guides(previous, index))))
     endpoint = free_endpoint()
     with start_router(endpoint):
         worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-restart", **settings)).start()

@@ -515,11 +515,9 @@ class Worker:
             return
         previous = state.previous
         try:
-            source = previous.prior_source(header.seq)
             measurement = self.estimator.measure(
                 previous.left, previous.right, frame.left, camera, prepared=previous.prepared,
-                prior=self.estimator.motion_prior(source, previous.seq),
-                restart_fallback=self.estimator.restart_fallback(source, previous.seq))
+                **self.estimator.guides(previous.prior_source(header.seq), previous.seq))
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
                                          lambda: self.estimator.solve(measurement))
