@@ -43,31 +43,26 @@ def discover_stereo_clips(data_root: str | Path = SHARED_DATA) -> list[StereoCli
 
 
 def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) -> list:
-    """``estimator.step`` on each consecutive pair of ``frames`` (frame indices ``indices``), each pair guided by the
-    motion of the one before where the estimator takes a prior (``Estimator.motion_prior``), as ``egomotion run``
-    does; estimators without priors (the OpenCV peer) step every pair on its own. With the windowed refinement on
-    (``Estimator.pose_window``), the motions' poses are its final ones, as in ``egomotion run``."""
-    uses_prior = getattr(estimator, "uses_motion_prior", False)
-    window = estimator.pose_window() if hasattr(estimator, "pose_window") else None
-    motions: list = []
-    final = None
-    if window is not None:
-        from egomotion.windowed import FinalMotions
+    """``estimator.step`` on each consecutive pair of ``frames`` (``indices``: each frame's index), each pair guided
+    as ``egomotion run`` guides it (:class:`egomotion.odometry.SequenceOdometry`); estimators without guides (the
+    OpenCV peer) step every pair on its own. With the windowed refinement on, the motions' poses are its final
+    ones, as in ``egomotion run``."""
+    from egomotion.odometry import SequenceOdometry
 
-        final = FinalMotions(window, motions.append)
-    latest = None  # the last two-frame motion: the next pair's prior
-    for (a, b), index in zip(zip(frames, frames[1:]), indices):
-        if not uses_prior and final is None:
-            latest = estimator.step(a.left, a.right, b.left, camera)
-            motions.append(latest)
+    odometry = SequenceOdometry(estimator)
+    motions: list = []
+    final = odometry.final_motions(motions.append)
+    for (a, b), start, end in zip(zip(frames, frames[1:]), indices, indices[1:]):
+        if not odometry.uses_guides and final is None:
+            motions.append(estimator.step(a.left, a.right, b.left, camera))
             continue
-        guides = estimator.guides(latest, index) if uses_prior else {}
-        measurement = estimator.measure(a.left, a.right, b.left, camera, **guides)
-        latest = estimator.solve(measurement)
+        measurement = estimator.measure(a.left, a.right, b.left, camera, guide=odometry.guide(start, end))
+        motion = estimator.solve(measurement)
+        odometry.record(start, end, motion)
         if final is None:
-            motions.append(latest)
+            motions.append(motion)
         else:
-            final.add(latest, measurement.output.flow, measurement.output.disparity, measurement.camera)
+            final.add(motion, measurement.output.flow, measurement.output.disparity, measurement.camera)
     if final is not None:
         final.flush()
     return motions

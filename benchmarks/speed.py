@@ -4,7 +4,7 @@
                                [--skip-startup] [--no-orbslam3] [--json OUT]
 
 Each row runs ``egomotion run --quiet`` (ours, default settings) and the OpenCV KLT + PnP peer
-(``python -m egomotion.baselines.opencv_vo``, the same outputs) as separate processes, A B A B ... ``--repeats``
+(``python -m egomotion.cli.peer``, the same outputs) as separate processes, A B A B ... ``--repeats``
 times, and reports the median wall time of each, the **median of the pairwise ratios** peer / ours (the machine is
 shared and noisy; a pair runs back to back, so both see about the same load), CPU seconds (user + system, all
 threads and children), the per-frame rate each process prints for its frames alone (start-up excluded), and t_rel /
@@ -51,7 +51,7 @@ class Method:
 
 
 OURS = Method("ours", [sys.executable, "-m", "egomotion", "run", "--quiet"])
-PEER = Method("opencv-peer", [sys.executable, "-m", "egomotion.baselines.opencv_vo", "--quiet"])
+PEER = Method("opencv-peer", [sys.executable, "-m", "egomotion.cli.peer", "--quiet"])
 ORBSLAM3 = Method("orbslam3", [sys.executable, "-m", "egomotion.baselines.orbslam3", "--no-pace"])  # as fast as it tracks
 
 

@@ -93,10 +93,13 @@ def offline_estimator(camera, frames, size: str, args):
     return estimator
 
 
-def timed_step(estimator, camera, a, b, previous=None):
-    """ms of one offline ``Estimator.step`` with the motion prior the worker would use, and its Motion."""
+def timed_step(odometry, camera, a, b):
+    """ms of one offline ``Estimator.step`` of the pair (``a``, ``b``) guided as the worker guides it (``odometry``:
+    the :class:`egomotion.odometry.SequenceOdometry` of the pairs before), and its Motion."""
     started = time.perf_counter()
-    motion = estimator.step(a.left, a.right, b.left, camera, prior=estimator.motion_prior(previous, a.index))
+    guide = odometry.guide(a.index, b.index)
+    motion = odometry.estimator.step(a.left, a.right, b.left, camera, guide=guide)
+    odometry.record(a.index, b.index, motion)
     return (time.perf_counter() - started) * 1e3, motion
 
 
@@ -130,12 +133,14 @@ def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, veh
     time: the worker prepares the next step between frames (``prepare_ahead``) and must be idle again, or the
     offline step would share the CPU with it. Neither wait nor offline step counts in the streamed figures."""
     from clients.stream import ResultTimeout, VehicleClient
+    from egomotion.odometry import SequenceOdometry
     from egomotion.settings.streaming import StreamSettings
 
     settings = StreamSettings(zenoh_connect=[endpoint], result_timeout_s=120)
     results = {}
     offline_times: list[float] = []
-    offline_motion = None  # the last offline step's Motion: the next one's prior, as in the worker
+    # the offline steps' sequence: each pair guided by the one before, as in the worker
+    odometry = None if offline is None else SequenceOdometry(offline)
     aside = 0.0  # seconds spent on offline steps and waits, taken out of the streamed wall time
     with VehicleClient(vehicle, camera, settings, send_size=send_size) as client:
         client.wait_for_worker(120)
@@ -145,7 +150,7 @@ def stream_run(endpoint: str, camera, frames, send_size, rate: float | None, veh
                 if offline is not None and i > 0:
                     t0 = time.perf_counter()
                     time.sleep(0.01 + 1.5e-3 * (offline_times[-1] if offline_times else 100.0))
-                    step_ms, offline_motion = timed_step(offline, camera, frames[i - 1], frame, offline_motion)
+                    step_ms, _ = timed_step(odometry, camera, frames[i - 1], frame)
                     offline_times.append(step_ms)
                     aside += time.perf_counter() - t0
                 result = client.request(frame.left, frame.right)
@@ -222,7 +227,7 @@ def _free_endpoint() -> str:
 
 
 def run(argv: list[str] | None = None) -> int:
-    from egomotion.cli.run import sample_root
+    from egomotion.data.sample import sample_root
     from egomotion.transport import start_router
 
     parser = argparse.ArgumentParser(prog="python -m benchmarks.stream", description=__doc__.splitlines()[0])

@@ -1,12 +1,14 @@
-"""The estimator: stereo frames in, relative pose + inlier mask + depth out.
+"""The estimator: one stereo frame pair in, relative pose + inlier mask + depth out.
 
-One implementation shared by the CLI, the zenoh worker and the batch service.
+``Estimator`` does one pair (``prepare`` / ``measure`` / ``solve``) and keeps no state of a sequence: which guide
+each pair of a sequence gets, the chain restarts, warm starts and the window are the sequence layer's
+(:mod:`egomotion.odometry`). One implementation shared by the CLI, the zenoh worker and the batch service.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -17,63 +19,48 @@ from .geometry.exact import ExactRefinementConfig, refine_pose_exact
 from .geometry.ransac import RansacConfig, ransac_motion_field
 from .geometry.so3 import so3_exp
 from .geometry.window import WindowConfig
+from .guide import UNGUIDED, PairGuide, guiding_pose
 from .images import ImageError, normalize_image, resize
 from .motion import Motion
-from .estimator_options import MAX_SIZE_SIDE, parse_size  # noqa: F401  (re-exported: callers import it from here)
-
-if TYPE_CHECKING:
-    from .windowed import PoseWindow
 
 PAPER_SIZE = (448, 128)  # (width, height), the paper's processing size
-# A motion prior beyond these is no guess worth warping by (KITTI's fastest frames: ~3 m and ~0.1 rad).
-MAX_PRIOR_TRANSLATION_M = 10.0
-MAX_PRIOR_ROTATION_RAD = 0.5
-# A motion judged on almost no pixels (the flow failed nearly everywhere, e.g. DIS lost a sharp turn) guides no
-# pair: its pose is a guess from a few scattered pixels, and warping the next pair by it only carries the error on.
-MIN_PRIOR_JUDGED_FRACTION = 0.02
 
 
 @dataclass
 class EstimatorConfig:
-    """Settings of the estimator; defaults follow the paper plus exact refinement."""
+    """Settings of the estimator; defaults follow the paper plus exact refinement. What each default was measured
+    to give is in docs/benchmarks.md."""
 
     size: tuple[int, int] | None = PAPER_SIZE  # processing (width, height); None = native
     ransac: RansacConfig = field(default_factory=RansacConfig)
     exact: ExactRefinementConfig = field(default_factory=ExactRefinementConfig)
     linear_only: bool = False  # True: the paper's first-order model only (no exact refinement)
     # RANSAC's least-squares refits refine the *linear* estimate; the exact refinement starts from the best
-    # hypothesis just as well and re-selects its own inliers, so they are skipped before it (same t_rel on
-    # KITTI 06/00 at 448x128 and native, RANSAC 47 -> 11 ms native). True keeps them.
+    # hypothesis just as well and re-selects its own inliers, so they are skipped before it (same t_rel, a
+    # quarter of RANSAC's time). True keeps them.
     refit_before_exact: bool = False
     # Before exact refinement (which re-selects its own inliers from every valid pixel) RANSAC's hypothesis
-    # search scores this many random valid pixels instead of all (only when ``ransac.max_points`` is None).
-    # 5000: t_rel on KITTI 06 / 00 at 448x128 0.889 / 2.786 -> 0.888 / 2.787 %, RANSAC 7.1 -> 5.5 ms
-    # (docs/benchmarks.md). None scores all of them; the final inlier mask always covers every valid pixel.
+    # search scores this many random valid pixels instead of all (only when ``ransac.max_points`` is None): the
+    # same t_rel for a fifth less RANSAC time. None scores all of them; the final inlier mask always covers every
+    # valid pixel.
     search_points_before_exact: int | None = 5000
     # A sequence's previous motion as the flow guess of the next pair (front ends that take one: the classical
-    # DIS then runs on the pre-warped next image). Pooled over KITTI 06 + 00 at 448x128 t_rel 2.16 -> 2.01 % for
-    # pairs 1 frame apart, 3.97 -> 3.09 % for pairs 4 apart (06 alone 0.87 -> 1.10 % and 1.76 -> 1.43 %); on
-    # synthetic streets with exact calibration t_rel 0.39-1.11 -> 0.33-0.79 % and DIS's 0.3-0.7 % shortfall in
-    # scale about halved (docs/benchmarks.md, "Motion prior"). False: every pair on its own, as in the paper.
+    # DIS then runs on the pre-warped next image), which removes DIS's pull towards zero flow and keeps a lead
+    # vehicle out of the pose. False: every pair on its own, as in the paper.
     motion_prior: bool = True
     # The chain of priors restarts (no prior) at every pair whose first frame's index is a multiple of this, so a
     # sequence split into chunks at those frames (processes, Ray actors) gives one process's motions exactly, on
-    # any number of cores (a chunk whose first pair needs Estimator.restart_fallback starts earlier, unsent:
-    # egomotion.pipeline.warm_start_position).
-    # 8: pooled t_rel 2.03 against 1.99 % for an unbroken chain (448x128), and the chunks of two processes stay
-    # within 4 pairs of each other.
+    # any number of cores (egomotion.odometry.chain). 8 keeps the chunks of two processes within 4 pairs of each
+    # other for about the t_rel of an unbroken chain.
     motion_prior_block: int = 8
     # A pair that gets no prior although the estimator uses priors (a chain's first pair, the first after a skipped
     # frame, a single step) is guided by a sparse estimate of its own motion instead (the front end's
-    # ``sparse_motion``: KLT on 500 corners + PnP on this pair's disparity). Pooled t_rel over KITTI 00 + 06 at
-    # 448x128 2.02 -> 1.98 % (pairs 1 frame apart), 2.12 -> 2.04 % and 2.56 -> 2.48 % (2 and 4 apart, the chain
-    # restarting every 8 pairs as on a real fast drive); native 1.96 -> 1.94, 2.08 -> 2.03, 2.43 -> 2.38 %; for
-    # ~0.5 ms more CPU a pair on average (docs/benchmarks.md, session 5). It uses the pair's own frames only, so
-    # split runs still give one process's motions.
+    # ``sparse_motion``: KLT on 500 corners + PnP on this pair's disparity). It uses the pair's own frames only,
+    # so split runs still give one process's motions.
     sparse_guided_restarts: bool = True
-    # Windowed refinement (egomotion.windowed): each pair's pose refined with the pairs after it over the dense
-    # inliers' tracks, this many pairs together; 0 (or 1) is off. Off by default: what it gained in the pooled
-    # t_rel did not pay for its cost (docs/benchmarks.md, "Windowed refinement"). Not with linear_only.
+    # Windowed refinement (egomotion.odometry.window): each pair's pose refined with the pairs after it over the
+    # dense inliers' tracks, this many pairs together; 0 (or 1) is off. Off by default: its gain in t_rel did not
+    # pay for its cost. Not with linear_only.
     window: int = 0
     window_config: WindowConfig = field(default_factory=WindowConfig)
 
@@ -98,18 +85,6 @@ class EstimatorConfig:
             "window": self.window,
             **({"window_config": vars(self.window_config).copy()} if self.window > 1 else {}),
         }
-
-
-def starts_prior_chain(index: int, block: int = EstimatorConfig.motion_prior_block) -> bool:
-    """Whether the pair starting at frame ``index`` (frame index or sequence number) begins a new chain of motion
-    priors, i.e. gets none (``Estimator.motion_prior``): where a sequence may be cut without losing a guide."""
-    return index % block == 0
-
-
-def prior_chain_starts(frame_indices: Sequence[int], block: int = EstimatorConfig.motion_prior_block) -> list[int]:
-    """Positions in ``frame_indices`` where the chain of motion priors restarts: the cuts for splitting a
-    sequence into chunks (processes, Ray actors) that give one process's motions."""
-    return [position for position, index in enumerate(frame_indices) if starts_prior_chain(index, block)]
 
 
 @dataclass
@@ -172,84 +147,18 @@ class Estimator:
         return self._prepare(right, "right_t", camera)
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
-             prepared: PreparedFrame | None = None, prior: np.ndarray | None = None) -> Motion:
-        """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``: see
-        :meth:`prepare`; ``prior``: see :meth:`measure`)."""
-        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared, prior))
+             prepared: PreparedFrame | None = None, guide: PairGuide = UNGUIDED) -> Motion:
+        """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``, ``guide``: see
+        :meth:`measure`)."""
+        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared, guide))
 
     @property
     def uses_motion_prior(self) -> bool:
-        """Whether :meth:`motion_prior` ever gives a prior: configured so, not ``linear_only`` (the paper's
-        pipeline, every pair on its own; its first-order motions are also too biased to guide the flow: KITTI 06
-        at 448x128 10.3 -> 12.9 % t_rel with them), and the front end takes one."""
+        """Whether a pair's ``guide`` is ever used: configured so, not ``linear_only`` (the paper's pipeline, every
+        pair on its own; its first-order motions are also too biased to guide the flow), and the front end takes
+        a motion prior."""
         return (self.config.motion_prior and not self.config.linear_only
                 and bool(getattr(self.frontend, "uses_motion_prior", False)))
-
-    def motion_prior(self, previous: Motion | np.ndarray | None, start_index: int | None = None) -> np.ndarray | None:
-        """The ``prior`` for the step that follows ``previous`` (the Motion, or the 4x4 pose of an estimated one,
-        of the pair ending at this step's ``left_t``, whose frame index or sequence number is ``start_index``):
-        its pose, or None when priors are off, the front end takes none, ``previous`` may not guide
-        (:meth:`may_guide`: judged on almost no pixels), ``start_index`` is a multiple of
-        ``config.motion_prior_block`` (where the chain restarts), or ``previous`` is missing, no estimate, or
-        implausible (more than ``MAX_PRIOR_TRANSLATION_M`` or ``MAX_PRIOR_ROTATION_RAD`` a frame: a bad guess
-        would only mislead the flow)."""
-        if start_index is not None and starts_prior_chain(start_index, self.config.motion_prior_block):
-            return None
-        return self._guiding_pose(previous)
-
-    def restart_fallback(self, previous: Motion | np.ndarray | None, start_index: int | None) -> np.ndarray | None:
-        """Where the chain restarts (``start_index`` a multiple of ``config.motion_prior_block``), ``previous``'s
-        pose under :meth:`motion_prior`'s other rules: what :meth:`measure` guides the restart's pair by when its
-        sparse estimate finds no pose (``restart_fallback``). None at every other pair, and where ``previous``
-        may not guide. Why: a restart without a guide is measured as if unguided, and unguided a lead vehicle's
-        small flow outweighs the world's (docs/benchmarks.md, "A lead vehicle"); the previous motion is the guess
-        every other pair gets."""
-        if start_index is None or not starts_prior_chain(start_index, self.config.motion_prior_block):
-            return None
-        return self._guiding_pose(previous)
-
-    def guides(self, previous: Motion | np.ndarray | None, start_index: int | None) -> dict[str, np.ndarray | None]:
-        """:meth:`measure`'s ``prior`` and ``restart_fallback`` for the pair that follows ``previous`` (starting at
-        ``start_index``): what a sequence passes each pair (``egomotion run``, the worker, the benchmarks)."""
-        return {"prior": self.motion_prior(previous, start_index),
-                "restart_fallback": self.restart_fallback(previous, start_index)}
-
-    def _guiding_pose(self, previous: Motion | np.ndarray | None) -> np.ndarray | None:
-        """``previous``'s pose if it may guide a pair: :meth:`motion_prior`'s rules but the chain's restarts."""
-        if previous is None or not self.uses_motion_prior:
-            return None
-        if isinstance(previous, Motion):
-            if not self.may_guide(previous):
-                return None
-            previous = previous.pose
-        pose = np.asarray(previous, dtype=np.float64)
-        if pose.shape != (4, 4) or not np.isfinite(pose).all():
-            return None
-        cos_angle = (np.trace(pose[:3, :3]) - 1.0) / 2.0
-        if np.linalg.norm(pose[:3, 3]) > MAX_PRIOR_TRANSLATION_M or cos_angle < np.cos(MAX_PRIOR_ROTATION_RAD):
-            return None
-        return pose
-
-    @staticmethod
-    def may_guide(motion: Motion) -> bool:
-        """Whether ``motion`` may be the next pair's prior: an estimate judged on at least
-        ``MIN_PRIOR_JUDGED_FRACTION`` of the image (where that is known). The worker asks this too."""
-        fraction = motion.judged_fraction
-        return motion.ok and (fraction is None or fraction >= MIN_PRIOR_JUDGED_FRACTION)
-
-    @property
-    def window_pairs(self) -> int:
-        """How many pairs the windowed refinement refines together (``config.window``); 0 when it is off (also
-        for ``linear_only``, whose motions are not refined at all)."""
-        return self.config.window if self.config.window > 1 and not self.config.linear_only else 0
-
-    def pose_window(self) -> "PoseWindow | None":
-        """A new :class:`egomotion.windowed.PoseWindow` for one chain of pairs, or None when the window is off."""
-        if not self.window_pairs:
-            return None
-        from .windowed import PoseWindow
-
-        return PoseWindow(self.window_pairs, self.config.window_config)
 
     @property
     def uses_right_image(self) -> bool:
@@ -269,24 +178,22 @@ class Estimator:
         return PreparedFrame(left, right, camera, images, state, (time.perf_counter() - started) * 1e3)
 
     def measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                camera: Camera, prepared: PreparedFrame | None = None,
-                prior: np.ndarray | None = None, restart_fallback: np.ndarray | None = None) -> Measurement:
+                camera: Camera, prepared: PreparedFrame | None = None, guide: PairGuide = UNGUIDED) -> Measurement:
         """The first half of :meth:`step`: validate and resize the images, run the front end.
 
         ``prepared``: :meth:`prepare` of these very ``left_t`` / ``right_t`` arrays (by identity; any other
-        prepared frame is ignored), whose work is then not repeated. ``prior``: a guess of ``T(t->t+1)``
-        (:meth:`motion_prior` of the previous pair's motion) for front ends that take one (ignored by the
-        others and when ``config.motion_prior`` is off). Without one, an estimator that uses priors guides the
-        pair by a sparse estimate of its own motion (:attr:`sparse_guides`; timing ``sparse_guide``), or where that
-        finds no pose by ``restart_fallback`` (:meth:`restart_fallback` of the previous motion, at a chain's
-        restart) rather than by a yaw search's rotation alone or by nothing. Calls must
-        come in sequence order from one thread at a time (the resize cache and the front end's buffers are per
-        estimator); :meth:`solve` may run on another thread meanwhile, which is how
-        :func:`egomotion.pipeline.estimate_sequence` overlaps the front end of one pair with the geometry of the
-        previous one."""
-        if prior is None and self.sparse_guides:
-            return self._sparse_guided_measure(left_t, right_t, left_t1, camera, prepared, restart_fallback)
-        return self._measure(left_t, right_t, left_t1, camera, prepared, prior)
+        prepared frame is ignored), whose work is then not repeated. ``guide``: the pair's guesses of
+        ``T(t->t+1)`` (the sequence layer's :meth:`egomotion.odometry.SequenceOdometry.guide`), used by front ends
+        that take one and only when :attr:`uses_motion_prior`. With a ``guide.prior`` the front end starts from it.
+        Without one, an estimator with :attr:`sparse_guides` guides the pair by a sparse estimate of its own motion
+        (timing ``sparse_guide``), or where that finds no pose by ``guide.restart_fallback``, rather than by a yaw
+        search's rotation alone or by nothing. Calls must come in sequence order from one thread at a time (the
+        resize cache and the front end's buffers are per estimator); :meth:`solve` may run on another thread
+        meanwhile, which is how :func:`egomotion.odometry.estimate_sequence` overlaps the front end of one pair
+        with the geometry of the previous one."""
+        if guide.prior is None and self.sparse_guides:
+            return self._sparse_guided_measure(left_t, right_t, left_t1, camera, prepared, guide.restart_fallback)
+        return self._measure(left_t, right_t, left_t1, camera, prepared, guide.prior)
 
     @property
     def sparse_guides(self) -> bool:
@@ -299,7 +206,7 @@ class Estimator:
                                camera: Camera, prepared: PreparedFrame | None,
                                fallback: np.ndarray | None = None) -> Measurement:
         """The pair's disparity (prepared ahead, or here), a sparse estimate of its motion on it, then the front
-        end guided by that estimate when it is plausible (:meth:`motion_prior`'s rules), else by ``fallback``
+        end guided by that estimate when it may guide (:func:`egomotion.guide.guiding_pose`), else by ``fallback``
         where there is one, else unguided."""
         started = time.perf_counter()
         made_here = prepared is None or not prepared.belongs_to(left_t, right_t, camera)
@@ -324,17 +231,17 @@ class Estimator:
     def _own_guide(self, prepared: PreparedFrame, following: np.ndarray, camera: Camera,
                    rotation_alone: bool) -> np.ndarray | None:
         """The sparse estimate of the pair's motion that guides it (``following``: ``left_t1`` prepared), or None
-        where there is none or it is implausible (:meth:`motion_prior`'s rules)."""
+        where there is none or it may not guide (:func:`egomotion.guide.guiding_pose`)."""
         guess = self.frontend.sparse_motion(prepared.frontend_state, following, self.processing_camera(camera),
                                             rotation_alone=rotation_alone)
-        return self.motion_prior(guess)
+        return guiding_pose(guess)
 
     def guides_itself(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
                       camera: Camera) -> bool:
         """Whether this pair, at a chain's restart, is guided by its own sparse estimate whatever came before it,
-        i.e. needs no :meth:`restart_fallback` (True too for estimators without sparse guides, which have no
+        i.e. needs no ``restart_fallback`` (True too for estimators without sparse guides, which have no
         fallback). A run that starts at such a restart gives one process's motions from there on
-        (:func:`egomotion.pipeline.warm_start_position`)."""
+        (:func:`egomotion.odometry.warm_start_position`)."""
         if not self.sparse_guides:
             return True
         prepared = self.prepare(left_t, right_t, camera)

@@ -23,7 +23,7 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
         raise ImageError(f"image not found: {path}")
     data = path.read_bytes()
     if max_pixels is not None:
-        from .protocol.codecs import declared_image_size
+        from .image_headers import declared_image_size
 
         check_frame_pixels(declared_image_size(data), max_pixels, str(path))
     image = decode_png(data)  # the common PNGs at about twice OpenCV's speed; None: OpenCV decodes it

@@ -22,7 +22,7 @@ WARM_FRAMES = 3  # frames of the bundled sample a standby estimates: its first p
 # a job (the front ends, the data reader's header check, the plots, the RANSAC generator, the thread limits).
 MODULES = (
     "service.runner", "service.executor", "service.frames", "service.models",
-    "egomotion.logs", "egomotion.pipeline", "egomotion.parallel", "egomotion.estimator_options",
+    "egomotion.logs", "egomotion.pipeline", "egomotion.odometry", "egomotion.estimator_options",
     "egomotion.estimator", "egomotion.frontends", "egomotion.frontends.classical", "egomotion.data.kitti",
     "egomotion.protocol.codecs", "egomotion.evaluation.odometry", "egomotion.evaluation.plots",
     "numpy.random", "threadpoolctl", "PIL.Image",
@@ -44,14 +44,14 @@ def warm_process(settings: "ServiceSettings") -> None:
     first frames would (in a standby job process, before it has a job). Best effort: a failure only leaves the
     process cold."""
     try:
-        from egomotion.cli.run import sample_root
         from egomotion.data.kitti import open_kitti_sequence
-        from egomotion.pipeline import estimate_sequence
+        from egomotion.data.sample import SAMPLE_SEQUENCE, sample_root
+        from egomotion.odometry import estimate_sequence
 
         from .models import JobOptions
         from .runner import build_estimator
 
-        sequence = open_kitti_sequence(sample_root(), "06", ground_truth=False).truncated(WARM_FRAMES)
+        sequence = open_kitti_sequence(sample_root(), SAMPLE_SEQUENCE, ground_truth=False).truncated(WARM_FRAMES)
         estimate_sequence(sequence, build_estimator(JobOptions(), settings), keep_maps=lambda _position: True)
     except Exception:  # noqa: BLE001 - the job itself reports any real problem
         log.debug("job process warm-up failed", exc_info=True)

@@ -147,7 +147,7 @@ def _actor():
                           confine_to: str | None = None, skip_unreadable: bool = False,
                           max_pixels: int | None = None) -> list:
                 from egomotion.data.kitti import open_kitti_sequence
-                from egomotion.pipeline import estimate_sequence, warm_start_position
+                from egomotion.odometry import estimate_sequence, warm_start_position
 
                 # the driver's confinement and unreadable-frame policy, on every file the actor opens
                 whole = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to, max_pixels=max_pixels)
@@ -176,7 +176,7 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
     import numpy as np
     import ray
 
-    from egomotion.pipeline import Cancelled
+    from egomotion.odometry import Cancelled, prior_chain_starts
 
     aligned = estimator_options.uses_motion_prior
     window = estimator_options.window if estimator_options.window > 1 and not estimator_options.linear_only else 0
@@ -185,8 +185,6 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
         # far past the last pair it owns (the next chunk's start, or the middle of the overlap)
         overlap = max(overlap, min(window if aligned else 2 * window - 1, chunk_frames - 2))
     if aligned:  # chunks start where the chain of motion priors restarts: a local run's motions, exactly
-        from egomotion.estimator import prior_chain_starts
-
         chunks = plan_chunks_at(len(sequence), chunk_frames, overlap, prior_chain_starts(sequence.frame_indices))
     else:
         chunks = plan_chunks(len(sequence), chunk_frames, overlap)

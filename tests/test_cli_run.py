@@ -10,7 +10,8 @@ import pytest
 
 from egomotion.cli import main
 from egomotion.data.kitti import open_kitti_sequence
-from egomotion.estimator import Estimator, EstimatorConfig, parse_size
+from egomotion.estimator import Estimator, EstimatorConfig
+from egomotion.estimator_options import parse_size
 from egomotion.frontends import make_frontend
 from egomotion.images import ImageError
 from egomotion.poses import read_kitti_poses
@@ -41,16 +42,6 @@ def test_no_estimable_pair_exits_2_naming_the_corrupt_file(sample_root, tmp_path
     assert "image_1/000001.png" in capsys.readouterr().err
 
 
-def _pipeline_skips_unreadable_frames() -> bool:
-    """Whether estimate_sequence honours ``KittiSequence.skip_unreadable`` (the lead's part of the skip)."""
-    import inspect
-
-    from egomotion.pipeline import estimate_sequence
-
-    return "skip_unreadable" in inspect.getsource(estimate_sequence)
-
-
-@pytest.mark.xfail(not _pipeline_skips_unreadable_frames(), strict=True, reason="needs estimate_sequence skip")
 def test_unreadable_frame_mid_sequence_is_reported_and_bridged(sample_root, tmp_path, capsys):
     """A truncated PNG in the middle: warning naming it, a no_estimate row with the reason, the pose held at
     that frame and the next frame estimated from the one before the gap (so the trajectory does not lose it)."""

@@ -93,7 +93,7 @@ def test_left_images_only(checkpoint, frames):
     """The learned front end ignores the right image: a sequence run reads only the left ones, the estimator
     takes right_t=None with the same result, and the classical front end refuses None naming right_t."""
     from egomotion.images import ImageError
-    from egomotion.pipeline import estimate_sequence
+    from egomotion.odometry import estimate_sequence
 
     _, _, seq = frames
     estimator = Estimator(make_frontend("learned", checkpoint=str(checkpoint[0])), EstimatorConfig())

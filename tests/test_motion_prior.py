@@ -1,6 +1,6 @@
 """The motion prior: the flow a rigid motion predicts from disparity (``egomotion.geometry.rigid_flow``), the
-classical front end's DIS on the next image pre-warped by it, and the Estimator's rules for when a sequence's
-previous motion guides the next pair. Bounds come from measurements on the synthetic street (noted inline)."""
+classical front end's DIS on the next image pre-warped by it, and the sequence layer's rules for when a
+sequence's previous motion guides the next pair (``egomotion.guide``, ``egomotion.odometry.SequenceOdometry``). Bounds come from measurements on the synthetic street (noted inline)."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from egomotion.data.synthetic import make_following_scene, render_sequence
-from egomotion.estimator import MAX_PRIOR_TRANSLATION_M, MIN_PRIOR_JUDGED_FRACTION, Estimator, EstimatorConfig
+from egomotion.estimator import Estimator, EstimatorConfig
 from egomotion.estimator_options import EstimatorOptions
+from egomotion.guide import MAX_PRIOR_TRANSLATION_M, MIN_PRIOR_JUDGED_FRACTION, PairGuide, guiding_pose, may_guide
+from egomotion.odometry import SequenceOdometry
 from egomotion.frontends.classical import ClassicalFrontend
 from egomotion.geometry import rigid_flow, so3_exp
 from egomotion.motion import Motion
@@ -146,7 +148,7 @@ def test_a_pair_without_a_prior_is_guided_by_its_own_sparse_estimate(street):
     # a pair that has a prior uses it and makes no sparse estimate of its own
     a, c = street[0], street[2]
     guided = Estimator(ClassicalFrontend(), EstimatorConfig(size=None)).step(
-        a.left, a.right, c.left, a.camera, prior=a.pose @ street[1].pose)
+        a.left, a.right, c.left, a.camera, guide=PairGuide(prior=a.pose @ street[1].pose))
     assert "sparse_guide" not in guided.timings_ms and "flow_prior" in guided.timings_ms
 
 
@@ -158,27 +160,51 @@ def _forward_motion(shape: tuple[int, int] = (128, 448)) -> Motion:
                   depth=np.ones(shape, np.float32), inlier_ratio=1.0, timings_ms={})
 
 
-def test_the_previous_motion_guides_the_next_pair_by_these_rules():
-    estimator = EstimatorOptions().build()
+def _guide_after(estimator, motion, start: int, span: int = 1, next_span: int | None = None) -> PairGuide:
+    """The guide a sequence gives the pair from ``start`` (spanning ``next_span`` frames, default ``span``) after a
+    pair of ``span`` frames that ended at ``start`` with ``motion``."""
+    odometry = SequenceOdometry(estimator)
+    odometry.record(start - span, start, motion)
+    return odometry.guide(start, start + (span if next_span is None else next_span))
+
+
+def test_a_motion_may_guide_a_pair_by_these_rules():
     shape, moved = (128, 448), _forward_motion()
     pose = moved.pose
-    np.testing.assert_array_equal(estimator.motion_prior(moved, 3), pose)
-    np.testing.assert_array_equal(estimator.motion_prior(pose), pose)  # a pose will do too
-    assert estimator.motion_prior(None) is None
-    assert estimator.motion_prior(Motion.no_estimate("no", shape)) is None
-    assert estimator.motion_prior(moved, 8) is None and estimator.motion_prior(moved, 16) is None  # chain restarts
+    np.testing.assert_array_equal(guiding_pose(moved), pose)
+    np.testing.assert_array_equal(guiding_pose(pose), pose)  # a pose will do too
+    assert guiding_pose(None) is None
+    assert guiding_pose(Motion.no_estimate("no", shape)) is None
     fast = pose.copy()
     fast[2, 3] = MAX_PRIOR_TRANSLATION_M + 1.0
-    assert estimator.motion_prior(fast) is None
+    assert guiding_pose(fast) is None
     spun = np.eye(4)
     spun[:3, :3] = so3_exp(np.array([0.0, 0.8, 0.0]))
-    assert estimator.motion_prior(spun) is None
+    assert guiding_pose(spun) is None
     # a motion judged on almost no pixels (the flow failed nearly everywhere) guides nothing
     blind = replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10)
-    assert estimator.motion_prior(blind, 3) is None and not estimator.may_guide(blind)
-    np.testing.assert_array_equal(estimator.motion_prior(replace(moved, judged_fraction=0.3), 3), pose)
+    assert guiding_pose(blind) is None and not may_guide(blind)
+    np.testing.assert_array_equal(guiding_pose(replace(moved, judged_fraction=0.3)), pose)
+
+
+def test_the_previous_motion_guides_the_next_pair_inside_a_chain_of_priors():
+    estimator = EstimatorOptions().build()
+    moved = _forward_motion()
+    inside = _guide_after(estimator, moved, 3)
+    np.testing.assert_array_equal(inside.prior, moved.pose)
+    assert inside.restart_fallback is None
+    assert _guide_after(estimator, Motion.no_estimate("no", (128, 448)), 3).empty
+    # after a skipped frame the bridging pair spans two frames: no guess for a pair of one, nor the other way
+    assert _guide_after(estimator, moved, 3, span=2, next_span=1).empty
+    assert _guide_after(estimator, moved, 3, span=1, next_span=2).empty
+    np.testing.assert_array_equal(_guide_after(estimator, moved, 6, span=2).prior, moved.pose)  # a drive 2 apart
+    odometry = SequenceOdometry(estimator)
+    odometry.record(2, 3, moved)
+    assert odometry.guide(4, 5).empty  # the pair before did not end where this one starts
+    odometry.break_chain()
+    assert odometry.guide(3, 4).empty  # a reset, a skipped frame, a failed estimate
     off = EstimatorOptions(motion_prior=False).build()
-    assert not off.uses_motion_prior and off.motion_prior(moved, 3) is None
+    assert not off.uses_motion_prior and _guide_after(off, moved, 3).empty
     assert not EstimatorOptions(linear_only=True).build().uses_motion_prior  # the paper's pipeline: pairs alone
     for options in (EstimatorOptions(), EstimatorOptions(linear_only=True), EstimatorOptions(motion_prior=False)):
         assert options.uses_motion_prior == options.build().uses_motion_prior  # known without building
@@ -188,18 +214,14 @@ def test_the_previous_motion_guides_the_next_pair_by_these_rules():
 
 def test_the_previous_motion_is_a_restarts_fallback_only_where_the_chain_restarts():
     estimator = EstimatorOptions().build()
-    shape, moved = (128, 448), _forward_motion()
-    pose = moved.pose
-    np.testing.assert_array_equal(estimator.restart_fallback(moved, 8), pose)  # a restart: no prior, this fallback
-    assert estimator.restart_fallback(moved, 3) is None  # inside a chain the motion is the prior itself
-    assert estimator.restart_fallback(moved, None) is None  # a single step has no chain to restart
-    assert estimator.restart_fallback(replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10), 8) is None
-    assert estimator.restart_fallback(Motion.no_estimate("no", shape), 8) is None
-    assert EstimatorOptions(motion_prior=False).build().restart_fallback(moved, 8) is None
-    at_restart, inside = estimator.guides(moved, 8), estimator.guides(moved, 3)  # what a sequence passes measure()
-    assert at_restart["prior"] is None and inside["restart_fallback"] is None
-    np.testing.assert_array_equal(at_restart["restart_fallback"], pose)
-    np.testing.assert_array_equal(inside["prior"], pose)
+    moved = _forward_motion()
+    for restart in (8, 16):  # every motion_prior_block frames: no prior, the previous motion as the fallback
+        at_restart = _guide_after(estimator, moved, restart)
+        assert at_restart.prior is None
+        np.testing.assert_array_equal(at_restart.restart_fallback, moved.pose)
+    assert _guide_after(estimator, replace(moved, judged_fraction=MIN_PRIOR_JUDGED_FRACTION / 10), 8).empty
+    assert _guide_after(estimator, Motion.no_estimate("no", (128, 448)), 8).empty
+    assert _guide_after(EstimatorOptions(motion_prior=False).build(), moved, 8).empty
 
 
 def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
@@ -213,7 +235,8 @@ def test_guided_pairs_track_a_fast_synthetic_drive_better(street):
         for k in range(0, 8, 2):
             a, c = street[k], street[k + 2]
             truth = street[k].pose @ street[k + 1].pose
-            motion = estimator.step(a.left, a.right, c.left, a.camera, prior=estimator.motion_prior(previous))
+            prior = guiding_pose(previous) if estimator.uses_motion_prior else None
+            motion = estimator.step(a.left, a.right, c.left, a.camera, guide=PairGuide(prior=prior))
             gaps.append(np.linalg.norm(motion.pose[:3, 3] - truth[:3, 3]))
             previous = motion
         errors[use_prior] = float(np.mean(gaps[1:]))
@@ -226,10 +249,12 @@ def test_guided_by_the_prior_a_truck_ahead_at_the_rigs_speed_is_not_taken_for_th
     truck (measured: ~95 % of the no-prior inliers on it, each step ~0.3 of the true one). Guided, DIS measures the
     world, and every pair's motion is the rig's (measured: within 1.2 cm, no inlier on the truck)."""
     frames = render_sequence(11, 448, 128, seed=1, scene=make_following_scene(1, weave=0.0))
-    estimator, motion = EstimatorOptions(size="native").build(), None
+    estimator = EstimatorOptions(size="native").build()
+    odometry = SequenceOdometry(estimator)  # as egomotion run chains them (a sparse guide at restarts)
     for index, (frame, following) in enumerate(zip(frames, frames[1:])):
-        guides = estimator.guides(motion, index)  # as egomotion run chains them (a sparse guide at restarts)
-        motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, **guides))
+        guide = odometry.guide(index, index + 1)
+        motion = estimator.solve(estimator.measure(frame.left, frame.right, following.left, frame.camera, guide=guide))
+        odometry.record(index, index + 1, motion)
         assert np.linalg.norm(motion.pose[:3, 3] - frame.pose[:3, 3]) < 0.05
         assert np.count_nonzero(motion.inlier_mask & frame.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)
 
@@ -246,8 +271,8 @@ def test_a_restart_whose_corners_give_no_pose_is_guided_by_the_previous_motion_n
     # the premise: this restart's sparse guide finds nothing (else the scene no longer tests the fallback)
     assert estimator.frontend.sparse_motion(prepared.frontend_state, following.left, camera,
                                             rotation_alone=False) is None
-    fallback = estimator.restart_fallback(frames[7].pose, 8)  # the previous pair's motion, as a run would have it
-    motion = estimator.solve(estimator.measure(start.left, start.right, following.left, camera, prepared,
-                                               restart_fallback=fallback))
+    fallback = _guide_after(estimator, frames[7].pose, 8)  # the previous pair's motion, as a run would have it
+    assert fallback.prior is None and fallback.restart_fallback is not None
+    motion = estimator.solve(estimator.measure(start.left, start.right, following.left, camera, prepared, fallback))
     assert np.linalg.norm(motion.pose[:3, 3] - start.pose[:3, 3]) < 0.05
     assert np.count_nonzero(motion.inlier_mask & start.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)

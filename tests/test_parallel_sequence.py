@@ -1,4 +1,4 @@
-"""A sequence's pairs on several forked processes (``egomotion.parallel``): the same motions as one process,
+"""A sequence's pairs on several forked processes (``egomotion.odometry.processes``): the same motions as one process,
 errors in sequence order, unreadable frames bridged across a chunk boundary, cancellation, fallbacks."""
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from egomotion.data.kitti import open_kitti_sequence
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.images import ImageError
-from egomotion.parallel import usable_processes
-from egomotion.pipeline import Cancelled, estimate_sequence
+from egomotion.guide import PairGuide
+from egomotion.odometry import Cancelled, SequenceOdometry, estimate_sequence, usable_processes
 
 
 def _copy(sample_root, tmp_path, frames: int):
@@ -58,9 +58,11 @@ def test_with_a_motion_prior_the_chunks_start_where_the_prior_chain_restarts(sam
     _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
     frames = [sequence.frame(i) for i in (7, 8, 9)]
     guided = estimator.step(frames[1].left, frames[1].right, frames[2].left, sequence.camera,
-                            prior=estimator.motion_prior(split[7], 7))
+                            guide=PairGuide(prior=split[7].pose))
     assert not np.array_equal(guided.pose, split[8].pose)  # pair 8 starts a block: it had no prior
-    assert estimator.motion_prior(split[7], 8) is None and estimator.motion_prior(split[7], 7) is not None
+    odometry = SequenceOdometry(estimator)
+    odometry.record(7, 8, split[7])
+    assert odometry.guide(8, 9).prior is None and odometry.guide(8, 9).restart_fallback is not None
 
 
 def test_after_a_skipped_frame_the_bridging_motion_guides_nothing(sample_root, tmp_path):
@@ -78,7 +80,7 @@ def test_after_a_skipped_frame_the_bridging_motion_guides_nothing(sample_root, t
     alone = estimator.step(frames[5].left, frames[5].right, frames[6].left, sequence.camera)
     np.testing.assert_array_equal(motions[5].pose, alone.pose)
     guided = estimator.step(frames[6].left, frames[6].right, frames[7].left, sequence.camera,
-                            prior=estimator.motion_prior(alone, 6))
+                            guide=PairGuide(prior=alone.pose))
     np.testing.assert_array_equal(motions[6].pose, guided.pose)
 
 
@@ -162,7 +164,7 @@ def test_only_fork_safe_front_ends_are_split(checkpoint, estimator):
 
 
 def test_default_is_one_process_per_core_up_to_a_cap(monkeypatch):
-    import egomotion.parallel as parallel
+    import egomotion.odometry.processes as parallel
 
     monkeypatch.setattr(parallel, "available_cores", lambda: 2)
     assert parallel.default_processes() == 2
@@ -275,7 +277,7 @@ def test_a_chunk_whose_restart_falls_back_on_the_previous_motion_first_estimates
     its own: it estimates pairs 0-7 first without sending them (``warm_start_position``), and the split run gives
     one process's motions exactly, the rig's at the restart."""
     from egomotion.data.synthetic import make_following_scene, render_sequence
-    from egomotion.pipeline import warm_start_position
+    from egomotion.odometry import warm_start_position
 
     frames = render_sequence(18, 448, 128, seed=1, scene=make_following_scene(1, weave=0.2))
     _write_synthetic(tmp_path, frames)

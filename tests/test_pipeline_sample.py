@@ -56,7 +56,7 @@ def test_overlapped_stages_give_the_motions_of_step_by_step(sample_root):
     motions must be exactly those of calling Estimator.step pair by pair, in order."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.estimator_options import EstimatorOptions
-    from egomotion.pipeline import estimate_sequence
+    from egomotion.odometry import SequenceOdometry, estimate_sequence
 
     sequence = open_kitti_sequence(sample_root, "06").truncated(11)
     seen: list[int] = []
@@ -64,10 +64,10 @@ def test_overlapped_stages_give_the_motions_of_step_by_step(sample_root):
                                    progress=lambda done, total, motion: seen.append(done))
     estimator = EstimatorOptions().build()
     frames = [sequence.frame(i) for i in range(len(sequence))]
-    stepped = []
+    stepped, odometry = [], SequenceOdometry(estimator)
     for a, b in zip(frames, frames[1:]):  # each pair guided by the one before, the chain restarting at frame 8
-        prior = estimator.motion_prior(stepped[-1] if stepped else None, a.index)
-        stepped.append(estimator.step(a.left, a.right, b.left, sequence.camera, prior=prior))
+        stepped.append(estimator.step(a.left, a.right, b.left, sequence.camera, guide=odometry.guide(a.index, b.index)))
+        odometry.record(a.index, b.index, stepped[-1])
     assert seen == list(range(1, len(sequence)))
     assert len(overlapped) == len(stepped) == 10
     for a, b in zip(overlapped, stepped):
@@ -85,7 +85,7 @@ def test_overlapped_stages_raise_a_bad_frame_in_sequence_order(sample_root, tmp_
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.estimator_options import EstimatorOptions
     from egomotion.images import ImageError
-    from egomotion.pipeline import estimate_sequence
+    from egomotion.odometry import estimate_sequence
 
     seq_dir = tmp_path / "sequences" / "06"
     for cam in ("image_0", "image_1"):

@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 from egomotion.camera import Camera
+from egomotion.estimator_options import EstimatorOptions
+from egomotion.motion import Motion
+from egomotion.odometry import SequenceOdometry
 from egomotion.protocol import (FrameLimits, ProtocolError, ResultHeader, codecs, decode_frame, decode_frame_header,
                                 decode_result, encode_frame, encode_result, envelope, keys, pose_list)
 from stream_support import forge_frame
@@ -424,15 +427,15 @@ def test_membership_counts_itself_and_tracks_changes():
 def test_pairing_rules():
     cam = CAMERA
     img = gray()
-    s = VehicleState("car-1")
+    odometry = SequenceOdometry(EstimatorOptions().build())
+    s = VehicleState("car-1", odometry)
     s.observe(0)
     assert s.reset_reason(0, cam).startswith("start: first frame of the stream")
     s.start_chain(0, img, img, cam)
     s.observe(1)
     assert s.reset_reason(1, cam) is None
-    pose = np.eye(4)
-    pose[2, 3] = 1.0
-    s.advance(1, img, img, cam, pose)
+    s.advance(1, img, img, cam, Motion.no_estimate("a pair", img.shape[:2]))
+    assert s.previous.index == 1 and s.reset_reason(2, cam) is None
     s.observe(2)  # a skipped frame keeps the sequence continuous
     s.observe(3)
     assert s.reset_reason(3, cam) is None
@@ -443,7 +446,7 @@ def test_pairing_rules():
     assert s.reset_reason(7, CAMERA.scaled(24, 16)) == "calibration changed"
     s.observe(2)
     assert s.reset_reason(2, cam).startswith("sequence restarted")
-    fresh = VehicleState("car-2", acquired="reassigned: worker w-b left")
+    fresh = VehicleState("car-2", SequenceOdometry(EstimatorOptions().build()), acquired="reassigned: worker w-b left")
     fresh.observe(9)
     assert fresh.reset_reason(9, cam).startswith("new owner") and "w-b left" in fresh.reset_reason(9, cam)
     s.fail("the estimator failed on the previous frame")

@@ -5,7 +5,7 @@ import json
 import subprocess
 import sys
 
-from egomotion.cli.run import sample_root
+from egomotion.data.sample import sample_root
 
 PROBE = """
 import json, sys

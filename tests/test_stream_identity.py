@@ -10,6 +10,7 @@ import pytest
 from clients.stream import VehicleClient, list_workers
 from egomotion.cli import main
 from egomotion.data.kitti import open_kitti_sequence
+from egomotion.odometry import SequenceOdometry
 from egomotion.poses import read_kitti_poses
 from egomotion.settings.streaming import StreamSettings, WorkerSettings
 from egomotion.transport import start_router
@@ -60,10 +61,10 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
     sequence = open_kitti_sequence(sample_root, "06").truncated(3)
     offline = estimator_from_settings(WorkerSettings(**WORKER))
     frames = [sequence.frame(i) for i in range(3)]
-    expected = []
+    expected, odometry = [], SequenceOdometry(offline)
     for a, b in zip(frames, frames[1:]):  # the worker guides each pair by the vehicle's previous motion, so does this
-        prior = offline.motion_prior(expected[-1] if expected else None, a.index)
-        expected.append(offline.step(a.left, a.right, b.left, sequence.camera, prior=prior))
+        expected.append(offline.step(a.left, a.right, b.left, sequence.camera, guide=odometry.guide(a.index, b.index)))
+        odometry.record(a.index, b.index, expected[-1])
 
     with VehicleClient("car-identity", sequence.camera, StreamSettings(zenoh_connect=[endpoint])) as client:
         client.wait_for_worker(10)
@@ -104,10 +105,11 @@ def test_a_worker_guides_a_restart_without_a_sparse_pose_by_the_vehicles_previou
     camera = frames[0].camera
     settings = dict(size="native")  # the renders are at the processing size already; defaults otherwise
     offline, expected = estimator_from_settings(WorkerSettings(**settings)), []
+    odometry = SequenceOdometry(offline)
     for index, (a, b) in enumerate(zip(frames, frames[1:])):
-        previous = expected[-1] if expected else None
         expected.append(offline.solve(offline.measure(a.left, a.right, b.left, camera,
-                                                      **offline.guides(previous, index))))
+                                                      guide=odometry.guide(index, index + 1))))
+        odometry.record(index, index + 1, expected[-1])
     endpoint = free_endpoint()
     with start_router(endpoint):
         worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-restart", **settings)).start()

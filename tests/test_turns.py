@@ -9,6 +9,7 @@ import pytest
 
 from egomotion.data.synthetic import make_turning_scene, render_sequence
 from egomotion.estimator import Estimator, EstimatorConfig
+from egomotion.guide import PairGuide
 from egomotion.frontends.classical import ClassicalFrontend, dis_coarsest_scale
 from egomotion.geometry import so3_exp
 from egomotion.geometry.rotation_search import rotation_homography, search_yaw
@@ -83,7 +84,7 @@ def test_a_stale_prior_in_a_sharp_turn_still_finds_the_rotation(turning):
         for f, g in zip(turning, turning[1:]):
             stale = f.pose.copy()
             stale[:3, :3] = so3_exp(np.array([0.0, -np.radians(10.0), 0.0])) @ f.pose[:3, :3]
-            motion = estimator.step(f.left, f.right, g.left, f.camera, prior=stale)
+            motion = estimator.step(f.left, f.right, g.left, f.camera, guide=PairGuide(prior=stale))
             errors[retry].append(_angle_deg(f.pose[:3, :3].T @ motion.pose[:3, :3]))
     assert max(errors[0.15]) < 0.5, errors
     assert max(errors[None]) > 2.0, errors  # the failure the second pass is for (the default before it)

@@ -1,5 +1,5 @@
 """The windowed refinement (issue 19, item 2): tracks chained over a window of pairs and refined together
-(``egomotion.geometry.window``), a sequence's motions through it (``egomotion.windowed``), split runs, and the
+(``egomotion.geometry.window``), a sequence's motions through it (``egomotion.odometry.window``), split runs, and the
 streaming worker's refined poses."""
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from egomotion.estimator_options import EstimatorOptions
 from egomotion.geometry.so3 import so3_exp, so3_log
 from egomotion.geometry.window import WindowConfig, chain_tracks, refine_window
 from egomotion.motion import Motion
-from egomotion.pipeline import estimate_sequence
+from egomotion.odometry import estimate_sequence
 from egomotion.protocol import RefinedPose, ResultHeader
-from egomotion.windowed import FinalMotions, PoseWindow
+from egomotion.odometry.window import FinalMotions, PoseWindow
 
 PAIRS = 3
 
@@ -188,13 +188,14 @@ def test_the_analytic_jacobian_matches_finite_differences(street):
 
 def test_the_cli_and_a_service_job_build_the_window_and_the_run_writes_the_refined_trajectory(sample_root, tmp_path):
     from egomotion.cli import main
+    from egomotion.odometry import window_pairs
     from egomotion.poses import accumulate, read_kitti_poses
     from egomotion.settings.service import ServiceSettings
     from service.models import JobOptions
     from service.runner import build_estimator
 
-    assert build_estimator(JobOptions(window=PAIRS), ServiceSettings()).window_pairs == PAIRS
-    assert build_estimator(JobOptions(), ServiceSettings()).window_pairs == 0  # off by default
+    assert window_pairs(build_estimator(JobOptions(window=PAIRS), ServiceSettings())) == PAIRS
+    assert window_pairs(build_estimator(JobOptions(), ServiceSettings())) == 0  # off by default
     out = tmp_path / "run"
     code = main(["run", "--data", str(sample_root), "--sequence", "06", "--out", str(out), "--max-frames", "6",
                  "--window", str(PAIRS), "--processes", "1", "--quiet"])
@@ -210,7 +211,7 @@ def test_at_native_size_the_window_works_on_the_front_ends_working_size_maps(sam
     import cv2
 
     from egomotion.camera import Camera
-    from egomotion.windowed import _at_size
+    from egomotion.odometry.window import _at_size
 
     small = np.random.default_rng(0).random((188, 620)) > 0.5
     large = cv2.resize(small.view(np.uint8), (1241, 376), interpolation=cv2.INTER_NEAREST).view(bool)

@@ -30,6 +30,7 @@ import zenoh
 from egomotion.camera import Camera
 from egomotion.concurrency import concurrently
 from egomotion.estimator import Estimator, Measurement
+from egomotion.odometry import SequenceOdometry
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.images import ImageError
 from egomotion.protocol import (
@@ -434,11 +435,10 @@ class Worker:
         frame it will start from, so the next frame's latency lacks it. Work the next step needs anyway,
         done only when no other frame is waiting; a failure here only means the step does it itself."""
         state = self._states.get(vehicle)
-        previous = state.previous if state is not None else None
-        if previous is None or previous.prepared is not None:
+        if state is None:
             return
         try:
-            previous.prepared = self.estimator.prepare(previous.left, previous.right, previous.camera)
+            state.odometry.prepare_previous()
         except Exception as exc:  # the step reports the problem with the frame itself
             log.debug("prepare ahead failed: %s", exc, extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
 
@@ -448,7 +448,8 @@ class Worker:
             with self._lock:
                 acquired = self._acquired.get(vehicle, "appeared")
             order = Reorder(self.settings.reorder_window, self.settings.reorder_wait_ms / 1e3)
-            state = self._states[vehicle] = VehicleState(vehicle, acquired=acquired, order=order)
+            state = self._states[vehicle] = VehicleState(vehicle, SequenceOdometry(self.estimator), acquired=acquired,
+                                                         order=order)
         return state
 
     def _handle_release(self, vehicle: str, reason: str, at: float) -> None:
@@ -515,9 +516,7 @@ class Worker:
             return
         previous = state.previous
         try:
-            measurement = self.estimator.measure(
-                previous.left, previous.right, frame.left, camera, prepared=previous.prepared,
-                **self.estimator.guides(previous.prior_source(header.seq), previous.seq))
+            measurement = state.odometry.measure(header.seq, frame.left, camera)
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
                                          lambda: self.estimator.solve(measurement))
@@ -530,11 +529,11 @@ class Worker:
             state.fail("the estimator failed on the previous frame")
             self._publish_error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
             return
-        state.advance(header.seq, frame.left, frame.right, camera, motion.pose, self.estimator.may_guide(motion))
+        state.advance(header.seq, frame.left, frame.right, camera, motion)
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(
-            status=motion.status, reason=motion.reason, prev_seq=previous.seq, pose=pose_list(motion.pose),
+            status=motion.status, reason=motion.reason, prev_seq=previous.index, pose=pose_list(motion.pose),
             v=[float(x) for x in motion.v], w=[float(x) for x in motion.w],
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
             inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started),
@@ -543,15 +542,12 @@ class Worker:
         self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                       motion.valid_mask if self.settings.send_valid_mask else None)
         # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
-        if state.window is None:
-            state.window = self.estimator.pose_window()  # None when the window is off
-        state.refine(previous.seq, header.seq, measurement.output.flow, measurement.output.disparity, motion,
-                     measurement.camera)
+        state.odometry.refine(previous.index, header.seq, measurement, motion)
 
     @staticmethod
     def _refined_poses(state: VehicleState) -> list[RefinedPose] | None:
         """The poses the vehicle's window refined after its previous answer, for this answer (None: none)."""
-        refined = state.take_refined()
+        refined = state.odometry.take_refined()
         return [RefinedPose(prev_seq=a, seq=b, pose=pose_list(pose)) for a, b, pose in refined] or None
 
     @staticmethod

@@ -108,23 +108,3 @@ class OpenCVStereoVO:
 
 
 __all__ = ["OpenCVStereoVO", "OpenCVVOConfig"]
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m egomotion.baselines.opencv_vo``: the peer over a sequence as ``egomotion run`` runs ours (same
-    options, outputs and summary line), so the two can be timed as whole processes (``benchmarks.speed``)."""
-    import argparse
-
-    from ..cli import run_command
-    from ..cli.run import add_sequence_options, cmd_run
-    from ..estimator_options import parse_size
-
-    parser = argparse.ArgumentParser(prog="python -m egomotion.baselines.opencv_vo", description=main.__doc__)
-    add_sequence_options(parser)
-    parser.add_argument("--size", default="448x128", help="processing size WIDTHxHEIGHT or 'native' (default 448x128)")
-    args = parser.parse_args(argv)
-    return run_command(parser.prog, lambda: cmd_run(args, OpenCVStereoVO(OpenCVVOConfig(size=parse_size(args.size)))))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..data.sample import sample_root
 from . import CommandParsers, UserError, output_folder
 
 
@@ -78,11 +79,6 @@ def parse_lengths(text: str) -> list[float] | str:
     if not lengths or any(v <= 0 for v in lengths):
         raise ValueError(f"--lengths must be positive metres, got {text!r}")
     return lengths
-
-
-def sample_root() -> Path:
-    """The bundled KITTI sample (sequence 06, frames 0-50)."""
-    return Path(__file__).resolve().parent.parent / "sample" / "kitti"
 
 
 def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=None) -> dict | None:

@@ -239,7 +239,7 @@ def _frame_size(paths: Iterator[Path], max_pixels: int | None = None) -> tuple[i
     first = None
     for path in paths:
         if max_pixels is not None:
-            from ..protocol.codecs import declared_image_size
+            from ..image_headers import declared_image_size
 
             with open(path, "rb") as file:
                 head = file.read(64 * 1024)  # PNG's IHDR is at the start; a JPEG's SOF within its first markers

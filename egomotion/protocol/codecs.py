@@ -6,7 +6,6 @@
 """
 from __future__ import annotations
 
-import struct
 import zlib
 from typing import Literal
 
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..fast_png import decode_png
+from ..image_headers import PNG_SIGNATURE, jpeg_size, png_size
 from .errors import ProtocolError
 
 ImageEncoding = Literal["png", "jpeg", "raw"]
@@ -21,7 +21,6 @@ MaskEncoding = Literal["bits-zlib"]
 DepthEncoding = Literal["f16-zlib", "f32-zlib"]
 IMAGE_ENCODINGS = ("png", "jpeg", "raw")
 DEPTH_ENCODINGS = ("f16-zlib", "f32-zlib")
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Z_RLE at level 1 with the SUB row filter only: on KITTI frames at 448x128 ~2x faster to encode than zlib's
 # default strategy with adaptive filters (0.58 against 1.0-1.3 ms an image), 15 % faster to decode, 4-10 % larger.
 _PNG_PARAMS = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
@@ -46,57 +45,6 @@ def encode_image(image: np.ndarray, encoding: str = "png", jpeg_quality: int = 9
     return data.tobytes()
 
 
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR, read before decoding so that a lying file allocates nothing."""
-    if len(data) < 24 or data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", data[16:24])
-
-
-# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...): they carry the image size.
-# C4 (DHT), C8 (JPG extension) and CC (DAC) share the range but are not frame headers.
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-_JPEG_NO_LENGTH = frozenset([0x01, *range(0xD0, 0xD8)])  # TEM and RSTn stand alone
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int, int] | None:
-    """(width, height, components) from a JPEG's frame header (SOFn), read before decoding so that a file
-    larger than it declares allocates nothing; None when there is no frame header before the first scan."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return None
-    pos = 2
-    while pos + 4 <= len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in _JPEG_NO_LENGTH:
-            pos += 2
-            continue
-        if marker in (0xD9, 0xDA):  # end of image, or a scan before any frame header
-            return None
-        length = struct.unpack(">H", data[pos + 2:pos + 4])[0]
-        if marker in _JPEG_SOF:
-            if length < 8 or pos + 10 > len(data):
-                return None
-            height, width = struct.unpack(">HH", data[pos + 5:pos + 9])
-            return width, height, data[pos + 9]
-        pos += 2 + length
-    return None
-
-
-def declared_image_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) as a PNG or JPEG file declares it in its header, without decoding anything; None for
-    any other format (or a header that cannot be read)."""
-    size = _png_size(data)
-    if size is None:
-        info = _jpeg_size(data)
-        size = None if info is None else info[:2]
-    return size
-
-
 def decode_image(data: bytes, encoding: str, width: int, height: int, channels: int, name: str) -> np.ndarray:
     """Decode an image blob and check it against its declared size and channel count.
 
@@ -110,13 +58,13 @@ def decode_image(data: bytes, encoding: str, width: int, height: int, channels: 
                                                f"{width}x{height}x{channels} needs {expected}")
         return np.frombuffer(data, dtype=np.uint8).reshape(shape).copy()
     if encoding == "png":
-        size = _png_size(data)
+        size = png_size(data)
         if size is None:
             raise ProtocolError("corrupt", f"{name}: not a PNG (bad signature or IHDR)")
         if size != (width, height):
             raise ProtocolError("wrong_shape", f"{name}: PNG is {size[0]}x{size[1]}, the header declares {width}x{height}")
     elif encoding == "jpeg":
-        info = _jpeg_size(data)
+        info = jpeg_size(data)
         if info is None:
             raise ProtocolError("corrupt", f"{name}: not a JPEG (no SOI marker, or no frame header before the scan)")
         if info[:2] != (width, height):

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..guide import PairGuide
 from .dataset import Pair
 from .sources import StereoSource
 
@@ -80,7 +81,7 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
         left1 = image(source, source.left[pair.i1])
         motion = estimator.step(left0, right0, left1, source.camera)
         prior = motion.pose if motion.ok else None
-        out = estimator.measure(left0, right0, left1, source.camera, prior=prior).output
+        out = estimator.measure(left0, right0, left1, source.camera, guide=PairGuide(prior=prior)).output
         flow_valid = np.isfinite(out.flow).all(axis=2)
         if out.flow_valid is not None:
             flow_valid &= out.flow_valid

@@ -2,19 +2,18 @@
 
 Every motion depends on its own two frames only, so the pairs split into contiguous chunks that share their
 boundary frame (:func:`egomotion.chunks.plan_chunks`, overlap 1); forked child processes estimate them with
-the parent's Estimator (``estimate_sequence`` one pair at a time on one thread) and send every motion
+the parent's Estimator (``estimate_in_one_process``, one pair at a time on one thread) and send every motion
 back through a pipe as it is done (with the windowed refinement, once final: each chunk then also estimates the
-window's size - 1 pairs after it, so that its last pairs' windows are whole). The result is the list a single process gives, in sequence order. With a
-motion prior (``Estimator.uses_motion_prior``: each pair's flow guided by the pair before) the chunks start where
-the chain of priors restarts anyway (``EstimatorConfig.motion_prior_block``), so no pair misses its guide. A chunk's
-first pair only lacks the previous motion that a restart falls back on where its sparse guide finds no pose
-(``Estimator.restart_fallback``): such a chunk first estimates, without sending them, the pairs from the restart
-where that motion's chain began (``pipeline.warm_start_position``), so its motions are still one process's.
+window's size - 1 pairs after it, so that its last pairs' windows are whole). The result is the list a single
+process gives, in sequence order. With guides (``Estimator.uses_motion_prior``: each pair's flow guided by the
+pair before) the chunks start where the chain of priors restarts anyway (:mod:`egomotion.odometry.chain`), so no
+pair misses its prior. A chunk's first pair only lacks the previous motion that a restart falls back on where its
+sparse guide finds no pose: such a chunk first estimates, without sending them, the pairs from the restart where
+that motion's chain began (:func:`egomotion.odometry.warm_start_position`), so its motions are still one
+process's.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
-process hinder each other. At 448x128 on two cores the threaded pipeline spent 54-59 ms of CPU a frame, two
-processes 48-52 (34.5-36.9 against 30.9-32.3 frames/s median in alternated runs on KITTI 00; docs/benchmarks.md,
-"Speed: processes for batch runs").
+process hinder each other (docs/benchmarks.md, "Speed: processes for batch runs").
 
 Only front ends that survive a fork take part (``fork_safe = True``): the classical front end and the OpenCV
 peer (plain OpenCV state), and the learned one on onnxruntime, whose ``after_fork(processes)`` opens new
@@ -27,16 +26,18 @@ import multiprocessing
 import pickle
 import sys
 from multiprocessing.connection import Connection, wait
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
-from .chunks import Chunk, plan_chunks, plan_split
-from .concurrency import available_cores
-
-if TYPE_CHECKING:
-    from .data.kitti import KittiSequence
-    from .estimator import Estimator
-    from .motion import Motion
-    from .pipeline import ProgressCallback
+from ..chunks import Chunk, plan_chunks, plan_split
+from ..concurrency import available_cores
+from ..data.kitti import KittiSequence
+from ..estimator import Estimator
+from ..images import ImageError
+from ..motion import Motion
+from .chain import prior_chain_starts
+from .single import Cancelled, ProgressCallback, estimate_in_one_process
+from .warm_start import warm_start_position
+from .window import window_pairs
 
 
 MAX_DEFAULT_PROCESSES = 8  # a many-core machine: more children cost memory and start-up for little gain
@@ -47,7 +48,7 @@ def default_processes() -> int:
     return max(1, min(available_cores(), MAX_DEFAULT_PROCESSES))
 
 
-def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
+def usable_processes(estimator: Estimator, requested: int, pairs: int) -> int:
     """How many processes a run of ``pairs`` frame pairs really uses when ``requested`` are asked for: 1 unless
     the front end is fork-safe and this is Linux, and never fewer than 2 pairs a process."""
     fork_safe = getattr(estimator.frontend, "fork_safe", False)
@@ -58,11 +59,11 @@ def usable_processes(estimator: "Estimator", requested: int, pairs: int) -> int:
     return max(1, min(requested, pairs // 2))
 
 
-def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", processes: int,
-                          progress: "ProgressCallback | None" = None,
+def estimate_in_processes(sequence: KittiSequence, estimator: Estimator, processes: int,
+                          progress: ProgressCallback | None = None,
                           should_cancel: Callable[[], bool] | None = None,
                           keep_maps: Callable[[int], bool] | None = None,
-                          send_maps: Callable[[int], bool] | None = None) -> list["Motion"]:
+                          send_maps: Callable[[int], bool] | None = None) -> list[Motion]:
     """``estimate_sequence(sequence, estimator)`` on ``processes`` forked processes (see the module doc).
 
     ``progress(done, total, motion)`` is called as motions arrive (chunks interleave); ``should_cancel`` is
@@ -70,20 +71,14 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     first in sequence order, once every chunk before it is done. Frames found unreadable are added to
     ``sequence.unreadable``. ``send_maps(position)``: whether a child sends that motion's per-pixel maps at all
     (None: every motion's, for a ``progress`` that uses them)."""
-    from .pipeline import Cancelled
-
     total = len(sequence) - 1
     if getattr(estimator, "uses_motion_prior", False):  # cut only where the prior chain restarts: one process's motions
-        from .estimator import prior_chain_starts
-
         cuts = prior_chain_starts(sequence.frame_indices, estimator.config.motion_prior_block)
         chunks = plan_split(len(sequence), processes, cuts)
     else:
         chunks = plan_chunks(len(sequence), -(-total // processes) + 1, overlap=1)
     if len(chunks) == 1:  # too short to cut where the prior chain restarts: nothing to share
-        from .pipeline import estimate_sequence
-
-        return estimate_sequence(sequence, estimator, progress, should_cancel, processes=1, keep_maps=keep_maps)
+        return estimate_in_one_process(sequence, estimator, progress, should_cancel, keep_maps=keep_maps)
     context = multiprocessing.get_context("fork")
     children = []
     for k, chunk in enumerate(chunks):
@@ -136,11 +131,9 @@ def estimate_in_processes(sequence: "KittiSequence", estimator: "Estimator", pro
     return [motion for chunk_motions in results for motion in chunk_motions]
 
 
-def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator: "Estimator", chunk: Chunk,
+def _estimate_chunk(connection: Connection, sequence: KittiSequence, estimator: Estimator, chunk: Chunk,
                     processes: int, send_maps: Callable[[int], bool] | None = None) -> None:
     """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
-    from .pipeline import estimate_sequence, warm_start_position
-
     try:
         after_fork = getattr(estimator.frontend, "after_fork", None)
         if after_fork is not None:
@@ -155,11 +148,11 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
         # with the windowed refinement a pair's final pose needs the window's pairs after it: the chunk also
         # estimates that many of the next chunk's pairs (which start a prior chain, so they come out as that
         # chunk's own) and sends none of them
-        later = max(0, getattr(estimator, "window_pairs", 0) - 1)
+        later = max(0, window_pairs(estimator) - 1)
         frames = sequence.window(start, min(len(sequence), chunk.stop + later))
         earlier = chunk.start - start  # pairs before the chunk's own: the previous chunk's, not sent
 
-        def send(done: int, total: int, motion: "Motion") -> None:
+        def send(done: int, total: int, motion: Motion) -> None:
             position = chunk.start + done - earlier - 1  # in the whole run
             if done > earlier and position < chunk.stop - 1:
                 connection.send(("motion", motion if send_maps is None or send_maps(position) else motion.without_maps()))
@@ -168,8 +161,8 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
         # cores busy, and threads of its own only competed with them (448x128 CPU a frame, three alternated runs:
         # median 49.5 against 53.8 ms with a frame-reading thread)
         # each motion's maps go to the parent: this process keeps none (a long chunk's would fill the memory)
-        estimate_sequence(frames, estimator, progress=send, overlap=False, read_ahead=False,
-                          keep_maps=lambda position: False)
+        estimate_in_one_process(frames, estimator, progress=send, overlap=False, read_ahead=False,
+                                keep_maps=lambda position: False)
         connection.send(("done", frames.unreadable))
     except BaseException as error:  # noqa: BLE001 - everything goes to the parent, which raises it in order
         connection.send(("error", _picklable(error)))
@@ -177,9 +170,7 @@ def _estimate_chunk(connection: Connection, sequence: "KittiSequence", estimator
         connection.close()
 
 
-def _readable(sequence: "KittiSequence", position: int, right: bool) -> bool:
-    from .images import ImageError
-
+def _readable(sequence: KittiSequence, position: int, right: bool) -> bool:
     try:
         sequence.frame(position, right)
         return True

@@ -9,7 +9,8 @@ of the ``N`` pairs from it on (fewer at the end of a chain: from it to the end),
 
 Every window starts from the two-frame poses (never from an earlier window's result), so a pair's final pose
 depends only on the pairs from it on: a sequence split into chunks gives a one-process run's poses as long as
-each chunk also estimates the ``N - 1`` pairs after its own (``egomotion.parallel``, the Ray executor). The
+each chunk also estimates the ``N - 1`` pairs after its own (``egomotion.odometry.processes``, the Ray
+executor). The
 two-frame motions themselves, and so the motion priors that chain them, are those of a run without the window.
 """
 from __future__ import annotations
@@ -21,10 +22,10 @@ from typing import Callable
 
 import numpy as np
 
-from .camera import Camera
-from .estimator import map_camera
-from .geometry.window import WindowConfig, chain_tracks, refine_window
-from .motion import Motion
+from ..camera import Camera
+from ..estimator import Estimator, map_camera
+from ..geometry.window import WindowConfig, chain_tracks, refine_window
+from ..motion import Motion
 
 
 @dataclass
@@ -145,3 +146,17 @@ class FinalMotions:
             position = len(self.window) - len(self._pending)
             self._final(position, self.window.refine_from(position))
         self.window.clear()
+
+
+def window_pairs(estimator: Estimator) -> int:
+    """How many pairs ``estimator``'s windowed refinement refines together (``config.window``); 0 when it is off
+    (also for ``linear_only``, whose motions are not refined at all, and for estimators without that setting)."""
+    config = getattr(estimator, "config", None)
+    window = getattr(config, "window", 0)
+    return window if window > 1 and not config.linear_only else 0
+
+
+def new_pose_window(estimator: Estimator) -> PoseWindow | None:
+    """A new :class:`PoseWindow` for one chain of ``estimator``'s pairs, or None when its window is off."""
+    pairs = window_pairs(estimator)
+    return PoseWindow(pairs, estimator.config.window_config) if pairs else None
