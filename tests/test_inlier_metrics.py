@@ -20,8 +20,8 @@ from egomotion.evaluation.inliers import (
     inlier_fraction,
     resize_mask,
 )
-from egomotion.report.inputs import write_mask
-from egomotion.report.scoring import FlowTally
+from egomotion.evaluation.prediction_files import write_mask
+from egomotion.evaluation.scoring import FlowTally
 
 F, DOFFS, B = 994.978, 31.086, 0.193001
 

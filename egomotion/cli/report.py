@@ -23,8 +23,8 @@ def _kitti_flow_dirs(gt: Path, gt_noc: str | None) -> tuple[Path, Path | None]:
 
 
 def _flow_tally(args: argparse.Namespace, mask_source: str | None):
-    from ..report.inputs import FLOW_EXTS, MASK_EXTS, pair_sources, read_flow_any, read_mask
-    from ..report.scoring import FlowTally
+    from ..evaluation.prediction_files import FLOW_EXTS, MASK_EXTS, pair_sources, read_flow_any, read_mask
+    from ..evaluation.scoring import FlowTally
 
     gt_all, gt_noc = _kitti_flow_dirs(Path(args.gt), args.gt_noc)
     tally = FlowTally()
@@ -80,7 +80,7 @@ def _kind(explicit: str | None, path: Path) -> str:
 
 def _map_pairs(args: argparse.Namespace, mask_source: str | None):
     """Yield ``(name, pred_map, gt_map, mask)`` for single files, N-map files or folders."""
-    from ..report.inputs import MAP_EXTS, MASK_EXTS, pair_sources, read_mask, read_maps, read_masks
+    from ..evaluation.prediction_files import MAP_EXTS, MASK_EXTS, pair_sources, read_mask, read_maps, read_masks
 
     gt_path, pred_path = Path(args.gt), Path(args.pred)
     if gt_path.is_file() and pred_path.is_file():
@@ -106,7 +106,7 @@ def _depth_tally(args: argparse.Namespace, settings, mask_source: str | None):
     import numpy as np
 
     from ..evaluation.depth import disparity_to_depth
-    from ..report.scoring import DepthTally, prepare_depth, prepare_disparity, prepare_mask
+    from ..evaluation.scoring import DepthTally, prepare_depth, prepare_disparity, prepare_mask
 
     tally = DepthTally(tuple(settings), median_scaling=args.median_scaling)
     pred_kind, gt_kind = _kind(args.pred_kind, Path(args.pred)), _kind(args.gt_kind, Path(args.gt))
@@ -146,7 +146,7 @@ def _depth_tally(args: argparse.Namespace, settings, mask_source: str | None):
 
 
 def _settings(args: argparse.Namespace):
-    from ..report.scoring import DepthSetting
+    from ..evaluation.scoring import DepthSetting
 
     try:
         caps = [float(v) for v in str(args.cap).split(",") if v.strip()]

@@ -2,7 +2,11 @@
 
 Odometry lives in :mod:`egomotion.evaluation.odometry` (re-exported here), trajectory alignment in
 :mod:`egomotion.evaluation.alignment`, pictures in :mod:`egomotion.evaluation.plots` (imports
-matplotlib when called). Protocols: ``docs/evaluation-odometry.md``.
+matplotlib when called). Per-image scoring and dataset tallies, shared by the ``eval`` commands and the
+report, are in :mod:`egomotion.evaluation.scoring`; prediction files are read by
+:mod:`egomotion.evaluation.prediction_files` and the evaluation datasets found by
+:mod:`egomotion.evaluation.datasets`. The report (:mod:`egomotion.report`) only runs and lays them out.
+Protocols: ``docs/evaluation-odometry.md``.
 """
 from .alignment import Similarity, align_trajectory, umeyama
 from .odometry import (

@@ -19,7 +19,7 @@ import numpy as np
 from ..data.eigen import write_gt_depths
 from ..estimator_options import EstimatorOptions
 from ..evaluation.paper_tables import all_tables
-from .datasets import find_eigen, find_kitti2015, find_odometry_sequences
+from ..evaluation.datasets import find_eigen, find_kitti2015, find_odometry_sequences
 from .figures import save_trajectories
 from .markdown import render
 from .runs import Variant, make_estimator, run_eigen, run_kitti2015, run_odometry

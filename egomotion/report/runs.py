@@ -21,10 +21,10 @@ import numpy as np
 from ..data.kitti_png import read_disparity_png, read_flow_png, write_disparity_png, write_flow_png
 from ..estimator_options import EstimatorOptions
 from ..images import read_image
-from .datasets import EigenSet, Kitti2015Set
+from ..evaluation.datasets import EigenSet, Kitti2015Set
 from .figures import save_panel
-from .inputs import read_mask, write_mask
-from .scoring import DepthSetting, DepthTally, FlowTally, prepare_disparity, prepare_flow, prepare_mask
+from ..evaluation.prediction_files import read_mask, write_mask
+from ..evaluation.scoring import DepthSetting, DepthTally, FlowTally, prepare_disparity, prepare_flow, prepare_mask
 
 STEREO2015_SETTINGS = (DepthSetting("garg", 80.0), DepthSetting(None, 80.0))  # tab:depth, tab:inlier_only_depth
 EIGEN_SETTINGS = (DepthSetting("garg", 50.0), DepthSetting("garg", 80.0))

@@ -25,7 +25,7 @@ from ..data.eigen import (
     read_split_file,
     velodyne_depth_map,
 )
-from ..evaluation.depth import KITTI_BASELINE_M, KITTI_WIDTH_TO_FOCAL
+from .depth import KITTI_BASELINE_M, KITTI_WIDTH_TO_FOCAL
 
 KITTI2015_CANDIDATES = ("training", "data_scene_flow/training", "kitti2015/training", "kitti_2015/training")
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..evaluation.depth import (
+from .depth import (
     DepthErrors,
     DisparityErrors,
     depth_errors,
@@ -20,8 +20,8 @@ from ..evaluation.depth import (
     pool_disparity_errors,
     resize_disparity,
 )
-from ..evaluation.flow import FlowErrors, density, fill_invalid, flow_errors, resize_flow, summarize
-from ..evaluation.inliers import resize_mask
+from .flow import FlowErrors, density, fill_invalid, flow_errors, resize_flow, summarize
+from .inliers import resize_mask
 
 
 def _fit(name: str, array: np.ndarray, height: int, width: int, resize: bool, kind: str) -> np.ndarray:
