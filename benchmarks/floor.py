@@ -8,7 +8,7 @@ For each size, over the first ``--pairs`` pairs of a shared clip: decoding both 
 each timed with ``time.thread_time`` on one thread (the front end's own threads off), medians in ms. Their sum is
 a floor: RANSAC, the exact refinement and the motion prior come on top. Spread perfectly over this machine's cores
 it bounds the frame rate; ``--peer-fps`` (the OpenCV peer's own rate from ``benchmarks.speed``) adds the budget a
-frame 1.8x the peer's rate leaves (issue 18, item 3).
+frame 1.8x the peer's rate leaves (the 448x128 speed target).
 """
 from __future__ import annotations
 

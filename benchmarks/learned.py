@@ -9,7 +9,7 @@ At 448x128 on real KITTI 06 frames:
 * training step, batch 4 samples (each two stereo pairs: 16 flow pairs and 8 disparity images through the
   networks), both networks, refinement on: the whole ``Trainer.train_step``, and its parts (networks
   forward + backward alone, the base loss, RANSAC + refinement). Also batch 1 (4 flow pairs, 2 images).
-  Target (issue 3): <= 1.2 s for batch 4 on this 2-core CPU.
+  Target: <= 1.2 s for batch 4 on this 2-core CPU.
 * inference per network, batch 1: eager torch, eager channels-last, onnxruntime.
 * end to end: ``Estimator.step`` with ``LearnedFrontend`` (onnxruntime) over the extract's frames, with and
   without the exact SE(3) refinement. Target: >= 25 frames/s.

@@ -32,7 +32,7 @@ LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 
 METHODS = ("linear", "exact", "peer", "orbslam3")
 ORB_RUNS = 3  # ORB-SLAM3 runs a clip and size; the row is the median run by t_rel
 
-# The targets for classical + exact (t_rel %, by KITTI sequence and size): reported, never tuned on.
+# The project's targets for classical + exact (t_rel %, by KITTI sequence and size): reported, never tuned on.
 TARGETS = {("06", "native"): 0.8, ("00", "native"): 2.5, ("06", "448x128"): 2.0, ("00", "448x128"): 4.0}
 MIN_FPS = {"448x128": 40.0, "native": 8.0}
 

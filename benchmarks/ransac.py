@@ -3,7 +3,7 @@
     python -m benchmarks.ransac [--repeats 30] [--threads N]
     python -m benchmarks.ransac --exact-study [--size 448x128|native]
 
-Prints median and best wall time per call. Target (issue 2): RANSAC <= 15 ms for 57k points x 100
+Prints median and best wall time per call. Target: RANSAC <= 15 ms for 57k points x 100
 hypotheses at 448x128 on the 2-core CPU. On a shared machine the wall-clock figures are noisy: compare
 the best ("min") column and the CPU-time column; the load average is printed at the top. RANSAC and the exact
 refinement are numpy; ``--threads`` sets torch's threads for the batched refit (training's).
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     frame = frames[0]
     cam = frame.camera
     flow, disparity, valid = _arrays(frame)
-    # Every pixel valid (57344 points) with 30 % gross outliers, as in the issue's speed target.
+    # Every pixel valid (57344 points) with 30 % gross outliers, as in the speed target above.
     rng = np.random.default_rng(0)
     dense_disp = np.where(disparity > 0, disparity, np.float32(1.0))
     dense_flow = np.where(rng.random(disparity.shape) < 0.3, flow + np.float32(15.0), flow)

@@ -6,7 +6,7 @@
   ``run_sequence`` with the same Estimator in this process, interleaved; the ratio is the service's cost
   (HTTP, database, per-frame mask/depth files, process hop). Path jobs and uploads (zip + safe extraction).
 * the job itself (its ``run_s``: its process, the estimation, every frame's mask and depth saved, the files)
-  against ``egomotion run --processes 1`` on the same clip (issue 17: within 10 %), alternated, each run
+  against ``egomotion run --processes 1`` on the same clip (the target: within 10 %), alternated, each run
   after a pause so that neither meets the other's leftovers (the next job's process warming up); the ratio
   is the median of the per-round ratios. ``egomotion run`` runs twice a round: in this process, its imports
   and first frames already paid (the strict baseline), and as the command a user types (a new process).
@@ -117,7 +117,7 @@ def _cli_command(frames: int, out: Path) -> float:
 
 
 def _job_row(client, frames: int, repeats: int, tmp: Path) -> str:
-    """The issue-17 row: a service job's ``run_s`` against ``egomotion run --processes 1``, frames saved."""
+    """The job row: a service job's ``run_s`` against ``egomotion run --processes 1``, frames saved."""
     names = ("egomotion run --processes 1", "egomotion run (new process)", "service job run_s")
     runs: dict[str, list[float]] = {name: [] for name in names}
     for r in range(repeats):  # alternated: load drifts hit every variant alike
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--concurrent", type=int, default=4, help="jobs submitted at once")
     parser.add_argument("--concurrency", type=int, default=2, help="jobs the server runs in parallel")
-    parser.add_argument("--job-only", action="store_true", help="only the job row (issue 17: a job against "
+    parser.add_argument("--job-only", action="store_true", help="only the job row (a job against "
                                                                   "egomotion run)")
     args = parser.parse_args(argv)
 

@@ -1,4 +1,4 @@
-"""What a newcomer trips on (issue 17, item 14): the test script and the venv, a wrong data root or sequence,
+"""What a newcomer trips on: the test script and the venv, a wrong data root or sequence,
 and ``--quiet``."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`egomotion serve` on loopback (issue 17, item 1): its worker runs in the router's own session and every client is
+"""`egomotion serve` on loopback: its worker runs in the router's own session and every client is
 a vehicle, so a client's fake worker token, forged result or admin-space query is refused there too."""
 from __future__ import annotations
 

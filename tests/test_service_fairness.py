@@ -1,4 +1,4 @@
-"""Fair share, per-user quota and events streams that wake on change (issue 17, item 10).
+"""Fair share, per-user quota and events streams that wake on change.
 
 Fair share and the quota over real HTTP (``python -m service``, SQLite); the events stream's database reads on a
 real SQLite store, counted while its job does not change.

@@ -1,4 +1,4 @@
-"""The HTTP edge of the service (issue 17, item 11) against a real ``python -m service`` on loopback: huge declared
+"""The HTTP edge of the service against a real ``python -m service`` on loopback: huge declared
 bodies and stalled ones refused at once, request ids and access-log lines, the metrics' method label, what
 ``/readyz`` tells anonymous callers, and named principals surviving a key rotation."""
 from __future__ import annotations

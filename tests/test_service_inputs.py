@@ -1,4 +1,4 @@
-"""What a job reads and what it answers (issue 17, items 8, 9, 12), over real HTTP against ``python -m service``.
+"""What a job reads and what it answers, over real HTTP against ``python -m service``.
 
 The data root is built per module from the bundled sample: files linked out of it, a corrupt frame, and a
 server that keeps no per-frame maps (``save_frames`` false).

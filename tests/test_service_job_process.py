@@ -1,4 +1,4 @@
-"""Job processes started ahead (issue 17, item 13): a job runs in a standby process that warmed up before it came,
+"""Job processes started ahead: a job runs in a standby process that warmed up before it came,
 each job still in a process of its own (never reused), and a standby that died while waiting is not given a job."""
 from __future__ import annotations
 

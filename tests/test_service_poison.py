@@ -1,4 +1,4 @@
-"""Poison jobs (issue 17, item 6) against a real ``python -m service``: oversized frames refused, a job whose process
+"""Poison jobs against a real ``python -m service``: oversized frames refused, a job whose process
 is killed retried up to ``max_attempts`` and then failed with the reason while the API carries on, a job past
 ``job_timeout_s`` stopped, and a job that keeps taking the whole server down not queued again forever."""
 from __future__ import annotations

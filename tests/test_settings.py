@@ -194,7 +194,7 @@ def run_cli(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess
 
 
 @pytest.mark.skipif(not _has_command("egomotion.cli.streaming"),
-                    reason="egomotion router/worker (issue 5, egomotion/cli/streaming.py) not written yet")
+                    reason="egomotion router/worker (egomotion/cli/streaming.py) not written yet")
 def test_router_stops_at_start_on_a_bad_env_value():
     proc = run_cli(["router", "--listen", "tcp/127.0.0.1:0"], {"EGOMOTION_ZENOH_RX_BUFFER_SIZE": "-1"})
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -203,7 +203,7 @@ def test_router_stops_at_start_on_a_bad_env_value():
 
 
 @pytest.mark.skipif(not _has_command("egomotion.cli.streaming"),
-                    reason="egomotion router/worker (issue 5, egomotion/cli/streaming.py) not written yet")
+                    reason="egomotion router/worker (egomotion/cli/streaming.py) not written yet")
 def test_worker_stops_at_start_on_a_bad_config_file_value(tmp_path):
     config = tmp_path / "egomotion.toml"
     config.write_text('behind_policy = "sometimes"\n')
@@ -214,7 +214,7 @@ def test_worker_stops_at_start_on_a_bad_config_file_value(tmp_path):
 
 
 @pytest.mark.skipif(not _has_command("egomotion.cli.serving"),
-                    reason="egomotion serve (issue 6, egomotion/cli/serving.py) not written yet")
+                    reason="egomotion serve (egomotion/cli/serving.py) not written yet")
 def test_serve_stops_at_start_on_a_bad_env_value():
     proc = run_cli(["serve"], {"EGOMOTION_PORT": "http"})
     assert proc.returncode == 2, (proc.returncode, proc.stderr)

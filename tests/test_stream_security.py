@@ -1,7 +1,7 @@
-"""The secure streaming deployment (issue 17, item 1): a real router with the config `egomotion secure-zenoh` writes
+"""The secure streaming deployment: a real router with the config `egomotion secure-zenoh` writes
 (TLS only, client certificates required, the fleet's ACL), a real worker and vehicles with their certificates, and
-each attack of the issue refused. Plus the SDK's own check, on a plain router: a result is accepted only from the
-worker that owns its vehicle.
+each attack below refused (forged results, another vehicle's keys read or written, no certificate). Plus the SDK's
+own check, on a plain router: a result is accepted only from the worker that owns its vehicle.
 """
 from __future__ import annotations
 
@@ -103,7 +103,7 @@ def test_the_secure_config_is_tls_only_with_client_certificates_and_a_default_de
         open_session(StreamSettings(zenoh_connect=[endpoint]))
 
 
-def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames):
+def test_each_attack_is_refused_by_the_secure_router(secure, frames):
     folder, endpoint, router = secure
     camera, images = frames
     worker = Worker(client_settings(folder, endpoint, "worker", WorkerSettings, worker_id=WORKER, hypotheses=30,

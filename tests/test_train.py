@@ -285,7 +285,7 @@ def _sample_copy(root: Path, sample_root: Path, frames: int) -> Path:
 
 def test_confined_sources_check_every_frame_when_it_is_read(tmp_path, sample_root):
     """The service's adaptation jobs: a frame linked out of the root after the sources were listed is refused by
-    the data loader and by the teacher when they open it, the file named (issue 17, item 8)."""
+    the data loader and by the teacher when they open it, the file named."""
     from egomotion.data.kitti import OutsideRootError
     from egomotion.train.teacher import compute_teacher_labels
 

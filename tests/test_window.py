@@ -1,4 +1,4 @@
-"""The windowed refinement (issue 19, item 2): tracks chained over a window of pairs and refined together
+"""The windowed refinement: tracks chained over a window of pairs and refined together
 (``egomotion.geometry.window``), a sequence's motions through it (``egomotion.windowed``), split runs, and the
 streaming worker's refined poses."""
 from __future__ import annotations

@@ -114,12 +114,12 @@ class ClassicalConfig:
     reference width (0 disables the check, which costs a second DIS pass). ``fb_patch_stride`` is the backward
     pass's patch stride (None: the preset's, 4 for ULTRAFAST): the check needs less precision than the flow
     itself, and stride 5 costs ~30 % less of that pass for the same t_rel at 448x128 (docs/benchmarks.md,
-    session 5).
+    "Tuning log").
 
     ``guided_flow_margin``: with a motion prior (``flow(..., prior=...)``) DIS runs only on the part of the image
     that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
     support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
-    same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, session 5).
+    same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, "Tuning log").
     Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
 
     ``guided_retry_valid``: at 448x128 that crop (108 of 128 rows) costs DIS its coarsest pyramid level, which

@@ -42,16 +42,14 @@ class ExactRefinementConfig:
     loss_scale_px: float = 1.0  # robust-loss scale on the (whitened) residual, pixels
     max_points: int | None = 2000  # random subsample of the inliers per round (None: all); 10k or all: same t_rel
     reselect_threshold_px: float | None = 1.0  # re-select inliers by exact residual < this; None keeps the mask
-    # re-select + refine rounds after the first refinement; 2 (with the adaptive threshold below): t_rel on KITTI
-    # 06 / 00 0.92 / 2.79 -> 0.89 / 2.79 % at 448x128 and 0.96 / 2.77 -> 0.96 / 2.71 % native, r_rel lower on all four.
-    # 4 (with 2000 points a round and 10000 probes, the same time): the re-selection keeps converging, most for
-    # large motions; pooled t_rel with the motion prior 2.03 -> 2.01 % (448x128), 1.99 -> 1.96 % (native), pairs 4
-    # frames apart 3.22 -> 3.09 % and 2.73 -> 2.65 % (docs/benchmarks.md, session 4)
+    # re-select + refine rounds after the first refinement: the re-selection keeps converging over the rounds, most
+    # for large motions, so 4 rounds (with 2000 points a round and 10000 probes, the time of 2) give a lower t_rel at
+    # both sizes and on faster drives (docs/benchmarks.md, "Tuning log")
     reselect_rounds: int = 4
     # Adaptive re-selection: the threshold is min(reselect_threshold_px, max(reselect_min_px, k * sigma)), sigma a
     # robust estimate of the residual noise of the current inliers (median |r| / 1.1774, the Rayleigh median).
-    # 3 sigma: pooled over KITTI 06+00, r_rel 2.04 -> 1.86 deg/100m at 448x128 (t_rel 2.19 -> 2.18 %), native
-    # unchanged (its noise puts 3 sigma near 1 px). None: the fixed reselect_threshold_px.
+    # 3 sigma lowers r_rel at 448x128 for the same t_rel and leaves native unchanged (its noise puts 3 sigma near
+    # 1 px; docs/benchmarks.md, "Tuning log"). None: the fixed reselect_threshold_px.
     reselect_sigmas: float | None = 3.0
     reselect_min_px: float = 0.25
     # The re-selections between rounds only choose where the next round's max_points come from, so they test a
