@@ -150,11 +150,11 @@ class ClassicalConfig:
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
     pass stops ``fb_reduced_level`` pyramid levels coarser than the forward one instead: a quarter of its cost,
-    and pooled native t_rel the same (docs/benchmarks.md, "Speed as a user meets it").
+    and pooled native t_rel the same (docs/benchmarks.md, "Native at the working size").
 
     ``disparity_max_width``: SGBM runs on the images halved until they are at most this wide (None: at full
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
-    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Speed as a user meets it").
+    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Native at the working size").
 
     ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
     ``predict`` returns the flow and disparity at that working size instead of bringing them back to the
