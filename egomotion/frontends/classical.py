@@ -114,12 +114,12 @@ class ClassicalConfig:
     reference width (0 disables the check, which costs a second DIS pass). ``fb_patch_stride`` is the backward
     pass's patch stride (None: the preset's, 4 for ULTRAFAST): the check needs less precision than the flow
     itself, and stride 5 costs ~30 % less of that pass for the same t_rel at 448x128 (docs/benchmarks.md,
-    session 5).
+    "Tuning log").
 
     ``guided_flow_margin``: with a motion prior (``flow(..., prior=...)``) DIS runs only on the part of the image
     that ``border`` keeps, widened by this many px (at the reference width) on every side for its patches'
     support; None: on the whole image. Guided, the residual flow is small, so nothing is lost: pooled t_rel the
-    same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, session 5).
+    same at 448x128 for pairs 1, 2 and 4 frames apart, for ~25 % less DIS time (docs/benchmarks.md, "Tuning log").
     Unguided pairs keep the whole image: their large flows near the bottom leave such a region.
 
     ``guided_retry_valid``: at 448x128 that crop (108 of 128 rows) costs DIS its coarsest pyramid level, which
@@ -150,11 +150,11 @@ class ClassicalConfig:
     not native, whose finest level is halved): there each patch already spans twice the image pixels, and both
     cost 3-4 % pooled t_rel at native with pairs 4 frames apart. There (images halved before DIS) the backward
     pass stops ``fb_reduced_level`` pyramid levels coarser than the forward one instead: a quarter of its cost,
-    and pooled native t_rel the same (docs/benchmarks.md, "Speed as a user meets it").
+    and pooled native t_rel the same (docs/benchmarks.md, "Native at the working size").
 
     ``disparity_max_width``: SGBM runs on the images halved until they are at most this wide (None: at full
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
-    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Speed as a user meets it").
+    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Native at the working size").
 
     ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
     ``predict`` returns the flow and disparity at that working size instead of bringing them back to the
