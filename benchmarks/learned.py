@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import SHARED_DATA, machine_description
-from egomotion.parallel import default_processes
+from egomotion.odometry import default_processes
 
 
 def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -130,7 +130,7 @@ def bench_pipeline(data: Path, frames: int, processes: int = 1) -> None:
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.estimator_options import EstimatorOptions
     from egomotion.models import NetworkConfig, Networks, save_checkpoint
-    from egomotion.pipeline import estimate_sequence
+    from egomotion.odometry import estimate_sequence
 
     sequence = open_kitti_sequence(data, "06").truncated(frames + 1)
     print(f"learned pipeline end to end at 448x128 ({len(sequence) - 1} frame pairs of KITTI 06, read from disk, "

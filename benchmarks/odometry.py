@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
-from egomotion.parallel import default_processes
+from egomotion.odometry import default_processes
 
 from .common import (SHARED_DATA, StereoClip, cpu_seconds, discover_stereo_clips, format_table, machine_description,
                      segment_step, stage_means)

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     if not clips:
         print(f"no KITTI stereo extract with ground truth under {args.data}", file=sys.stderr)
         return 1
-    from egomotion.parallel import default_processes
+    from egomotion.odometry import default_processes
 
     processes = args.processes or default_processes()
     methods = ("peer", "exact") + (("orbslam3",) if available() and not args.no_orbslam3 else ())

@@ -1,5 +1,5 @@
 """Contiguous chunks of a sequence's frames, for running its frame pairs in parallel: the local processes
-of ``egomotion.parallel`` and the Ray actors of the batch service share this plan."""
+of ``egomotion.odometry.processes`` and the Ray actors of the batch service share this plan."""
 from __future__ import annotations
 
 from dataclasses import dataclass

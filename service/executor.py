@@ -176,7 +176,7 @@ class JobExecutor:
             self._run_logged(job)
 
     def _run_logged(self, job: JobRecord) -> None:
-        from egomotion.pipeline import Cancelled
+        from egomotion.odometry import Cancelled
 
         from .runner import job_paths, run_job
 

@@ -177,9 +177,9 @@ def run_in_process(call: JobCall, progress: ProgressFn, should_cancel: Callable[
                    on_start: Callable[[int], None] | None = None) -> dict:
     """Run one attempt in a process of its own (a standby if one is waiting); returns its ``results`` record.
 
-    Raises ``egomotion.pipeline.Cancelled``, :class:`JobAttemptError` (the job's own failure),
+    Raises ``egomotion.odometry.Cancelled``, :class:`JobAttemptError` (the job's own failure),
     :class:`JobProcessDied` or :class:`JobTimedOut`."""
-    from egomotion.pipeline import Cancelled
+    from egomotion.odometry import Cancelled
 
     job_process = _standbys.take() or _JobProcess.start(warm=None)
     process, receiver, cancel = job_process.process, job_process.results, job_process.cancel
@@ -241,7 +241,7 @@ def _child(sender, calls, cancel, warm: ServiceSettings | None) -> None:
         return
     calls.close()
     from egomotion.logs import configure_logging, log_context
-    from egomotion.pipeline import Cancelled
+    from egomotion.odometry import Cancelled
 
     from .executor import describe_error, is_user_error
     from .models import JobOptions

@@ -111,7 +111,7 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
                   progress: ProgressFn, should_cancel: Callable[[], bool]) -> dict:
     """An ``adapt`` job: ``egomotion adapt`` on the sequence, its checkpoint copied into the models folder under
     :func:`adapted_model_name`. Progress counts seconds of training (``frames_done`` / ``frames_total``)."""
-    from egomotion.pipeline import Cancelled
+    from egomotion.odometry import Cancelled
     from egomotion.train.adapt import adapt
 
     if settings.models_dir is None:
@@ -153,7 +153,7 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
             progress: ProgressFn, should_cancel: Callable[[], bool]) -> dict:
     """Run one job attempt from scratch; returns the ``results`` record (files, frames, has_metrics).
 
-    Raises ``egomotion.pipeline.Cancelled`` when ``should_cancel`` answers True, or the pipeline's errors."""
+    Raises ``egomotion.odometry.Cancelled`` when ``should_cancel`` answers True, or the pipeline's errors."""
     if options.task == "adapt":
         return run_adapt_job(job_id, data_path, sequence_name, options, settings, progress, should_cancel)
     from egomotion.pipeline import run_sequence

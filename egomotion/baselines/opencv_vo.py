@@ -49,7 +49,7 @@ class OpenCVStereoVO:
 
     name = "opencv-vo"
     uses_right_image = True
-    fork_safe = True  # plain OpenCV state: a forked process may go on using it (egomotion.parallel)
+    fork_safe = True  # plain OpenCV state: a forked process may go on using it (egomotion.odometry.processes)
 
     def __init__(self, config: OpenCVVOConfig | None = None) -> None:
         self.config = config or OpenCVVOConfig()

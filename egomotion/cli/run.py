@@ -47,8 +47,8 @@ def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -
 
 
 def add_processes_option(parser: argparse.ArgumentParser) -> None:
-    """``--processes``: how many processes share a batch run's frame pairs (``egomotion.parallel``)."""
-    from ..parallel import default_processes
+    """``--processes``: how many processes share a batch run's frame pairs (``egomotion.odometry.processes``)."""
+    from ..odometry import default_processes
 
     parser.add_argument("--processes", type=_positive_int, default=default_processes(),
                         help="processes that share the frame pairs (the learned front end on --device cuda runs "

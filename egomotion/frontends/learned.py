@@ -51,7 +51,7 @@ class LearnedFrontend:
         self.uses_right_image = self.config.disparity_input == "stereo"
         self.runtime = runtime
         # onnxruntime on the CPU may go on in a forked process, with new sessions from after_fork(); torch
-        # (CUDA contexts, OpenMP pools) may not (egomotion.parallel)
+        # (CUDA contexts, OpenMP pools) may not (egomotion.odometry.processes)
         self.fork_safe = runtime == "onnx"
         self._onnx = None
         self._networks = None
@@ -70,7 +70,7 @@ class LearnedFrontend:
                 module.to(memory_format=self._memory_format)
 
     def after_fork(self, processes: int) -> None:
-        """In a forked process, one of ``processes`` that share the cores (``egomotion.parallel``): new
+        """In a forked process, one of ``processes`` that share the cores (``egomotion.odometry.processes``): new
         onnxruntime sessions with the cores divided between the processes."""
         if self._onnx is not None:
             self._onnx.reopen(max(1, available_cores() // processes))

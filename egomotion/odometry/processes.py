@@ -13,7 +13,7 @@ that motion's chain began (:func:`egomotion.odometry.warm_start_position`), so i
 process's.
 
 Why processes and not more threads: the geometry is numpy-heavy Python and holds the GIL, so the threads of one
-process hinder each other (docs/benchmarks.md, "Speed: processes for batch runs").
+process hinder each other (docs/benchmarks.md, "Where a 448x128 frame's CPU goes").
 
 Only front ends that survive a fork take part (``fork_safe = True``): the classical front end and the OpenCV
 peer (plain OpenCV state), and the learned one on onnxruntime, whose ``after_fork(processes)`` opens new

@@ -1,0 +1,75 @@
+"""The classical front end's disparity: OpenCV StereoSGBM on the left image, at full size or on halved images."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from ...camera import REFERENCE_WIDTH
+from .config import SGBM_MODES, ClassicalConfig
+from .sizes import halved_size, halvings, resize_disparity
+
+
+class SgbmDisparity:
+    """Left disparity (float32 px, 0 where invalid) and its validity from grey uint8 stereo images; the matcher of
+    each width is made once."""
+
+    def __init__(self, config: ClassicalConfig) -> None:
+        self.config = config
+        self._matchers: dict[int, tuple[cv2.StereoSGBM, int]] = {}
+        self._columns: dict[tuple[int, int], np.ndarray] = {}
+
+    def _matcher(self, width: int) -> tuple[cv2.StereoSGBM, int]:
+        if width not in self._matchers:
+            c, s = self.config, width / REFERENCE_WIDTH
+            num = max(16, int(math.ceil(c.max_disparity * s / 16.0)) * 16)
+            area = c.block_size * c.block_size
+            matcher = cv2.StereoSGBM_create(
+                minDisparity=0, numDisparities=num, blockSize=c.block_size,
+                P1=c.p1_factor * area, P2=c.p2_factor * area, disp12MaxDiff=c.disp12_max_diff,
+                preFilterCap=c.pre_filter_cap, uniquenessRatio=c.uniqueness,
+                speckleWindowSize=max(0, int(round(c.speckle_window * s * s))), speckleRange=c.speckle_range,
+                mode=SGBM_MODES[c.sgbm_mode],
+            )
+            self._matchers[width] = (matcher, num)
+        return self._matchers[width]
+
+    def scale(self, width: int) -> int:
+        """How many times SGBM's images are halved at this width: 0 unless wider than ``disparity_max_width``."""
+        return halvings(width, self.config.disparity_max_width)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray,
+                  size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Left disparity and its validity mask at ``size`` (width, height; None: the images'): SGBM at this size,
+        or on the images halved :meth:`scale` times and brought to ``size`` (valid where every pixel it
+        interpolates from is)."""
+        height, width = left.shape
+        size = size or (width, height)
+        scale = self.scale(width)
+        if scale == 0 and size == (width, height):
+            return self._sgbm(left, right)
+        small = halved_size(width, height, scale)
+        disparity, valid = self._sgbm(cv2.resize(left, small, interpolation=cv2.INTER_AREA),
+                                      cv2.resize(right, small, interpolation=cv2.INTER_AREA))
+        return (disparity, valid) if small == size else resize_disparity(disparity, valid, size)
+
+    def _sgbm(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        height, width = left.shape
+        matcher, num = self._matcher(width)
+        # Pad on the left so SGBM also matches the first ``num`` columns (it leaves them invalid otherwise);
+        # matches that land in the padding are removed below.
+        left_p = cv2.copyMakeBorder(left, 0, 0, num, 0, cv2.BORDER_REPLICATE)
+        right_p = cv2.copyMakeBorder(right, 0, 0, num, 0, cv2.BORDER_REPLICATE)
+        raw = matcher.compute(left_p, right_p)[:, num:]
+        disparity = raw.astype(np.float32) * (1.0 / 16.0)
+        valid = (raw > 0) & (disparity <= self._column_indices(height, width))  # the match lies inside the right image
+        disparity[~valid] = 0.0
+        return disparity, valid
+
+    def _column_indices(self, height: int, width: int) -> np.ndarray:
+        """Each pixel's column (float32), cached per size."""
+        if (height, width) not in self._columns:
+            self._columns[(height, width)] = np.meshgrid(np.arange(width, dtype=np.float32),
+                                                         np.arange(height, dtype=np.float32))[0]
+        return self._columns[(height, width)]
