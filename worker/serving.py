@@ -1,0 +1,152 @@
+"""The processing thread: takes vehicles round-robin from the work queue, reads their frames' headers, puts the frames
+back in sequence order (``worker.reorder``), skips or queues per the behind policy and hands the chosen ones to the
+vehicle's step; it alone touches per-vehicle state, the Estimator and the publishers."""
+from __future__ import annotations
+
+import heapq
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from typing import Any, Callable
+
+from egomotion.protocol import FrameHeader, ProtocolError, decode_frame_header
+from egomotion.protocol.envelope import header_prefix
+from egomotion.settings.streaming import WorkerSettings
+
+from .inbox import Inbox, Pending
+from .ownership import Ownership
+from .publishing import ResultPublisher
+from .reorder import Arrival, Reorder, fingerprint
+from .state import VehicleState
+from .vehicle_step import VehicleStep
+from .watchdog import Heartbeat
+
+log = logging.getLogger("egomotion.worker")
+
+
+class Processing:
+    """The processing loop of one worker (``run`` in its own thread)."""
+
+    def __init__(self, settings: WorkerSettings, work: queue.Queue, inbox: Inbox, ownership: Ownership,
+                 step: VehicleStep, results: ResultPublisher, heartbeat: Heartbeat, stats: Counter[str],
+                 worker_id: str) -> None:
+        self.settings = settings
+        self.work = work
+        self.inbox = inbox
+        self.ownership = ownership
+        self.step = step
+        self.results = results
+        self.heartbeat = heartbeat
+        self.stats = stats
+        self.worker_id = worker_id
+        self._states: dict[str, VehicleState] = {}
+        self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until ``stop``, beating the heartbeat each time round."""
+        while not stop.is_set():
+            self.heartbeat.beat()
+            wait = 0.2 if not self._timers else min(0.2, max(0.0, self._timers[0][0] - time.time()))
+            try:
+                item = self.work.get(timeout=wait)
+            except queue.Empty:
+                item = None
+            self._serve_due()
+            if item is not None:
+                self._guarded(item[1], self._handle_release if item[0] == "release" else self._turn, *item[1:])
+
+    def _guarded(self, vehicle: str, action: Callable[..., None], *args: Any) -> None:
+        """Run one piece of serving; a failure is logged and counted, and serving goes on for every other vehicle."""
+        try:
+            action(*args)
+        except Exception:
+            self.stats["internal_errors"] += 1
+            log.exception("unexpected failure while serving", extra={"worker_id": self.worker_id,
+                                                                     "vehicle_id": vehicle})
+
+    def _turn(self, vehicle: str) -> None:
+        """A vehicle's turn: its pending frames, then (while nothing waits) the preparation of its next step."""
+        self._handle_vehicle(vehicle)
+        if self.settings.prepare_ahead and self.work.empty():
+            self.step.prepare_ahead(vehicle, self._states.get(vehicle))
+
+    def _handle_vehicle(self, vehicle: str) -> None:
+        state = self._state(vehicle)
+        for item in self.inbox.take(vehicle, one=self.settings.behind_policy == "queue"):
+            try:
+                header = decode_frame_header(item.payload)
+                if header.vehicle_id != vehicle:
+                    raise ProtocolError("malformed", f"header vehicle_id {header.vehicle_id!r} differs from the "
+                                                     f"key's vehicle {vehicle!r}")
+            except ProtocolError as exc:
+                code = "oversized" if item.oversize is not None else exc.code
+                text = (f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}"
+                        if item.oversize is not None else exc.detail)
+                self.results.error(vehicle, None, item, code, text)
+                continue
+            verdict = state.order.offer(Arrival(header.seq, item.received, (item, header)),
+                                        fingerprint(header_prefix(item.payload)), header.capture_time)
+            if verdict == "duplicate":  # the first copy is (or will be) answered: one answer per frame
+                self.stats["duplicates"] += 1
+                log.info("dropped a duplicate of frame %d", header.seq,
+                         extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+            elif verdict == "late":
+                self.stats["late"] += 1
+                self.results.skipped(vehicle, header, item, f"late: arrived after seq {state.order.next_seq - 1} "
+                                                            f"was served (frames are never paired backwards)")
+        self._serve_in_order(vehicle, state)
+
+    def _serve_due(self) -> None:
+        """Serve the held frames whose wait for a missing frame is over."""
+        now = time.time()
+        while self._timers and self._timers[0][0] <= now:
+            _, vehicle = heapq.heappop(self._timers)
+            state = self._states.get(vehicle)
+            if state is not None:
+                self._guarded(vehicle, self._serve_in_order, vehicle, state)
+
+    def _serve_in_order(self, vehicle: str, state: VehicleState) -> None:
+        """The frames the reorder buffer releases, in sequence order: report the flagged ones, skip all but the
+        newest ("newest" policy) or process each ("queue")."""
+        released, deadline = state.order.release(time.time())
+        if deadline is not None:
+            heapq.heappush(self._timers, (deadline, vehicle))
+        entries: list[tuple[Pending, FrameHeader]] = [arrival.item for arrival in released]
+        candidates = [i for i, (item, _) in enumerate(entries) if not item.flagged]
+        chosen = set(candidates) if self.settings.behind_policy == "queue" else set(candidates[-1:])
+        newest = entries[candidates[-1]][1].seq if candidates else None
+        for i, (item, header) in enumerate(entries):
+            state.observe(header.seq)
+            if item.oversize is not None:
+                self.results.error(vehicle, header, item, "oversized",
+                                   f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}")
+            elif item.overflow:
+                self.results.skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
+                                                            "frames pending for this vehicle")
+            elif i not in chosen:
+                self.results.skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
+            else:
+                self.step.process(vehicle, header, item, state)
+
+    def _state(self, vehicle: str) -> VehicleState:
+        state = self._states.get(vehicle)
+        if state is None:
+            order = Reorder(self.settings.reorder_window, self.settings.reorder_wait_ms / 1e3)
+            state = self._states[vehicle] = VehicleState(vehicle, acquired=self.ownership.acquired_reason(vehicle),
+                                                         order=order)
+        return state
+
+    def _handle_release(self, vehicle: str, reason: str, at: float) -> None:
+        for item in self.inbox.drop_received_until(vehicle, at):  # received but never to be served: say so
+            try:
+                header = decode_frame_header(item.payload)
+            except ProtocolError:
+                continue
+            self.results.skipped(vehicle, header, item, reason)
+        state = self._states.pop(vehicle, None)
+        for arrival in state.order.drain() if state is not None else ():  # held for a missing frame
+            item, header = arrival.item
+            self.results.skipped(vehicle, header, item, reason)
+        self.results.forget(vehicle)

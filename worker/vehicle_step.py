@@ -1,0 +1,156 @@
+"""One vehicle's step: a frame the processing thread chose to estimate is decoded, paired with the vehicle's previous
+frame and estimated, and its answer published; the per-vehicle rules (pairing resets, the motion prior and its
+restart fallback, the sparse guide, the windowed refinement) are applied in ``VehicleStep.process`` alone."""
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+
+from egomotion.camera import Camera
+from egomotion.concurrency import concurrently
+from egomotion.estimator import Estimator, Measurement
+from egomotion.images import ImageError
+from egomotion.protocol import (
+    EncodedDepth,
+    Frame,
+    FrameHeader,
+    FrameLimits,
+    ProtocolError,
+    RefinedPose,
+    ResultHeader,
+    decode_frame,
+    encode_depth_blob,
+    pose_list,
+)
+from egomotion.settings.streaming import WorkerSettings
+
+from .inbox import Pending
+from .publishing import ResultPublisher
+from .state import VehicleState
+
+log = logging.getLogger("egomotion.worker")
+
+
+class VehicleStep:
+    """Estimates the frames of the vehicles a worker serves (processing thread only)."""
+
+    def __init__(self, settings: WorkerSettings, estimator: Estimator, limits: FrameLimits,
+                 results: ResultPublisher, stats: Counter[str], worker_id: str) -> None:
+        self.settings = settings
+        self.estimator = estimator
+        self.limits = limits
+        self.results = results
+        self.stats = stats
+        self.worker_id = worker_id
+
+    def prepare_ahead(self, vehicle: str, state: VehicleState | None) -> None:
+        """While nothing waits: the per-frame work of the vehicle's next step (resize, SGBM disparity) on the
+        frame it will start from, so the next frame's latency lacks it. Work the next step needs anyway,
+        done only when no other frame is waiting; a failure here only means the step does it itself."""
+        previous = state.previous if state is not None else None
+        if previous is None or previous.prepared is not None:
+            return
+        try:
+            previous.prepared = self.estimator.prepare(previous.left, previous.right, previous.camera)
+        except Exception as exc:  # the step reports the problem with the frame itself
+            log.debug("prepare ahead failed: %s", exc, extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+
+    def _resolve_camera(self, header: FrameHeader, state: VehicleState) -> Camera:
+        if header.camera is not None:
+            camera = header.camera.to_camera()
+            if header.camera_ref is not None:
+                state.camera_refs[header.camera_ref] = camera
+            return camera
+        camera = state.camera_refs.get(header.camera_ref or "")
+        if camera is None:
+            raise ProtocolError("unknown_calibration", f"camera_ref {header.camera_ref!r} was never sent inline to "
+                                                       f"worker {self.worker_id}; send the calibration inline")
+        return camera
+
+    def _decode(self, header: FrameHeader, item: Pending, state: VehicleState) -> tuple[Frame, Camera]:
+        """The whole frame and its calibration; ``ProtocolError`` names what is wrong with them."""
+        frame = decode_frame(item.payload, self.limits)
+        camera = self._resolve_camera(frame.header, state)
+        if (frame.left.shape[1], frame.left.shape[0]) != camera.size:
+            raise ProtocolError("wrong_shape", f"images are {frame.left.shape[1]}x{frame.left.shape[0]}, the "
+                                               f"calibration '{header.camera_ref}' is {camera.width}x{camera.height}")
+        return frame, camera
+
+    def process(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState) -> None:
+        """Decode, pair and estimate one frame, then publish its answer (one answer per frame, whatever happens)."""
+        started = time.time()
+        timings = {"queue": (started - item.received) * 1e3}
+        t0 = time.perf_counter()
+        try:
+            frame, camera = self._decode(header, item, state)
+        except ProtocolError as exc:
+            self.results.error(vehicle, header, item, exc.code, exc.detail)
+            return
+        item.payload = b""  # decoded: free the bytes early
+        timings["decode"] = (time.perf_counter() - t0) * 1e3
+        reason = state.reset_reason(header.seq, camera)
+        base = dict(vehicle_id=vehicle, seq=header.seq, capture_time=header.capture_time,
+                    worker_id=self.worker_id, received_time=item.received,
+                    frontend=self.estimator.frontend.name, model_id=self.estimator.frontend.model_id)
+        if reason is not None:
+            state.start_chain(header.seq, frame.left, frame.right, camera)
+            self.stats["reset"] += 1
+            result = ResultHeader(status="no_estimate", reason=f"no previous frame to pair with ({reason})",
+                                  reset=True, reset_reason=reason, accumulated_pose=pose_list(state.accumulated),
+                                  origin_seq=state.origin_seq, timings_ms=self._finish(timings, started),
+                                  refined_poses=self._refined_poses(state), **base)
+            self.results.publish(vehicle, result)
+            return
+        previous = state.previous
+        try:
+            measurement = self.estimator.measure(
+                previous.left, previous.right, frame.left, camera, prepared=previous.prepared,
+                **self.estimator.guides(previous.prior_source(header.seq), previous.seq))
+            # the depth map is known once the front end is done: encode it while the geometry runs
+            depth, motion = concurrently(lambda: self._encoded_depth(measurement),
+                                         lambda: self.estimator.solve(measurement))
+        except ImageError as exc:
+            state.fail(f"previous frame was rejected: {exc}")
+            self.results.error(vehicle, header, item, "wrong_shape", str(exc))
+            return
+        except Exception as exc:
+            log.exception("estimator failed", extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+            state.fail("the estimator failed on the previous frame")
+            self.results.error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
+            return
+        state.advance(header.seq, frame.left, frame.right, camera, motion.pose, self.estimator.may_guide(motion))
+        timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
+        self.stats[motion.status] += 1
+        result = ResultHeader(
+            status=motion.status, reason=motion.reason, prev_seq=previous.seq, pose=pose_list(motion.pose),
+            v=[float(x) for x in motion.v], w=[float(x) for x in motion.w],
+            accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
+            inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started),
+            refined_poses=self._refined_poses(state), **base,
+        )
+        self.results.publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
+                             motion.valid_mask if self.settings.send_valid_mask else None)
+        # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
+        if state.window is None:
+            state.window = self.estimator.pose_window()  # None when the window is off
+        state.refine(previous.seq, header.seq, measurement.output.flow, measurement.output.disparity, motion,
+                     measurement.camera)
+
+    def _encoded_depth(self, measurement: Measurement) -> EncodedDepth | None:
+        """The step's depth map in the result's encoding (the same map ``Motion.depth`` holds), if sent."""
+        if not self.settings.send_depth:
+            return None
+        depth = measurement.camera.depth_from_disparity(measurement.output.disparity)
+        return encode_depth_blob(depth, self.settings.depth_encoding)
+
+    @staticmethod
+    def _refined_poses(state: VehicleState) -> list[RefinedPose] | None:
+        """The poses the vehicle's window refined after its previous answer, for this answer (None: none)."""
+        refined = state.take_refined()
+        return [RefinedPose(prev_seq=a, seq=b, pose=pose_list(pose)) for a, b, pose in refined] or None
+
+    @staticmethod
+    def _finish(timings: dict[str, float], started: float) -> dict[str, float]:
+        timings["worker_total"] = timings.get("queue", 0.0) + (time.time() - started) * 1e3
+        return timings
