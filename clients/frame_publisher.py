@@ -111,9 +111,3 @@ class FramePublisher(SessionOwner):
             except Exception:
                 pass
         self.close_session()
-
-    def __enter__(self) -> "FramePublisher":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

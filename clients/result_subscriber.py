@@ -47,10 +47,9 @@ class ResultSubscriber(SessionOwner):
         self._counter = 0
         self._async_sinks: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = []
         self.on_result: list[Callable[[StreamResult], None]] = []  # internal hooks (latency)
-        chunk = "*" if vehicle_id == "*" else keys.check_id(vehicle_id)
-        topics = ["motion", "errors"] if include_errors else ["motion"]
-        self._subscribers = [self.session.declare_subscriber(f"{keys.PREFIX}/vehicles/{chunk}/{topic}", self._on_sample)
-                             for topic in topics]
+        topics = keys.RESULT_TOPICS if include_errors else ("motion",)
+        self.subscriptions = [keys.vehicle_results(vehicle_id, topic) for topic in topics]
+        self._subscribers = [self.session.declare_subscriber(key, self._on_sample) for key in self.subscriptions]
 
     def _on_sample(self, sample: Any) -> None:
         received = time.time()
@@ -88,9 +87,12 @@ class ResultSubscriber(SessionOwner):
 
     def _untrusted(self, result: StreamResult) -> str | None:
         """Why ``result`` is not to be believed, or None."""
-        vehicle = keys.vehicle_of(result.key)
+        worker, vehicle = keys.result_origin(result.key) or (None, None)
         if vehicle != result.vehicle_id:
             return f"it names vehicle {result.vehicle_id!r}, not the vehicle of its key"
+        if worker != result.header.worker_id:
+            return (f"it names worker {result.header.worker_id!r} but was published in the key space of worker "
+                    f"{worker!r}")
         if self.workers is not None and not self.workers.may_answer(vehicle, result.header.worker_id):
             return (f"worker {result.header.worker_id!r} does not own vehicle {vehicle!r} (owner: "
                     f"{self.workers.owner(vehicle) or 'no live worker'})")
@@ -167,9 +169,3 @@ class ResultSubscriber(SessionOwner):
         if self.workers is not None:
             self.workers.close()
         self.close_session()
-
-    def __enter__(self) -> "ResultSubscriber":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

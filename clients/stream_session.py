@@ -1,7 +1,7 @@
 """The zenoh session an SDK object works on: its own (opened from settings, closed with it) or one it is given."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Self
 
 from egomotion.settings.streaming import StreamSettings
 
@@ -12,7 +12,8 @@ def stream_settings(settings: StreamSettings | None) -> StreamSettings:
 
 
 class SessionOwner:
-    """Opens a session from settings unless one is given; closes only what it opened."""
+    """Opens a session from settings unless one is given; closes only what it opened. A context manager: leaving it
+    calls ``close()``, which each SDK object defines (its own entities, then ``close_session``)."""
 
     def __init__(self, settings: StreamSettings, session: Any) -> None:
         from egomotion.transport import open_session
@@ -26,3 +27,13 @@ class SessionOwner:
         """Close the session if this object opened it."""
         if self._own_session and not self.session.is_closed():
             self.session.close()
+
+    def close(self) -> None:
+        """Close what this object opened (subclasses undeclare their own entities first)."""
+        self.close_session()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -97,9 +97,3 @@ class VehicleClient(SessionOwner):
         self.publisher.close()
         self.results.close()
         self.close_session()
-
-    def __enter__(self) -> "VehicleClient":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -240,6 +240,27 @@ def test_header_json_damage_is_malformed():
     assert code_of(bytes(payload))[0] == "malformed"
 
 
+def test_a_header_nested_deeper_than_the_json_parser_recurses_is_malformed():
+    text = b'{"version":1,"kind":"frame","blobs":[],"deep":' + b"[" * 20_000 + b"]" * 20_000 + b"}"
+    payload = envelope.PREFIX.pack(envelope.MAGIC, envelope.VERSION, 0, len(text)) + text
+    for parse in (decode_frame_header, decode_frame, decode_result):
+        with pytest.raises(ProtocolError) as caught:
+            parse(payload)
+        assert caught.value.code == "malformed" and "nests" in caught.value.detail, parse
+
+
+def test_any_error_escaping_a_parser_becomes_malformed():
+    from egomotion.protocol.errors import reported_as_malformed
+
+    @reported_as_malformed("thing")
+    def parse(data: bytes) -> None:
+        raise MemoryError("no room")
+
+    with pytest.raises(ProtocolError) as caught:
+        parse(b"")
+    assert caught.value.code == "malformed" and caught.value.detail == "thing could not be parsed (MemoryError: no room)"
+
+
 def test_trailing_bytes_are_malformed():
     code, text = code_of(frame_bytes() + b"\x00\x00")
     assert code == "malformed" and "trailing" in text
@@ -363,8 +384,14 @@ def test_header_only_decode_names_a_frame_cheaply():
 
 def test_keys():
     assert keys.frames_key("car-1") == "egomotion/v1/vehicles/car-1/frames"
-    assert keys.motion_key("car-1") == "egomotion/v1/vehicles/car-1/motion"
-    assert keys.errors_key("car-1") == "egomotion/v1/vehicles/car-1/errors"
+    assert keys.motion_key("w.1", "car-1") == "egomotion/v1/workers/w.1/vehicles/car-1/motion"
+    assert keys.errors_key("w.1", "car-1") == "egomotion/v1/workers/w.1/vehicles/car-1/errors"
+    assert keys.vehicle_results("car-1", "motion") == "egomotion/v1/workers/*/vehicles/car-1/motion"
+    assert keys.vehicle_results("*", "errors") == keys.ALL_ERRORS
+    assert keys.result_origin("egomotion/v1/workers/w.1/vehicles/car-1/errors") == ("w.1", "car-1")
+    for key in ("egomotion/v1/workers/*/vehicles/car-1/motion", "egomotion/v1/workers/w.1/vehicles/car-1/frames",
+                "egomotion/v1/vehicles/car-1/motion", "egomotion/v1/workers/w.1/vehicles/car-1/motion/x"):
+        assert keys.result_origin(key) is None, key
     assert keys.worker_token_key("w.1") == "egomotion/v1/workers/w.1"
     assert keys.vehicle_of("egomotion/v1/vehicles/car-1/frames") == "car-1"
     assert keys.vehicle_of("egomotion/v1/vehicles/car-1") == "car-1"

@@ -36,7 +36,7 @@ def test_serve_refuses_fake_workers_forged_results_and_admin_queries_from_its_cl
             fake = next(f"w{i}" for i in range(1000) if owner("car-1", [embedded, f"w{i}"]) == f"w{i}")
 
             token = attacker.liveliness().declare_token(keys.worker_token_key(fake))  # would take car-1 over
-            attacker.put(keys.motion_key("car-1"), forged_result("car-1", 1, embedded))  # in the real worker's name
+            attacker.put(keys.motion_key(embedded, "car-1"), forged_result("car-1", 1, embedded))  # in the real worker's name
             time.sleep(1.0)
             assert vehicle.results.workers.live == {embedded}
             assert vehicle.results.drain() == [] and vehicle.results.rejected_results == 0  # never reached it

@@ -70,7 +70,7 @@ def test_each_bad_frame_gets_a_named_error_and_the_streams_go_on(setup):
             result = bad.results.wait_for(seq, timeout=30)
             assert result.status == "error" and result.header.error_code == code, result.header
             assert needle in result.reason, result.reason
-            assert result.key == keys.errors_key("car-bad")
+            assert result.key == keys.errors_key("w-errors", "car-bad")
             with pytest.raises(FrameRejected, match=code):
                 result.raise_for_error()
             # the other vehicle is served in between
@@ -88,7 +88,7 @@ def test_each_bad_frame_gets_a_named_error_and_the_streams_go_on(setup):
         after = bad.results.wait_for(7, timeout=60)
         assert after.status == "ok" and after.header.prev_seq == 1 and not after.reset
         assert good_statuses == ["no_estimate"] + ["ok"] * len(cases)
-        assert sum(k == keys.errors_key("car-bad") for k in errors_seen) == len(cases) + 1
+        assert sum(k == keys.errors_key("w-errors", "car-bad") for k in errors_seen) == len(cases) + 1
     finally:
         bad.close()
         good.close()

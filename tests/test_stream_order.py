@@ -51,6 +51,18 @@ def test_reorder_serves_in_order_drops_duplicates_and_reports_late_frames():
     assert served(eager, 0.0) == [0, 2]
 
 
+def test_a_copy_of_a_frame_rejected_for_its_content_is_a_retry_until_a_later_frame_is_served():
+    order = Reorder(window=8, wait_s=0.05)
+    assert offer(order, 0, 0.0) == "accepted" and served(order, 0.0) == [0]
+    order.reopen(0)  # frame 0's blobs were bad
+    assert offer(order, 0, 0.1) == "retry" and served(order, 0.1) == [0]  # the same header: served again
+    assert offer(order, 0, 0.2) == "duplicate"  # once: a copy of the retry is a duplicate again
+    assert offer(order, 1, 0.3) == "accepted" and served(order, 0.3) == [1]
+    order.reopen(1)
+    assert offer(order, 2, 0.4) == "accepted" and served(order, 0.4) == [2]
+    assert offer(order, 1, 0.5) == "late"  # a later frame was served first: never paired backwards
+
+
 @pytest.fixture(scope="module")
 def frames(sample_root):
     sequence = open_kitti_sequence(sample_root, "06").truncated(8)

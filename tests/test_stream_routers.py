@@ -21,7 +21,7 @@ from stream_support import free_endpoint, wait_until
 from worker.worker import Worker
 
 SIZE = (448, 128)
-WORKER = "w-linked"
+WORKER = "w-linked.worker"  # an instance of the worker certificate
 
 
 def _port() -> int:

@@ -1,7 +1,7 @@
-"""The secure streaming deployment (issue 17, item 1): a real router with the config `egomotion secure-zenoh` writes
+"""The secure streaming deployment: a real router with the config `egomotion secure-zenoh` writes
 (TLS only, client certificates required, the fleet's ACL), a real worker and vehicles with their certificates, and
-each attack of the issue refused. Plus the SDK's own check, on a plain router: a result is accepted only from the
-worker that owns its vehicle.
+each attack refused, a second worker certificate answering as the owning worker included. Plus the SDK's own check,
+on a plain router: a result is accepted only from the worker that owns its vehicle, in that worker's key space.
 """
 from __future__ import annotations
 
@@ -20,14 +20,18 @@ from egomotion.data.kitti import open_kitti_sequence
 from egomotion.images import resize
 from egomotion.protocol import ResultHeader, encode_result, keys, pose_list
 from egomotion.protocol.sharding import owner
+from egomotion.security.acl import fleet_acl
+from egomotion.security.identity import WorkerIdentityError
 from egomotion.settings.streaming import RouterSettings, StreamSettings, WorkerSettings
 from egomotion.transport import TransportError, open_session, start_router
 from stream_support import forge_frame, free_endpoint, wait_until
 from worker.worker import Worker
 
 SIZE = (448, 128)
-WORKER = "w-secure"
+WORKER = "w-secure.worker"  # an instance of the worker certificate "worker"
 FAKE_WORKER = next(f"w{i}" for i in range(1000) if owner("car-1", [WORKER, f"w{i}"]) == f"w{i}")  # would win car-1
+# an id of certificate "worker" that would win car-1: only that certificate may declare it
+FAKE_OF_WORKER_CERT = next(f"w{i}.worker" for i in range(1000) if owner("car-1", [WORKER, f"w{i}.worker"]) != WORKER)
 
 
 def forged_result(vehicle: str, seq: int, worker_id: str) -> bytes:
@@ -63,9 +67,10 @@ def test_the_sdk_accepts_a_result_only_from_the_worker_that_owns_the_vehicle(fra
         with VehicleClient("car-1", camera, settings) as client, open_session(settings) as rogue:
             client.wait_for_worker(10)
             assert client.request(*images[0]).reset
-            rogue.put(keys.motion_key("car-1"), forged_result("car-1", 1, FAKE_WORKER))
-            rogue.put(keys.motion_key("car-1"), forged_result("car-2", 1, WORKER))  # another vehicle's, on car-1's key
-            wait_until(lambda: client.results.rejected_results == 2, 5, "both forged results to be refused")
+            rogue.put(keys.motion_key(FAKE_WORKER, "car-1"), forged_result("car-1", 1, FAKE_WORKER))  # no token
+            rogue.put(keys.motion_key(WORKER, "car-1"), forged_result("car-2", 1, WORKER))  # another vehicle's
+            rogue.put(keys.motion_key(FAKE_WORKER, "car-1"), forged_result("car-1", 1, WORKER))  # another's key space
+            wait_until(lambda: client.results.rejected_results == 3, 5, "the three forged results to be refused")
             answer = client.request(*images[1])
             assert answer.header.worker_id == WORKER and abs(answer.pose[2, 3]) < 5.0
             assert client.results.drain() == []  # nothing forged was delivered
@@ -73,9 +78,9 @@ def test_the_sdk_accepts_a_result_only_from_the_worker_that_owns_the_vehicle(fra
 
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
-    """`egomotion secure-zenoh` for two vehicles and one worker name, a router on its config."""
+    """`egomotion secure-zenoh` for two vehicles and two worker names, a router on its config."""
     folder = tmp_path_factory.mktemp("secure")
-    assert cli(["secure-zenoh", "--out", str(folder), "--vehicles", "car-1,car-2", "--workers", "worker",
+    assert cli(["secure-zenoh", "--out", str(folder), "--vehicles", "car-1,car-2", "--workers", "worker,worker-b",
                 "--rest-port", ""]) == 0
     port = free_endpoint().rsplit(":", 1)[1]
     router = start_router(f"tls/127.0.0.1:{port}", RouterSettings(zenoh_config_file=folder / "router.json5"))
@@ -110,7 +115,7 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
                                     linear_only=True)).start()
     car1 = VehicleClient("car-1", camera, client_settings(folder, endpoint, "car-1", result_timeout_s=60))
     car2 = VehicleClient("car-2", camera, client_settings(folder, endpoint, "car-2", result_timeout_s=60))
-    rogue = open_session(client_settings(folder, endpoint, "worker"))  # a worker's certificate, misused
+    rogue = open_session(client_settings(folder, endpoint, "worker-b"))  # a second worker certificate, misused
     thief = open_session(client_settings(folder, endpoint, "car-2"))  # car-2's certificate, a session of its own
     try:
         car1.wait_for_worker(10)
@@ -118,23 +123,28 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
         # (a session also delivers its own puts to its own subscribers: the thief publishes nothing)
         stolen_results = Received(thief, keys.ALL_MOTION)
         stolen_frames = Received(thief, keys.frames_key("car-1"))
-        stolen_one = Received(thief, keys.motion_key("car-1"))
+        stolen_one = Received(thief, keys.vehicle_results("car-1", "motion"))
         assert car1.request(*images[0]).reset
         assert car2.request(*images[0]).reset  # each vehicle is served through TLS and the ACL
 
-        # a result from a made-up worker (with a worker's certificate): the SDK refuses it; from a vehicle's
-        # certificate on another vehicle's key: the router drops it (car-1's SDK never sees it)
-        rogue.put(keys.motion_key("car-1"), forged_result("car-1", 1, FAKE_WORKER))
-        car2.session.put(keys.motion_key("car-1"), forged_result("car-1", 1, WORKER))
-        wait_until(lambda: car1.results.rejected_results >= 1, 5, "the made-up worker's result to be refused")
+        # another worker certificate answering as the owner: in the owner's key space the router drops it; in its
+        # own key space (the only one it may publish in) the SDK refuses it, and a made-up worker of its own too.
+        # A vehicle's certificate on another vehicle's results: the router drops it (car-1's SDK never sees it)
+        rogue.put(keys.motion_key(WORKER, "car-1"), forged_result("car-1", 1, WORKER))
+        rogue.put(keys.motion_key("worker-b", "car-1"), forged_result("car-1", 1, WORKER))
+        rogue.put(keys.motion_key("x.worker-b", "car-1"), forged_result("car-1", 1, "x.worker-b"))
+        car2.session.put(keys.motion_key(WORKER, "car-1"), forged_result("car-1", 1, WORKER))
+        wait_until(lambda: car1.results.rejected_results >= 2, 5, "the second certificate's results to be refused")
         time.sleep(0.5)
-        assert car1.results.rejected_results == 1
+        assert car1.results.rejected_results == 2
         answer = car1.request(*images[1])
         assert answer.header.worker_id == WORKER and abs(answer.pose[2, 3]) < 5.0 and not answer.reset
         assert car1.results.drain() == []
 
-        # a vehicle declaring a worker token (one that would take car-1 over): refused, nobody sees it
+        # a vehicle declaring a worker token, or the second certificate one of the first's worker ids (each would take
+        # car-1 over): refused, nobody sees them
         token = car2.session.liveliness().declare_token(keys.worker_token_key(FAKE_WORKER))
+        stolen_id = rogue.liveliness().declare_token(keys.worker_token_key(FAKE_OF_WORKER_CERT))
         time.sleep(1.0)
         assert worker.status()["live_workers"] == [WORKER] and "car-1" in worker.status()["owned_vehicles"]
         assert car1.results.workers.live == {WORKER}
@@ -160,6 +170,7 @@ def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames
             replies = [str(r.ok.key_expr) for r in session.get("@/**", timeout=1.0) if r.ok is not None]
             assert not [k for k in replies if k.startswith(f"@/{router_zid}")], replies
         token.undeclare()
+        stolen_id.undeclare()
     finally:
         for closing in (car1, car2):
             closing.close()
@@ -197,3 +208,29 @@ def test_secure_zenoh_names_what_is_wrong(tmp_path, capsys):
                          (["--vehicles", "car-1", "--listen", "tcp/0.0.0.0:7447"], "tls/ endpoints only")]:
         assert cli(["secure-zenoh", "--out", str(tmp_path / "s"), *argv]) == 2, argv
         assert needle in capsys.readouterr().err, argv
+
+
+def test_a_worker_serves_only_under_an_id_of_its_certificate(secure):
+    folder, endpoint, _ = secure
+    settings = client_settings(folder, endpoint, "worker-b", WorkerSettings, worker_id=WORKER, hypotheses=30,
+                               linear_only=True)
+    with pytest.raises(WorkerIdentityError, match="worker-b"):
+        Worker(settings)
+    derived = Worker(client_settings(folder, endpoint, "worker-b", WorkerSettings, hypotheses=30, linear_only=True))
+    assert derived.worker_id.endswith(".worker-b")
+
+
+def test_the_generated_acl_gives_each_worker_certificate_its_own_key_space(secure):
+    folder, _, _ = secure
+    config = json.loads("".join(l for l in (folder / "router.json5").read_text().splitlines(True)
+                                if not l.startswith("//")))
+    acl = config["access_control"]
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    for name in ("worker", "worker-b"):
+        (policy,) = [p for p in acl["policies"] if p["subjects"] == [f"worker-{name}"]]
+        publishing = [rules[r] for r in policy["rules"] if "put" in rules[r]["messages"]
+                      and rules[r]["flows"] == ["ingress"]]
+        assert [r["key_exprs"] for r in publishing] == [[f"egomotion/v1/workers/{name}/**",
+                                                         f"egomotion/v1/workers/$*.{name}/**"]]
+    with pytest.raises(ValueError, match="b.worker"):  # one certificate's instance ids must not hold another's
+        fleet_acl(["car-1"], ["worker", "b.worker"])

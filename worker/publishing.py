@@ -1,5 +1,5 @@
-"""Answers going out: one result per frame on the vehicle's result keys (errors on their own key), one publisher pair
-per vehicle, declared on its first answer. Used by the processing thread only."""
+"""Answers going out: one result per frame on the vehicle's result keys in this worker's own key space (errors on
+their own key), one publisher pair per vehicle, declared on its first answer. Used by the processing thread only."""
 from __future__ import annotations
 
 import logging
@@ -32,7 +32,7 @@ class ResultPublisher:
         if pair is None:
             # BLOCK: a result is never dropped by a full queue (results are small; the vehicle paces frames).
             pair = tuple(self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-                         for key in (keys.motion_key(vehicle), keys.errors_key(vehicle)))
+                         for key in (keys.motion_key(self.worker_id, vehicle), keys.errors_key(self.worker_id, vehicle)))
             self._publishers[vehicle] = pair
         return pair
 

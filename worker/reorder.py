@@ -13,7 +13,10 @@ the pairing three times (a gap, a sequence going backwards, another gap). Instea
   backwards), when it is at most ``window`` behind, was never seen and was captured no later than the newest
   frame seen;
 - anything else going backwards (further than ``window``, or a sequence number seen with other bytes) is the
-  vehicle restarting its sequence: what is held is served first, then the new sequence starts.
+  vehicle restarting its sequence: what is held is served first, then the new sequence starts;
+- a served frame that was **rejected** for its content (truncated, corrupt: ``reopen``) does not block a copy: the
+  next copy of that sequence number, arriving before any later frame is served, is a **retry**, served as the
+  frame itself.
 
 Pure logic (no zenoh, no clock of its own): the worker's processing thread owns one ``Reorder`` per vehicle.
 """
@@ -24,7 +27,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Literal
 
-Verdict = Literal["accepted", "duplicate", "late", "restart"]
+Verdict = Literal["accepted", "duplicate", "late", "restart", "retry"]
 
 
 def fingerprint(header_bytes: bytes) -> bytes:
@@ -39,6 +42,7 @@ class Arrival:
     seq: int
     received: float  # worker clock, seconds
     item: Any  # what the worker serves (its Pending and FrameHeader)
+    retry: bool = False  # another copy of a served frame that was rejected (``Reorder.reopen``)
 
 
 class Reorder:
@@ -52,10 +56,17 @@ class Reorder:
         self._held: list[Arrival] = []
         self._ready: list[Arrival] = []  # to serve before anything held (frames from before a restart)
         self._newest_capture = float("-inf")
+        self._reopened: int | None = None  # a served sequence number whose next copy is a retry
 
     def offer(self, arrival: Arrival, print_: bytes, capture_time: float) -> Verdict:
         """Classify one arrival; an accepted one is kept until ``release`` gives it back in order."""
         seq = arrival.seq
+        if seq == self._reopened and self.next_seq == seq + 1 and seq not in self._seen:
+            self._reopened = None
+            arrival.retry = True
+            self._remember(seq, print_)
+            self._ready.append(arrival)  # before anything held: it comes before them
+            return "retry"
         seen = self._seen.get(seq)
         if seen == print_:
             return "duplicate"
@@ -100,6 +111,12 @@ class Reorder:
         if released:
             self.next_seq = released[-1].seq + 1
         return out + released, deadline
+
+    def reopen(self, seq: int) -> None:
+        """The served frame ``seq`` was rejected for its content: its next copy, if it comes before any later frame
+        is served, is served again (``offer`` says ``retry``); a later one is ``late`` as any other."""
+        self._seen.pop(seq, None)
+        self._reopened = seq
 
     def drain(self) -> list[Arrival]:
         """Everything not served yet (the vehicle is leaving this worker), in order."""

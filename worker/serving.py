@@ -8,16 +8,14 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
 from typing import Any, Callable
 
 from egomotion.protocol import FrameHeader, ProtocolError, decode_frame_header
 from egomotion.protocol.envelope import header_prefix
-from egomotion.settings.streaming import WorkerSettings
 
+from .context import ServingContext
 from .inbox import Inbox, Pending
 from .ownership import Ownership
-from .publishing import ResultPublisher
 from .reorder import Arrival, Reorder, fingerprint
 from .state import VehicleState
 from .vehicle_step import VehicleStep
@@ -29,18 +27,11 @@ log = logging.getLogger("egomotion.worker")
 class Processing:
     """The processing loop of one worker (``run`` in its own thread)."""
 
-    def __init__(self, settings: WorkerSettings, work: queue.Queue, inbox: Inbox, ownership: Ownership,
-                 step: VehicleStep, results: ResultPublisher, heartbeat: Heartbeat, stats: Counter[str],
-                 worker_id: str) -> None:
-        self.settings = settings
-        self.work = work
-        self.inbox = inbox
-        self.ownership = ownership
-        self.step = step
-        self.results = results
-        self.heartbeat = heartbeat
-        self.stats = stats
-        self.worker_id = worker_id
+    def __init__(self, context: ServingContext, work: queue.Queue, inbox: Inbox, ownership: Ownership,
+                 step: VehicleStep, heartbeat: Heartbeat) -> None:
+        self.settings, self.worker_id, self.stats, self.results = (context.settings, context.worker_id,
+                                                                   context.stats, context.results)
+        self.work, self.inbox, self.ownership, self.step, self.heartbeat = work, inbox, ownership, step, heartbeat
         self._states: dict[str, VehicleState] = {}
         self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway
 
@@ -75,28 +66,49 @@ class Processing:
     def _handle_vehicle(self, vehicle: str) -> None:
         state = self._state(vehicle)
         for item in self.inbox.take(vehicle, one=self.settings.behind_policy == "queue"):
-            try:
-                header = decode_frame_header(item.payload)
-                if header.vehicle_id != vehicle:
-                    raise ProtocolError("malformed", f"header vehicle_id {header.vehicle_id!r} differs from the "
-                                                     f"key's vehicle {vehicle!r}")
-            except ProtocolError as exc:
-                code = "oversized" if item.oversize is not None else exc.code
-                text = (f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}"
-                        if item.oversize is not None else exc.detail)
-                self.results.error(vehicle, None, item, code, text)
-                continue
-            verdict = state.order.offer(Arrival(header.seq, item.received, (item, header)),
-                                        fingerprint(header_prefix(item.payload)), header.capture_time)
-            if verdict == "duplicate":  # the first copy is (or will be) answered: one answer per frame
-                self.stats["duplicates"] += 1
-                log.info("dropped a duplicate of frame %d", header.seq,
-                         extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
-            elif verdict == "late":
-                self.stats["late"] += 1
-                self.results.skipped(vehicle, header, item, f"late: arrived after seq {state.order.next_seq - 1} "
-                                                            f"was served (frames are never paired backwards)")
+            self._each_frame(vehicle, None, item, self._offer, vehicle, item, state)
         self._serve_in_order(vehicle, state)
+
+    def _each_frame(self, vehicle: str, header: FrameHeader | None, item: Pending, action: Callable[..., None],
+                    *args: Any) -> None:
+        """Run ``action`` on one frame: a failure answers that frame (``internal``) and the frames behind it are
+        still served."""
+        try:
+            action(*args)
+        except Exception as exc:
+            self.stats["internal_errors"] += 1
+            log.exception("unexpected failure on one frame", extra={"worker_id": self.worker_id,
+                                                                    "vehicle_id": vehicle})
+            self.results.error(vehicle, header, item, "internal", f"worker failed on this frame: "
+                                                                  f"{type(exc).__name__}: {exc}")
+
+    def _offer(self, vehicle: str, item: Pending, state: VehicleState) -> None:
+        """Read one received frame's header and hand it to the vehicle's reorder buffer (or answer why not)."""
+        try:
+            header = decode_frame_header(item.payload)
+            if header.vehicle_id != vehicle:
+                raise ProtocolError("malformed", f"header vehicle_id {header.vehicle_id!r} differs from the "
+                                                 f"key's vehicle {vehicle!r}")
+        except ProtocolError as exc:
+            code = "oversized" if item.oversize is not None else exc.code
+            text = (f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}"
+                    if item.oversize is not None else exc.detail)
+            self.results.error(vehicle, None, item, code, text)
+            return
+        verdict = state.order.offer(Arrival(header.seq, item.received, (item, header)),
+                                    fingerprint(header_prefix(item.payload)), header.capture_time)
+        if verdict == "duplicate":  # the first copy is (or will be) answered: one answer per frame
+            self.stats["duplicates"] += 1
+            log.info("dropped a duplicate of frame %d", header.seq,
+                     extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+        elif verdict == "retry":
+            self.stats["retries"] += 1
+            log.info("another copy of rejected frame %d: serving it", header.seq,
+                     extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+        elif verdict == "late":
+            self.stats["late"] += 1
+            self.results.skipped(vehicle, header, item, f"late: arrived after seq {state.order.next_seq - 1} "
+                                                        f"was served (frames are never paired backwards)")
 
     def _serve_due(self) -> None:
         """Serve the held frames whose wait for a missing frame is over."""
@@ -117,18 +129,26 @@ class Processing:
         candidates = [i for i, (item, _) in enumerate(entries) if not item.flagged]
         chosen = set(candidates) if self.settings.behind_policy == "queue" else set(candidates[-1:])
         newest = entries[candidates[-1]][1].seq if candidates else None
-        for i, (item, header) in enumerate(entries):
-            state.observe(header.seq)
-            if item.oversize is not None:
-                self.results.error(vehicle, header, item, "oversized",
-                                   f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}")
-            elif item.overflow:
-                self.results.skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
-                                                            "frames pending for this vehicle")
-            elif i not in chosen:
-                self.results.skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
-            else:
-                self.step.process(vehicle, header, item, state)
+        for i, arrival in enumerate(released):
+            item, header = arrival.item
+            if not arrival.retry:  # a retry's sequence number was seen with its first copy
+                state.observe(header.seq)
+            self._each_frame(vehicle, header, item, self._serve_one, vehicle, header, item, state,
+                             "process" if i in chosen else "skip", newest)
+
+    def _serve_one(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState, action: str,
+                   newest: int | None) -> None:
+        """Answer one released frame: report a flagged one, skip one that is not chosen, or process it."""
+        if item.oversize is not None:
+            self.results.error(vehicle, header, item, "oversized",
+                               f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}")
+        elif item.overflow:
+            self.results.skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
+                                                        "frames pending for this vehicle")
+        elif action == "skip":
+            self.results.skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
+        elif not self.step.process(vehicle, header, item, state):
+            state.order.reopen(header.seq)  # its content was bad, not its header: a whole copy may follow
 
     def _state(self, vehicle: str) -> VehicleState:
         state = self._states.get(vehicle)

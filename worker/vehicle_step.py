@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import Counter
 
 from egomotion.camera import Camera
 from egomotion.concurrency import concurrently
@@ -23,10 +22,9 @@ from egomotion.protocol import (
     encode_depth_blob,
     pose_list,
 )
-from egomotion.settings.streaming import WorkerSettings
 
+from .context import ServingContext
 from .inbox import Pending
-from .publishing import ResultPublisher
 from .state import VehicleState
 
 log = logging.getLogger("egomotion.worker")
@@ -35,14 +33,11 @@ log = logging.getLogger("egomotion.worker")
 class VehicleStep:
     """Estimates the frames of the vehicles a worker serves (processing thread only)."""
 
-    def __init__(self, settings: WorkerSettings, estimator: Estimator, limits: FrameLimits,
-                 results: ResultPublisher, stats: Counter[str], worker_id: str) -> None:
-        self.settings = settings
+    def __init__(self, context: ServingContext, estimator: Estimator, limits: FrameLimits) -> None:
+        self.settings, self.worker_id, self.stats, self.results = (context.settings, context.worker_id,
+                                                                   context.stats, context.results)
         self.estimator = estimator
         self.limits = limits
-        self.results = results
-        self.stats = stats
-        self.worker_id = worker_id
 
     def prepare_ahead(self, vehicle: str, state: VehicleState | None) -> None:
         """While nothing waits: the per-frame work of the vehicle's next step (resize, SGBM disparity) on the
@@ -77,8 +72,11 @@ class VehicleStep:
                                                f"calibration '{header.camera_ref}' is {camera.width}x{camera.height}")
         return frame, camera
 
-    def process(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState) -> None:
-        """Decode, pair and estimate one frame, then publish its answer (one answer per frame, whatever happens)."""
+    def process(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState) -> bool:
+        """Decode, pair and estimate one frame, then publish its answer (one answer per frame, whatever happens).
+
+        False when the frame was rejected for its content (its blobs or calibration: ``ProtocolError``), before the
+        pairing saw it; True otherwise."""
         started = time.time()
         timings = {"queue": (started - item.received) * 1e3}
         t0 = time.perf_counter()
@@ -86,7 +84,7 @@ class VehicleStep:
             frame, camera = self._decode(header, item, state)
         except ProtocolError as exc:
             self.results.error(vehicle, header, item, exc.code, exc.detail)
-            return
+            return False
         item.payload = b""  # decoded: free the bytes early
         timings["decode"] = (time.perf_counter() - t0) * 1e3
         reason = state.reset_reason(header.seq, camera)
@@ -101,7 +99,7 @@ class VehicleStep:
                                   origin_seq=state.origin_seq, timings_ms=self._finish(timings, started),
                                   refined_poses=self._refined_poses(state), **base)
             self.results.publish(vehicle, result)
-            return
+            return True
         previous = state.previous
         try:
             measurement = self.estimator.measure(
@@ -113,12 +111,12 @@ class VehicleStep:
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self.results.error(vehicle, header, item, "wrong_shape", str(exc))
-            return
+            return True
         except Exception as exc:
             log.exception("estimator failed", extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
             state.fail("the estimator failed on the previous frame")
             self.results.error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
-            return
+            return True
         state.advance(header.seq, frame.left, frame.right, camera, motion.pose, self.estimator.may_guide(motion))
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
@@ -136,6 +134,7 @@ class VehicleStep:
             state.window = self.estimator.pose_window()  # None when the window is off
         state.refine(previous.seq, header.seq, measurement.output.flow, measurement.output.disparity, motion,
                      measurement.camera)
+        return True
 
     def _encoded_depth(self, measurement: Measurement) -> EncodedDepth | None:
         """The step's depth map in the result's encoding (the same map ``Motion.depth`` holds), if sent."""

@@ -28,8 +28,10 @@ import zenoh
 from egomotion.estimator import Estimator
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.protocol import FrameLimits, keys
+from egomotion.security.identity import checked_worker_id, client_certificate_name
 from egomotion.settings.streaming import WorkerSettings
 
+from .context import ServingContext
 from .inbox import Inbox
 from .ownership import Ownership
 from .publishing import ResultPublisher
@@ -41,7 +43,8 @@ log = logging.getLogger("egomotion.worker")
 
 
 def default_worker_id() -> str:
-    """``host-pid-xxxx``, restricted to the characters a key-expression chunk allows."""
+    """``host-pid-xxxx``, restricted to the characters a key-expression chunk allows (with a certificate, the
+    worker serves as ``host-pid-xxxx.NAME``: ``egomotion.security.identity``)."""
     host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "worker"
     return f"{host[:40]}-{os.getpid()}-{secrets.token_hex(2)}".lstrip("-._") or f"worker-{secrets.token_hex(4)}"
 
@@ -52,11 +55,18 @@ def estimator_from_settings(settings: WorkerSettings) -> Estimator:
 
 
 class Worker:
-    """One inference worker. ``start()`` joins zenoh and serves; ``stop()`` leaves (its vehicles move on)."""
+    """One inference worker. ``start()`` joins zenoh and serves; ``stop()`` leaves (its vehicles move on).
+
+    A worker that opens its own session with a client certificate (``zenoh_config_file``) serves under an id of
+    that certificate (``egomotion.security.identity``: ``NAME`` or ``INSTANCE.NAME``, derived when ``worker_id``
+    is unset); another ``worker_id`` raises ``WorkerIdentityError`` (a ``ValueError``), since the router would
+    refuse everything it publishes."""
 
     def __init__(self, settings: WorkerSettings, estimator: Estimator | None = None, session: Any = None) -> None:
         self.settings = settings
-        self.worker_id = settings.worker_id or default_worker_id()
+        certificate = (client_certificate_name(settings.zenoh_config_file)
+                       if session is None and settings.zenoh_config_file is not None else None)
+        self.worker_id = checked_worker_id(settings.worker_id, certificate, default_worker_id())
         self.estimator = estimator
         self.device: str | None = None  # settings.device resolved (auto -> cpu / cuda) by start()
         self.limits = FrameLimits(max_bytes=settings.max_frame_bytes, max_pixels=settings.max_image_pixels)
@@ -90,9 +100,9 @@ class Worker:
             self._session = open_session(self.settings)
         session = self._session
         self._results = ResultPublisher(session, self.worker_id, self.settings.depth_encoding, self.stats)
-        step = VehicleStep(self.settings, self.estimator, self.limits, self._results, self.stats, self.worker_id)
-        processing = Processing(self.settings, self._work, self.inbox, self.ownership, step, self._results,
-                                self.heartbeat, self.stats, self.worker_id)
+        context = ServingContext(self.settings, self.worker_id, self.stats, self._results)
+        processing = Processing(context, self._work, self.inbox, self.ownership,
+                                VehicleStep(context, self.estimator, self.limits), self.heartbeat)
         liveliness = session.liveliness()
         self._declared.append(liveliness.declare_subscriber(keys.WORKER_TOKENS, self._on_worker_token, history=True))
         self._declared.append(liveliness.declare_subscriber(keys.VEHICLE_TOKENS, self._on_vehicle_token, history=True))

@@ -75,6 +75,8 @@ def unpack_header(payload: bytes | memoryview) -> tuple[dict, int]:
         header = json.loads(bytes(view[PREFIX.size:end]).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ProtocolError("malformed", f"header is not valid UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise ProtocolError("malformed", "header nests arrays or objects deeper than the JSON parser allows") from None
     if not isinstance(header, dict):
         raise ProtocolError("malformed", "header is not a JSON object")
     table = header.get("blobs", [])

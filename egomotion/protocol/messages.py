@@ -16,7 +16,7 @@ from ..camera import CalibrationError, Camera
 from ..images import ImageError, normalize_image
 from ..concurrency import both
 from . import codecs, envelope
-from .errors import ProtocolError
+from .errors import ProtocolError, reported_as_malformed
 from .keys import ID_PATTERN
 
 VERSION = envelope.VERSION
@@ -233,6 +233,7 @@ def _frame_header(header: dict) -> FrameHeader:
     return _validate(FrameHeader, header, "frame header")
 
 
+@reported_as_malformed("frame header")
 def decode_frame_header(payload: bytes) -> FrameHeader:
     """Only the header (no blob touched, no CRC checked): enough to name a frame that will be skipped."""
     header, _ = envelope.unpack_header(payload)
@@ -240,6 +241,7 @@ def decode_frame_header(payload: bytes) -> FrameHeader:
     return _frame_header(header)
 
 
+@reported_as_malformed("frame")
 def decode_frame(payload: bytes, limits: FrameLimits | None = None) -> Frame:
     """Decode and validate a frame message; raises ``ProtocolError`` naming the problem."""
     limits = limits or FrameLimits()
@@ -383,6 +385,7 @@ def encode_result(
     return envelope.pack(header.model_dump(mode="json"), blobs)
 
 
+@reported_as_malformed("result")
 def decode_result(payload: bytes) -> ResultMessage:
     """Decode a result message; raises ``ProtocolError`` naming the problem."""
     env = envelope.unpack(payload)

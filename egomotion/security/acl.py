@@ -2,10 +2,13 @@
 
 Default deny. Every vehicle ``v`` (certificate CN ``v``) may only
   publish its frames ``egomotion/v1/vehicles/v/frames`` and declare its token ``egomotion/v1/vehicles/v``,
-  subscribe to its own results ``.../v/motion`` and ``.../v/errors``, and follow the worker tokens;
+  subscribe to its own results ``egomotion/v1/workers/*/vehicles/v/motion`` and ``.../errors``, and follow the
+  worker tokens;
 and receive only those results, the worker tokens and the subscriptions to its frames (so that it sees that a
-worker serves it). Workers (their CNs) may subscribe to every vehicle's frames, publish results, declare worker
-tokens, follow the vehicle tokens and answer status queries. The other routers of a deployment of several (their
+worker serves it). Workers (their CNs) may subscribe to every vehicle's frames, follow the tokens and query the
+workers' status; each worker certificate ``NAME`` publishes results, declares its worker token and answers status
+queries in its own key space only (worker ids ``NAME`` and ``INSTANCE.NAME``, ``egomotion.security.identity``), so
+no worker certificate can answer as another's worker. The other routers of a deployment of several (their
 CNs) carry everything under the protocol's prefix both ways: each router enforces the rules of its own clients, and
 what reaches it from a linked router was admitted by that router's. Nobody else gets anything, the admin space
 (``@/**``) included: it is not in any rule.
@@ -16,6 +19,7 @@ from itertools import combinations
 from typing import Iterable
 
 from ..protocol import keys
+from .identity import worker_key_spaces
 
 
 def _rule(rule_id: str, flow: str, messages: Iterable[str], key_exprs: Iterable[str]) -> dict:
@@ -24,22 +28,27 @@ def _rule(rule_id: str, flow: str, messages: Iterable[str], key_exprs: Iterable[
 
 
 def worker_rules() -> list[dict]:
-    """What every worker may send (ingress at the router) and receive (egress)."""
+    """What every worker may send (ingress at the router) and receive (egress), outside its own key space."""
     tokens = [keys.WORKER_TOKENS, keys.VEHICLE_TOKENS]
     results = [keys.ALL_MOTION, keys.ALL_ERRORS]
     return [
         _rule("workers-frames-in", "ingress", ["declare_subscriber"], [keys.ALL_FRAMES]),
         _rule("workers-frames-out", "egress", ["put"], [keys.ALL_FRAMES]),
-        _rule("workers-results-in", "ingress", ["put"], results),
         # subscriptions travel to the publishers' side: zenoh filters puts nobody wants there, and a publisher's
         # matching status (the SDK's wait_for_worker) comes from them
         _rule("workers-results-out", "egress", ["declare_subscriber"], results),
-        _rule("workers-token-in", "ingress", ["liveliness_token"], [keys.WORKER_TOKENS]),
         _rule("workers-tokens-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], tokens),
         _rule("workers-tokens-out", "egress", ["liveliness_token", "reply"], tokens),
-        _rule("workers-status-in", "ingress", ["declare_queryable", "reply", "query"], [keys.ALL_WORKER_STATUS]),
+        _rule("workers-status-in", "ingress", ["query"], [keys.ALL_WORKER_STATUS]),
         _rule("workers-status-out", "egress", ["declare_queryable", "query", "reply"], [keys.ALL_WORKER_STATUS]),
     ]
+
+
+def own_worker_rules(name: str) -> list[dict]:
+    """What the workers of certificate ``name`` may send in their own key space only: results, their worker
+    tokens, their status queryables and replies."""
+    return [_rule(f"worker-{name}-own-in", "ingress", ["put", "liveliness_token", "declare_queryable", "reply"],
+                  worker_key_spaces(name))]
 
 
 # every message kind of zenoh's ACL: a router link forwards all of them
@@ -57,7 +66,7 @@ def router_rules() -> list[dict]:
 def _vehicle_rules(name: str, chunk: str) -> list[dict]:
     """The rules of the vehicle(s) whose id is the key chunk ``chunk`` (an id, or ``*`` for any)."""
     vehicle = f"{keys.PREFIX}/vehicles/{chunk}"
-    own_results = [f"{vehicle}/motion", f"{vehicle}/errors"]
+    own_results = [keys.vehicle_results(chunk, topic) for topic in keys.RESULT_TOPICS]
     return [
         _rule(f"{name}-frames-in", "ingress", ["put"], [f"{vehicle}/frames"]),
         _rule(f"{name}-frames-out", "egress", ["declare_subscriber"], [f"{vehicle}/frames"]),
@@ -90,8 +99,8 @@ def embedded_acl(protocols: Iterable[str] = ("tcp",)) -> dict:
 
 def fleet_acl(vehicles: Iterable[str], workers: Iterable[str], routers: Iterable[str] = ()) -> dict:
     """The ``access_control`` section: ``workers``, ``vehicles`` and the linked ``routers`` (the deployment's other
-    routers; none for a single router) are certificate common names (vehicle CN = vehicle id); a worker's id is
-    free (workers are trusted alike)."""
+    routers; none for a single router) are certificate common names (vehicle CN = vehicle id). A worker serves as
+    its certificate's name, or as ``INSTANCE.NAME`` when replicas share one certificate."""
     vehicles, workers, routers = sorted(set(vehicles)), sorted(set(workers)), sorted(set(routers))
     if not workers:
         raise ValueError("a fleet needs at least one worker certificate name")
@@ -99,9 +108,18 @@ def fleet_acl(vehicles: Iterable[str], workers: Iterable[str], routers: Iterable
     for (a, names_a), (b, names_b) in combinations(groups.items(), 2):
         if names_a & names_b:
             raise ValueError(f"names both a {a} and a {b}: {sorted(names_a & names_b)}")
-    rules = worker_rules()
-    subjects = [{"id": "workers", "cert_common_names": workers}]
-    policies = [{"id": "workers", "rules": [r["id"] for r in rules], "subjects": ["workers"]}]
+    for name, other in ((n, o) for n in workers for o in workers if n != o and o.endswith("." + n)):
+        raise ValueError(f"worker certificate names {name!r} and {other!r}: the ids '<instance>.{name}' of the "
+                         f"first include the second's; choose names that do not end in '.<another name>'")
+    common = worker_rules()
+    rules = list(common)
+    subjects, policies = [], []
+    for worker in workers:
+        own = own_worker_rules(worker)
+        rules += own
+        subjects.append({"id": f"worker-{worker}", "cert_common_names": [worker]})
+        policies.append({"id": f"worker-{worker}", "rules": [r["id"] for r in [*common, *own]],
+                         "subjects": [f"worker-{worker}"]})
     if routers:
         linked = router_rules()
         rules += linked
