@@ -57,9 +57,10 @@ class FramePublisher(SessionOwner):
         deadline = time.monotonic() + timeout
         while not self.has_worker:
             if time.monotonic() >= deadline:
+                router = ", ".join(self.settings.zenoh_connect) or "zenoh"
                 raise NoWorkerError(
                     f"no worker serves vehicle {self.vehicle_id!r} (no subscriber on {self.key}) after {timeout:g} s; "
-                    f"is `egomotion worker` running and connected to {', '.join(self.settings.zenoh_connect) or 'zenoh'}?")
+                    f"is `egomotion worker` running and connected to {router}?")
             time.sleep(0.01)
 
     def next_seq(self) -> int:

@@ -258,7 +258,8 @@ def test_any_error_escaping_a_parser_becomes_malformed():
 
     with pytest.raises(ProtocolError) as caught:
         parse(b"")
-    assert caught.value.code == "malformed" and caught.value.detail == "thing could not be parsed (MemoryError: no room)"
+    assert caught.value.code == "malformed"
+    assert caught.value.detail == "thing could not be parsed (MemoryError: no room)"
 
 
 def test_trailing_bytes_are_malformed():

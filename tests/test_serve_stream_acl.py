@@ -1,4 +1,4 @@
-"""`egomotion serve` on loopback (issue 17, item 1): its worker runs in the router's own session and every client is
+"""`egomotion serve` on loopback: its worker runs in the router's own session and every client is
 a vehicle, so a client's fake worker token, forged result or admin-space query is refused there too."""
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def test_serve_refuses_fake_workers_forged_results_and_admin_queries_from_its_cl
             fake = next(f"w{i}" for i in range(1000) if owner("car-1", [embedded, f"w{i}"]) == f"w{i}")
 
             token = attacker.liveliness().declare_token(keys.worker_token_key(fake))  # would take car-1 over
-            attacker.put(keys.motion_key(embedded, "car-1"), forged_result("car-1", 1, embedded))  # in the real worker's name
+            # in the real worker's name and key space
+            attacker.put(keys.motion_key(embedded, "car-1"), forged_result("car-1", 1, embedded))
             time.sleep(1.0)
             assert vehicle.results.workers.live == {embedded}
             assert vehicle.results.drain() == [] and vehicle.results.rejected_results == 0  # never reached it

@@ -1,5 +1,5 @@
 """Duplicate and reordered frames: a duplicate is dropped, a swapped pair is served in order without a reset, a frame
-that comes after its turn is answered skipped; the worker counts both (issue 17, item 2)."""
+that comes after its turn is answered skipped; the worker counts both."""
 from __future__ import annotations
 
 import time

@@ -21,7 +21,7 @@ from egomotion.images import resize
 from egomotion.protocol import ResultHeader, encode_result, keys, pose_list
 from egomotion.protocol.sharding import owner
 from egomotion.security.acl import fleet_acl
-from egomotion.security.identity import WorkerIdentityError
+from egomotion.security.identity import WorkerIdentityError, checked_worker_id, may_use, worker_id_for
 from egomotion.settings.streaming import RouterSettings, StreamSettings, WorkerSettings
 from egomotion.transport import TransportError, open_session, start_router
 from stream_support import forge_frame, free_endpoint, wait_until
@@ -108,7 +108,7 @@ def test_the_secure_config_is_tls_only_with_client_certificates_and_a_default_de
         open_session(StreamSettings(zenoh_connect=[endpoint]))
 
 
-def test_each_attack_of_the_issue_is_refused_by_the_secure_router(secure, frames):
+def test_each_attack_is_refused_by_the_secure_router(secure, frames):
     folder, endpoint, router = secure
     camera, images = frames
     worker = Worker(client_settings(folder, endpoint, "worker", WorkerSettings, worker_id=WORKER, hypotheses=30,
@@ -234,3 +234,14 @@ def test_the_generated_acl_gives_each_worker_certificate_its_own_key_space(secur
                                                          f"egomotion/v1/workers/$*.{name}/**"]]
     with pytest.raises(ValueError, match="b.worker"):  # one certificate's instance ids must not hold another's
         fleet_acl(["car-1"], ["worker", "b.worker"])
+
+
+def test_the_worker_ids_of_a_certificate():
+    assert may_use("worker", "worker") and may_use("h-1-ab.worker", "worker")
+    assert not may_use("h-1-ab.worker-b", "worker") and not may_use("xworker", "worker") and not may_use("w", "worker")
+    assert worker_id_for("worker", "h" * 80) == "h" * 57 + ".worker"  # 64 characters, the instance cut short
+    assert worker_id_for("n" * 64, "h-1") == "n" * 64  # no room for an instance: the name alone
+    assert checked_worker_id(None, None, "h-1-ab") == "h-1-ab" and checked_worker_id("w-9", None, "h") == "w-9"
+    assert checked_worker_id(None, "worker", "h-1-ab") == "h-1-ab.worker"
+    with pytest.raises(WorkerIdentityError, match="'w-9' is not one of certificate 'worker'"):
+        checked_worker_id("w-9", "worker", "h-1-ab")

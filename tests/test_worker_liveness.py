@@ -1,4 +1,4 @@
-"""Liveness follows the processing loop (issue 17, item 4): a worker whose loop is wedged in the estimator withdraws
+"""Liveness follows the processing loop: a worker whose loop is wedged in the estimator withdraws
 its token, says so in its status and to the container health check, and stops (``run_worker`` returns 3); inside
 ``egomotion serve`` the supervisor starts a new worker, and the vehicle is served again."""
 from __future__ import annotations

@@ -31,8 +31,9 @@ class ResultPublisher:
         pair = self._publishers.get(vehicle)
         if pair is None:
             # BLOCK: a result is never dropped by a full queue (results are small; the vehicle paces frames).
-            pair = tuple(self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-                         for key in (keys.motion_key(self.worker_id, vehicle), keys.errors_key(self.worker_id, vehicle)))
+            pair = tuple(self.session.declare_publisher(key(self.worker_id, vehicle),
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                         for key in (keys.motion_key, keys.errors_key))
             self._publishers[vehicle] = pair
         return pair
 

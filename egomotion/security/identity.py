@@ -34,7 +34,7 @@ def may_use(worker_id: str, name: str) -> bool:
 def worker_id_for(name: str, instance: str) -> str:
     """``INSTANCE.NAME`` within the 64 characters of an id (the instance cut short), or ``NAME`` when no room."""
     room = 64 - len(name) - 1
-    instance = instance[:room].rstrip(".")
+    instance = instance[:max(room, 0)].rstrip(".")
     return f"{instance}.{name}" if instance else name
 
 
@@ -86,12 +86,16 @@ def _common_name(text: str, pem_path: str) -> str:
 
 
 def client_certificate_name(config_file: str | Path) -> str | None:
-    """The common name of the certificate a zenoh client configuration connects with (None: it shows none)."""
+    """The common name of the certificate a zenoh client configuration connects with (None: it shows none, or the
+    file is not a readable zenoh configuration, which opening the session then reports)."""
     import json
 
     import zenoh
 
-    config = zenoh.Config.from_file(str(config_file))
+    try:
+        config = zenoh.Config.from_file(str(config_file))
+    except Exception:  # zenoh's own error type; the session's opening names the problem
+        return None
     path = json.loads(config.get_json("transport/link/tls/connect_certificate"))
     if path:
         return certificate_common_name(path)
