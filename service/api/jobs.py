@@ -108,7 +108,7 @@ def _options(raw: Any, prefix: tuple = ("options",)) -> JobOptions:
 
 def _check_options(options: JobOptions, settings) -> None:
     """The CLI's rules that the model cannot express (parse_size, checkpoint lookup)."""
-    from egomotion.estimator import parse_size
+    from egomotion.estimator_options import parse_size
 
     try:
         parse_size(options.size)
