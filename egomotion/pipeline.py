@@ -18,7 +18,8 @@ from .data.kitti import KittiSequence
 from .estimator import Estimator, Measurement, PreparedFrame
 from .images import ImageError
 from .motion import Motion
-from .poses import accumulate, write_kitti_poses
+from .data.sequence import frame_times
+from .poses import accumulate, write_kitti_poses, write_tum_poses
 from .windowed import FinalMotions
 
 ProgressCallback = Callable[[int, int, Motion], None]  # (frames done, frames total, last motion)
@@ -271,7 +272,7 @@ def write_results(
     plots: bool = True,
     extra_metrics: dict | None = None,
 ) -> SequenceResult:
-    """Write ``poses.txt``, ``motion.csv``, ``metrics.json`` (with ground truth), ``trajectory.png``
+    """Write ``poses.txt``, ``poses.tum``, ``motion.csv``, ``metrics.json`` (with ground truth), ``trajectory.png``
     and ``overlays`` inlier-mask overlays for the motions of ``sequence`` into ``out_dir``.
 
     ``config``, ``frontend`` and ``model_id`` (the front end's weights or parameters) describe the estimator
@@ -288,8 +289,10 @@ def write_results(
     files: dict[str, str] = {}
     poses = accumulate([m.pose for m in motions])
     write_kitti_poses(out / "poses.txt", poses)
+    write_tum_poses(out / "poses.tum", frame_times(sequence), poses)
     write_motion_csv(out / "motion.csv", motions, sequence.frame_indices[0])
     files["poses.txt"], files["motion.csv"] = str(out / "poses.txt"), str(out / "motion.csv")
+    files["poses.tum"] = str(out / "poses.tum")
 
     gt = rebased_ground_truth(sequence)
     metrics = None

@@ -77,3 +77,45 @@ def relative_poses(absolute: np.ndarray) -> np.ndarray:
     """``T(t->t+1) = inv(P_t) @ P_t+1`` for consecutive absolute poses."""
     absolute = np.asarray(absolute, dtype=np.float64)
     return np.stack([np.linalg.inv(a) @ b for a, b in zip(absolute[:-1], absolute[1:])])
+
+
+def write_tum_poses(path: str | Path, times: Sequence[float], poses: np.ndarray) -> None:
+    """Write poses as a TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line a pose (seconds to the microsecond, metres, the
+    rotation's unit quaternion with w last and w >= 0), what evo, ORB-SLAM3 and the TUM tools read."""
+    from scipy.spatial.transform import Rotation
+
+    poses = np.asarray(poses, dtype=np.float64)
+    if len(times) != len(poses):
+        raise ValueError(f"{len(times)} timestamps for {len(poses)} poses")
+    quaternions = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    quaternions[quaternions[:, 3] < 0] *= -1
+    lines = [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*pose[:3, 3], *q)) + "\n"
+             for t, pose, q in zip(times, poses, quaternions)]
+    Path(path).write_text("".join(lines))
+
+
+def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM trajectory (``#`` comments allowed): its timestamps ``(N,)`` and poses ``(N, 4, 4)``."""
+    from scipy.spatial.transform import Rotation
+
+    path = Path(path)
+    if not path.is_file():
+        raise PoseFileError(f"pose file not found: {path}")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            raise PoseFileError(f"{path}:{lineno}: non-numeric value in TUM row") from None
+        if len(values) != 8:
+            raise PoseFileError(f"{path}:{lineno}: expected 8 numbers (t tx ty tz qx qy qz qw), found {len(values)}")
+        rows.append(values)
+    if not rows:
+        raise PoseFileError(f"{path}: no poses")
+    table = np.asarray(rows)
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(table[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = table[:, 1:4]
+    return table[:, 0], poses

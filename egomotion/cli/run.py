@@ -1,4 +1,4 @@
-"""``egomotion run`` and ``egomotion demo``: the main job on a KITTI sequence."""
+"""``egomotion run`` and ``egomotion demo``: the main job on a stereo sequence (any input of ``--data``)."""
 from __future__ import annotations
 
 import argparse
@@ -85,19 +85,50 @@ def sample_root() -> Path:
     return Path(__file__).resolve().parent.parent / "sample" / "kitti"
 
 
-def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=None) -> dict | None:
+def add_input_options(parser: argparse.ArgumentParser) -> None:
+    """``--data`` and the flags that pick what in it to read (``egomotion.data.inputs.open_input``)."""
+    parser.add_argument("--data", required=True,
+                        help="what to read: a KITTI odometry root (sequences/SS), a ROS 2 bag folder, a ROS 1 .bag, "
+                             "an .mcap, a EuRoC folder (mav0/) or a stereo folder (left/, right/ + --calib); "
+                             "docs/your-camera.md")
+    parser.add_argument("--sequence", default=None,
+                        help="KITTI sequence name, e.g. 06 (may be left out where the root holds one)")
+    parser.add_argument("--calib", action="append", default=None, metavar="FILE",
+                        help="a stereo folder's calibration: OpenCV stereo YAML/XML, Kalibr camchain, KITTI "
+                             "calib.txt, or twice: left and right ROS camera_info YAML")
+    parser.add_argument("--left-topic", default=None, help="a bag's left image topic (where it holds several pairs)")
+    parser.add_argument("--right-topic", default=None, help="a bag's right image topic")
+
+
+def open_input_from_args(args: argparse.Namespace, ground_truth: bool = True):
+    """The sequence ``--data`` and its flags name, its input warnings printed (unpaired frames, rows that do not
+    line up after rectification)."""
+    from ..data.inputs import open_input
+    from ..data.row_check import check_rows
+
+    calib = [part for value in (args.calib or []) for part in value.split(",") if part]
+    sequence = open_input(args.data, args.sequence, calib=calib or None, left_topic=args.left_topic,
+                          right_topic=args.right_topic, ground_truth=ground_truth)
+    for warning in sequence.meta.get("warnings", []):
+        print(f"warning: {warning}", file=sys.stderr)
+    check = check_rows(sequence)
+    if check is not None and check.warning():
+        print(f"warning: {check.warning()}", file=sys.stderr)
+    return sequence
+
+
+def _run(args: argparse.Namespace, estimator=None) -> dict | None:
     """The main job: ``estimator`` (default: the one the estimator flags describe) over the sequence, results in
     ``args.out``, one summary line on stderr; returns the metrics (None without ground truth)."""
     from tqdm import tqdm
 
-    from ..data.kitti import open_kitti_sequence
     from ..estimator_options import EstimatorOptions
     from ..pipeline import run_sequence
 
-    sequence = open_kitti_sequence(data, sequence_name).truncated(args.max_frames)
+    sequence = open_input_from_args(args).truncated(args.max_frames)
     sequence.skip_unreadable = True  # one bad frame is reported and bridged over, not the end of the run
     estimator = estimator or EstimatorOptions.from_args(args).build()
-    bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence_name}", file=sys.stderr,
+    bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence.sequence}", file=sys.stderr,
                disable=args.quiet)
 
     def progress(done: int, total: int, motion) -> None:
@@ -125,7 +156,7 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=Non
 
 
 def cmd_run(args: argparse.Namespace, estimator=None) -> int:
-    metrics = _run(args, Path(args.data), args.sequence, estimator)
+    metrics = _run(args, estimator)
     if metrics is not None:
         print(json.dumps({k: metrics[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m",
                                                   "path_length_ratio") if k in metrics}))
@@ -136,7 +167,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     root = sample_root()
     if not root.is_dir():
         raise FileNotFoundError(f"bundled sample not found at {root}")
-    metrics = _run(args, root, "06")
+    metrics = _run(args)
     out = Path(args.out).resolve()
     print("KITTI odometry 06, frames 0-50 (bundled sample), classical front end, exact refinement")
     if metrics:
@@ -150,9 +181,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def add_sequence_options(run: argparse.ArgumentParser) -> None:
-    """What ``egomotion run`` (and a baseline's command line) runs on and writes: data, sequence, output."""
-    run.add_argument("--data", required=True, help="dataset ROOT (with sequences/SS and optional poses/SS.txt)")
-    run.add_argument("--sequence", required=True, help="sequence name, e.g. 06")
+    """What ``egomotion run`` (and a baseline's command line) runs on and writes: the input, output."""
+    add_input_options(run)
     run.add_argument("--out", type=output_folder, required=True, help="output folder")
     run.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     run.add_argument("--lengths", default="auto",
@@ -163,7 +193,8 @@ def add_sequence_options(run: argparse.ArgumentParser) -> None:
 
 
 def register(parsers: CommandParsers) -> None:
-    run = parsers.root.add_parser("run", help="estimate the trajectory of a KITTI-layout sequence")
+    run = parsers.root.add_parser(
+        "run", help="estimate the trajectory of a stereo sequence (KITTI, ROS bag, EuRoC, stereo folder)")
     add_sequence_options(run)
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
@@ -173,4 +204,5 @@ def register(parsers: CommandParsers) -> None:
     demo.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     add_processes_option(demo)
     # no estimator flags: EstimatorOptions.from_args gives the defaults
-    demo.set_defaults(func=cmd_demo, max_frames=None, lengths="auto")
+    demo.set_defaults(func=cmd_demo, max_frames=None, lengths="auto", data=str(sample_root()), sequence="06",
+                      calib=None, left_topic=None, right_topic=None)

@@ -30,15 +30,12 @@ import numpy as np
 from ..camera import Camera
 from ..images import ImageError, check_frame_pixels, read_image
 from ..poses import read_kitti_poses
+from .base import DatasetError, StereoFrame, skipped_pair_reason, truncation, window_slice
 
 CAMERA_PAIRS = {"gray": ("image_0", "image_1", "P0", "P1"), "color": ("image_2", "image_3", "P2", "P3")}
 _FRAME = re.compile(r"^(\d+)\.(png|jpg|jpeg)$", re.IGNORECASE)
 
 log = logging.getLogger(__name__)
-
-
-class DatasetError(ValueError):
-    """A sequence folder is missing a needed file or is inconsistent."""
 
 
 class OutsideRootError(DatasetError):
@@ -52,16 +49,6 @@ def confined(path: Path, root: Path | None) -> Path:
     if root is not None and not Path(path).resolve().is_relative_to(root):
         raise OutsideRootError(f"{path} links outside the data root (refused)")
     return path
-
-
-@dataclass
-class StereoFrame:
-    """One rectified stereo pair and its frame index and timestamp (seconds, if known)."""
-
-    index: int
-    left: np.ndarray
-    right: np.ndarray | None  # None when read with right=False (a front end that needs the left image only)
-    timestamp: float | None = None
 
 
 @dataclass
@@ -124,13 +111,7 @@ class KittiSequence:
     def skipped_pair_reason(self, i: int) -> str:
         """The ``reason`` of the ``no_estimate`` motion of the pair (``i``-1, ``i``) when frame ``i`` is
         unreadable, or when no frame before it was readable (what motion.csv shows)."""
-        index = self.frame_indices[i]
-        if index in self.unreadable:
-            return (f"frame {index} skipped: {self.unreadable[index]} (pose held from the previous frame; "
-                    f"the next readable frame is paired across it)")
-        before = self.frame_indices[i - 1]  # unreadable too, like every frame before it
-        return (f"frame {index}: no readable frame before it to pair with "
-                f"(frame {before}: {self.unreadable.get(before, 'not read')})")
+        return skipped_pair_reason(self.frame_indices, self.unreadable, i)
 
     def __iter__(self) -> Iterator[StereoFrame]:
         for i in range(len(self)):
@@ -138,21 +119,14 @@ class KittiSequence:
 
     def truncated(self, max_frames: int | None) -> "KittiSequence":
         """The first ``max_frames`` frames (all when ``None``)."""
-        if max_frames is None or max_frames >= len(self):
-            return self
-        if max_frames < 2:
-            raise DatasetError(f"max_frames must be at least 2, got {max_frames}")
-        return self.window(0, max_frames)
+        part = truncation(len(self), max_frames)
+        return self if part is None else self.window(part.start, part.stop)
 
     def window(self, start: int, stop: int, step: int = 1) -> "KittiSequence":
         """Frames ``start .. stop-1`` (positions; every ``step``-th: pairs ``step`` frames apart, a faster drive
         for robustness benchmarks) as a sequence of their own, with the same settings; its ``unreadable`` starts
         empty."""
-        if not 0 <= start < stop <= len(self):
-            raise DatasetError(f"window {start}..{stop} is not inside the sequence's {len(self)} frames")
-        if step < 1 or len(range(start, stop, step)) < 2:
-            raise DatasetError(f"window {start}..{stop} every {step} frames leaves fewer than 2 frames")
-        part = slice(start, stop, step)
+        part = window_slice(len(self), start, stop, step)
         return KittiSequence(
             self.root, self.sequence, self.left_paths[part], self.right_paths[part], self.frame_indices[part],
             self.camera, self.timestamps[part] if self.timestamps else None,
