@@ -109,11 +109,13 @@ def distort(image: np.ndarray, raw: RawModel, P: np.ndarray) -> np.ndarray:
 
 def write_bag(clip: Clip, out: Path, kind: str = "sqlite3", raw: tuple[RawModel, RawModel] | None = None,
               ns: tuple[str, str] = ("/stereo/left", "/stereo/right"), image: str = "image_raw",
-              right_every: int = 1, compressed: bool = False, info: bool = True) -> Path:
+              right_every: int = 1, compressed: bool = False, info: bool = True, skip_right: tuple[int, ...] = (),
+              info_raw: tuple[RawModel, RawModel] | None = None) -> Path:
     """The clip as a bag at ``out``: ``kind`` ``sqlite3`` or ``mcap`` (ROS 2), ``ros1``; mono8 Images (or PNG
     CompressedImages) on ``<ns>/<image>`` with CameraInfo on ``<ns>/camera_info`` (raw: the images distorted and
     the CameraInfo K/D/R/P of ``raw``; else K = P's, no distortion). ``right_every``: only every n-th right frame
-    (a slower right camera)."""
+    (a slower right camera); ``skip_right``: right frames left out (dropped); ``info_raw``: the CameraInfo of another
+    (wrong) calibration than the one the images were made raw with."""
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = kind == "ros1"
@@ -131,8 +133,9 @@ def write_bag(clip: Clip, out: Path, kind: str = "sqlite3", raw: tuple[RawModel,
     def camera_info(stamp: int, side: int, seq: int):
         P = clip.P(side == 1)
         K, D, R, model = P[:, :3], np.zeros(5), np.eye(3), "plumb_bob"
-        if raw is not None:
-            K, D, R, model = raw[side].K, raw[side].D, raw[side].R, raw[side].model
+        said = info_raw or raw
+        if said is not None:
+            K, D, R, model = said[side].K, said[side].D, said[side].R, said[side].model
         h, w = clip.lefts[0].shape
         roi = RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
         fields = dict(header=header(stamp, f"cam{side}", seq), height=h, width=w, distortion_model=model,
@@ -168,7 +171,7 @@ def write_bag(clip: Clip, out: Path, kind: str = "sqlite3", raw: tuple[RawModel,
         infos = [add(f"{n}/camera_info", "sensor_msgs/msg/CameraInfo") for n in ns] if info else []
         for k, stamp in enumerate(clip.stamps_ns()):
             for side, pixels in ((0, clip.lefts[k]), (1, clip.rights[k])):
-                if side == 1 and k % right_every:
+                if side == 1 and (k % right_every or k in skip_right):
                     continue
                 if raw is not None:
                     pixels = distort(pixels, raw[side], clip.P(side == 1))

@@ -78,15 +78,17 @@ def camera_from_projections(P1: np.ndarray, P2: np.ndarray, size: tuple[int, int
 def _stereo_rectify(calib: StereoCalibration, size: tuple[int, int]) -> tuple[CameraModel, CameraModel]:
     """Both cameras with the ``R`` and ``P`` of OpenCV's stereo rectification of ``calib.R``, ``calib.T``."""
     left, right = calib.left, calib.right
+    R = np.ascontiguousarray(calib.R, dtype=np.float64)  # a slice of a 4x4 pose is not contiguous: OpenCV refuses it
+    T = np.ascontiguousarray(calib.T, dtype=np.float64).reshape(3, 1)
     if left.model != right.model:
         raise CalibrationFileError(f"{calib.source}: the left camera is {left.model}, the right {right.model} "
                                    f"(one distortion model for both is expected)")
     if left.model == EQUIDISTANT:
         R1, R2, P1, P2, _ = cv2.fisheye.stereoRectify(
-            left.K, left.D[:4].reshape(4, 1), right.K, right.D[:4].reshape(4, 1), size, calib.R,
-            calib.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, newImageSize=size, balance=0.0, fov_scale=1.0)
+            left.K, left.D[:4].reshape(4, 1), right.K, right.D[:4].reshape(4, 1), size, R, T,
+            flags=cv2.CALIB_ZERO_DISPARITY, newImageSize=size, balance=0.0, fov_scale=1.0)
     else:
-        R1, R2, P1, P2, *_ = cv2.stereoRectify(left.K, left.D, right.K, right.D, size, calib.R, calib.T.reshape(3, 1),
+        R1, R2, P1, P2, *_ = cv2.stereoRectify(left.K, left.D, right.K, right.D, size, R, T,
                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0, newImageSize=size)
     return (CameraModel(left.K, left.D, left.model, left.size, R1, P1),
             CameraModel(right.K, right.D, right.model, right.size, R2, P2))
