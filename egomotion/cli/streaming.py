@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from . import CommandParsers, output_folder
-from .run import add_estimator_options
+from .run import add_estimator_options, add_input_options, open_input_from_args
 
 
 def _add_zenoh_options(parser: argparse.ArgumentParser, listen: bool = False) -> None:
@@ -86,7 +86,6 @@ def cmd_worker(args: argparse.Namespace) -> int:
 def cmd_stream(args: argparse.Namespace) -> int:
     from clients.replay import replay_sequence
 
-    from ..data.kitti import open_kitti_sequence
     from ..logs import configure_logging
     from ..settings import load_settings
     from ..settings.streaming import StreamSettings
@@ -96,7 +95,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
                  result_timeout_s=args.timeout, worker_wait_s=args.worker_wait)
     settings = load_settings(StreamSettings, args.config, **flags)
     configure_logging(settings.log_level, settings.log_json)
-    sequence = open_kitti_sequence(Path(args.data), args.sequence).truncated(args.max_frames)
+    sequence = open_input_from_args(args, ground_truth=False).truncated(args.max_frames)
     summary = replay_sequence(sequence, settings, Path(args.out), rate_hz=args.rate, quiet=args.quiet)
     print(summary.describe(), file=sys.stderr)
     for path in summary.files:
@@ -123,10 +122,10 @@ def register(parsers: CommandParsers) -> None:
                         help="seconds to keep retrying to reach the router at start (default 30)")
     worker.set_defaults(func=cmd_worker)
 
-    stream = parsers.root.add_parser("stream", help="replay a KITTI sequence as a vehicle through the workers")
+    stream = parsers.root.add_parser("stream", help="replay a recording (KITTI, ROS bag, EuRoC, stereo folder) as a "
+                                                    "vehicle through the workers")
     _add_zenoh_options(stream)
-    stream.add_argument("--data", required=True, help="dataset ROOT (with sequences/SS)")
-    stream.add_argument("--sequence", required=True, help="sequence name, e.g. 06")
+    add_input_options(stream)
     stream.add_argument("--out", type=output_folder, required=True, help="output folder (poses.txt, stream.csv)")
     stream.add_argument("--rate", type=float, default=None,
                         help="frames per second to publish (default: lockstep, each frame after the previous answer)")

@@ -256,8 +256,10 @@ def register(parsers: CommandParsers) -> None:
                     "shipped model (or --from), for --minutes of training; no ground truth is read. Writes "
                     "OUT/model.ckpt (for egomotion run --checkpoint) and OUT/adapt.json, and prints the "
                     "photometric loss before and after.")
-    adapt.add_argument("--data", required=True, metavar="ROOT", help="KITTI odometry layout root (ROOT/sequences/SS)")
-    adapt.add_argument("--sequence", required=True, help="the sequence to adapt to")
+    adapt.add_argument("--data", required=True, metavar="PATH",
+                       help="the recording: a KITTI odometry root, a ROS bag with one pair of image topics, a EuRoC "
+                            "folder or a stereo folder with its calibration file in it (docs/your-camera.md)")
+    adapt.add_argument("--sequence", default=None, help="a KITTI root's sequence (may be left out where it holds one)")
     adapt.add_argument("--minutes", type=float, default=5.0, help="training minutes (default 5)")
     adapt.add_argument("--from", dest="init", default=None, metavar="CKPT",
                        help="the checkpoint to start from (default: the model shipped in the package)")

@@ -72,17 +72,18 @@ class FrameSequence:
             raise ImageError(message) from None
 
     def _read(self, i: int, with_right: bool) -> StereoFrame:
-        k = self.positions[i]
-        size = self.camera.size
-        images = []
-        for right in ((False, True) if with_right else (False,)):
-            image = self.store.read(k, right)
-            if (image.shape[1], image.shape[0]) != size:
-                raise ImageError(f"frame {self.frame_indices[i]}: {'right' if right else 'left'} image is "
-                                 f"{image.shape[1]}x{image.shape[0]}, the sequence's frames {size[0]}x{size[1]}")
-            images.append(self.rectification.apply(image, right))
+        images = [self.image(i, right) for right in ((False, True) if with_right else (False,))]
         stamp = self.timestamps[i] if self.timestamps else None
         return StereoFrame(self.frame_indices[i], images[0], images[1] if with_right else None, stamp)
+
+    def image(self, i: int, right: bool = False) -> np.ndarray:
+        """The ``i``-th frame's left (or right) image alone, rectified (what training reads, one image at a time)."""
+        image = self.store.read(self.positions[i], right)
+        if (image.shape[1], image.shape[0]) != self.camera.size:
+            raise ImageError(f"frame {self.frame_indices[i]}: {'right' if right else 'left'} image is "
+                             f"{image.shape[1]}x{image.shape[0]}, the sequence's frames "
+                             f"{self.camera.width}x{self.camera.height}")
+        return self.rectification.apply(image, right)
 
     def skipped_pair_reason(self, i: int) -> str:
         """See :func:`egomotion.data.base.skipped_pair_reason`."""

@@ -65,12 +65,14 @@ def mean_photometric(trainer, indices: list[int]) -> float:
     return float(np.mean(values))
 
 
-def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init: str | Path | None = None,
+def adapt(data: str | Path, sequence: str | None, out: str | Path, minutes: float, init: str | Path | None = None,
           teacher_weight: float = 0.1, threads: int | None = None, seed: int = 0, progress: bool = False,
           should_stop: Callable[[float], bool] | None = None, confine_to: str | Path | None = None,
           max_pixels: int | None = None) -> AdaptResult:
     """Fine-tune ``init`` (default: the shipped model) on ``sequence`` under ``data`` for ``minutes``; see the
-    module docstring. ``should_stop(seconds_trained)``, asked after every step, ends the training early when True
+    module docstring. ``data`` is any input of :func:`egomotion.data.inputs.open_input` that needs no flags (a
+    KITTI root, ``sequence`` None where it holds one; a bag with one image pair; a EuRoC folder; a stereo folder
+    with its calibration file in it). ``should_stop(seconds_trained)``, asked after every step, ends the training early when True
     (the model so far is still written). ``confine_to``, ``max_pixels``: every file of the sequence is checked
     to lie inside that folder, and every frame's declared size, as it is opened (the service's adaptation jobs:
     ``OutsideRootError`` / ``FrameTooLargeError`` naming the file). Raises ``DatasetError`` for a missing
@@ -80,12 +82,17 @@ def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init
 
     if minutes <= 0:
         raise ValueError(f"--minutes must be positive, got {minutes:g}")
+    if sequence is None and (Path(data) / "sequences").is_dir():  # a KITTI root: its one sequence, never all
+        from ..data.inputs import kitti_sequence_name
+
+        sequence = kitti_sequence_name(Path(data), None)
     out = Path(out)
     init = Path(init) if init is not None else default_checkpoint()
     header = read_header(init)
     size = tuple(header["network"]["input_size"])
     config = TrainConfig(
-        data=[str(data)], out=str(out / "train"), sequences=[sequence], size=size, batch_size=ADAPT_BATCH,
+        data=[str(data)], out=str(out / "train"), sequences=None if sequence is None else [sequence], size=size,
+        batch_size=ADAPT_BATCH,
         max_pairs=MAX_PAIRS,
         steps=10 ** 9, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(), init=str(init),
         teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0, seed=seed, threads=threads,
@@ -102,7 +109,7 @@ def adapt(data: str | Path, sequence: str, out: str | Path, minutes: float, init
     after = mean_photometric(trainer, indices)
     checkpoint = out / "model.ckpt"
     model_id = save_checkpoint(checkpoint, trainer.networks, step=trainer.step,
-                               train={"adapted_from": header.get("model_id"), "sequence": sequence,
+                               train={"adapted_from": header.get("model_id"), "sequence": sequence or Path(data).name,
                                       "minutes": minutes, "teacher_weight": teacher_weight})
     result = AdaptResult(str(checkpoint), model_id, str(header.get("model_id")), before, after, summary["steps"],
                          time.perf_counter() - started)

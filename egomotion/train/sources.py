@@ -1,11 +1,13 @@
-"""Training data sources: rectified stereo sequences in the KITTI odometry or KITTI raw layout.
+"""Training data sources: rectified stereo sequences in the KITTI odometry or KITTI raw layout, or any other input
+of :func:`egomotion.data.inputs.open_input` (a ROS bag, a EuRoC folder, a stereo folder with its calibration in it).
 
 * odometry: ``ROOT/sequences/SS/image_0,image_1`` (or ``image_2,image_3``) + ``calib.txt``, read through
   :func:`egomotion.data.kitti.open_kitti_sequence`;
 * raw: ``ROOT/DATE/DATE_drive_NNNN_sync/image_02/data/*.png`` (+ ``image_03``; ``image_00/01`` grey) with
   ``ROOT/DATE/calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, or ``P_rect_00``/``P_rect_01``).
 
-A source is a list of frames (left path, right path, frame number) and its camera at native size. Every frame is
+A source is a list of frames (left path, right path, frame number; a :class:`FrameKey` for an input whose frames
+are no files of their own, read through its sequence, rectified) and its camera at native size. Every frame is
 read through :meth:`StereoSource.read`: with ``confine_to`` (the service's adaptation jobs) each file is checked to
 lie inside that folder as it is opened, as :func:`egomotion.data.kitti.confined` does for the estimation.
 """
@@ -26,6 +28,18 @@ _RAW_CAMERAS = {"color": ("image_02", "image_03", "P_rect_02", "P_rect_03"),
 PAPER_POSE_SEQUENCES = [f"{i:02d}" for i in range(9)]  # the paper's pose models: odometry 00-08
 
 
+@dataclass(frozen=True)
+class FrameKey:
+    """One image of an input read through its sequence (a bag's message, a raw image rectified on reading)."""
+
+    input: str
+    position: int
+    right: bool
+
+    def __str__(self) -> str:  # the dataset's cache key
+        return f"{self.input}#{self.position}{'R' if self.right else 'L'}"
+
+
 @dataclass
 class StereoSource:
     """One rectified stereo sequence available for training."""
@@ -39,16 +53,19 @@ class StereoSource:
     stereo: bool = True  # False: a left-only sequence for the flow network (``right`` repeats ``left``)
     confine_to: Path | None = None  # resolved folder every frame must lie in when it is read (None: no check)
     max_pixels: int | None = None  # frames declaring more pixels are refused before decoding (None: no bound)
+    frames_from: object | None = None  # the FrameSequence that reads FrameKey frames (None: frames are files)
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def read(self, path: Path) -> np.ndarray:
+    def read(self, path: "Path | FrameKey") -> np.ndarray:
         """Decode one of this source's frames (``egomotion.images.read_image``), checked against ``confine_to``
         at the moment it is opened (``OutsideRootError`` naming the file), so a link swapped in after the source
-        was listed is refused too."""
+        was listed is refused too; a :class:`FrameKey` through ``frames_from`` (which checks the same)."""
         from ..images import read_image
 
+        if isinstance(path, FrameKey):
+            return self.frames_from.image(path.position, path.right)
         return read_image(confined(path, self.confine_to), self.max_pixels)
 
 
@@ -112,6 +129,18 @@ def _raw_sources(root: Path, sequences: list[str] | None, cameras: str) -> list[
     return sources
 
 
+def _input_source(root: Path, confine_to: Path | None, max_pixels: int | None) -> StereoSource:
+    """The one source of a bag, EuRoC folder or stereo folder (its own name), never its ground truth."""
+    from ..data.inputs import open_input
+
+    sequence = open_input(root, ground_truth=False, confine_to=confine_to, max_pixels=max_pixels)
+    count = len(sequence)
+    return StereoSource(sequence.sequence, sequence.meta.get("input", "input"),
+                        [FrameKey(str(root), k, False) for k in range(count)],
+                        [FrameKey(str(root), k, True) for k in range(count)], list(sequence.frame_indices),
+                        sequence.camera, confine_to=confine_to, max_pixels=max_pixels, frames_from=sequence)
+
+
 def find_flow_sources(roots: list[str | Path], sequences: list[str]) -> list[StereoSource]:
     """Left-only KITTI odometry sequences (``ROOT/sequences/SS/image_0`` or ``image_2`` + ``calib.txt``) for the
     flow network's teacher phase: monocular extracts add temporal pairs where no right image exists. The sources
@@ -145,7 +174,8 @@ def find_flow_sources(roots: list[str | Path], sequences: list[str]) -> list[Ste
 
 def find_sources(roots: list[str | Path], sequences: list[str] | None = None, cameras: str = "auto",
                  confine_to: str | Path | None = None, max_pixels: int | None = None) -> list[StereoSource]:
-    """All stereo sequences under ``roots`` (each odometry or raw), optionally only the named ones.
+    """All stereo sequences under ``roots`` (each odometry or raw, or one bag, EuRoC or stereo folder named by its
+    folder or file name), optionally only the named ones.
 
     ``confine_to``: every file read, now and later (:meth:`StereoSource.read`), must lie inside this folder
     (odometry layout only: the service's layout; a raw root is refused with it). ``max_pixels``: the frames'
@@ -156,6 +186,12 @@ def find_sources(roots: list[str | Path], sequences: list[str] | None = None, ca
     sources: list[StereoSource] = []
     for root in roots:
         root = Path(root)
+        from ..data.inputs import input_kind
+
+        if input_kind(root) in ("bag", "euroc", "stereo-folder"):
+            found = [_input_source(root, None if confine_to is None else Path(confine_to).resolve(), max_pixels)]
+            sources.extend(s for s in found if sequences is None or s.name in sequences)
+            continue
         if not root.is_dir():
             raise DatasetError(f"data root not found: {root}")
         layout = detect_layout(root)
