@@ -80,8 +80,9 @@ def relative_poses(absolute: np.ndarray) -> np.ndarray:
 
 
 def write_tum_poses(path: str | Path, times: Sequence[float], poses: np.ndarray) -> None:
-    """Write poses as a TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line a pose (seconds to the microsecond, metres, the
-    rotation's unit quaternion with w last and w >= 0), what evo, ORB-SLAM3 and the TUM tools read."""
+    """Write poses as a TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line a pose (seconds to the
+    microsecond, metres, the rotation's unit quaternion with w last and w >= 0), what evo, ORB-SLAM3 and the TUM
+    tools read."""
     from scipy.spatial.transform import Rotation
 
     poses = np.asarray(poses, dtype=np.float64)

@@ -12,6 +12,7 @@ from egomotion.camera import Camera
 from egomotion.data.kitti import KittiSequence, open_kitti_sequence
 from egomotion.poses import write_kitti_poses
 
+CLIP_FRAMES = 8  # enough pairs to compare poses, few enough for a test of seconds
 STAMP0_NS = 1_700_000_000_000_000_000  # a plausible wall-clock start for the bags
 PERIOD_NS = 100_000_000  # KITTI's 10 Hz
 
@@ -82,7 +83,7 @@ class RawModel:
 def raw_models(clip: Clip, model: str = "plumb_bob") -> tuple[RawModel, RawModel]:
     """A known distortion and a small rotation (about half a degree) per camera."""
     cam = clip.camera
-    rotations = (cv2.Rodrigues(np.array([0.004, -0.006, 0.003]))[0], cv2.Rodrigues(np.array([-0.005, 0.007, -0.002]))[0])
+    rotations = [cv2.Rodrigues(np.array(v))[0] for v in ([0.004, -0.006, 0.003], [-0.005, 0.007, -0.002])]
     K = [np.array([[cam.fx * f, 0, cam.cx + dx], [0, cam.fy * f, cam.cy + dy], [0, 0, 1]])
          for f, dx, dy in ((1.03, 3.0, -2.0), (1.02, -2.5, 1.5))]
     if model == "equidistant":
@@ -122,7 +123,8 @@ def write_bag(clip: Clip, out: Path, kind: str = "sqlite3", raw: tuple[RawModel,
     store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     T = store.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    Image, Compressed, Info = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CompressedImage"], T["sensor_msgs/msg/CameraInfo"]
+    Image, Compressed = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CompressedImage"]
+    Info = T["sensor_msgs/msg/CameraInfo"]
     RegionOfInterest = T["sensor_msgs/msg/RegionOfInterest"]
     serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
 
@@ -219,7 +221,8 @@ def write_euroc(clip: Clip, out: Path, raw: tuple[RawModel, RawModel] | None = N
         folder.mkdir(parents=True)
         lines = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []"]
         for t, p, q in zip(fine, positions, rotations):
-            lines.append(f"{int(round(t))},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[3]:.9f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f}")
+            values = (*p, q[3], q[0], q[1], q[2])  # EuRoC's w x y z order
+            lines.append(f"{int(round(t))}," + ",".join(f"{v:.9f}" for v in values))
         (folder / "data.csv").write_text("\n".join(lines) + "\n")
     return out
 
@@ -261,3 +264,18 @@ def write_opencv_calibration(clip: Clip, path: Path, raw: tuple[RawModel, RawMod
         storage.write("P2", clip.P(True))
     storage.release()
     return path
+
+
+def run(data: Path, out: Path, *flags: str) -> int:
+    """``egomotion run --data DATA --size 448x128 --out OUT --quiet FLAGS``: the exit code."""
+    from egomotion.cli import main
+
+    return main(["run", "--data", str(data), "--size", "448x128", "--out", str(out), "--quiet", *flags])
+
+
+def clip_and_run(sample_root: Path, tmp_path_factory) -> tuple[Clip, Path]:
+    """A clip of ``CLIP_FRAMES`` frames and the output folder of its KITTI-layout run (for a module fixture)."""
+    clip = make_clip(sample_root, tmp_path_factory.mktemp("clip") / "kitti", CLIP_FRAMES)
+    out = tmp_path_factory.mktemp("kitti_run")
+    assert run(clip.root, out) == 0
+    return clip, out

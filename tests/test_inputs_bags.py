@@ -6,37 +6,35 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egomotion.cli import main
 from egomotion.data.bags import open_bag
 from egomotion.data.base import InputError
 from egomotion.data.inputs import open_input
 from egomotion.poses import read_kitti_poses, read_tum_poses
-from inputs_support import STAMP0_NS, make_clip, write_bag
+from inputs_support import CLIP_FRAMES, STAMP0_NS, clip_and_run, make_clip, run, write_bag
 
-FRAMES = 8
-
-
-@pytest.fixture(scope="module")
-def clip(sample_root, tmp_path_factory):
-    return make_clip(sample_root, tmp_path_factory.mktemp("clip") / "kitti", FRAMES)
+FRAMES = CLIP_FRAMES
 
 
 @pytest.fixture(scope="module")
-def kitti_poses(clip, tmp_path_factory):
-    out = tmp_path_factory.mktemp("kitti_run")
-    assert main(["run", "--data", str(clip.root), "--size", "448x128", "--out", str(out), "--quiet"]) == 0
-    return read_kitti_poses(out / "poses.txt")
+def clip_run(sample_root, tmp_path_factory):
+    return clip_and_run(sample_root, tmp_path_factory)
 
 
-def _run(data, out, *flags) -> int:
-    return main(["run", "--data", str(data), "--size", "448x128", "--out", str(out), "--quiet", *flags])
+@pytest.fixture(scope="module")
+def clip(clip_run):
+    return clip_run[0]
+
+
+@pytest.fixture(scope="module")
+def kitti_poses(clip_run):
+    return read_kitti_poses(clip_run[1] / "poses.txt")
 
 
 @pytest.mark.parametrize("kind, name", [("sqlite3", "bag_sqlite3"), ("mcap", "bag_mcap"), ("ros1", "clip.bag")])
 def test_a_bag_gives_the_poses_of_its_kitti_layout_run(clip, kitti_poses, tmp_path, kind, name):
     bag = write_bag(clip, tmp_path / name, kind)
     out = tmp_path / "out"
-    assert _run(bag, out) == 0
+    assert run(bag, out) == 0
     np.testing.assert_array_equal(read_kitti_poses(out / "poses.txt"), kitti_poses)
     times, poses = read_tum_poses(out / "poses.tum")  # stamped with the bag's header stamps, in seconds
     np.testing.assert_allclose(times, (STAMP0_NS + 1e8 * np.arange(FRAMES)) / 1e9, atol=1e-6)
@@ -49,13 +47,13 @@ def test_a_bare_mcap_file_and_compressed_images_are_read(clip, kitti_poses, tmp_
     sequence = open_input(mcap)
     assert sequence.meta["input"] == "mcap" and sequence.meta["left_topic"] == "/stereo/left/image_raw/compressed"
     np.testing.assert_array_equal(sequence.frame(2).left, clip.lefts[2])
-    assert _run(mcap, tmp_path / "out") == 0
+    assert run(mcap, tmp_path / "out") == 0
     np.testing.assert_array_equal(read_kitti_poses(tmp_path / "out" / "poses.txt"), kitti_poses)
 
 
 def test_a_bag_without_camera_info_says_which_is_missing(clip, tmp_path, capsys):
     bag = write_bag(clip, tmp_path / "bag", "sqlite3", info=False)
-    assert _run(bag, tmp_path / "out") == 2
+    assert run(bag, tmp_path / "out") == 2
     err = capsys.readouterr().err
     assert "no CameraInfo beside /stereo/left/image_raw (expected /stereo/left/camera_info" in err
     assert not (tmp_path / "out").exists()  # nothing half-written
@@ -67,7 +65,7 @@ def test_two_pairs_of_topics_need_the_flags_and_the_error_lists_them(clip, tmp_p
     other = write_bag(clip, tmp_path / "other", "mcap", ns=("/front/cam0", "/front/cam1"), image="image_rect")
     assert open_bag(other).meta["left_topic"] == "/front/cam0/image_rect"
     both = _two_pair_bag(clip, tmp_path / "both")
-    assert _run(both, tmp_path / "out") == 2
+    assert run(both, tmp_path / "out") == 2
     err = capsys.readouterr().err
     assert "2 left/right pairs of image topics found" in err and "/a/left/image_raw (Image)" in err
     assert "/b/right/image_raw (Image)" in err and "--left-topic" in err
@@ -97,9 +95,10 @@ def _two_pair_bag(clip, path):
 
 def test_a_slower_right_camera_is_an_error_with_both_rates(clip, tmp_path, capsys):
     bag = write_bag(clip, tmp_path / "bag", "sqlite3", right_every=2)
-    assert _run(bag, tmp_path / "out") == 2
+    assert run(bag, tmp_path / "out") == 2
     err = capsys.readouterr().err
-    assert "/stereo/left/image_raw at 10 Hz (8 frames), /stereo/right/image_raw at 5 Hz (4 frames): 4 frames unpaired" in err
+    assert ("/stereo/left/image_raw at 10 Hz (8 frames), /stereo/right/image_raw at 5 Hz (4 frames): "
+            "4 frames unpaired") in err
     assert not (tmp_path / "out").exists()
 
 
@@ -111,6 +110,6 @@ def test_a_few_unpaired_frames_are_left_out_and_reported(sample_root, tmp_path, 
     assert len(sequence) == 23 and sequence.meta["unpaired"] == {"left": 1, "right": 0}
     assert [round(t - STAMP0_NS / 1e9, 3) for t in sequence.timestamps[10:12]] == [1.0, 1.2]
     np.testing.assert_array_equal(sequence.frame(11).right, clip.rights[12])  # paired with its own stamp's
-    assert _run(bag, tmp_path / "out", "--max-frames", "3") == 0
+    assert run(bag, tmp_path / "out", "--max-frames", "3") == 0
     assert "warning: /stereo/left/image_raw at 10 Hz (24 frames), /stereo/right/image_raw at 10 Hz (23 frames): " \
            "1 frames unpaired" in capsys.readouterr().err

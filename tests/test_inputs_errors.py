@@ -104,3 +104,17 @@ def test_a_corrupt_bag_is_named(tmp_path, capsys):
     (tmp_path / "broken.bag").write_bytes(b"#ROSBAG V2.0\nnot really")
     err = _fails(capsys, tmp_path, tmp_path / "broken.bag")
     assert "broken.bag: not a readable ROS bag" in err
+
+
+def test_a_bag_confined_to_a_folder_refuses_a_storage_file_linked_out_of_it(clip, tmp_path):
+    from egomotion.data.kitti import OutsideRootError
+
+    root = tmp_path / "root"
+    bag = write_bag(clip, root / "bag", "sqlite3")
+    assert len(open_input(bag, confine_to=root)) == 3
+    storage = next(bag.glob("*.db3"))
+    outside = tmp_path / "elsewhere.db3"
+    storage.rename(outside)
+    storage.symlink_to(outside)
+    with pytest.raises(OutsideRootError, match="links outside the data root"):
+        open_input(bag, confine_to=root)

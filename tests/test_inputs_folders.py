@@ -11,36 +11,34 @@ import numpy as np
 import pytest
 import yaml
 
-from egomotion.cli import main
 from egomotion.data.inputs import open_input
 from egomotion.data.row_check import check_rows
 from egomotion.poses import read_kitti_poses, read_tum_poses
-from inputs_support import (STAMP0_NS, distort, make_clip, raw_models, write_euroc, write_opencv_calibration,
-                            write_stereo_folder)
+from inputs_support import (CLIP_FRAMES, STAMP0_NS, clip_and_run, distort, raw_models, run, write_euroc,
+                            write_opencv_calibration, write_stereo_folder)
 
-FRAMES = 8
-
-
-@pytest.fixture(scope="module")
-def clip(sample_root, tmp_path_factory):
-    return make_clip(sample_root, tmp_path_factory.mktemp("clip") / "kitti", FRAMES)
+FRAMES = CLIP_FRAMES
 
 
 @pytest.fixture(scope="module")
-def kitti_run(clip, tmp_path_factory):
-    out = tmp_path_factory.mktemp("kitti_run")
-    assert main(["run", "--data", str(clip.root), "--size", "448x128", "--out", str(out), "--quiet"]) == 0
-    return out
+def clip_run(sample_root, tmp_path_factory):
+    return clip_and_run(sample_root, tmp_path_factory)
 
 
-def _run(data, out, *flags) -> int:
-    return main(["run", "--data", str(data), "--size", "448x128", "--out", str(out), "--quiet", *flags])
+@pytest.fixture(scope="module")
+def clip(clip_run):
+    return clip_run[0]
+
+
+@pytest.fixture(scope="module")
+def kitti_run(clip_run):
+    return clip_run[1]
 
 
 def test_a_euroc_copy_gives_the_same_poses_and_metrics(clip, kitti_run, tmp_path):
     euroc = write_euroc(clip, tmp_path / "euroc")
     out = tmp_path / "out"
-    assert _run(euroc, out) == 0
+    assert run(euroc, out) == 0
     np.testing.assert_allclose(read_kitti_poses(out / "poses.txt"), read_kitti_poses(kitti_run / "poses.txt"),
                                atol=1e-6)
     # the ground truth, interpolated from the body's poses at twice the frame rate, gives the metrics of KITTI's
@@ -92,14 +90,15 @@ def test_a_stereo_folder_with_each_calibration_gives_the_same_poses(clip, kitti_
         flags = ["--calib", str(write_opencv_calibration(clip, tmp_path / "stereo.xml", with_rectification=False))]
     elif calibration == "camera-info-pair":
         K = clip.P(False)[:, :3]
-        flags = ["--calib", str(_camera_info_yaml(tmp_path / "left.yaml", K, np.zeros(5), np.eye(3), clip.P(False), size)),
-                 "--calib", str(_camera_info_yaml(tmp_path / "right.yaml", K, np.zeros(5), np.eye(3), clip.P(True), size))]
+        left = _camera_info_yaml(tmp_path / "left.yaml", K, np.zeros(5), np.eye(3), clip.P(False), size)
+        right = _camera_info_yaml(tmp_path / "right.yaml", K, np.zeros(5), np.eye(3), clip.P(True), size)
+        flags = ["--calib", str(left), "--calib", str(right)]
     elif calibration == "kalibr":
         flags = ["--calib", str(_kalibr_yaml(tmp_path / "camchain.yaml", clip))]
     else:
         shutil.copy(clip.root / "sequences" / "00" / "calib.txt", folder / "calib.txt")
     out = tmp_path / "out"
-    assert _run(folder, out, *flags) == 0
+    assert run(folder, out, *flags) == 0
     np.testing.assert_allclose(read_kitti_poses(out / "poses.txt"), read_kitti_poses(kitti_run / "poses.txt"),
                                atol=1e-6)
 
@@ -108,7 +107,8 @@ def _raw_folder(clip, path, raw):
     for side, images in (("left", clip.lefts), ("right", clip.rights)):
         (path / side).mkdir(parents=True)
         for k, pixels in enumerate(images[:3]):
-            cv2.imwrite(str(path / side / f"{k:04d}.png"), distort(pixels, raw[side == "right"], clip.P(side == "right")))
+            right = side == "right"
+            cv2.imwrite(str(path / side / f"{k:04d}.png"), distort(pixels, raw[right], clip.P(right)))
     return path
 
 

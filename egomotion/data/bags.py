@@ -48,7 +48,13 @@ def _reader(path: Path):
     return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
-def _open(path: Path):
+def _open(path: Path, confine_to: Path | None = None):
+    """The bag open for reading, every file of it (a ROS 2 bag's storage files too) checked to lie inside
+    ``confine_to`` (links followed) first."""
+    confined(path, confine_to)
+    if confine_to is not None and path.is_dir():
+        for part in path.iterdir():
+            confined(part, confine_to)
     reader = _reader(path)
     try:
         reader.open()
@@ -147,6 +153,7 @@ class BagStore:
     left: list[tuple[str, int, int]]
     right: list[tuple[str, int, int]]
     max_pixels: int | None = None
+    confine_to: Path | None = None  # checked again whenever a process opens the bag
     _state: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __getstate__(self) -> dict:
@@ -161,7 +168,7 @@ class BagStore:
             state.update(pid=os.getpid(), lock=threading.Lock(), reader=None)
         with state["lock"]:
             if state["reader"] is None:
-                state["reader"] = _open(self.path)
+                state["reader"] = _open(self.path, self.confine_to)
             reader = state["reader"]
             connections = [c for c in reader.connections if c.topic == topic]
             for connection, _, data in reader.messages(connections, start=time_ns, stop=time_ns + 1):
@@ -197,8 +204,7 @@ def open_bag(path: str | Path, left_topic: str | None = None, right_topic: str |
     what was found: the image topics when no pair (or several) is found, a missing CameraInfo, unpaired frames."""
     path = Path(path)
     inside = None if confine_to is None else Path(confine_to).resolve()
-    confined(path, inside)
-    reader = _open(path)
+    reader = _open(path, inside)
     try:
         by_topic = {c.topic: c for c in reader.connections}
         images = sorted(t for t, c in by_topic.items() if c.msgtype in IMAGE_TYPES)
@@ -237,7 +243,7 @@ def open_bag(path: str | Path, left_topic: str | None = None, right_topic: str |
     pairing = checked_pairing([s for s, _ in left], [s for s, _ in right], left_topic, right_topic)
     left_items = [(left_topic, left[i][1], left[i][0]) for i, _ in pairing.pairs]
     right_items = [(right_topic, right[j][1], right[j][0]) for _, j in pairing.pairs]
-    store = BagStore(path, left_items, right_items, max_pixels)
+    store = BagStore(path, left_items, right_items, max_pixels, inside)
     size = (infos["left"].size or (None, None))
     if None in size:
         first = store.read(0, False)

@@ -108,7 +108,8 @@ def open_stereo_folder(path: str | Path, calib: list[str | Path] | None = None, 
     if stamps is None and confined(times, inside).is_file():
         values = [float(v) for v in times.read_text().split()]
         if len(values) != len(pairs):
-            raise InputError(f"{times.name} has {len(values)} timestamps for {len(pairs)} frames (one a frame expected)")
+            raise InputError(f"{times.name} has {len(values)} timestamps for {len(pairs)} frames "
+                             f"(one a frame expected)")
         stamps = values
     first = read_image(lefts[pairs[0][0]], max_pixels)
     calibration = read_calibration([confined(p, inside) for p in _calibration_files(path, calib)])
