@@ -113,3 +113,32 @@ def test_a_few_unpaired_frames_are_left_out_and_reported(sample_root, tmp_path, 
     assert run(bag, tmp_path / "out", "--max-frames", "3") == 0
     assert "warning: /stereo/left/image_raw at 10 Hz (24 frames), /stereo/right/image_raw at 10 Hz (23 frames): " \
            "1 frames unpaired" in capsys.readouterr().err
+
+
+def test_image_encodings_decode_to_what_a_png_reader_gives():
+    from rosbags.typesys import Stores, get_typestore
+
+    from egomotion.data.bags import decode_image
+    from egomotion.images import ImageError
+
+    types = get_typestore(Stores.ROS2_HUMBLE).types
+    Image, Header = types["sensor_msgs/msg/Image"], types["std_msgs/msg/Header"]
+    Time = types["builtin_interfaces/msg/Time"]
+    header = Header(stamp=Time(sec=1, nanosec=0), frame_id="cam")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
+
+    def message(encoding, pixels, step_pad=0, bigendian=0):
+        rows = pixels.reshape(pixels.shape[0], -1).view(np.uint8)
+        rows = np.pad(rows, ((0, 0), (0, step_pad)))
+        return Image(header=header, height=pixels.shape[0], width=pixels.shape[1], encoding=encoding,
+                     is_bigendian=bigendian, step=rows.shape[1], data=rows.reshape(-1))
+
+    np.testing.assert_array_equal(decode_image(message("rgb8", rgb, step_pad=6), "t"), rgb)
+    np.testing.assert_array_equal(decode_image(message("bgr8", rgb[:, :, ::-1].copy()), "t"), rgb)
+    grey16 = rng.integers(0, 65536, (20, 30), dtype=np.uint16)
+    expected = (grey16 / 257.0).round().astype(np.uint8)
+    np.testing.assert_array_equal(decode_image(message("mono16", grey16), "t"), expected)
+    np.testing.assert_array_equal(decode_image(message("mono16", grey16.byteswap(), bigendian=1), "t"), expected)
+    with pytest.raises(ImageError, match="encoding 'bayer_rggb8' is not supported"):
+        decode_image(message("bayer_rggb8", rgb[:, :, 0].copy()), "t")

@@ -73,9 +73,9 @@ def adapt(data: str | Path, sequence: str | None, out: str | Path, minutes: floa
     module docstring. ``data`` is any input of :func:`egomotion.data.inputs.open_input` that needs no flags (a
     KITTI root, ``sequence`` None where it holds one; a bag with one image pair; a EuRoC folder; a stereo folder
     with its calibration file in it). ``should_stop(seconds_trained)``, asked after every step, ends the training
-    early when True (the model so far is still written). ``confine_to``, ``max_pixels``: every file of the sequence is checked
-    to lie inside that folder, and every frame's declared size, as it is opened (the service's adaptation jobs:
-    ``OutsideRootError`` / ``FrameTooLargeError`` naming the file). Raises ``DatasetError`` for a missing
+    early when True (the model so far is still written). ``confine_to``, ``max_pixels``: every file of the
+    sequence is checked to lie inside that folder, and every frame's declared size, as it is opened (the service's
+    adaptation jobs: ``OutsideRootError`` / ``FrameTooLargeError`` naming the file). Raises ``DatasetError`` for a missing
     sequence, ``CheckpointError`` for a bad ``init``."""
     from ..models.default_model import default_checkpoint
     from .trainer import Trainer
