@@ -78,3 +78,24 @@ def test_rows_that_do_not_line_up_are_warned_about_with_the_offset(sample_root, 
 def _rotation_x(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_a_right_projection_with_its_own_intrinsics_is_remapped_onto_the_lefts(sample_root, tmp_path):
+    """A CameraInfo pair whose P's differ (no CALIB_ZERO_DISPARITY): the right image goes onto the left's camera."""
+    from egomotion.data.calibration import CameraModel, StereoCalibration
+    from egomotion.data.rectify import rectification
+
+    clip = make_clip(sample_root, tmp_path / "kitti", 3)
+    raw = raw_models(clip)
+    P1, P2 = clip.P(False), clip.P(True)
+    P2_own = P2.copy()
+    P2_own[0, 2] += 6.0  # the right rectified camera's own principal point
+    P2_own[0, 0] *= 1.01
+    P2_own[0, 3] *= 1.01  # the same baseline
+    calib = StereoCalibration(CameraModel(raw[0].K, raw[0].D, "radtan", None, raw[0].R, P1),
+                              CameraModel(raw[1].K, raw[1].D, "radtan", None, raw[1].R, P2_own))
+    rect = rectification(calib, clip.camera.size)
+    assert rect.camera == clip.camera and "onto the left's rectified intrinsics" in rect.how
+    # the raw image is the same whichever rectified intrinsics the calibration picked: made here with the clip's
+    right = rect.apply(distort(clip.rights[1], raw[1], P2), right=True).astype(float)
+    assert np.abs(right - clip.rights[1])[8:-8, 12:-12].mean() < 6

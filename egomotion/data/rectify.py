@@ -3,13 +3,14 @@ tables of a :class:`~egomotion.data.calibration.StereoCalibration`.
 
 Where each camera's ``R`` and ``P`` are given (camera_info, OpenCV's ``R1 R2 P1 P2``) the tables are exactly what
 ROS's image_proc builds: ``initUndistortRectifyMap(K, D, R, P, CV_16SC2)`` (``cv2.fisheye``'s for the equidistant
-model) and a bilinear ``remap``. Where only ``R``, ``T`` are given, ``stereoRectify`` (``CALIB_ZERO_DISPARITY``,
+model) and a bilinear ``remap``; only where the two projections differ in their intrinsics (no one rectified
+camera) is the right image remapped onto the left's. Where only ``R``, ``T`` are given, ``stereoRectify`` (``CALIB_ZERO_DISPARITY``,
 ``alpha=0``: valid pixels only, as ROS's camera_calibration) makes them first. A pair that is rectified already (no
 distortion, no rotation, the same intrinsics, a purely horizontal baseline) is not remapped at all.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -55,11 +56,24 @@ def _check_size(calib: StereoCalibration, size: tuple[int, int]) -> None:
                 f"frames are {size[0]}x{size[1]} (calibrate at the recorded size, or record at the calibrated one)")
 
 
+def _same_intrinsics(P1: np.ndarray, P2: np.ndarray) -> bool:
+    return (abs(P1[0, 2] - P2[0, 2]) <= 0.5 and abs(P1[1, 2] - P2[1, 2]) <= 0.5
+            and abs(P1[0, 0] - P2[0, 0]) <= 1e-6 * P1[0, 0] and abs(P1[1, 1] - P2[1, 1]) <= 1e-6 * P1[1, 1])
+
+
+def _with_intrinsics(P2: np.ndarray, P1: np.ndarray) -> np.ndarray:
+    """``P2``'s camera (the same baseline) with ``P1``'s rectified intrinsics."""
+    P = P1.copy()
+    P[0, 3] = P2[0, 3] * P1[0, 0] / P2[0, 0]
+    P[1, 3] = P2[1, 3] * P1[1, 1] / P2[1, 1]
+    return P
+
+
 def camera_from_projections(P1: np.ndarray, P2: np.ndarray, size: tuple[int, int], source: str) -> Camera:
     """The rectified camera of two rectified projections (``P2[0, 3] = -fx * baseline``)."""
     fx = P1[0, 0]
     baseline = -(P2[0, 3] - P1[0, 3]) / fx
-    if abs(P1[0, 2] - P2[0, 2]) > 0.5 or abs(P1[1, 2] - P2[1, 2]) > 0.5 or abs(P1[0, 0] - P2[0, 0]) > 1e-6 * fx:
+    if not _same_intrinsics(P1, P2):
         raise CalibrationFileError(
             f"{source}: the rectified projections differ (left fx, cx, cy {P1[0, 0]:.3f}, {P1[0, 2]:.3f}, "
             f"{P1[1, 2]:.3f}; right {P2[0, 0]:.3f}, {P2[0, 2]:.3f}, {P2[1, 2]:.3f}): expected one rectified camera "
@@ -107,10 +121,16 @@ def rectification(calib: StereoCalibration, size: tuple[int, int]) -> Rectificat
     _check_size(calib, size)
     left, right = calib.left, calib.right
     if left.P is not None and right.P is not None:
+        how = "remapped with the given K, D, R, P"
+        if not (_plain(left) and _plain(right)) and not _same_intrinsics(left.P, right.P):
+            # raw images are remapped anyway: the right one onto the left's rectified intrinsics, so that both share
+            # one camera (a projection pair without CALIB_ZERO_DISPARITY, or with its own focal length)
+            right = replace(right, P=_with_intrinsics(right.P, left.P))
+            how += " (the right camera onto the left's rectified intrinsics)"
         camera = camera_from_projections(left.P, right.P, size, calib.source)
         if _plain(left) and _plain(right):
             return Rectification(camera)
-        return Rectification(camera, (_maps(left, size), _maps(right, size)), "remapped with the given K, D, R, P",
+        return Rectification(camera, (_maps(left, size), _maps(right, size)), how,
                              left.R if left.R is not None else np.eye(3))
     if calib.R is None or calib.T is None:
         missing = " and ".join(name for name, value in (("R", calib.R), ("T", calib.T)) if value is None)
