@@ -142,3 +142,14 @@ def test_image_encodings_decode_to_what_a_png_reader_gives():
     np.testing.assert_array_equal(decode_image(message("mono16", grey16.byteswap(), bigendian=1), "t"), expected)
     with pytest.raises(ImageError, match="encoding 'bayer_rggb8' is not supported"):
         decode_image(message("bayer_rggb8", rgb[:, :, 0].copy()), "t")
+
+
+def test_frames_above_max_pixels_are_refused_from_the_header(clip, tmp_path):
+    from egomotion.images import FrameTooLargeError
+
+    for compressed in (False, True):
+        bag = write_bag(clip, tmp_path / f"bag{compressed}", "mcap", compressed=compressed)
+        sequence = open_bag(bag, max_pixels=448 * 128)
+        assert sequence.frame(0).left.shape == (128, 448)
+        with pytest.raises(FrameTooLargeError, match="448x128 .* more than the 1000 allowed"):
+            open_bag(bag, max_pixels=1000).frame(0)
