@@ -18,8 +18,9 @@ import numpy as np
 from .data.kitti import KittiSequence
 from .estimator import Estimator
 from .motion import Motion
+from .data.sequence import frame_times
 from .odometry import ProgressCallback, estimate_sequence
-from .poses import accumulate, write_kitti_poses
+from .poses import accumulate, write_kitti_poses, write_tum_poses
 
 MOTION_CSV_FIELDS = ["frame", "status", "inlier_ratio", "tx", "ty", "tz", "wx", "wy", "wz", "reason"]
 
@@ -74,7 +75,7 @@ def write_results(
     plots: bool = True,
     extra_metrics: dict | None = None,
 ) -> SequenceResult:
-    """Write ``poses.txt``, ``motion.csv``, ``metrics.json`` (with ground truth), ``trajectory.png``
+    """Write ``poses.txt``, ``poses.tum``, ``motion.csv``, ``metrics.json`` (with ground truth), ``trajectory.png``
     and ``overlays`` inlier-mask overlays for the motions of ``sequence`` into ``out_dir``.
 
     ``config``, ``frontend`` and ``model_id`` (the front end's weights or parameters) describe the estimator
@@ -91,8 +92,10 @@ def write_results(
     files: dict[str, str] = {}
     poses = accumulate([m.pose for m in motions])
     write_kitti_poses(out / "poses.txt", poses)
+    write_tum_poses(out / "poses.tum", frame_times(sequence), poses)
     write_motion_csv(out / "motion.csv", motions, sequence.frame_indices[0])
     files["poses.txt"], files["motion.csv"] = str(out / "poses.txt"), str(out / "motion.csv")
+    files["poses.tum"] = str(out / "poses.tum")
 
     gt = rebased_ground_truth(sequence)
     metrics = None
