@@ -15,7 +15,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from .data.kitti import KittiSequence
+from .data.sequence import StereoSequence
 from .estimator import Estimator
 from .motion import Motion
 from .data.sequence import frame_times
@@ -53,7 +53,7 @@ def write_motion_csv(path: Path, motions: Sequence[Motion], first_index: int = 0
             )
 
 
-def rebased_ground_truth(sequence: KittiSequence) -> np.ndarray | None:
+def rebased_ground_truth(sequence: StereoSequence) -> np.ndarray | None:
     """The ground-truth poses ``(N, 4, 4)`` rebased so that the first frame is the identity, like the estimate
     (what the metrics and the trajectory plot compare against); None without ground truth."""
     if sequence.gt_poses is None:
@@ -62,7 +62,7 @@ def rebased_ground_truth(sequence: KittiSequence) -> np.ndarray | None:
 
 
 def write_results(
-    sequence: KittiSequence,
+    sequence: StereoSequence,
     motions: Sequence[Motion],
     out_dir: str | Path,
     *,
@@ -139,7 +139,7 @@ def overlay_positions(count: int, overlays: int) -> list[int]:
 
 
 def run_sequence(
-    sequence: KittiSequence,
+    sequence: StereoSequence,
     estimator: Estimator,
     out_dir: str | Path,
     lengths: Sequence[float] | str = "auto",

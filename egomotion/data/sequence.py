@@ -2,7 +2,7 @@
 
 A KITTI odometry folder (:class:`egomotion.data.kitti.KittiSequence`), a ROS bag, a EuRoC folder and a calibrated
 stereo folder (:class:`egomotion.data.frames.FrameSequence`) all end as an object with this interface, rectified
-(the reader undistorts and rectifies raw images itself), so that ``egomotion.pipeline``, ``egomotion.parallel`` and
+(the reader undistorts and rectifies raw images itself), so that ``egomotion.pipeline``, ``egomotion.odometry`` and
 the streaming client never ask where the frames came from.
 """
 from __future__ import annotations

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from ..data.kitti import KittiSequence
+from ..data.sequence import StereoSequence
 from ..estimator import Estimator
 from ..motion import Motion
 from .processes import estimate_in_processes, usable_processes
@@ -11,7 +11,7 @@ from .single import ProgressCallback, estimate_in_one_process
 
 
 def estimate_sequence(
-    sequence: KittiSequence,
+    sequence: StereoSequence,
     estimator: Estimator,
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,

@@ -30,7 +30,7 @@ from typing import Callable
 
 from ..chunks import Chunk, plan_chunks, plan_split
 from ..concurrency import available_cores
-from ..data.kitti import KittiSequence
+from ..data.sequence import StereoSequence
 from ..estimator import Estimator
 from ..images import ImageError
 from ..motion import Motion
@@ -59,7 +59,7 @@ def usable_processes(estimator: Estimator, requested: int, pairs: int) -> int:
     return max(1, min(requested, pairs // 2))
 
 
-def estimate_in_processes(sequence: KittiSequence, estimator: Estimator, processes: int,
+def estimate_in_processes(sequence: StereoSequence, estimator: Estimator, processes: int,
                           progress: ProgressCallback | None = None,
                           should_cancel: Callable[[], bool] | None = None,
                           keep_maps: Callable[[int], bool] | None = None,
@@ -131,7 +131,7 @@ def estimate_in_processes(sequence: KittiSequence, estimator: Estimator, process
     return [motion for chunk_motions in results for motion in chunk_motions]
 
 
-def _estimate_chunk(connection: Connection, sequence: KittiSequence, estimator: Estimator, chunk: Chunk,
+def _estimate_chunk(connection: Connection, sequence: StereoSequence, estimator: Estimator, chunk: Chunk,
                     processes: int, send_maps: Callable[[int], bool] | None = None) -> None:
     """In the child: the chunk's pairs, each motion sent as it is done, then ``("done", unreadable frames)``."""
     try:
@@ -170,7 +170,7 @@ def _estimate_chunk(connection: Connection, sequence: KittiSequence, estimator: 
         connection.close()
 
 
-def _readable(sequence: KittiSequence, position: int, right: bool) -> bool:
+def _readable(sequence: StereoSequence, position: int, right: bool) -> bool:
     try:
         sequence.frame(position, right)
         return True

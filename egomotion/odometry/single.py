@@ -4,7 +4,8 @@ from __future__ import annotations
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable
 
-from ..data.kitti import KittiSequence, StereoFrame
+from ..data.base import StereoFrame
+from ..data.sequence import StereoSequence
 from ..estimator import Estimator, Measurement, PreparedFrame
 from ..images import ImageError
 from ..motion import Motion
@@ -18,7 +19,7 @@ class Cancelled(Exception):
 
 
 def estimate_in_one_process(
-    sequence: KittiSequence,
+    sequence: StereoSequence,
     estimator: Estimator,
     progress: ProgressCallback | None = None,
     should_cancel: Callable[[], bool] | None = None,

@@ -1,13 +1,13 @@
 """Where a part of a sequence must begin for its motions to be one process's: the warm start of a split run."""
 from __future__ import annotations
 
-from ..data.kitti import KittiSequence
+from ..data.sequence import StereoSequence
 from ..estimator import Estimator
 from ..images import ImageError
 from .chain import prior_chain_starts
 
 
-def warm_start_position(sequence: KittiSequence, estimator: Estimator, position: int) -> int:
+def warm_start_position(sequence: StereoSequence, estimator: Estimator, position: int) -> int:
     """Where a run of ``sequence``'s pairs must begin for those from ``position`` (a restart of the chain of motion
     priors: a chunk's start) to be one process's motions. ``position`` itself, unless its pair finds no guide of its
     own (:meth:`Estimator.guides_itself`) and so, in one process, is guided by the previous motion (the guide's
