@@ -15,6 +15,7 @@ from egomotion.settings.service import ServiceSettings
 
 from .frames import FrameStore, FrameWriter
 from .models import JobOptions
+from .motion_log import MotionLog
 
 ProgressFn = Callable[[int, int, object], None]
 
@@ -36,6 +37,11 @@ class JobPaths:
     @property
     def frames(self) -> FrameStore:
         return FrameStore(self.root / "frames")
+
+    @property
+    def motion_log(self) -> MotionLog:
+        """The motions so far, appended while the job runs (in ``frames/``, so a restarted attempt starts clean)."""
+        return MotionLog(self.root / "frames" / "motions.jsonl")
 
     @property
     def metrics_file(self) -> Path:
@@ -163,10 +169,12 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
         shutil.rmtree(folder, ignore_errors=True)
     sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
     frames = paths.frames
+    motions = paths.motion_log
 
     with FrameWriter(frames) as writer:  # frames are saved beside the estimation, not in its way
 
         def save_frame(done: int, total: int, motion) -> None:
+            motions.append(sequence.frame_indices[0] + done, motion)  # numbered as motion.csv numbers its rows
             if settings.save_frames:
                 writer.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
 

@@ -23,7 +23,7 @@ from ..runner import job_paths
 from ..sessions import Session
 from .auth import page_session
 from .render import SECURITY_HEADERS, render
-from .views import metric_rows, read_metrics, server_sequences
+from .views import job_so_far, metric_rows, read_metrics, server_sequences, shown_frames
 
 router = APIRouter(include_in_schema=False)
 PAGE_SIZE = 20
@@ -84,8 +84,10 @@ async def jobs_events(request: Request, session: Session = Depends(page_session)
 def new_job_page(request: Request, session: Session = Depends(page_session)) -> Response:
     ctx = context(request)
     defaults = JobOptions()
+    sequences = server_sequences(ctx.settings.data_root)
     return _page(request, session, "new_job.html", "new", {
-        "sequences": server_sequences(ctx.settings.data_root), "has_data_root": ctx.settings.data_root is not None,
+        "sequences": sequences, "usable": [s for s in sequences if not s["unusable"]],
+        "has_data_root": ctx.settings.data_root is not None,
         "defaults": defaults, "max_upload_mib": ctx.settings.max_upload_bytes // (1024 * 1024),
     })
 
@@ -103,18 +105,19 @@ def job_page(request: Request, job_id: str, session: Session = Depends(page_sess
     gradient = ", ".join(f"rgb({r}, {g}, {b})" for r, g, b in [*colours[::32].tolist(), colours[-1].tolist()])
     return _page(request, session, "job.html", "jobs", {
         "job": job, "metrics": metric_rows(metrics),
-        "has_metrics": metrics is not None, "frames": job_paths(ctx.settings, record.id).frames.frames(),
+        "has_metrics": metrics is not None, "frames": shown_frames(ctx.settings, record),
         "depth_gradient": gradient, "depth_max_m": DEPTH_VIEW_MAX_M,
     })
 
 
 @router.get("/ui/jobs/{job_id}/frames")
-def job_frames(request: Request, job_id: str, session: Session = Depends(page_session)) -> JSONResponse:
-    """The frames whose mask and depth are saved so far (a running job's grow as it goes)."""
+def job_frames(request: Request, job_id: str, session: Session = Depends(page_session),
+               since: int = Query(default=0, ge=0, le=10**9)) -> JSONResponse:
+    """The job's progress, the frames whose mask and depth are saved and its motions and positions so far (a
+    running job's grow as it goes), in one snapshot: see :func:`job_so_far`."""
     ctx = context(request)
     record = visible_job(ctx, job_id, session.principal)
-    return JSONResponse({"frames": job_paths(ctx.settings, record.id).frames.frames()},
-                        headers={"Cache-Control": "no-store"})
+    return JSONResponse(job_so_far(ctx.settings, record, since), headers={"Cache-Control": "no-store"})
 
 
 @router.get("/ui/jobs/{job_id}/depth/{frame}.png")

@@ -1,5 +1,5 @@
 """What the pages show, computed from the same records and result files as ``/v1``: metric rows, the server's
-sequences, a job's metrics."""
+sequences (and why one cannot run), a job's metrics, and a job's frames and motions so far."""
 from __future__ import annotations
 
 import json
@@ -7,6 +7,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from egomotion.data.kitti import CAMERA_PAIRS
+
+from ..models import TERMINAL_STATES
+from ..motion_log import positions
 from ..runner import job_paths
 from ..store import JobRecord
 
@@ -64,9 +68,49 @@ def read_metrics(settings, job: JobRecord) -> dict | None:
         return None
 
 
-def server_sequences(data_root: Path | None) -> list[dict[str, str]]:
+def _shown_limit(job: JobRecord) -> int | None:
+    return None if job.state in TERMINAL_STATES else job.frames_done
+
+
+def shown_frames(settings, job: JobRecord) -> list[int]:
+    """The frames the viewer offers: those saved, while the job is unfinished no more than its ``frames_done``."""
+    frames = job_paths(settings, job.id).frames.frames()
+    limit = _shown_limit(job)
+    return frames if limit is None else frames[:limit]
+
+
+def job_so_far(settings, job: JobRecord, since: int = 0) -> dict[str, Any]:
+    """A job's progress, saved frames and logged motions in one snapshot, so that the page shows them together.
+
+    While the job is unfinished, frames and motions are cut to its ``frames_done`` (the files may run a little
+    ahead of the progress the store holds). ``motion`` holds the rows from position ``since`` on (as
+    ``/v1/jobs/{id}/motion`` gives them, plus ``pose``) and ``positions`` the top-view ``[x, z]`` of frames
+    ``since`` on (frame 0 at the origin), so that a page asks only for what it has not seen."""
+    rows = job_paths(settings, job.id).motion_log.read(_shown_limit(job))
+    since = max(0, min(since, len(rows)))
+    return {"state": job.state, "frames_done": job.frames_done, "frames_total": job.frames_total,
+            "frames": shown_frames(settings, job), "since": since, "motion": rows[since:],
+            "positions": positions(rows)[since:]}
+
+
+def why_not_runnable(sequence_dir: Path, root: Path) -> str | None:
+    """Why a job on this sequence folder cannot run, or None: it must lie inside the (resolved) data ``root``, as
+    a path job's files must, and have both cameras of a pair (the reader's rule: ``image_0``/``image_1`` if
+    ``image_0`` exists, else ``image_2``/``image_3``)."""
+    if not sequence_dir.resolve().is_relative_to(root):
+        return "outside the data root: a link to elsewhere, which path jobs may not follow"
+    left, right = CAMERA_PAIRS["gray" if (sequence_dir / "image_0").is_dir() else "color"][:2]
+    if not (sequence_dir / left).is_dir():
+        return "no camera images (image_0/image_1 or image_2/image_3)"
+    if not (sequence_dir / right).is_dir():
+        return f"monocular: {left} without {right}, a job needs both cameras of a stereo pair"
+    return None
+
+
+def server_sequences(data_root: Path | None) -> list[dict[str, str | None]]:
     """KITTI-layout sequences a path job may name: ``ROOT[/A[/B]]/sequences/SS`` with a ``calib.txt``
-    (``path`` relative to the data root, as ``JobCreate.path`` takes it)."""
+    (``path`` relative to the data root, as ``JobCreate.path`` takes it; ``unusable`` says why a job on it cannot
+    run, None when it can)."""
     if data_root is None or not data_root.is_dir():
         return []
     root = data_root.resolve()
@@ -74,12 +118,13 @@ def server_sequences(data_root: Path | None) -> list[dict[str, str]]:
     for child in sorted(p for p in root.iterdir() if p.is_dir() and p.name != "sequences"):
         bases.append(child)
         bases.extend(sorted(p for p in child.iterdir() if p.is_dir() and p.name != "sequences"))
-    found: list[dict[str, str]] = []
+    found: list[dict[str, str | None]] = []
     for base in bases:
         folder = base / "sequences"
         if not folder.is_dir():
             continue
         for seq in sorted(folder.iterdir()):
             if (seq / "calib.txt").is_file() and len(found) < MAX_LISTED_SEQUENCES:
-                found.append({"path": base.relative_to(root).as_posix(), "sequence": seq.name})
+                found.append({"path": base.relative_to(root).as_posix(), "sequence": seq.name,
+                              "unusable": why_not_runnable(seq, root)})
     return found

@@ -20,6 +20,21 @@
     form.querySelectorAll("[data-error-for]").forEach((el) => { el.hidden = true; el.textContent = ""; });
     form.querySelectorAll("[aria-invalid]").forEach((el) => el.removeAttribute("aria-invalid"));
   }
+  /** A readable message for one of the API's errors: the field's name and what it expects (the input's
+   *  data-expect) for a validation error of the model (those carry a pydantic type and say it as a pattern),
+   *  else the API's own message, which says it already. */
+  function readable(error) {
+    const field = error.field || "";
+    const name = field.split(".").pop();
+    const input = name ? form.querySelector(`[name="${CSS.escape(name)}"][data-expect]`) : null;
+    if (input && error.type) {
+      const given = input.value.trim();
+      return `${name}: ${input.dataset.expect}` + (given ? ` (not "${given}")` : "");
+    }
+    const message = error.message || "invalid value";
+    return name && !message.startsWith(name) ? `${name}: ${message}` : message;
+  }
+
   function showError(field, message) {
     // a field the form has a place for, else the box at the top ("options" as a whole goes there too)
     if (source() === "path" && (field === "sequence" || field === "path")) field = "path";
@@ -70,8 +85,10 @@
       }
       const p = await problem(response);
       const errors = p.errors && p.errors.length ? p.errors : [{ field: p.field, message: p.detail || p.title }];
-      errors.forEach((e) => showError(e.field, e.message));
-      status.textContent = `Refused: ${p.title || response.status}`;
+      errors.forEach((e) => showError(e.field, readable(e)));
+      const fields = new Set(errors.map((e) => e.field).filter(Boolean)).size;
+      status.textContent = fields ? `Not submitted: correct the ${fields === 1 ? "field" : `${fields} fields`} marked above.`
+        : "Not submitted: see the message at the top.";
     } catch (e) {
       showError("*", `the server could not be reached: ${e}`);
       status.textContent = "";
