@@ -72,5 +72,9 @@ def positions(rows: list[dict[str, Any]]) -> list[list[float]]:
         if None not in row["pose"]:  # a non-finite pose moves nothing, as a pair without an estimate
             pose[:3] = np.asarray(row["pose"], dtype=np.float64).reshape(3, 4)
         relative.append(pose)
-    absolute = accumulate(relative)
+    return top_view(accumulate(relative))
+
+
+def top_view(absolute: np.ndarray) -> list[list[float]]:
+    """``[x, z]`` (metres, to 0.1 mm) of each absolute pose ``(N, 4, 4)``: the camera seen from above."""
     return [[round(float(p[0, 3]), 4), round(float(p[2, 3]), 4)] for p in absolute]

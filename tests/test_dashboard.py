@@ -134,6 +134,69 @@ def test_job_page_hooks_match_the_result_files(server, finished_job) -> None:
         assert browser.get("/ui/jobs", params={"state": "bogus"}).status_code == 422
 
 
+def _top_view(kitti_text: str) -> list[list[float]]:
+    return [[round(float(p[3]), 4), round(float(p[11]), 4)] for p in (line.split() for line in kitti_text.splitlines())]
+
+
+def test_job_snapshot_is_the_result_files(server, finished_job) -> None:
+    """The motions a job logged as it ran (what its page draws while it runs) are the rows of its motion.csv, and
+    their chained poses its poses.txt; the ground truth's top view is that of /v1/jobs/{id}/ground-truth."""
+    job_id = finished_job["id"]
+    with server.client(USER_KEY) as api:
+        rows = api.get(f"/v1/jobs/{job_id}/motion", params={"format": "json"}).json()
+        poses = api.get(f"/v1/jobs/{job_id}/poses").text
+        truth = api.get(f"/v1/jobs/{job_id}/ground-truth").text
+    with sign_in(server.url, USER_KEY) as browser:
+        snapshot = browser.get(f"/ui/jobs/{job_id}/frames", params={"truth": "true"}).json()
+        tail = browser.get(f"/ui/jobs/{job_id}/frames", params={"since": 40, "motions": "true"}).json()
+        bare = browser.get(f"/ui/jobs/{job_id}/frames", params={"motions": "false"}).json()
+    total = finished_job["frames_total"]
+    assert snapshot["frames_done"] == snapshot["frames_total"] == total and len(snapshot["frames"]) == total
+    assert snapshot["since"] == 0 and len(snapshot["motion"]) == total and len(snapshot["positions"]) == total + 1
+    for logged, row in zip(snapshot["motion"], rows):
+        assert len(logged.pop("pose")) == 12
+        assert set(logged) == set(row)
+        timings, csv_timings = logged.pop("timings_ms"), row.pop("timings_ms")
+        assert logged == pytest.approx(row, abs=1e-5)  # motion.csv rounds to 5-7 decimals
+        # motion.csv has a column for every stage of the run: 0 where a pair had no such stage
+        assert {k: csv_timings.get(k, 0.0) for k in timings} == pytest.approx(timings, abs=1e-3)
+        assert all(v == 0.0 for k, v in csv_timings.items() if k not in timings)
+    np.testing.assert_allclose(snapshot["positions"], _top_view(poses), atol=2e-4)
+    assert snapshot["ground_truth"] == _top_view(truth)
+    assert tail["since"] == 40 and len(tail["motion"]) == total - 40 and tail["positions"] == snapshot["positions"][40:]
+    assert "ground_truth" not in tail and "motion" not in bare and bare["frames"] == snapshot["frames"]
+
+
+def test_new_job_form_offers_only_what_can_run(tmp_path) -> None:
+    """A monocular clip and a link out of the data root are listed as unable to run, saying why (and the API
+    indeed refuses them); a stereo sequence is offered and chosen."""
+    import shutil
+
+    from service_harness import SAMPLE_DATA_ROOT
+
+    root = tmp_path / "data"
+    shutil.copytree(SAMPLE_DATA_ROOT / "kitti", root / "stereo")
+    mono = root / "mono" / "sequences" / "07"
+    (mono / "image_0").mkdir(parents=True)
+    shutil.copy(root / "stereo" / "sequences" / "06" / "calib.txt", mono / "calib.txt")
+    for name in ("000000.png", "000001.png", "000002.png"):
+        shutil.copy(root / "stereo" / "sequences" / "06" / "image_0" / name, mono / "image_0" / name)
+    (root / "linked").symlink_to(SAMPLE_DATA_ROOT / "kitti", target_is_directory=True)
+    with ServiceProcess(tmp_path / "state", env={"EGOMOTION_DATA_ROOT": str(root)}) as service:
+        with sign_in(service.url, USER_KEY) as browser:
+            page = browser.get("/ui/jobs/new").text
+        options = dict(re.findall(r'<option value="([^"|]+\|[^"]+)"([^>]*)>', page))
+        assert set(options) == {"linked|06", "mono|07", "stereo|06"}, options
+        assert "disabled" in options["mono|07"] and "monocular: image_0 without image_1" in options["mono|07"]
+        assert "disabled" in options["linked|06"] and "outside the data root" in options["linked|06"]
+        assert "selected" in options["stereo|06"] and "disabled" not in options["stereo|06"]
+        assert "mono / 07 cannot run: monocular" in page
+        with service.client(USER_KEY) as api:
+            for path, sequence in (("mono", "07"), ("linked", "06")):
+                refused = api.post("/v1/jobs", json={"path": path, "sequence": sequence, "options": FAST})
+                assert 400 <= refused.status_code < 500, refused.text
+
+
 def test_events_of_several_jobs_in_one_stream(server, finished_job) -> None:
     with server.client(USER_KEY) as api:
         queued = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06",

@@ -111,8 +111,9 @@ def test_dashboard_end_to_end(server, browser) -> None:
     page.click("[data-submit]")
     size_error = page.locator('[data-error-for="options.size"]')
     size_error.wait_for(state="visible")
-    assert "size" in size_error.inner_text().lower() or "match" in size_error.inner_text().lower()
+    assert size_error.inner_text() == 'size: WIDTHxHEIGHT like 448x128, or native (not "huge")'  # no pattern
     assert page.get_attribute("#size", "aria-invalid") == "true"
+    assert page.locator("[data-status]").inner_text() == "Not submitted: correct the field marked above."
 
     # a slow job runs first (one job at a time), so the sample waits in the queue: its whole progress is seen
     with server.client(USER_KEY) as api:
@@ -203,6 +204,18 @@ def test_dashboard_end_to_end(server, browser) -> None:
         return coloured;
     }""")
     assert drawn > 200  # lines, not an empty canvas
+    # the axes show the path's shape: 06 drives straight on, so x is stretched, and nothing is cut off
+    with server.client(USER_KEY) as api:
+        path = [(float(p[3]), float(p[11])) for text in (api.get(f"/v1/jobs/{job_id}/poses").text,
+                                                          api.get(f"/v1/jobs/{job_id}/ground-truth").text)
+                for p in (line.split() for line in text.splitlines())]
+    x_lo, x_hi = map(float, trajectory.get_attribute("data-x-range").split(","))
+    xs, zs = [p[0] for p in path], [p[1] for p in path]
+    assert x_lo < min(xs) and max(xs) < x_hi
+    assert (max(xs) - min(xs)) / (x_hi - x_lo) > 0.05, (x_lo, x_hi)  # equal axes left it under 1 %
+    assert max(zs) - min(zs) > 10 * (max(xs) - min(xs))  # the drive is straight: a stretch was needed
+    assert float(trajectory.get_attribute("data-stretch")) > 1
+    assert "stretched" in page.locator("[data-scale-note]").inner_text()
     box = trajectory.locator(".u-over").bounding_box()
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     page.mouse.move(box["x"] + box["width"] / 2 + 1, box["y"] + box["height"] / 2)
@@ -222,24 +235,26 @@ def test_dashboard_end_to_end(server, browser) -> None:
         assert int(page.get_attribute(f'[data-plot="{plot}"]', "data-points")) == total
 
     viewer = page.locator("[data-frame-viewer]")
-    assert viewer.get_attribute("data-frame") == "0"
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '0'")
     _until(page, "() => { const i = document.querySelector('[data-overlay]'); return i.complete && i.naturalWidth > 0; }")
+    assert page.locator("[data-frame-label]").inner_text() == f"frame 0 (1 of {total})"
     first = _image_digest(page, "[data-overlay]")
     first_depth = _image_digest(page, "[data-depth]")
     _shot(page, "dashboard_job.png")
     viewer.focus()
     for _ in range(10):
         page.keyboard.press("ArrowRight")
-    assert viewer.get_attribute("data-frame") == "10"
-    assert "frame 10" in page.locator("[data-frame-label]").inner_text()
-    _until(page, "() => { const i = document.querySelector('[data-overlay]'); "
-                 "return i.src.endsWith('/inliers/10.png') && i.complete && i.naturalWidth > 0; }")
-    _until(page, "() => { const i = document.querySelector('[data-depth]'); "
-                 "return i.src.endsWith('/depth/10.png') && i.complete && i.naturalWidth > 0; }")
+    assert page.input_value("[data-frame-slider]") == "10"  # the slider moves at once
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '10'")
+    assert page.locator("[data-frame-label]").inner_text() == f"frame 10 (11 of {total})"
+    for slot, path in (("overlay", "/inliers/10.png"), ("depth", "/depth/10.png")):  # shown with their label
+        assert page.evaluate(f"() => {{ const i = document.querySelector('[data-{slot}]'); "
+                             f"return i.src.endsWith('{path}') && i.complete && i.naturalWidth > 0; }}"), slot
     assert _image_digest(page, "[data-overlay]") != first and _image_digest(page, "[data-depth]") != first_depth
     assert "inlier ratio" in page.locator("[data-frame-numbers]").inner_text()
+    _until(page, "() => document.querySelector('[data-frame-loading]').hidden")
     page.keyboard.press("ArrowLeft")
-    assert viewer.get_attribute("data-frame") == "9"
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '9'")
     viewer.scroll_into_view_if_needed()
     _shot(page, "dashboard_frame_viewer.png")
     # phone width: the pages fit (no sideways scrolling of the page; a wide table scrolls in its own box)
@@ -289,4 +304,117 @@ def test_dashboard_end_to_end(server, browser) -> None:
     page.goto(f"{server.url}/ui/jobs")
     assert page.url.startswith(f"{server.url}/ui/login")
     assert not errors, f"{errors}\n{server.log_tail()}"
+    context.close()
+
+
+def _signed_in(browser, server):
+    context = browser.new_context(viewport=DESKTOP)
+    context.set_default_timeout(TIMEOUT_MS)
+    page = context.new_page()
+    page.goto(f"{server.url}/ui/login")
+    page.fill('input[name="api_key"]', USER_KEY)
+    page.click('button[type="submit"]')
+    page.wait_for_url(f"{server.url}/ui/jobs")
+    return context, page
+
+
+def test_frame_viewer_loads_one_frame_at_a_time(server, browser) -> None:
+    """A burst of key presses loads the first frame and the last, not every frame between (no request is
+    aborted); the labels change with the images, and a loading sign shows meanwhile."""
+    with server.client(USER_KEY) as api:
+        job = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06", "options": FAST}).json()
+        wait_job(api, job["id"], timeout=240)
+    context, page = _signed_in(browser, server)
+    page.goto(f"{server.url}/ui/jobs/{job['id']}")
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '0' "
+                 "&& document.querySelector('[data-frame-loading]').hidden")
+    requested, failed, in_flight = [], [], {"inliers": 0, "depth": 0, "most": 0}
+    kind = lambda r: (m := re.search(r"/(inliers|depth)/\d+\.png$", r.url)) and m.group(1)  # noqa: E731
+
+    def started(request) -> None:
+        if kind(request):
+            requested.append(request.url)
+            in_flight[kind(request)] += 1
+            in_flight["most"] = max(in_flight["most"], in_flight["inliers"], in_flight["depth"])
+
+    def ended(request) -> None:
+        if kind(request):
+            in_flight[kind(request)] -= 1
+
+    page.on("request", started)
+    page.on("requestfinished", ended)
+    page.on("requestfailed", lambda r: (failed.append(r.url), ended(r)))
+    page.evaluate("""() => {  // at every change of the label: the frame it names and the frame of each image
+        window.__shown = [];
+        const label = document.querySelector('[data-frame-label]');
+        const frameOf = (sel) => { const i = document.querySelector(sel);
+                                   return i.complete && i.naturalWidth > 0 ? i.src.match(/(\\d+)\\.png$/)[1] : null; };
+        new MutationObserver(() => window.__shown.push([label.textContent.match(/^frame (\\d+)/)[1],
+                                                        frameOf('[data-overlay]'), frameOf('[data-depth]')]))
+            .observe(label, {childList: true, characterData: true, subtree: true});
+    }""")
+    page.locator("[data-frame-viewer]").focus()
+    for _ in range(30):
+        page.keyboard.press("ArrowRight")
+    assert page.input_value("[data-frame-slider]") == "30"
+    assert page.locator("[data-frame-loading]").is_visible()  # what the slider asks for is on its way
+    assert page.locator("[data-frame-loading]").inner_text().startswith("loading frame")
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '30' "
+                 "&& document.querySelector('[data-frame-loading]').hidden")
+    shown = page.evaluate("window.__shown")
+    assert shown and shown[-1] == ["30", "30", "30"], shown
+    assert all(label == overlay == depth for label, overlay, depth in shown), shown  # never a label ahead
+    overlays = [u for u in requested if "/inliers/" in u]
+    assert in_flight["most"] == 1, requested  # one frame at a time: a press meanwhile only moves the frame wanted
+    assert len(overlays) < 15 and overlays[-1].endswith("/inliers/30.png"), overlays  # was one per key press
+    assert len(requested) == 2 * len(overlays) and not failed, (requested, failed)  # none started, then aborted
+    context.close()
+
+
+def test_running_job_page_follows_progress(server, browser) -> None:
+    """While a job runs, its page shows the trajectory estimated so far, and the viewer offers the frames done
+    (its count follows the progress line)."""
+    context, page = _signed_in(browser, server)
+    with server.client(USER_KEY) as api:
+        job = api.post("/v1/jobs", json={"path": "kitti", "sequence": "06",
+                                         "options": {"size": "448x128", "max_frames": 31}}).json()
+    page.goto(f"{server.url}/ui/jobs/{job['id']}")
+    page.evaluate("""() => {  // at every change of the progress line: progress, viewer count, trajectory points
+        window.__seen = [];
+        const frames = document.querySelector('[data-field="frames"]');
+        new MutationObserver(() => window.__seen.push([
+            document.getElementById('job').dataset.state, Number(frames.textContent.split(' / ')[0]),
+            Number(document.querySelector('[data-frame-viewer]').dataset.count || 0),
+            Number(document.querySelector('[data-plot="trajectory"]').dataset.points || 0)]))
+            .observe(frames, {childList: true, characterData: true, subtree: true});
+    }""")
+    page.locator('[data-field="state"]').filter(has_text="succeeded").wait_for(timeout=240_000)
+    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.count === '30'")
+    seen = page.evaluate("window.__seen")
+    running = [row for row in seen if row[0] == "running" and 0 < row[1] < 30]
+    assert len(running) >= 3, seen
+    for _state, done, count, points in running:
+        assert done - 2 <= count <= done, seen  # the frames saved so far, up to the progress shown
+        assert points == done + 1, seen  # the path so far: frame 0 and one position per pair
+    with server.client(USER_KEY) as api:
+        final = [line.split() for line in api.get(f"/v1/jobs/{job['id']}/poses").text.splitlines()]
+    assert int(page.get_attribute('[data-plot="trajectory"]', "data-points")) == len(final) == 31
+    context.close()
+
+
+def test_new_job_form_options_fit(server, browser) -> None:
+    """The front-end drop-down's option texts fit its box (desktop and phone width)."""
+    context, page = _signed_in(browser, server)
+    for viewport in (DESKTOP, PHONE):
+        page.set_viewport_size(viewport)
+        page.goto(f"{server.url}/ui/jobs/new")
+        room, widest = page.evaluate("""() => {
+            const select = document.getElementById('frontend');
+            const style = getComputedStyle(select);
+            const ctx = document.createElement('canvas').getContext('2d');
+            ctx.font = `${style.fontWeight} ${style.fontSize} ${style.fontFamily}`;
+            const room = select.clientWidth - parseFloat(style.paddingLeft) - parseFloat(style.paddingRight) - 20;
+            return [room, Math.max(...[...select.options].map((o) => ctx.measureText(o.text).width))];
+        }""")  # 20 px: the drop-down's arrow
+        assert widest <= room, (viewport, widest, room)
     context.close()

@@ -112,12 +112,13 @@ def job_page(request: Request, job_id: str, session: Session = Depends(page_sess
 
 @router.get("/ui/jobs/{job_id}/frames")
 def job_frames(request: Request, job_id: str, session: Session = Depends(page_session),
-               since: int = Query(default=0, ge=0, le=10**9)) -> JSONResponse:
-    """The job's progress, the frames whose mask and depth are saved and its motions and positions so far (a
-    running job's grow as it goes), in one snapshot: see :func:`job_so_far`."""
+               since: int = Query(default=0, ge=0, le=10**9), motions: bool = True,
+               truth: bool = False) -> JSONResponse:
+    """The job's progress, the frames whose mask and depth are saved, its motions and positions so far (a running
+    job's grow as it goes) and its ground truth's, in one snapshot: see :func:`job_so_far`."""
     ctx = context(request)
     record = visible_job(ctx, job_id, session.principal)
-    return JSONResponse(job_so_far(ctx.settings, record, since), headers={"Cache-Control": "no-store"})
+    return JSONResponse(job_so_far(ctx.settings, record, since, motions, truth), headers={"Cache-Control": "no-store"})
 
 
 @router.get("/ui/jobs/{job_id}/depth/{frame}.png")

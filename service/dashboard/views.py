@@ -10,8 +10,8 @@ from typing import Any
 from egomotion.data.kitti import CAMERA_PAIRS
 
 from ..models import TERMINAL_STATES
-from ..motion_log import positions
-from ..runner import job_paths
+from ..motion_log import positions, top_view
+from ..runner import job_paths, open_job_sequence
 from ..store import JobRecord
 
 MAX_LISTED_SEQUENCES = 200
@@ -79,18 +79,37 @@ def shown_frames(settings, job: JobRecord) -> list[int]:
     return frames if limit is None else frames[:limit]
 
 
-def job_so_far(settings, job: JobRecord, since: int = 0) -> dict[str, Any]:
+def ground_truth_positions(settings, job: JobRecord) -> list[list[float]] | None:
+    """Top-view ``[x, z]`` of the job's ground truth, rebased as ``/v1/jobs/{id}/ground-truth`` gives it; None
+    without ground truth or once the input is gone."""
+    from egomotion.pipeline import rebased_ground_truth
+
+    try:
+        gt = rebased_ground_truth(open_job_sequence(settings, job.id, job.data_path, job.sequence,
+                                                    job.options.get("max_frames")))
+    except (ValueError, OSError):
+        return None
+    return None if gt is None else top_view(gt)
+
+
+def job_so_far(settings, job: JobRecord, since: int = 0, motions: bool = True,
+               truth: bool = False) -> dict[str, Any]:
     """A job's progress, saved frames and logged motions in one snapshot, so that the page shows them together.
 
     While the job is unfinished, frames and motions are cut to its ``frames_done`` (the files may run a little
-    ahead of the progress the store holds). ``motion`` holds the rows from position ``since`` on (as
-    ``/v1/jobs/{id}/motion`` gives them, plus ``pose``) and ``positions`` the top-view ``[x, z]`` of frames
-    ``since`` on (frame 0 at the origin), so that a page asks only for what it has not seen."""
-    rows = job_paths(settings, job.id).motion_log.read(_shown_limit(job))
-    since = max(0, min(since, len(rows)))
-    return {"state": job.state, "frames_done": job.frames_done, "frames_total": job.frames_total,
-            "frames": shown_frames(settings, job), "since": since, "motion": rows[since:],
-            "positions": positions(rows)[since:]}
+    ahead of the progress the store holds). With ``motions``, ``motion`` holds the rows from position ``since`` on
+    (as ``/v1/jobs/{id}/motion`` gives them, plus ``pose``) and ``positions`` the top-view ``[x, z]`` of frames
+    ``since`` on (frame 0 at the origin), so that a page asks only for what it has not seen. With ``truth``,
+    ``ground_truth`` holds the top view of :func:`ground_truth_positions`."""
+    answer: dict[str, Any] = {"state": job.state, "frames_done": job.frames_done, "frames_total": job.frames_total,
+                              "frames": shown_frames(settings, job)}
+    if motions:
+        rows = job_paths(settings, job.id).motion_log.read(_shown_limit(job))
+        since = max(0, min(since, len(rows)))
+        answer.update(since=since, motion=rows[since:], positions=positions(rows)[since:])
+    if truth:
+        answer["ground_truth"] = ground_truth_positions(settings, job)
+    return answer
 
 
 def why_not_runnable(sequence_dir: Path, root: Path) -> str | None:

@@ -296,9 +296,10 @@
     plot.over.addEventListener("dblclick", resetZoom);
   }
 
+  /** The ground truth's top view (as /v1/jobs/{id}/ground-truth, rebased), or null where there is none. */
   async function groundTruth() {
-    const truth = await api(`/v1/jobs/${id}/ground-truth`);
-    return truth.ok ? parsePoses(await truth.text()) : null;
+    const answer = await api(`/ui/jobs/${id}/frames?motions=false&truth=true`);
+    return answer.ok ? (await answer.json()).ground_truth : null;
   }
 
   /** A succeeded job's plots from its result files (/v1). */
@@ -339,13 +340,14 @@
   let refreshAgain = false;
 
   async function refreshOnce() {
-    const answer = await (await api(`/ui/jobs/${id}/frames?since=${rowsSoFar.length}`)).json();
+    const ask = truthSoFar === undefined ? "&truth=true" : "";
+    const answer = await (await api(`/ui/jobs/${id}/frames?since=${rowsSoFar.length}${ask}`)).json();
+    if (ask) truthSoFar = answer.ground_truth;
     rowsSoFar = rowsSoFar.slice(0, answer.since).concat(answer.motion);
     positionsSoFar = positionsSoFar.slice(0, answer.since).concat(answer.positions);
     setProgress(document, answer.frames_done, answer.frames_total);
     setFrames(answer.frames);
     if (state === "succeeded") return; // its plots come from the result files
-    if (truthSoFar === undefined) truthSoFar = await groundTruth();
     drawPerFrame(rowsSoFar);
     if (rowsSoFar.length) drawTrajectory(positionsSoFar, truthSoFar);
     if (viewer.dataset.frame && wanted == null) showNumbers(Number(viewer.dataset.frame));
@@ -373,8 +375,9 @@
     if (job.error) { const e = document.querySelector('[data-field="error"]'); e.textContent = job.error; e.hidden = false; }
     await refresh();
     if (state === "succeeded") {
-      document.querySelector("[data-metrics-note]").textContent = "";
-      await Promise.all([fillMetrics(), fillResults()]);
+      const note = document.querySelector("[data-metrics-note]");
+      note.textContent = job.results && job.results.has_metrics ? "" : "No ground truth came with this sequence: no metrics.";
+      await Promise.all([job.results && job.results.has_metrics ? fillMetrics() : null, fillResults()]);
     }
   }
 
