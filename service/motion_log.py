@@ -28,8 +28,8 @@ def motion_line(frame: int, motion: Any) -> dict[str, Any]:
     return {"frame": int(frame), "status": str(motion.status), "inlier_ratio": _number(motion.inlier_ratio),
             "tx": _number(t[0]), "ty": _number(t[1]), "tz": _number(t[2]),
             "wx": _number(w[0]), "wy": _number(w[1]), "wz": _number(w[2]), "reason": motion.reason or None,
-            "timings_ms": {k: round(float(v), 3) for k, v in (motion.timings_ms or {}).items()},
-            "pose": [round(float(x), 9) for x in pose[:3].reshape(-1)]}
+            "timings_ms": {k: round(x, 3) for k, v in (motion.timings_ms or {}).items() if (x := _number(v)) is not None},
+            "pose": [None if (x := _number(v)) is None else round(x, 9) for v in pose[:3].reshape(-1)]}
 
 
 class MotionLog:

@@ -326,8 +326,8 @@ def test_frame_viewer_loads_one_frame_at_a_time(server, browser) -> None:
         wait_job(api, job["id"], timeout=240)
     context, page = _signed_in(browser, server)
     page.goto(f"{server.url}/ui/jobs/{job['id']}")
-    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '0' "
-                 "&& document.querySelector('[data-frame-loading]').hidden")
+    _until(page, "() => { const i = document.querySelector('[data-overlay]'); return i.complete && i.naturalWidth > 0 "
+                 "&& document.querySelector('[data-frame-viewer]').dataset.frame === '0'; }")
     requested, failed, in_flight = [], [], {"inliers": 0, "depth": 0, "most": 0}
     kind = lambda r: (m := re.search(r"/(inliers|depth)/\d+\.png$", r.url)) and m.group(1)  # noqa: E731
 
@@ -357,10 +357,11 @@ def test_frame_viewer_loads_one_frame_at_a_time(server, browser) -> None:
     for _ in range(30):
         page.keyboard.press("ArrowRight")
     assert page.input_value("[data-frame-slider]") == "30"
-    assert page.locator("[data-frame-loading]").is_visible()  # what the slider asks for is on its way
-    assert page.locator("[data-frame-loading]").inner_text().startswith("loading frame")
-    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.frame === '30' "
-                 "&& document.querySelector('[data-frame-loading]').hidden")
+    sign = page.evaluate("() => { const s = document.querySelector('[data-frame-loading]'); "
+                         "return s && !s.hidden ? s.textContent : null; }")  # what the slider asks for is on its way
+    _until(page, "() => { const i = document.querySelector('[data-overlay]'); return i.complete && i.naturalWidth > 0 "
+                 "&& i.src.endsWith('/inliers/30.png') "
+                 "&& document.querySelector('[data-frame-viewer]').dataset.frame === '30'; }")
     shown = page.evaluate("window.__shown")
     assert shown and shown[-1] == ["30", "30", "30"], shown
     assert all(label == overlay == depth for label, overlay, depth in shown), shown  # never a label ahead
@@ -368,6 +369,8 @@ def test_frame_viewer_loads_one_frame_at_a_time(server, browser) -> None:
     assert in_flight["most"] == 1, requested  # one frame at a time: a press meanwhile only moves the frame wanted
     assert len(overlays) < 15 and overlays[-1].endswith("/inliers/30.png"), overlays  # was one per key press
     assert len(requested) == 2 * len(overlays) and not failed, (requested, failed)  # none started, then aborted
+    assert sign is not None and sign.startswith("loading frame")
+    _until(page, "() => document.querySelector('[data-frame-loading]').hidden")
     context.close()
 
 
@@ -382,14 +385,15 @@ def test_running_job_page_follows_progress(server, browser) -> None:
     page.evaluate("""() => {  // at every change of the progress line: progress, viewer count, trajectory points
         window.__seen = [];
         const frames = document.querySelector('[data-field="frames"]');
+        const slider = document.querySelector('[data-frame-slider]');
         new MutationObserver(() => window.__seen.push([
             document.getElementById('job').dataset.state, Number(frames.textContent.split(' / ')[0]),
-            Number(document.querySelector('[data-frame-viewer]').dataset.count || 0),
+            slider.disabled ? 0 : Number(slider.max) + 1,
             Number(document.querySelector('[data-plot="trajectory"]').dataset.points || 0)]))
             .observe(frames, {childList: true, characterData: true, subtree: true});
     }""")
-    page.locator('[data-field="state"]').filter(has_text="succeeded").wait_for(timeout=240_000)
-    _until(page, "() => document.querySelector('[data-frame-viewer]').dataset.count === '30'")
+    page.locator('[data-field="state"]').filter(has_text="succeeded").first.wait_for(timeout=240_000)
+    _until(page, "() => document.querySelector('[data-frame-slider]').max === '29'")
     seen = page.evaluate("window.__seen")
     running = [row for row in seen if row[0] == "running" and 0 < row[1] < 30]
     assert len(running) >= 3, seen

@@ -85,7 +85,11 @@
       const dd = document.createElement("dd"); dd.textContent = value;
       numbers.append(dt, dd);
     };
-    if (!row) { add("pair", `${t} → ${t + 1}`); add("numbers", final.includes(state) ? "none for this frame" : "not estimated yet"); return; }
+    if (!row) {
+      add("pair", `${t} → ${t + 1}`);
+      add("numbers", final.includes(state) ? "none for this frame" : "not estimated yet");
+      return;
+    }
     add("pair", `${t} → ${row.frame}`);
     add("status", row.status + (row.reason ? ` (${row.reason})` : ""));
     add("inlier ratio", fixed(row.inlier_ratio, 3));
@@ -161,7 +165,8 @@
     const specs = {
       inlier_ratio: [[{ label: "inlier ratio", colour: "#1b7a2b", values: rows.map((r) => r.inlier_ratio) }], "ratio"],
       speed: [[{ label: "|t|", colour: "#1f5fbf", values: rows.map((r) => Math.hypot(r.tx, r.ty, r.tz)) }], "m/frame"],
-      yaw_rate: [[{ label: "yaw (w_y)", colour: "#a33b00", values: rows.map((r) => r.wy * 180 / Math.PI) }], "deg/frame"],
+      yaw_rate: [[{ label: "yaw (w_y)", colour: "#a33b00", values: rows.map((r) => r.wy * 180 / Math.PI) }],
+        "deg/frame"],
       timings: [stages.map((s, k) => ({ label: s, colour: palette[k % palette.length],
         values: rows.map((r) => (r.timings_ms || {})[s] ?? null) })), "ms"],
     };
@@ -225,7 +230,10 @@
 
   function resetZoom() {
     const { plot, ranges } = trajectory;
-    plot.batch(() => { plot.setScale("x", { min: ranges.x[0], max: ranges.x[1] }); plot.setScale("z", { min: ranges.z[0], max: ranges.z[1] }); });
+    plot.batch(() => {
+      plot.setScale("x", { min: ranges.x[0], max: ranges.x[1] });
+      plot.setScale("z", { min: ranges.z[0], max: ranges.z[1] });
+    });
     trajectory.fitted = true;
   }
 
@@ -268,8 +276,8 @@
     marker.hidden = true;
     const plot = new uPlot({
       mode: 2, width: width(el), height: TRAJECTORY_HEIGHT, legend: { show: true, live: false },
-      scales: { x: { time: false, auto: false, range: (u, min, max) => (min == null ? trajectory.ranges.x : [min, max]) },
-                z: { auto: false, range: (u, min, max) => (min == null ? trajectory.ranges.z : [min, max]) } },
+      scales: { x: { time: false, auto: false, range: (u, lo, hi) => (lo == null ? trajectory.ranges.x : [lo, hi]) },
+                z: { auto: false, range: (u, lo, hi) => (lo == null ? trajectory.ranges.z : [lo, hi]) } },
       axes: [{ scale: "x", label: "x (m)" }, { scale: "z", label: "z (m)", size: 60 }],
       series,
       cursor: { drag: { x: true, y: true, uni: 20 }, points: { show: false } },
@@ -375,9 +383,10 @@
     if (job.error) { const e = document.querySelector('[data-field="error"]'); e.textContent = job.error; e.hidden = false; }
     await refresh();
     if (state === "succeeded") {
-      const note = document.querySelector("[data-metrics-note]");
-      note.textContent = job.results && job.results.has_metrics ? "" : "No ground truth came with this sequence: no metrics.";
-      await Promise.all([job.results && job.results.has_metrics ? fillMetrics() : null, fillResults()]);
+      const hasMetrics = Boolean(job.results && job.results.has_metrics);
+      document.querySelector("[data-metrics-note]").textContent =
+        hasMetrics ? "" : "No ground truth came with this sequence: no metrics.";
+      await Promise.all([hasMetrics ? fillMetrics() : null, fillResults()]);
     }
   }
 

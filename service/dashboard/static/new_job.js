@@ -87,8 +87,8 @@
       const errors = p.errors && p.errors.length ? p.errors : [{ field: p.field, message: p.detail || p.title }];
       errors.forEach((e) => showError(e.field, readable(e)));
       const fields = new Set(errors.map((e) => e.field).filter(Boolean)).size;
-      status.textContent = fields ? `Not submitted: correct the ${fields === 1 ? "field" : `${fields} fields`} marked above.`
-        : "Not submitted: see the message at the top.";
+      const which = fields === 1 ? "the field" : `the ${fields} fields`;
+      status.textContent = fields ? `Not submitted: correct ${which} marked above.` : "Not submitted: see the message at the top.";
     } catch (e) {
       showError("*", `the server could not be reached: ${e}`);
       status.textContent = "";
