@@ -398,7 +398,7 @@ def test_running_job_page_follows_progress(server, browser) -> None:
     running = [row for row in seen if row[0] == "running" and 0 < row[1] < 30]
     assert len(running) >= 3, seen
     for _state, done, count, points in running:
-        assert done - 2 <= count <= done, seen  # the frames saved so far, up to the progress shown
+        assert count == done, seen  # the frames saved so far, as many as the progress line says
         assert points == done + 1, seen  # the path so far: frame 0 and one position per pair
     with server.client(USER_KEY) as api:
         final = [line.split() for line in api.get(f"/v1/jobs/{job['id']}/poses").text.splitlines()]

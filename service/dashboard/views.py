@@ -100,11 +100,18 @@ def job_so_far(settings, job: JobRecord, since: int = 0, motions: bool = True,
     ahead of the progress the store holds). With ``motions``, ``motion`` holds the rows from position ``since`` on
     (as ``/v1/jobs/{id}/motion`` gives them, plus ``pose``) and ``positions`` the top-view ``[x, z]`` of frames
     ``since`` on (frame 0 at the origin), so that a page asks only for what it has not seen. With ``truth``,
-    ``ground_truth`` holds the top view of :func:`ground_truth_positions`."""
-    answer: dict[str, Any] = {"state": job.state, "frames_done": job.frames_done, "frames_total": job.frames_total,
-                              "frames": shown_frames(settings, job)}
+    ``ground_truth`` holds the top view of :func:`ground_truth_positions`.
+
+    Where frames are saved, a running job's ``frames_done`` counts the frames saved (the masks are written beside
+    the estimation, a frame or so behind the progress the store holds), so that progress, viewer and path agree."""
+    frames = shown_frames(settings, job)
+    done = job.frames_done
+    if job.state not in TERMINAL_STATES and settings.save_frames:
+        done = min(done, len(frames))
+    answer: dict[str, Any] = {"state": job.state, "frames_done": done, "frames_total": job.frames_total,
+                              "frames": frames}
     if motions:
-        rows = job_paths(settings, job.id).motion_log.read(_shown_limit(job))
+        rows = job_paths(settings, job.id).motion_log.read(None if job.state in TERMINAL_STATES else done)
         since = max(0, min(since, len(rows)))
         answer.update(since=since, motion=rows[since:], positions=positions(rows)[since:])
     if truth:
