@@ -42,7 +42,7 @@ def build(method: str, size: str, blas_threads: int | None = 1, motion_prior: bo
     ``--no-motion-prior``)."""
     if method == "peer":
         from egomotion.baselines import OpenCVStereoVO, OpenCVVOConfig
-        from egomotion.estimator import parse_size
+        from egomotion.estimator_options import parse_size
 
         return OpenCVStereoVO(OpenCVVOConfig(size=parse_size(size)))
     from egomotion.estimator_options import EstimatorOptions

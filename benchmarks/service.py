@@ -81,7 +81,7 @@ def _offline(frames: int, out: Path) -> float:
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
     from egomotion.settings.service import ServiceSettings
-    from service.models import JobOptions
+    from egomotion.protocol.jobs import JobOptions
     from service.runner import build_estimator
 
     started = time.perf_counter()

@@ -80,7 +80,7 @@ def resolve_init(value: str | None) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from egomotion.estimator import parse_size
+    from egomotion.estimator_options import parse_size
     from egomotion.train.config import TrainConfig
     from egomotion.train.trainer import Trainer, choose_device
 

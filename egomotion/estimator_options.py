@@ -40,6 +40,16 @@ DEVICE_PATTERN = re.compile(r"^(cpu|auto|cuda(:[0-9]+)?)$")
 DEVICE_HELP = "cpu (onnxruntime), cuda, cuda:N (torch on that GPU) or auto (cuda if available, else cpu)"
 
 
+def validation_message(exc: ValidationError, label: Callable[[str], str] = str) -> str:
+    """Pydantic's errors as one line, each option named by ``label(field)`` (a flag, a setting)."""
+    problems = []
+    for err in exc.errors():
+        message = err["msg"].removeprefix("Value error, ")
+        # a check across options (no location) names its option in the message itself
+        problems.append(f"{label(str(err['loc'][0]))}: {message}" if err["loc"] else message)
+    return "; ".join(problems)
+
+
 class EstimatorOptionsError(ValueError):
     """Options that do not describe an Estimator that can be built here; the message names the option."""
 
@@ -70,27 +80,27 @@ class StageThreads(BaseModel):
                                      description="BLAS (OpenBLAS/MKL) threads, set when building (None: the library's default)")
 
 
-class EstimatorFields(StageThreads):
-    """The fields an Estimator is made of, checked one by one: ``EstimatorOptions`` and the worker's settings
-    (``egomotion.settings.streaming.WorkerSettings``, which adds environment variables and a config file) both
-    have them, from this one definition."""
+class EstimationFields(BaseModel):
+    """How to estimate: the front end, the processing size, RANSAC and the refinement. Every bound of these options
+    is declared here once; a batch job's options (``egomotion.protocol.jobs.JobOptions``), the worker's settings
+    and the CLI flags (``egomotion.cli.options``) are made from these fields."""
 
     frontend: Literal["classical", "learned"] = Field(default="classical", description="front end")
     checkpoint: str | None = Field(default=None, description="learned front end weights (file path; none: the model "
                                                              "shipped in the package)")
-    size: str = Field(default="448x128", description="processing size WIDTHxHEIGHT or 'native'")
-    linear_only: bool = Field(default=False, description="the paper's pipeline: first-order motion field only (no "
-                                                        "exact refinement, no motion prior)")
+    size: str = Field(default="448x128", description=f"processing size WIDTHxHEIGHT (32 to {MAX_SIZE_SIDE} pixels a "
+                                                     f"side) or 'native'")
+    linear_only: bool = Field(default=False, description="the paper's first-order motion field only (no exact SE(3) "
+                                                        "refinement; every pair on its own, without the motion prior)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
-                                                         "(classical front end; false: every pair on its own)")
+                                                         "(classical front end; off: every pair on its own)")
     window: int = Field(default=0, ge=0, le=16, description="windowed refinement: refine each pair's pose with the "
                                                             "pairs after it over the dense inliers' tracks, this "
-                                                            "many pairs together (0: off; at most 16)")
+                                                            "many pairs together (0: off)")
     # bounded: the hypotheses are drawn and solved in one batch, so a huge count is a memory bomb, not more accuracy
-    hypotheses: int = Field(default=100, ge=1, le=10_000, description="RANSAC hypotheses (at most 10000)")
-    threshold: float = Field(default=1.0, gt=0, description="RANSAC inlier threshold (px)")
-    seed: int | None = Field(default=0, description="RANSAC seed (None: nondeterministic)")
-    device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
+    hypotheses: int = Field(default=100, ge=1, le=10_000, description="RANSAC hypotheses")
+    threshold: float = Field(default=1.0, gt=0, le=1000, description="RANSAC inlier threshold (px)")
+    seed: int | None = Field(default=0, ge=0, le=2**31 - 1, description="RANSAC seed (None: nondeterministic)")
 
     @field_validator("size")
     @classmethod
@@ -98,10 +108,23 @@ class EstimatorFields(StageThreads):
         parse_size(value)  # ValueError with the rule that was broken
         return value
 
+
+class RuntimeFields(StageThreads):
+    """Where an Estimator runs: the device of the learned front end and the threads of each stage (chosen by whoever
+    runs it: the CLI's user, the worker's settings, the service's settings; never by a batch job)."""
+
+    device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
+
     @field_validator("device")
     @classmethod
     def _valid_device(cls, value: str) -> str:
         return check_device(value)  # availability is checked by build()
+
+
+class EstimatorFields(EstimationFields, RuntimeFields):
+    """The fields an Estimator is made of, checked one by one: ``EstimatorOptions`` and the worker's settings
+    (``egomotion.settings.streaming.WorkerSettings``, which adds environment variables and a config file) both
+    have them, from this one definition."""
 
 
 class EstimatorOptions(EstimatorFields):
@@ -138,12 +161,7 @@ class EstimatorOptions(EstimatorFields):
         try:
             return cls.model_validate(values, from_attributes=not isinstance(values, dict))
         except ValidationError as exc:
-            problems = []
-            for err in exc.errors():
-                message = err["msg"].removeprefix("Value error, ")
-                # a check across options (no location) names its option in the message itself
-                problems.append(f"{label(str(err['loc'][0]))}: {message}" if err["loc"] else message)
-            raise EstimatorOptionsError("; ".join(problems)) from None
+            raise EstimatorOptionsError(validation_message(exc, label)) from None
 
     def resolved_device(self) -> str:
         """The device to run on: ``auto`` resolved, CUDA availability checked (``EstimatorOptionsError``)."""

@@ -10,7 +10,8 @@ import pytest
 
 from egomotion.cli import main
 from egomotion.data.kitti import open_kitti_sequence
-from egomotion.estimator import Estimator, EstimatorConfig, parse_size
+from egomotion.estimator import Estimator, EstimatorConfig
+from egomotion.estimator_options import parse_size
 from egomotion.frontends import make_frontend
 from egomotion.images import ImageError
 from egomotion.poses import read_kitti_poses

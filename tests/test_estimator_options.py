@@ -189,7 +189,7 @@ def test_worker_settings_carry_device_and_threads(monkeypatch):
 
 def test_service_job_options_convert_through_estimator_options(tmp_path):
     from egomotion.settings.service import ServiceSettings
-    from service.models import JobOptions
+    from egomotion.protocol.jobs import JobOptions
     from service.runner import estimator_options
 
     models = tmp_path / "models"
@@ -202,5 +202,5 @@ def test_service_job_options_convert_through_estimator_options(tmp_path):
                                        size="224x64", hypotheses=5, threshold=2.0, seed=3, linear_only=True)
     # no checkpoint named: none passed on, so the estimator loads the model shipped in the package
     assert estimator_options(JobOptions(frontend="learned"), settings).checkpoint is None
-    with pytest.raises(EstimatorOptionsError, match="^size: .*too small"):  # the API's pattern lets 10x10 through
-        estimator_options(JobOptions(size="10x10"), settings)
+    with pytest.raises(ValueError, match="size 10x10 is too small"):  # the job's model has the estimator's bounds
+        JobOptions(size="10x10")

@@ -9,7 +9,7 @@ from egomotion.settings import SettingsError, load_settings
 from egomotion.settings.service import ServiceSettings
 from egomotion.settings.streaming import WorkerSettings
 from service.__main__ import main as service_main
-from service.models import JobOptions
+from egomotion.protocol.jobs import JobOptions
 from service.runner import run_job
 
 MISSING_GPU = "cuda:7"  # a device index no test machine here has

@@ -190,7 +190,7 @@ def test_the_cli_and_a_service_job_build_the_window_and_the_run_writes_the_refin
     from egomotion.cli import main
     from egomotion.poses import accumulate, read_kitti_poses
     from egomotion.settings.service import ServiceSettings
-    from service.models import JobOptions
+    from egomotion.protocol.jobs import JobOptions
     from service.runner import build_estimator
 
     assert build_estimator(JobOptions(window=PAIRS), ServiceSettings()).window_pairs == PAIRS

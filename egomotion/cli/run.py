@@ -10,39 +10,15 @@ from . import CommandParsers, UserError, output_folder
 
 
 def add_estimator_options(parser: argparse.ArgumentParser, local: bool = True) -> None:
-    """Flags of ``egomotion.estimator_options.EstimatorOptions`` (run, worker, report, submit; defaults are the
-    model's). ``local=False`` leaves out where the Estimator runs (--device, --torch-threads, --opencv-threads, --blas-threads): for ``submit``,
-    whose Estimator is the server's."""
-    from ..estimator_options import DEVICE_HELP, EstimatorOptions
+    """Flags of ``egomotion.estimator_options.EstimatorOptions`` (run, worker, report, submit), made from its fields
+    (``egomotion.cli.model_flags``: defaults and bounds are the model's). ``local=False`` leaves out where the
+    Estimator runs (``RuntimeFields``: --device and the thread counts): for ``submit``, whose Estimator is the
+    server's."""
+    from ..estimator_options import EstimationFields, EstimatorOptions, RuntimeFields
+    from .model_flags import add_model_flags
 
-    default = {name: field.default for name, field in EstimatorOptions.model_fields.items()}
-    parser.add_argument("--frontend", default=default["frontend"], choices=["classical", "learned"])
-    parser.add_argument("--checkpoint", default=default["checkpoint"], help="learned front end weights")
-    parser.add_argument("--size", default=default["size"],
-                        help=f"processing size WIDTHxHEIGHT or 'native' (default {default['size']})")
-    parser.add_argument("--linear-only", action="store_true",
-                        help="the paper's first-order motion field only (no exact SE(3) refinement; every pair on its "
-                             "own, without the motion prior)")
-    parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
-                        help="estimate every frame pair on its own (by default the classical front end's flow is "
-                             "guided by the previous pair's motion)")
-    parser.add_argument("--window", type=int, default=default["window"],
-                        help="windowed refinement: refine each pair's pose together with the pairs after it over "
-                             f"the dense inliers' tracks, this many pairs (0: off; default {default['window']})")
-    parser.add_argument("--hypotheses", type=int, default=default["hypotheses"],
-                        help=f"RANSAC hypotheses (default {default['hypotheses']})")
-    parser.add_argument("--threshold", type=float, default=default["threshold"],
-                        help=f"RANSAC inlier threshold in px (default {default['threshold']:g})")
-    parser.add_argument("--seed", type=int, default=default["seed"], help=f"RANSAC seed (default {default['seed']})")
-    if local:
-        parser.add_argument("--device", default=default["device"],
-                            help=f"where the learned front end runs: {DEVICE_HELP} (default {default['device']})")
-        parser.add_argument("--torch-threads", type=int, default=default["torch_threads"],
-                            help=f"torch intra-op threads (default {default['torch_threads']})")
-        parser.add_argument("--opencv-threads", type=int, default=default["opencv_threads"],
-                            help=f"OpenCV threads, 0 = OpenCV's sequential mode (default {default['opencv_threads']})")
-        parser.add_argument("--blas-threads", type=int, default=default["blas_threads"],
-                            help=f"BLAS threads of numpy (default {default['blas_threads']})")
+    names = list(EstimationFields.model_fields) + (list(RuntimeFields.model_fields) if local else [])
+    add_model_flags(parser, EstimatorOptions, names)
 
 
 def add_processes_option(parser: argparse.ArgumentParser) -> None:

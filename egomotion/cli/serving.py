@@ -86,12 +86,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_submit(args: argparse.Namespace) -> int:
     import httpx
 
-    from clients.http import ApiError, EgomotionClient, JobFailed
-    from service.models import JobOptions
+    from pydantic import ValidationError
 
-    options = JobOptions(frontend=args.frontend, checkpoint=args.checkpoint, size=args.size,
-                         linear_only=args.linear_only, motion_prior=args.motion_prior, window=args.window, hypotheses=args.hypotheses, threshold=args.threshold,
-                         seed=args.seed, max_frames=args.max_frames, lengths=parse_lengths(args.lengths))
+    from clients.http import ApiError, EgomotionClient, JobFailed
+
+    from ..estimator_options import EstimationFields, validation_message
+    from ..protocol.jobs import JobOptions
+    from .model_flags import flag_name
+
+    try:  # the flags of add_estimator_options, checked by the job's own model before anything is sent
+        options = JobOptions(**{name: getattr(args, name) for name in EstimationFields.model_fields},
+                             max_frames=args.max_frames, lengths=parse_lengths(args.lengths))
+    except ValidationError as exc:
+        raise UserError(validation_message(exc, flag_name)) from None
     key = args.idempotency_key or uuid.uuid4().hex  # a retried submit (network error) never runs twice
     try:
         with EgomotionClient(args.server, timeout=args.http_timeout) as client:

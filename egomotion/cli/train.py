@@ -9,7 +9,7 @@ from . import CommandParsers, UserError, output_folder
 
 
 def _size(text: str) -> tuple[int, int]:
-    from ..estimator import parse_size
+    from ..estimator_options import parse_size
 
     size = parse_size(text)
     if size is None:
