@@ -6,8 +6,10 @@
 ...     job = client.wait(job.id)                                      # progress bar, survives restarts
 ...     client.download_results(job.id, "out/job")                     # the files of `egomotion run`
 
-Every call is described once (``_ops``) and executed by either client, so both behave the same. Errors
-come back as :class:`ApiError` carrying the server's problem document (``.problem.field`` names the field).
+Every call is described once (``_ops``) and executed by either client, and so is following a job (``_waiting``:
+the steps of ``wait``, which each client only carries out), so both behave the same. The wire models are the
+service's own (``egomotion.protocol.jobs``); the SDK never imports the server package. Errors come back as
+:class:`ApiError` carrying the server's problem document (``.problem.field`` names the field).
 """
 from __future__ import annotations
 
@@ -19,12 +21,12 @@ import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Generator, Iterator, Mapping
 
 import httpx
 
-from service.models import (TERMINAL_STATES, Job, JobEvent, JobList, JobOptions, MotionRow, OdometryMetrics,
-                            Problem)
+from egomotion.protocol.jobs import (TERMINAL_STATES, Job, JobEvent, JobList, JobOptions, MotionRow,
+                                     OdometryMetrics, Problem)
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 API_KEY_ENV = "EGOMOTION_API_KEY"
@@ -256,6 +258,82 @@ def _settle(job: Job, raise_on_failure: bool) -> Job:
     return job
 
 
+@dataclass(frozen=True)
+class _Fetch:
+    """A ``wait`` step: read the job (answered with the ``Job``)."""
+
+
+@dataclass(frozen=True)
+class _Follow:
+    """A ``wait`` step: follow the job's events until a final one or ``deadline`` (answered with whether one of
+    those ended it; False: the stream ended first)."""
+
+    deadline: float | None
+
+
+@dataclass(frozen=True)
+class _Pause:
+    """A ``wait`` step: sleep ``seconds``."""
+
+    seconds: float
+
+
+_Step = _Fetch | _Follow | _Pause
+
+
+def _stops_following(event: JobEvent, deadline: float | None) -> bool:
+    """Whether following ends at ``event``: it is final, or the wait's time is up."""
+    return event.state in TERMINAL_STATES or (deadline is not None and time.monotonic() > deadline)
+
+
+def _wait_steps(job_id: str, timeout: float | None, raise_on_failure: bool,
+                retry_s: float) -> Generator[_Step, Any, Job]:
+    """``wait``'s rule, once for both clients: the steps it takes, each answered by the client that carries it out
+    (or its exception thrown back in). Reconnects across server restarts and 5xx answers; a 4xx ends it."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while deadline is None or time.monotonic() < deadline:
+        try:
+            job = yield _Fetch()
+            if job.state in TERMINAL_STATES:
+                return _settle(job, raise_on_failure)
+            if not (yield _Follow(deadline)):
+                yield _Pause(min(retry_s, 0.2))  # the stream ended early: look again shortly
+        except _RETRYABLE:
+            yield _Pause(retry_s)  # the server is restarting: jobs survive it, so keep waiting
+        except ApiError as exc:
+            if exc.status < 500:
+                raise
+            yield _Pause(retry_s)
+    raise TimeoutError(f"job {job_id} not finished after {timeout} s")
+
+
+class _Waiting:
+    """One ``wait`` in progress: :meth:`next_step` gives the step to carry out (None once the job is final, in
+    :attr:`job`), :meth:`answer` or :meth:`fail` reports how it went; the rule's own errors (``JobFailed``, a 4xx
+    ``ApiError``, ``TimeoutError``) come out of :meth:`next_step`."""
+
+    def __init__(self, job_id: str, timeout: float | None, raise_on_failure: bool, retry_s: float) -> None:
+        self._steps = _wait_steps(job_id, timeout, raise_on_failure, retry_s)
+        self._answer: Any = None
+        self._error: Exception | None = None
+        self.job: Job | None = None
+
+    def answer(self, value: Any) -> None:
+        self._answer, self._error = value, None
+
+    def fail(self, error: Exception) -> None:
+        self._answer, self._error = None, error
+
+    def next_step(self) -> _Step | None:
+        try:
+            if self._error is not None:
+                return self._steps.throw(self._error)
+            return self._steps.send(self._answer)
+        except StopIteration as done:
+            self.job = done.value
+            return None
+
+
 class _Common:
     def __init__(self, server: str | None, api_key: str | None, timeout: float) -> None:
         self.server = (server or os.environ.get(SERVER_ENV) or DEFAULT_SERVER).rstrip("/")
@@ -350,28 +428,29 @@ class EgomotionClient(_Common):
              raise_on_failure: bool = True, retry_s: float = 1.0) -> Job:
         """Follow the job (SSE; reconnects across server restarts) until it is final. ``JobFailed`` if it did
         not succeed (unless ``raise_on_failure=False``); ``TimeoutError`` after ``timeout`` seconds."""
-        deadline = None if timeout is None else time.monotonic() + timeout
         bar = _Bar(progress, job_id)
+
+        def carry_out(step: _Step) -> Any:
+            if isinstance(step, _Fetch):
+                job = self.get_job(job_id)
+                bar.update(job)
+                return job
+            if isinstance(step, _Follow):
+                for event in self.events(job_id):
+                    bar.update(event)
+                    if _stops_following(event, step.deadline):
+                        return True
+                return False
+            time.sleep(step.seconds)
+
+        waiting = _Waiting(job_id, timeout, raise_on_failure, retry_s)
         try:
-            while deadline is None or time.monotonic() < deadline:
+            while (step := waiting.next_step()) is not None:
                 try:
-                    job = self.get_job(job_id)
-                    bar.update(job)
-                    if job.state in TERMINAL_STATES:
-                        return _settle(job, raise_on_failure)
-                    for event in self.events(job_id):
-                        bar.update(event)
-                        if event.state in TERMINAL_STATES or (deadline and time.monotonic() > deadline):
-                            break
-                    else:
-                        time.sleep(min(retry_s, 0.2))  # the stream ended early: look again shortly
-                except _RETRYABLE:
-                    time.sleep(retry_s)  # the server is restarting: jobs survive it, so keep waiting
-                except ApiError as exc:
-                    if exc.status < 500:
-                        raise
-                    time.sleep(retry_s)
-            raise TimeoutError(f"job {job_id} not finished after {timeout} s")
+                    waiting.answer(carry_out(step))
+                except Exception as exc:  # noqa: BLE001 - the rule decides what ends the wait
+                    waiting.fail(exc)
+            return waiting.job
         finally:
             bar.close()
 
@@ -475,30 +554,30 @@ class AsyncEgomotionClient(_Common):
 
     async def wait(self, job_id: str, progress: bool = False, timeout: float | None = None,
                    raise_on_failure: bool = True, retry_s: float = 1.0) -> Job:
-        deadline = None if timeout is None else time.monotonic() + timeout
+        """As :meth:`EgomotionClient.wait`."""
         bar = _Bar(progress, job_id)
+
+        async def carry_out(step: _Step) -> Any:
+            if isinstance(step, _Fetch):
+                job = await self.get_job(job_id)
+                bar.update(job)
+                return job
+            if isinstance(step, _Follow):
+                async for event in self.events(job_id):
+                    bar.update(event)
+                    if _stops_following(event, step.deadline):
+                        return True
+                return False
+            await asyncio.sleep(step.seconds)
+
+        waiting = _Waiting(job_id, timeout, raise_on_failure, retry_s)
         try:
-            while deadline is None or time.monotonic() < deadline:
+            while (step := waiting.next_step()) is not None:
                 try:
-                    job = await self.get_job(job_id)
-                    bar.update(job)
-                    if job.state in TERMINAL_STATES:
-                        return _settle(job, raise_on_failure)
-                    ended = False
-                    async for event in self.events(job_id):
-                        bar.update(event)
-                        if event.state in TERMINAL_STATES or (deadline and time.monotonic() > deadline):
-                            ended = True
-                            break
-                    if not ended:
-                        await asyncio.sleep(min(retry_s, 0.2))
-                except _RETRYABLE:
-                    await asyncio.sleep(retry_s)
-                except ApiError as exc:
-                    if exc.status < 500:
-                        raise
-                    await asyncio.sleep(retry_s)
-            raise TimeoutError(f"job {job_id} not finished after {timeout} s")
+                    waiting.answer(await carry_out(step))
+                except Exception as exc:  # noqa: BLE001 - the rule decides what ends the wait
+                    waiting.fail(exc)
+            return waiting.job
         finally:
             bar.close()
 

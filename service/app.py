@@ -2,7 +2,8 @@
 
 ``create_app(settings)`` builds everything from one ``ServiceSettings``; the lifespan recovers interrupted
 jobs, then starts the executor, and stops it (jobs back to the queue) on shutdown. The web dashboard
-(``service.dashboard``, ``/ui``) and the offline Swagger UI (``/docs``) are part of the same app.
+(``service.dashboard``, ``/ui``) and the offline Swagger UI (``/docs``) are part of the same app. Nothing imports
+this module but the entry points: routes reach the context through ``service.deps``.
 """
 from __future__ import annotations
 
@@ -12,20 +13,23 @@ import shutil
 import time
 import uuid
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, AsyncIterator, Callable
 
 from fastapi import FastAPI, Request
-from fastapi.openapi.utils import get_openapi
 
+from egomotion.logs import log_context
 from egomotion.settings.service import ServiceSettings
 
-from .changes import ChangeFeed
+from .api import health, job_control, job_events, jobs, results
+from .context import ServiceContext
+from .dashboard import install_dashboard
+from .dashboard.live import VehicleMonitor
 from .errors import install_problem_handlers
 from .executor import JobExecutor
 from .metrics import ServiceMetrics
-from .models import Check, JobCreate, Problem
+from .models import Check
+from .openapi import problem_responses, service_openapi
 from .security import KeyRing
 from .sessions import SessionStore
 from .store import JobStore
@@ -48,50 +52,6 @@ def remove_orphan_job_folders(store: JobStore, results_dir: Path, min_age_s: flo
     return removed
 
 
-@dataclass
-class ServiceContext:
-    """Everything a request handler needs (``request.app.state.service``)."""
-
-    settings: ServiceSettings
-    store: JobStore
-    executor: JobExecutor
-    metrics: ServiceMetrics
-    keys: KeyRing
-    extra_checks: dict[str, Callable[[], Check]]
-    sessions: SessionStore
-    changes: ChangeFeed = field(default_factory=ChangeFeed)  # wakes the events streams (service/changes.py)
-    live: Any = None  # the dashboard's VehicleMonitor under ``egomotion serve`` (a zenoh session), else None
-
-
-def _openapi(app: FastAPI) -> dict[str, Any]:
-    """FastAPI's schema plus the two bodies of ``POST /v1/jobs`` (JSON path job or multipart upload)."""
-    if app.openapi_schema:
-        return app.openapi_schema
-    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-    components = schema.setdefault("components", {}).setdefault("schemas", {})
-    body = JobCreate.model_json_schema(ref_template="#/components/schemas/{model}")
-    components.update(body.pop("$defs", {}))
-    components["JobCreate"] = body
-    components.setdefault("Problem", Problem.model_json_schema(ref_template="#/components/schemas/{model}"))
-    components["JobUpload"] = {
-        "type": "object", "required": ["archive"],
-        "properties": {
-            "archive": {"type": "string", "format": "binary",
-                        "description": "zip or tar (.gz/.bz2/.xz) of a KITTI-layout sequence"},
-            "sequence": {"type": "string", "pattern": r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
-                         "description": "sequence name (optional when the archive holds one)"},
-            "options": {"type": "string", "description": "JobOptions as a JSON object string"},
-        },
-    }
-    post = schema["paths"]["/v1/jobs"]["post"]
-    post["requestBody"] = {"required": True, "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/JobCreate"}},
-        "multipart/form-data": {"schema": {"$ref": "#/components/schemas/JobUpload"}},
-    }}
-    app.openapi_schema = schema
-    return schema
-
-
 HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"})
 _REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{8,64}")
 access_log = logging.getLogger("service.access")
@@ -108,10 +68,6 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
     """The service as an ASGI app (one process: it holds the executor). ``extra_checks`` join ``/readyz`` and
     ``on_shutdown`` runs after the executor stopped (``egomotion serve``: its stream worker and router);
     ``zenoh_session`` (``egomotion serve``'s) feeds the dashboard's live vehicles panel."""
-    from .api import health, jobs, results
-    from .dashboard import install_dashboard
-    from .dashboard.live import VehicleMonitor
-
     results_dir = settings.resolved_results_dir
     results_dir.mkdir(parents=True, exist_ok=True)
     settings.state_dir.mkdir(parents=True, exist_ok=True)
@@ -152,22 +108,22 @@ def create_app(settings: ServiceSettings, extra_checks: dict[str, Callable[[], C
         title="hybrid-egomotion batch service", version="1.0.0", lifespan=lifespan, docs_url=None, redoc_url=None,
         description="Stereo egomotion jobs on KITTI-layout sequences: submit, follow, fetch poses, masks and "
                     "metrics. Authenticate with `Authorization: Bearer <API key>`; errors are RFC 9457 problems.",
-        responses={401: {"model": Problem, "description": "missing or unknown API key"}},
+        responses=problem_responses(401),
     )
     app.state.service = context
     install_problem_handlers(app)
     app.include_router(health.router)
     app.include_router(jobs.router)
+    app.include_router(job_events.router)
+    app.include_router(job_control.router)
     app.include_router(results.router)
     install_dashboard(app)
-    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    app.openapi = lambda: service_openapi(app)  # type: ignore[method-assign]
 
     @app.middleware("http")
     async def _observe(request: Request, call_next):
         """Every request: an id (the client's ``X-Request-ID`` if it is a sane one, else a new one) on every log
         line it causes and on the answer, one access-log line, and its latency by method, route and status."""
-        from egomotion.logs import log_context
-
         request_id = request_id_of(request.headers.get("x-request-id"))
         started = time.perf_counter()
         status = 500

@@ -15,34 +15,18 @@ import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 
+from egomotion.protocol.jobs import JobOptions
 from egomotion.settings.service import ServiceSettings
 
 from .errors import hide_paths
 from .metrics import ServiceMetrics
-from .models import JobOptions
-from .job_process import JobCall, JobProcessDied, run_in_process
+from .job_errors import JobProcessDied, describe_error, is_user_error
+from .job_process import JobCall, run_in_process
 from .store import JobRecord, JobStore, as_utc, attempts_exhausted, utcnow
 
 log = logging.getLogger(__name__)
 
 PROGRESS_EVERY_S = 0.2  # how often a running job's progress (and heartbeat) is written to the store
-_USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError)  # DatasetError, ImageError, PoseFileError
-
-
-def is_user_error(exc: BaseException) -> bool:
-    """Bad input (named in the message), as opposed to a fault of the service (logged with its traceback)."""
-    from .job_process import JobAttemptError, JobProcessDied, JobTimedOut
-
-    return isinstance(exc, (*_USER_ERRORS, JobAttemptError, JobProcessDied, JobTimedOut))
-
-
-def describe_error(exc: BaseException) -> str:
-    """The job record's ``error``: the message for bad input, type and message for anything else."""
-    if is_user_error(exc):
-        return str(exc) or type(exc).__name__
-    return f"{type(exc).__name__}: {exc}"
-
-
 class JobExecutor:
     """Runs queued jobs, at most ``settings.concurrency`` at a time."""
 

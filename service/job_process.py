@@ -24,6 +24,8 @@ from typing import Any, Callable
 
 from egomotion.settings.service import ServiceSettings
 
+from .job_errors import JobAttemptError, JobProcessDied, JobTimedOut, describe_error, is_user_error
+
 log = logging.getLogger(__name__)
 
 # the forkserver imports and warms up what every job uses, once (see service.job_preload)
@@ -32,23 +34,6 @@ _context: Any = None
 
 # (frames done, frames total, the frame's latency in seconds; None for an adaptation's seconds of training)
 ProgressFn = Callable[[int, int, "float | None"], None]
-
-
-class JobAttemptError(Exception):
-    """The job failed inside its process; the message is already the job record's ``error``."""
-
-
-class JobProcessDied(Exception):
-    """The job's process ended without an answer (crashed or killed); ``exitcode`` says how."""
-
-    def __init__(self, exitcode: int | None) -> None:
-        how = f"killed by signal {-exitcode}" if exitcode is not None and exitcode < 0 else f"exit code {exitcode}"
-        super().__init__(f"the job's process died ({how})")
-        self.exitcode = exitcode
-
-
-class JobTimedOut(Exception):
-    """The attempt ran past ``job_timeout_s`` and its process was killed."""
 
 
 def context():
@@ -242,9 +227,8 @@ def _child(sender, calls, cancel, warm: ServiceSettings | None) -> None:
     calls.close()
     from egomotion.logs import configure_logging, log_context
     from egomotion.pipeline import Cancelled
+    from egomotion.protocol.jobs import JobOptions
 
-    from .executor import describe_error, is_user_error
-    from .models import JobOptions
     from .runner import run_job
 
     configure_logging(call.settings.log_level, call.settings.log_json)

@@ -1,31 +1,14 @@
-"""What the routers share: the service context, visible-job lookup, record -> API model."""
+"""A job record as the API shows it (``egomotion.protocol.jobs.Job``): the API's and the dashboard's one view."""
 from __future__ import annotations
 
-from fastapi import Request
+from egomotion.protocol.jobs import Job, JobEvent, JobOptions, JobResults, JobTimings
 
-from ..app import ServiceContext
-from ..errors import ProblemError
-from ..models import Job, JobOptions, JobResults, JobTimings
-from ..security import Principal
-from ..store import JobRecord, as_utc, utcnow
-
-JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
-
-
-def context(request: Request) -> ServiceContext:
-    return request.app.state.service
-
-
-def visible_job(ctx: ServiceContext, job_id: str, principal: Principal) -> JobRecord:
-    """The job if this caller may see it; 404 otherwise (other users' jobs do not exist for them)."""
-    job = ctx.store.get(job_id) if len(job_id) <= 64 else None
-    if job is None or not principal.may_see(job.owner):
-        raise ProblemError(404, f"no job {job_id!r}", field="job_id", slug="job-not-found")
-    return job
+from .store import JobRecord, as_utc, utcnow
 
 
 def job_model(job: JobRecord) -> Job:
-    """The API view of a record (no owner, no server paths)."""
+    """The API view of a record (no owner, no server paths). Its options are shown as stored: they were checked
+    when the job was submitted, under the bounds of that time."""
     created, started, finished = as_utc(job.created_at), as_utc(job.started_at), as_utc(job.finished_at)
     queued_s = run_s = None
     if started is not None:
@@ -45,9 +28,15 @@ def job_model(job: JobRecord) -> Job:
                              has_metrics=bool(job.results.get("has_metrics")), model=job.results.get("model"),
                              adaptation=job.results.get("adaptation"))
     return Job(
-        id=job.id, state=job.state, source=job.source, sequence=job.sequence, options=JobOptions(**job.options),
+        id=job.id, state=job.state, source=job.source, sequence=job.sequence, options=JobOptions.model_construct(**job.options),
         created_at=created, updated_at=as_utc(job.updated_at), started_at=started, finished_at=finished,
         frames_done=job.frames_done, frames_total=job.frames_total, attempts=job.attempts,
         restarted=job.restarted, cancel_requested=job.cancel_requested, error=job.error,
         timings=JobTimings(queued_s=queued_s, run_s=run_s, frames_per_second=fps), results=results,
     )
+
+
+def job_event(job: JobRecord) -> JobEvent:
+    """A record's progress as one server-sent event's data."""
+    return JobEvent(id=job.id, state=job.state, frames_done=job.frames_done, frames_total=job.frames_total,
+                    error=job.error)

@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Callable
 
 from egomotion.estimator_options import EstimatorOptions
+from egomotion.protocol.jobs import JobOptions
 from egomotion.settings.service import ServiceSettings
 
 from .frames import FrameStore, FrameWriter
-from .models import JobOptions
 
 ProgressFn = Callable[[int, int, object], None]
 

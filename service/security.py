@@ -4,7 +4,7 @@ A job belongs to the principal that made it; admin keys see every job. A key wri
 configuration belongs to the principal ``NAME`` (jobs filed under ``@NAME``), so a user may hold several keys and
 a key can be rotated (add the new one, remove the old) without orphaning that user's jobs; a bare key is its own
 principal (jobs filed under its digest, never the key). A caller is a Bearer key, or a dashboard session cookie
-opened with one (``service.sessions``): the same principal.
+opened with one (``service.sessions``): the same principal (``service.deps.require_principal``).
 """
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ import hmac
 import re
 from dataclasses import dataclass
 
-from fastapi import Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security import HTTPBearer
 
 from .errors import ProblemError
 
@@ -88,16 +87,3 @@ class KeyRing:
         raise ProblemError(401, "unknown API key", field="Authorization", slug="invalid-api-key",
                            headers={"WWW-Authenticate": 'Bearer realm="egomotion", error="invalid_token"'})
 
-
-def require_principal(request: Request,
-                      _declared: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)) -> Principal:
-    """FastAPI dependency: the authenticated caller, by ``Authorization: Bearer`` or, without that header, by the
-    dashboard's session cookie (then state-changing requests need its CSRF token)."""
-    from .sessions import CSRF_HEADER, SESSION_COOKIE, cookie_principal
-
-    ctx = request.app.state.service
-    authorization = request.headers.get("authorization")
-    cookie = request.cookies.get(SESSION_COOKIE)
-    if authorization is None and cookie:
-        return cookie_principal(request.method, cookie, request.headers.get(CSRF_HEADER), ctx.sessions, ctx.keys)
-    return ctx.keys.authenticate(authorization)

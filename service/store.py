@@ -16,7 +16,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
-from .models import TERMINAL_STATES  # a job in one of these never changes again
+from egomotion.protocol.jobs import TERMINAL_STATES  # a job in one of these never changes again
 
 log = logging.getLogger(__name__)
 

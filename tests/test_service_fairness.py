@@ -52,7 +52,7 @@ def test_the_events_stream_reads_the_database_only_on_change(tmp_path) -> None:
             CountingStore.reads += 1
             return super().get(job_id)
 
-    from service.api.jobs import job_event_stream
+    from service.job_events import job_event_stream
 
     store = CountingStore(f"sqlite:///{tmp_path / 'jobs.sqlite3'}")
     store.create(JobRecord(id="j1", owner="o", state="queued", source="path", sequence="06", data_path="/x",

@@ -11,8 +11,9 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from ..models import Check, Health, Readiness
+from ..deps import service_context
+from ..errors import ProblemError
 from ..security import bearer_scheme
-from .common import context
 
 router = APIRouter(tags=["health"])
 _MODEL_CHECK_TTL_S = 300.0
@@ -39,8 +40,6 @@ def _model_loadable() -> Check:
 
 def _has_key(ctx, request: Request) -> bool:
     """Whether the request carries a configured API key (``Authorization: Bearer``)."""
-    from ..errors import ProblemError
-
     try:
         ctx.keys.authenticate(request.headers.get("authorization"))
     except ProblemError:
@@ -56,7 +55,7 @@ def healthz() -> Health:
 @router.get("/readyz", response_model=Readiness, summary="Readiness, with a reason for each failed check",
             responses={503: {"model": Readiness, "description": "not ready"}})
 def readyz(request: Request) -> JSONResponse:
-    ctx = context(request)
+    ctx = service_context(request)
     checks: dict[str, Check] = {}
     try:
         ctx.store.ping()
@@ -87,7 +86,7 @@ def readyz(request: Request) -> JSONResponse:
             response_class=Response, responses={200: {"content": {"text/plain": {}}}})
 def prometheus(request: Request,
                _declared: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)) -> Response:
-    ctx = context(request)
+    ctx = service_context(request)
     if not ctx.settings.metrics_public:
         ctx.keys.authenticate(request.headers.get("authorization"))
     return Response(generate_latest(ctx.metrics.registry), media_type=CONTENT_TYPE_LATEST)

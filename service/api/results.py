@@ -5,31 +5,30 @@ import csv
 import io
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from fastapi import APIRouter, Depends, Path as PathParam, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 
 from egomotion.pipeline import MOTION_CSV_FIELDS
+from egomotion.protocol.jobs import MotionRow, OdometryMetrics
 
+from ..deps import require_principal, service_context, visible_job
 from ..errors import ProblemError
-from ..models import MotionRow, OdometryMetrics, Problem
+from ..openapi import problem_responses
 from ..runner import job_paths
-from ..security import Principal, require_principal
+from ..security import Principal
 from ..store import JobRecord
-from .common import context, visible_job
 
 router = APIRouter(prefix="/v1/jobs/{job_id}", tags=["results"])
-_PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {"application/problem+json": {}}} for code in (404, 409, 422)
-}
+_PROBLEMS = problem_responses(404, 409, 422)
 _PNG = {200: {"content": {"image/png": {}}, "description": "PNG image"}, **_PROBLEMS}
 FrameIndex = PathParam(ge=0, le=10**9, description="frame index t (the left image the mask / depth lie on)")
 
 
 def _finished(request: Request, job_id: str, principal: Principal) -> tuple[JobRecord, Path]:
     """The job and its output folder, if it succeeded; 409 saying why not otherwise."""
-    ctx = context(request)
+    ctx = service_context(request)
     job = visible_job(ctx, job_id, principal)
     if job.state != "succeeded":
         why = {"failed": f"it failed: {job.error}", "cancelled": "it was cancelled"}.get(
@@ -83,7 +82,7 @@ def motion(job_id: str, request: Request, principal: Principal = Depends(require
             responses=_PROBLEMS)
 def metrics(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
     job, _out = _finished(request, job_id, principal)
-    path = job_paths(context(request).settings, job.id).metrics_file
+    path = job_paths(service_context(request).settings, job.id).metrics_file
     if not path.is_file():
         raise ProblemError(404, f"job {job.id} has no metrics: its sequence came without ground truth poses",
                            field="job_id", slug="no-ground-truth")
@@ -104,7 +103,7 @@ def job_sequence(request: Request, job: JobRecord):
     from ..runner import open_job_sequence
 
     try:
-        return open_job_sequence(context(request).settings, job.id, job.data_path, job.sequence,
+        return open_job_sequence(service_context(request).settings, job.id, job.data_path, job.sequence,
                                  job.options.get("max_frames"))
     except (ValueError, OSError) as exc:
         raise ProblemError(404, f"the input of job {job.id} is no longer readable: {type(exc).__name__}",
@@ -119,7 +118,7 @@ def ground_truth(job_id: str, request: Request, principal: Principal = Depends(r
     from egomotion.pipeline import rebased_ground_truth
     from egomotion.poses import format_kitti_pose
 
-    job = visible_job(context(request), job_id, principal)
+    job = visible_job(service_context(request), job_id, principal)
     gt = rebased_ground_truth(job_sequence(request, job))
     if gt is None:
         raise ProblemError(404, f"job {job.id} has no ground truth: its sequence came without poses",
@@ -128,7 +127,7 @@ def ground_truth(job_id: str, request: Request, principal: Principal = Depends(r
 
 
 def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
-    ctx = context(request)
+    ctx = service_context(request)
     job = visible_job(ctx, job_id, principal)
     paths = job_paths(ctx.settings, job.id)
     if not paths.frames.mask_path(frame).is_file():
@@ -148,7 +147,7 @@ def _frame_job(request: Request, job_id: str, principal: Principal, frame: int):
 def inliers(job_id: str, request: Request, frame: int = FrameIndex,
             principal: Principal = Depends(require_principal)) -> FileResponse:
     """Green: RANSAC inliers, red: outliers (drawn by the same function as ``egomotion run``'s overlays)."""
-    ctx = context(request)
+    ctx = service_context(request)
     job = visible_job(ctx, job_id, principal)
     # one of the run's own overlays (listed in results.files): served as written, saved frames or not
     written = job_paths(ctx.settings, job.id).output / f"inliers_{frame:06d}.png"

@@ -14,11 +14,12 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 
 from egomotion.evaluation.plots import DEPTH_VIEW_MAX_M, depth_colour_table
+from egomotion.protocol.jobs import JobOptions, JobState
 
-from ..api.common import JOB_ID_PATTERN, context, job_model, visible_job
-from ..api.jobs import event_stream_response, job_event_stream
+from ..deps import JOB_ID_PATTERN, service_context as context, visible_job
 from ..errors import ProblemError
-from ..models import JobOptions, JobState
+from ..job_events import event_stream_response, job_event_stream
+from ..job_view import job_model
 from ..runner import job_paths
 from ..sessions import Session
 from .auth import page_session
