@@ -210,6 +210,34 @@ def test_oversized_upload_and_bad_requests_name_the_field(server, client) -> Non
         assert body["field"] == field and body["status"] == status and body["detail"], body
 
 
+def _past_upper_bounds() -> list[tuple[str, float]]:
+    """Every option of the Estimator with an upper bound, and a value just past it."""
+    import annotated_types
+
+    from egomotion.estimator_options import EstimationFields
+
+    found = []
+    for name, field in EstimationFields.model_fields.items():
+        for bound in field.metadata:
+            if isinstance(bound, annotated_types.Le):
+                found.append((name, bound.le + 1))
+    return found
+
+
+def test_options_past_the_estimators_bounds_get_a_422_naming_the_field(client) -> None:
+    """Before: the job model took up to 100,000 hypotheses where the Estimator takes 10,000, so a job asking 50,000
+    was accepted (202) and failed in the runner. Now every bound is the Estimator's own, on both kinds of body."""
+    past = _past_upper_bounds()
+    assert {"hypotheses", "window", "threshold", "seed"} <= {name for name, _ in past}
+    for name, value in [("hypotheses", 50_000), *past]:
+        for response in (_submit(client, {name: value}),
+                         _upload(client, zip_bytes(sample_entries(2)), options=json.dumps({name: value}))):
+            assert response.status_code == 422, (name, value, response.text)
+            assert response.json()["field"] == f"options.{name}", response.json()
+    detail = _submit(client, {"hypotheses": 50_000}).json()["detail"]
+    assert "options.hypotheses" in detail and "10000" in detail, detail
+
+
 def test_idempotency_key_returns_the_same_job(client) -> None:
     first = _submit(client, {**FAST, "max_frames": 2}, key="retry-1")
     again = _submit(client, {**FAST, "max_frames": 2}, key="retry-1")
