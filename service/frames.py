@@ -4,19 +4,21 @@ Per frame t (the left image the mask and depth lie on): ``mask_TTTTTT.png``, a 1
 bytes), ``valid_TTTTTT.png``, the same for the pixels the geometry judged (``Motion.valid_mask``; absent
 where the estimator does not say), and ``depth_TTTTTT.png``, 16-bit PNG in the KITTI depth convention
 (metres x 256, 0 = invalid, saturating at 255.99 m), all at the processing resolution. Overlays are drawn
-on request by the same ``save_inlier_overlay`` as ``egomotion run`` and cached beside them.
+on request by the same ``save_inlier_overlay`` as ``egomotion run`` and cached beside them. Every file appears
+whole (``egomotion.files.write_atomically``): the API serves a running job's frames while later ones are written.
 """
 from __future__ import annotations
 
 import re
 import threading
-import uuid
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
+
+from egomotion.files import write_atomically
 
 DEPTH_SCALE = 256.0  # KITTI depth PNG: uint16 value = metres * 256
 _MASK = re.compile(r"^mask_(\d{6,})\.png$")
@@ -57,8 +59,7 @@ class FrameStore:
             _write_bilevel(self.valid_path(frame), valid_mask)
         d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         encoded = np.clip(np.rint(d * DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        if not cv2.imwrite(str(self.depth_path(frame)), encoded, _DEPTH_PNG):
-            raise OSError(f"could not write {self.depth_path(frame)}")
+        _write_png(self.depth_path(frame), encoded, _DEPTH_PNG)
         # the inlier mask last: frames() lists a frame by it, so a listed frame has all its files
         _write_bilevel(self.mask_path(frame), inlier_mask)
 
@@ -104,9 +105,7 @@ class FrameStore:
             depth = self.load_depth(frame)
             if depth is None:
                 raise FileNotFoundError(f"no depth for frame {frame}")
-            if not cv2.imwrite(str(tmp), cv2.cvtColor(colour_depth(depth), cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-                raise OSError(f"could not write {tmp}")
+            _imwrite(tmp, cv2.cvtColor(colour_depth(depth), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
 
         return _drawn_once(self.depth_view_path(frame), draw)
 
@@ -150,22 +149,26 @@ class FrameWriter:
 
 
 def _drawn_once(path: Path, draw: Callable[[Path], None]) -> Path:
-    """``path``, drawn by ``draw(tmp)`` into a temporary file of its own (concurrent requests each draw their own,
-    and the last rename wins: none ever serves or removes a half-written file) unless it exists already."""
+    """``path``, drawn by ``draw(tmp)`` unless it exists already (concurrent requests each draw their own copy and
+    the last rename wins: none ever serves a half-written file)."""
     if not path.is_file():
-        tmp = path.with_name(f"{path.stem}.{uuid.uuid4().hex}.tmp.png")
-        try:
-            draw(tmp)
-            tmp.replace(path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_atomically(path, draw)
     return path
 
 
-def _write_bilevel(path: Path, mask: np.ndarray) -> None:
-    image = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
-    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_BILEVEL, 1]):
+def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:
+    """``cv2.imwrite`` that raises ``OSError`` when it cannot write (a temporary path of ``write_atomically``)."""
+    if not cv2.imwrite(str(path), image, params):
         raise OSError(f"could not write {path}")
+
+
+def _write_png(path: Path, image: np.ndarray, params: list[int]) -> None:
+    """``image`` as the PNG ``path``, appearing whole."""
+    write_atomically(path, lambda tmp: _imwrite(tmp, image, params))
+
+
+def _write_bilevel(path: Path, mask: np.ndarray) -> None:
+    _write_png(path, np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8), [cv2.IMWRITE_PNG_BILEVEL, 1])
 
 
 def _read_bilevel(path: Path) -> np.ndarray | None:

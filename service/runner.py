@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 from egomotion.estimator_options import EstimatorOptions
+from egomotion.files import write_atomically
 from egomotion.protocol.jobs import JobOptions
 from egomotion.settings.service import ServiceSettings
 
@@ -140,9 +141,7 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
         raise Cancelled(f"job {job_id} cancelled during adaptation")
     name = adapted_model_name(options, job_id)
     target = settings.models_dir / name
-    tmp = target.with_name(f".{name}.tmp")
-    shutil.copyfile(result.checkpoint, tmp)
-    tmp.replace(target)  # later jobs never see a half-written model
+    write_atomically(target, lambda tmp: shutil.copyfile(result.checkpoint, tmp))  # never seen half-written
     progress(total, total, None)
     files = sorted(p.name for p in paths.output.iterdir() if p.is_file())
     return {"files": files, "frames": [], "has_metrics": False, "model": name, "adaptation": result.to_dict()

@@ -53,13 +53,13 @@ def test_every_error_answer_is_documented_as_the_problem_served(serve) -> None:
     assert served.status_code == 401 and served.headers["content-type"] == "application/problem+json"
 
 
-def test_schemathesis_coverage_and_fuzzing_find_no_server_error(serve) -> None:
+def test_schemathesis_coverage_and_fuzzing_find_no_server_error(serve, tmp_path: Path) -> None:
     run = subprocess.run(
         [str(SCHEMATHESIS), "--no-color", "run", f"{serve.url}/openapi.json", "--phases", "coverage,fuzzing",
          "--checks", "not_a_server_error", "--header", f"Authorization: {auth(USER_KEY)['Authorization']}",
          "--max-examples", str(EXAMPLES), "--max-time", str(MAX_TIME_S), "--request-timeout", "20",
          "--seed", "1", "--workers", "1", "--continue-on-failure"],
-        capture_output=True, text=True, timeout=MAX_TIME_S + 60)
+        capture_output=True, text=True, timeout=MAX_TIME_S + 60, cwd=tmp_path)  # its cache folder goes there
     report = run.stdout[-6000:] + run.stderr[-2000:]
     assert run.returncode == 0, report
     counts = re.search(r"(\d+) generated, (\d+) passed", run.stdout)
