@@ -24,7 +24,7 @@ DEPTH_SCALE = 256.0  # KITTI depth PNG: uint16 value = metres * 256
 _MASK = re.compile(r"^mask_(\d{6,})\.png$")
 # zlib level 1, run-length matching, one fixed row filter ("sub": libpng's adaptive choice of filter per row
 # costs as much again): a depth map is written at every frame of a job, so its encoding time is the job's,
-# and a few more bytes cost less (figures in docs/benchmarks.md; level 9 took half a job's time, issue 17)
+# and a few more bytes cost less (figures in docs/benchmarks.md)
 _DEPTH_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 

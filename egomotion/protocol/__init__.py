@@ -1,6 +1,7 @@
 """Wire protocol v1 of the streaming face: key expressions, messages, codecs (docs/protocol.md).
 
-Implemented once here and imported by the worker, the streaming SDK and the service.
+Implemented once here and imported by the worker, the streaming SDK and the service. The batch service's HTTP
+models are ``egomotion.protocol.jobs`` (not re-exported here).
 """
 from __future__ import annotations
 
