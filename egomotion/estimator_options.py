@@ -109,16 +109,21 @@ class EstimationFields(BaseModel):
         return value
 
 
-class RuntimeFields(StageThreads):
-    """Where an Estimator runs: the device of the learned front end and the threads of each stage (chosen by whoever
-    runs it: the CLI's user, the worker's settings, the service's settings; never by a batch job)."""
+class DeviceField(BaseModel):
+    """Where the learned front end runs: one declaration for the Estimator, the worker's and the service's
+    settings (one config file, or ``EGOMOTION_DEVICE``, serves them all)."""
 
     device: str = Field(default="cpu", description=f"where the learned front end runs: {DEVICE_HELP}")
 
     @field_validator("device")
     @classmethod
     def _valid_device(cls, value: str) -> str:
-        return check_device(value)  # availability is checked by build()
+        return check_device(value)  # availability is checked by build() (and by the service at start)
+
+
+class RuntimeFields(StageThreads, DeviceField):
+    """Where an Estimator runs: the device of the learned front end and the threads of each stage (chosen by whoever
+    runs it: the CLI's user, the worker's settings, the service's settings; never by a batch job)."""
 
 
 class EstimatorFields(EstimationFields, RuntimeFields):

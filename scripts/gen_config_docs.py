@@ -164,6 +164,29 @@ def render() -> str:
                 env = " or ".join(f"`{v}`" for v in env_names(cls, name))
                 parts.append(f"| `{name}` | {env} | {_cell(_default(field))} | {_cell(kind)} | "
                              f"{_cell(_description(cls, name))} |\n")
+    parts.append(_job_options())
+    return "".join(parts)
+
+
+def _job_options() -> str:
+    """The options of a batch job (``JobOptions``): not settings of a command, but made of the same estimator
+    fields (``EstimationFields``) as the worker's settings and the CLI's flags, with the same bounds."""
+    from egomotion.estimator_options import EstimationFields
+    from egomotion.protocol.jobs import JobOptions
+
+    parts = ["\n## Batch job options (`egomotion.protocol.jobs.JobOptions`, egomotion/protocol/jobs.py)\n",
+             "\nWhat `options` of `POST /v1/jobs` takes ([service.md](service.md)); an option out of its bounds is a "
+             "422 naming it. The estimator's options are `EstimationFields` (egomotion/estimator_options.py), the "
+             "fields `egomotion run`'s flags and the worker's settings above are made of, with the same bounds; "
+             "where a job runs (device, threads) is the server's setting.\n",
+             "\n| Option | Default | Type | Description |\n|---|---|---|---|\n"]
+    for name, field in JobOptions.model_fields.items():
+        kind = ", ".join([_type_name(field.annotation), *_constraints(field)])
+        # the estimator's own unless the job redefines it (checkpoint: a name in the models folder, not a path)
+        own = name not in EstimationFields.model_fields or name in JobOptions.__annotations__
+        origin = "" if own else " (estimator)"
+        parts.append(f"| `{name}`{origin} | {_cell(_default(field))} | {_cell(kind)} | "
+                     f"{_cell(field.description or '')} |\n")
     return "".join(parts)
 
 

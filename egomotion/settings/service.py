@@ -11,14 +11,15 @@ from typing import Any, Literal
 from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from ..estimator_options import DEVICE_HELP, check_device
+from ..estimator_options import DeviceField
 from . import EgomotionSettings, split_list
 
 MiB = 1024 * 1024
 
 
-class ServiceSettings(EgomotionSettings):
-    """API keys, storage, upload limits and the executor of the batch service."""
+class ServiceSettings(EgomotionSettings, DeviceField):
+    """API keys, storage, upload limits and the executor of the batch service; ``device`` (``DeviceField``) is
+    where every job's learned front end runs."""
 
     model_config = SettingsConfigDict(env_prefix="EGOMOTION_", extra="forbid", validate_default=True,
                                       populate_by_name=True)
@@ -50,8 +51,6 @@ class ServiceSettings(EgomotionSettings):
     max_compression_ratio: float = Field(default=200.0, gt=1, description="largest expansion: of one zip member, of a whole tar archive")
 
     executor: Literal["local", "ray"] = Field(default="local", description="where jobs run")
-    # Same name, default and check as WorkerSettings.device: one config file (or EGOMOTION_DEVICE) serves both.
-    device: str = Field(default="cpu", description=f"where the learned front end of every job runs: {DEVICE_HELP}")
     ray_address: str | None = Field(default=None, description="Ray cluster address; None starts a local Ray")
     ray_actors: int = Field(default=2, ge=1, le=1024, description="Ray actors (Estimators) per job")
     ray_chunk_frames: int = Field(default=40, ge=3, description="frames per Ray chunk")
@@ -89,11 +88,6 @@ class ServiceSettings(EgomotionSettings):
     @classmethod
     def _comma_separated(cls, value: Any) -> Any:
         return split_list(value) if isinstance(value, str) else value  # "a,b" in a config file too
-
-    @field_validator("device")
-    @classmethod
-    def _valid_device(cls, value: str) -> str:
-        return check_device(value)  # availability is checked when the service starts (settings_from_args)
 
     @model_validator(mode="after")
     def _chunks_overlap(self) -> "ServiceSettings":
