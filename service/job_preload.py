@@ -21,7 +21,7 @@ WARM_FRAMES = 3  # frames of the bundled sample a standby estimates: its first p
 # Every module a classical path job imports, found by listing ``sys.modules`` in a job process before and after
 # a job (the front ends, the data reader's header check, the plots, the RANSAC generator, the thread limits).
 MODULES = (
-    "service.runner", "service.executor", "service.frames", "service.models",
+    "service.runner", "service.executor", "service.frames", "service.models", "egomotion.protocol.jobs",
     "egomotion.logs", "egomotion.pipeline", "egomotion.odometry", "egomotion.estimator_options",
     "egomotion.estimator", "egomotion.frontends", "egomotion.frontends.classical", "egomotion.data.kitti",
     "egomotion.protocol.codecs", "egomotion.evaluation.odometry", "egomotion.evaluation.plots",
@@ -48,7 +48,7 @@ def warm_process(settings: "ServiceSettings") -> None:
         from egomotion.data.sample import SAMPLE_SEQUENCE, sample_root
         from egomotion.odometry import estimate_sequence
 
-        from .models import JobOptions
+        from egomotion.protocol.jobs import JobOptions
         from .runner import build_estimator
 
         sequence = open_kitti_sequence(sample_root(), SAMPLE_SEQUENCE, ground_truth=False).truncated(WARM_FRAMES)

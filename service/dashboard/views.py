@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from egomotion.data.kitti import CAMERA_PAIRS
+from egomotion.protocol.jobs import TERMINAL_STATES
 
-from ..models import TERMINAL_STATES
 from ..motion_log import positions, top_view
 from ..runner import job_paths, open_job_sequence
 from ..store import JobRecord

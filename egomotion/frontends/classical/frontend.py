@@ -10,7 +10,7 @@ front end must beat. Every size-dependent parameter is given at KITTI's native w
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Callable
 
 import numpy as np
@@ -24,7 +24,7 @@ from .config import ClassicalConfig
 from .dis_flow import DisFlow
 from .sizes import halved_size, inside_border
 from .sparse_guide import sparse_motion
-from .stereo import SgbmDisparity
+from .stereo import PreparedDisparity, SgbmDisparity
 
 
 class ClassicalFrontend:
@@ -196,15 +196,3 @@ class ClassicalFrontend:
                                                            (flow, flow_valid), timed_flow, timings)
         return FrontendOutput(flow=flow, disparity=disparity, flow_valid=flow_valid,
                               disparity_valid=disparity_valid, timings_ms=timings)
-
-
-@dataclass(frozen=True, eq=False)
-class PreparedDisparity:
-    """``ClassicalFrontend.prepare``'s result: the disparity of one stereo pair, computed ahead of time."""
-
-    left: np.ndarray  # the arrays it was computed from (predict uses it for these very arrays only)
-    right: np.ndarray
-    grey_left: np.ndarray
-    disparity: np.ndarray
-    valid: np.ndarray
-    prepare_ms: float

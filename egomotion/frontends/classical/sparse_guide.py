@@ -3,17 +3,13 @@ disparity, the OpenCV peer's step), tracked again from a yaw search's rotation w
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ...camera import Camera
 from ...geometry.rotation_search import search_yaw
 from ...geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from .sizes import resize_disparity
-
-if TYPE_CHECKING:
-    from .frontend import PreparedDisparity
+from .stereo import PreparedDisparity
 
 # The sparse estimate only has to bring DIS close: a quarter of the peer's corners, whose KLT cost goes with them
 # (docs/benchmarks.md, "Motion prior")
@@ -22,7 +18,7 @@ GUIDE_PNP = SparsePnPConfig(max_corners=500)
 YAW_GUIDE_MIN_DEG = 1.0
 
 
-def sparse_motion(prepared: "PreparedDisparity", following: np.ndarray, camera: Camera, yaw_search: bool,
+def sparse_motion(prepared: PreparedDisparity, following: np.ndarray, camera: Camera, yaw_search: bool,
                   rotation_alone: bool) -> np.ndarray | None:
     """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``following`` (grey ``left_t1`` at the
     camera's size), or None. Where KLT loses the corners and ``yaw_search`` is set, they are tracked again from a

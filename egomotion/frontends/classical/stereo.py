@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -73,3 +74,15 @@ class SgbmDisparity:
             self._columns[(height, width)] = np.meshgrid(np.arange(width, dtype=np.float32),
                                                          np.arange(height, dtype=np.float32))[0]
         return self._columns[(height, width)]
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedDisparity:
+    """``ClassicalFrontend.prepare``'s result: the disparity of one stereo pair, computed ahead of time."""
+
+    left: np.ndarray  # the arrays it was computed from (predict uses it for these very arrays only)
+    right: np.ndarray
+    grey_left: np.ndarray
+    disparity: np.ndarray
+    valid: np.ndarray
+    prepare_ms: float
