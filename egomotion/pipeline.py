@@ -17,6 +17,7 @@ import numpy as np
 
 from .data.sequence import StereoSequence
 from .estimator import Estimator
+from .files import write_atomically
 from .motion import Motion
 from .data.sequence import frame_times
 from .odometry import ProgressCallback, estimate_sequence
@@ -91,11 +92,12 @@ def write_results(
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, str] = {}
     poses = accumulate([m.pose for m in motions])
-    write_kitti_poses(out / "poses.txt", poses)
-    write_tum_poses(out / "poses.tum", frame_times(sequence), poses)
-    write_motion_csv(out / "motion.csv", motions, sequence.frame_indices[0])
-    files["poses.txt"], files["motion.csv"] = str(out / "poses.txt"), str(out / "motion.csv")
-    files["poses.tum"] = str(out / "poses.tum")
+    # every file appears whole (a service serves them while a job is still writing)
+    write_atomically(out / "poses.txt", lambda path: write_kitti_poses(path, poses))
+    write_atomically(out / "poses.tum", lambda path: write_tum_poses(path, frame_times(sequence), poses))
+    write_atomically(out / "motion.csv", lambda path: write_motion_csv(path, motions, sequence.frame_indices[0]))
+    for name in ("poses.txt", "poses.tum", "motion.csv"):
+        files[name] = str(out / name)
 
     gt = rebased_ground_truth(sequence)
     metrics = None
@@ -108,13 +110,14 @@ def write_results(
         metrics["frontend"] = frontend
         metrics["model_id"] = model_id
         metrics.update(extra_metrics or {})
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        write_atomically(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
         files["metrics.json"] = str(out / "metrics.json")
     if plots:
         def overlay(k: int) -> tuple[str, Path]:
             name = f"inliers_{sequence.frame_indices[k]:06d}.png"
-            save_inlier_overlay(out / name, sequence.frame(k).left, motions[k].inlier_mask,
-                                valid=motions[k].judged_mask())
+            image = sequence.frame(k).left
+            write_atomically(out / name, lambda path: save_inlier_overlay(path, image, motions[k].inlier_mask,
+                                                                          valid=motions[k].judged_mask()))
             return name, out / name
 
         drawn = [k for k in overlay_positions(len(motions), overlays)
@@ -123,7 +126,8 @@ def write_results(
         # they were most of the run's serial tail
         with ThreadPoolExecutor(max_workers=2) as pool:
             pending = [pool.submit(overlay, k) for k in drawn]
-            plot_trajectory(out / "trajectory.png", poses, gt, title=f"sequence {sequence.sequence}")
+            write_atomically(out / "trajectory.png",
+                             lambda path: plot_trajectory(path, poses, gt, title=f"sequence {sequence.sequence}"))
             files["trajectory.png"] = str(out / "trajectory.png")
             for future in pending:
                 name, path = future.result()
