@@ -31,6 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..files import write_atomically
+
 DESCRIPTOR_BYTES = 32  # ORB: 256 bits
 SCORING_L1, WEIGHTING_TF_IDF = 0, 0  # DBoW2's ScoringType::L1_NORM, WeightingType::TF_IDF
 TRAINING_FOLDER = "kitti_odom_07_mono_f000-159"  # left-only frames: no stereo benchmark reads them
@@ -186,11 +188,9 @@ def write_text(vocabulary: Vocabulary, path: str | Path) -> None:
     for i in range(1, len(vocabulary.parents)):
         descriptor = " ".join(map(str, vocabulary.descriptors[i].tolist()))
         lines.append(f"{vocabulary.parents[i]} {int(vocabulary.is_leaf[i])} {descriptor} {vocabulary.weights[i]:.6g}")
-    tmp = path.with_name(path.name + ".part")
     # No newline after the last node: DBoW2's loader reads until eof and would turn a trailing empty line into
     # an extra, empty child of the root.
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    write_atomically(path, "\n".join(lines))
 
 
 def read_text(path: str | Path) -> Vocabulary:

@@ -25,6 +25,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from ..files import write_atomically
 from .networks import Networks, NetworkConfig
 
 FORMAT = "egomotion-checkpoint/1"
@@ -106,10 +107,11 @@ def save_checkpoint(path: str | Path, networks: Networks, *, step: int = 0, epoc
     if optimizer is not None:
         opt_tensors, header["optimizer"] = _optimizer_tensors(optimizer.state_dict())
         tensors.update(opt_tensors)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(header)})
-    os.chmod(tmp, 0o644)  # a plain data file (the temporary name is created private)
-    os.replace(tmp, path)
+    def write(tmp: Path) -> None:
+        save_file(tensors, str(tmp), metadata={_META_KEY: json.dumps(header)})
+        os.chmod(tmp, 0o644)  # a plain data file (the temporary name is created private)
+
+    write_atomically(path, write)
     return model_id
 
 
