@@ -9,6 +9,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -72,11 +73,13 @@ def write_stream_csv(path: Path, frame_indices: list[int], results: dict[int, St
 
 
 def replay_sequence(sequence: KittiSequence, settings: StreamSettings, out_dir: Path | None,
-                    rate_hz: float | None = None, quiet: bool = True, session=None) -> ReplaySummary:
+                    rate_hz: float | None = None, quiet: bool = True, session=None,
+                    on_result: Callable[[StreamResult], None] | None = None) -> ReplaySummary:
     """Publish every frame of ``sequence`` as vehicle ``settings.vehicle_id`` and collect the answers.
 
     ``rate_hz=None``: lockstep (the next frame is sent when the previous one is answered or timed out).
-    Otherwise frames are published at ``rate_hz`` and results collected as they come.
+    Otherwise frames are published at ``rate_hz`` and results collected as they come. ``on_result`` sees each
+    frame's first answer as it is collected (``egomotion stream --foxglove`` shows it live).
     """
     from tqdm import tqdm
 
@@ -94,6 +97,8 @@ def replay_sequence(sequence: KittiSequence, settings: StreamSettings, out_dir: 
             return
         results[result.seq] = result
         bar.update(1)
+        if on_result is not None:
+            on_result(result)
 
     with VehicleClient(settings.vehicle_id, sequence.camera, settings, session=session) as client:
         client.wait_for_worker()

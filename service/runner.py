@@ -1,7 +1,8 @@
 """What one job does: open its sequence, build the Estimator as the CLI does (``EstimatorOptions``), run the main job.
 
-The files are those of ``egomotion run`` (``egomotion.pipeline.run_sequence`` writes them), plus every frame's
-mask and depth (``frames/``) for the per-frame endpoints.
+The files are those of ``egomotion run --mcap`` (``egomotion.pipeline.run_sequence`` writes them, and
+``egomotion.foxglove.recording`` the ``run.mcap``), plus every frame's mask and depth (``frames/``) for the
+per-frame endpoints.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from egomotion.estimator_options import EstimatorOptions
+from egomotion.foxglove.recording import MCAP_NAME, McapRecording
 from egomotion.settings.service import ServiceSettings
 
 from .frames import FrameStore, FrameWriter
@@ -164,11 +166,15 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
     sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
     frames = paths.frames
 
-    with FrameWriter(frames) as writer:  # frames are saved beside the estimation, not in its way
+    # frames are saved, and recorded into run.mcap (as `egomotion run --mcap` does; GET /v1/jobs/{id}/run.mcap),
+    # beside the estimation, not in its way; a failed attempt leaves no run.mcap
+    with FrameWriter(frames) as writer, \
+            McapRecording(paths.output / MCAP_NAME, sequence, metadata={"job_id": job_id}) as recording:
 
         def save_frame(done: int, total: int, motion) -> None:
             if settings.save_frames:
                 writer.save(sequence.frame_indices[done - 1], motion.inlier_mask, motion.depth, motion.valid_mask)
+            recording.progress(done, total, motion)
 
         def on_frame(done: int, total: int, motion) -> None:
             save_frame(done, total, motion)
@@ -183,5 +189,6 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
         else:
             result = run_sequence(sequence, build_estimator(options, settings), paths.output,
                                   lengths=options.lengths, progress=on_frame, should_cancel=should_cancel)
-    return {"files": sorted(result.files), "frames": frames.frames(), "has_metrics": result.metrics is not None,
+    return {"files": sorted([*result.files, MCAP_NAME]), "frames": frames.frames(),
+            "has_metrics": result.metrics is not None,
             "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None}

@@ -111,6 +111,7 @@ class Worker:
         self._ready = threading.Event()
         self._beat = time.monotonic()  # the processing loop's heartbeat: set each time it comes round
         self._stalled_at: float | None = None  # when the watchdog found the loop silent (monotonic)
+        self.foxglove: Any = None  # the live Foxglove server (settings.foxglove), started by start()
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -121,6 +122,11 @@ class Worker:
         if self.estimator is None:
             self.estimator = estimator_from_settings(self.settings)
         self.device = EstimatorOptions.from_fields(self.settings).resolved_device()
+        if self.settings.foxglove is not None and self.foxglove is None:
+            from egomotion.foxglove.live import LiveServer
+
+            self.foxglove = LiveServer(self.settings.foxglove, name=f"egomotion worker {self.worker_id}")
+            log.info("Foxglove live server on ws://%s", self.foxglove.address, extra={"worker_id": self.worker_id})
         if self._session is None:
             self._session = open_session(self.settings)
         session = self._session
@@ -167,6 +173,8 @@ class Worker:
                 pass
         if self._own_session and self._session is not None:
             self._session.close()
+        if self.foxglove is not None:
+            self.foxglove.stop()
         log.info("worker stopped", extra={"worker_id": self.worker_id})
 
     def __enter__(self) -> "Worker":
@@ -542,11 +550,26 @@ class Worker:
         )
         self._publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                       motion.valid_mask if self.settings.send_valid_mask else None)
+        if self.foxglove is not None:
+            self._show_in_foxglove(vehicle, header, previous.left, motion, state.accumulated)
         # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
         if state.window is None:
             state.window = self.estimator.pose_window()  # None when the window is off
         state.refine(previous.seq, header.seq, measurement.output.flow, measurement.output.disparity, motion,
                      measurement.camera)
+
+    def _show_in_foxglove(self, vehicle: str, header: FrameHeader, left: np.ndarray, motion: Any,
+                          pose: np.ndarray) -> None:
+        """The answered pair on the vehicle's live Foxglove channels (after the answer: never in its way)."""
+        from egomotion.foxglove.channels import PairView
+
+        try:
+            self.foxglove.log(vehicle, PairView(pose=pose, stamp_s=header.capture_time, left=left,
+                                                inlier_mask=motion.inlier_mask, valid_mask=motion.valid_mask,
+                                                depth=motion.depth))
+        except Exception:  # a viewer's trouble must not stop the vehicle's results
+            log.exception("could not show a result in Foxglove", extra={"worker_id": self.worker_id,
+                                                                        "vehicle_id": vehicle})
 
     @staticmethod
     def _refined_poses(state: VehicleState) -> list[RefinedPose] | None:

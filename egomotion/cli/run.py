@@ -100,15 +100,27 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=Non
     bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence_name}", file=sys.stderr,
                disable=args.quiet)
 
+    recording = _open_recording(args, sequence, estimator)
+
     def progress(done: int, total: int, motion) -> None:
         bar.update(1)
         bar.set_postfix(inliers=f"{motion.inlier_ratio:.2f}", status=motion.status, refresh=False)
+        if recording is not None:
+            recording.progress(done, total, motion)
 
     try:
+        # the bar shows ratios only; a recording takes every pair's maps, in sequence order (one process)
         result = run_sequence(sequence, estimator, args.out, lengths=parse_lengths(args.lengths), progress=progress,
-                              processes=args.processes, progress_maps=False)  # the bar shows ratios only
+                              processes=args.processes if recording is None else 1,
+                              progress_maps=recording is not None)
+    except BaseException:
+        if recording is not None:
+            recording.abort()
+        raise
     finally:
         bar.close()
+    if recording is not None:
+        result.files["run.mcap"] = str(recording.close())
     for index, problem in sorted(sequence.unreadable.items()):
         print(f"warning: frame {index} skipped, the trajectory bridges over it: {problem}", file=sys.stderr)
     if not any(m.ok for m in result.motions):
@@ -122,6 +134,18 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=Non
         for name, path in result.files.items():
             print(f"  wrote {path}", file=sys.stderr)
     return result.metrics
+
+
+def _open_recording(args: argparse.Namespace, sequence, estimator):
+    """``--mcap``: the run's :class:`egomotion.foxglove.recording.McapRecording` into ``OUT/run.mcap``, else None."""
+    if not getattr(args, "mcap", False):
+        return None
+    from ..foxglove.recording import MCAP_NAME, McapRecording
+
+    if args.processes > 1:
+        print("note: --mcap records the frame pairs in order, so they run in one process", file=sys.stderr)
+    return McapRecording(Path(args.out) / MCAP_NAME, sequence,
+                         metadata={"frontend": estimator.frontend.name, "model_id": estimator.frontend.model_id})
 
 
 def cmd_run(args: argparse.Namespace, estimator=None) -> int:
@@ -165,6 +189,9 @@ def add_sequence_options(run: argparse.ArgumentParser) -> None:
 def register(parsers: CommandParsers) -> None:
     run = parsers.root.add_parser("run", help="estimate the trajectory of a KITTI-layout sequence")
     add_sequence_options(run)
+    run.add_argument("--mcap", action="store_true",
+                     help="also write OUT/run.mcap for Foxglove: images, inliers, depth, pose, path, /tf, ground "
+                          "truth (docs/foxglove.md)")
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from . import CommandParsers, UserError, output_folder
 from .run import add_estimator_options, parse_lengths
+from .streaming import add_foxglove_option
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -48,7 +49,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     listen = args.zenoh_listen or [DEFAULT_ZENOH_LISTEN]
     try:
         worker_settings = load_settings(WorkerSettings, args.config, zenoh_connect=[_connect_endpoint(listen[0])],
-                                        log_level=settings.log_level, device=args.device)  # --device: both
+                                        log_level=settings.log_level, device=args.device,  # --device: both
+                                        foxglove=args.foxglove)
     except SettingsError as exc:
         raise UserError(str(exc)) from None
     stop = threading.Event()
@@ -138,6 +140,7 @@ def register(parsers: CommandParsers) -> None:
     serve.add_argument("--zenoh-listen", action="append", default=None,
                        help=f"embedded router endpoint (repeatable; default {DEFAULT_ZENOH_LISTEN})")
     serve.add_argument("--no-stream", action="store_true", help="the HTTP API only (no zenoh router, no worker)")
+    add_foxglove_option(serve, "the vehicles its stream worker serves")
     serve.set_defaults(func=cmd_serve)
 
     submit = parsers.root.add_parser("submit", help="run a sequence on a batch server; writes what `run` writes")

@@ -9,6 +9,15 @@ from . import CommandParsers, output_folder
 from .run import add_estimator_options
 
 
+def add_foxglove_option(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--foxglove [HOST:PORT]``: Foxglove's live WebSocket server with ``what`` (egomotion.foxglove.live)."""
+    from ..foxglove.address import DEFAULT_ADDRESS
+
+    parser.add_argument("--foxglove", nargs="?", const=DEFAULT_ADDRESS, default=None, metavar="HOST:PORT",
+                        help=f"watch {what} live in Foxglove: run its WebSocket server on HOST:PORT "
+                             f"(default {DEFAULT_ADDRESS}; docs/foxglove.md)")
+
+
 def _add_zenoh_options(parser: argparse.ArgumentParser, listen: bool = False) -> None:
     parser.add_argument("--config", default=None, help="egomotion settings file (TOML or JSON)")
     parser.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 config file, applied first")
@@ -77,7 +86,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     flags.update(worker_id=args.worker_id, behind_policy=args.behind, max_queue=args.max_queue,
                  max_vehicles=args.max_vehicles,
                  max_frame_bytes=None if args.max_frame_mb is None else int(args.max_frame_mb * 1024 * 1024),
-                 connect_wait_s=args.connect_wait)
+                 connect_wait_s=args.connect_wait, foxglove=args.foxglove)
     settings = load_settings(WorkerSettings, args.config, **flags)
     configure_logging(settings.log_level, settings.log_json)
     return run_worker(settings, _stop_on_signals())  # logs "worker serving ..." once it is
@@ -93,15 +102,59 @@ def cmd_stream(args: argparse.Namespace) -> int:
 
     flags = _zenoh_flags(args)
     flags.update(vehicle_id=args.vehicle, image_encoding=args.encoding, send_size=args.send_size,
-                 result_timeout_s=args.timeout, worker_wait_s=args.worker_wait)
+                 result_timeout_s=args.timeout, worker_wait_s=args.worker_wait, foxglove=args.foxglove)
     settings = load_settings(StreamSettings, args.config, **flags)
     configure_logging(settings.log_level, settings.log_json)
     sequence = open_kitti_sequence(Path(args.data), args.sequence).truncated(args.max_frames)
-    summary = replay_sequence(sequence, settings, Path(args.out), rate_hz=args.rate, quiet=args.quiet)
+    server = None if settings.foxglove is None else _start_foxglove(settings.foxglove, sequence)
+    try:
+        summary = replay_sequence(sequence, settings, Path(args.out), rate_hz=args.rate, quiet=args.quiet,
+                                  on_result=None if server is None else _foxglove_view(server, sequence))
+    finally:
+        if server is not None:
+            server.stop()
     print(summary.describe(), file=sys.stderr)
     for path in summary.files:
         print(f"  wrote {path}", file=sys.stderr)
     return 0 if summary.answered else 1
+
+
+def _start_foxglove(address: str, sequence):
+    """The vehicle's live Foxglove server (with a ground-truth channel where the sequence has one)."""
+    from ..foxglove.live import LiveServer
+    from . import UserError
+
+    try:
+        server = LiveServer(address, name="egomotion stream", ground_truth=sequence.gt_poses is not None)
+    except OSError as exc:
+        raise UserError(str(exc)) from None
+    print(f"Foxglove live server on ws://{server.address} (open it in Foxglove: Open connection)", file=sys.stderr,
+          flush=True)
+    return server
+
+
+def _foxglove_view(server, sequence):
+    """``replay_sequence``'s result callback: each answered pair on the live server's unprefixed channels, with
+    the pair's first left image read again from the sequence and the ground truth of its frame."""
+    import logging
+
+    from ..foxglove.live import pair_from_result
+    from ..images import ImageError
+    from ..pipeline import rebased_ground_truth
+
+    truth = rebased_ground_truth(sequence)
+
+    def show(result) -> None:
+        first = result.header.prev_seq
+        try:
+            left = None if first is None else sequence.frame(first, right=False).left
+            pair = pair_from_result(result.message, left, None if truth is None else truth[result.seq])
+            if pair is not None:
+                server.log("", pair)
+        except (ImageError, ValueError, RuntimeError) as exc:  # a viewer's trouble must not stop the stream
+            logging.getLogger("egomotion.stream").warning("could not show frame %s in Foxglove: %s", result.seq, exc)
+
+    return show
 
 
 def register(parsers: CommandParsers) -> None:
@@ -121,6 +174,7 @@ def register(parsers: CommandParsers) -> None:
     worker.add_argument("--max-frame-mb", type=float, default=None, help="reject larger frame messages (default 16)")
     worker.add_argument("--connect-wait", type=float, default=None,
                         help="seconds to keep retrying to reach the router at start (default 30)")
+    add_foxglove_option(worker, "the vehicles this worker serves")
     worker.set_defaults(func=cmd_worker)
 
     stream = parsers.root.add_parser("stream", help="replay a KITTI sequence as a vehicle through the workers")
@@ -137,4 +191,5 @@ def register(parsers: CommandParsers) -> None:
     stream.add_argument("--timeout", type=float, default=None, help="seconds to wait for each result (default 10)")
     stream.add_argument("--worker-wait", type=float, default=None, help="seconds to wait for a worker (default 10)")
     stream.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_foxglove_option(stream, "this vehicle's results")
     stream.set_defaults(func=cmd_stream)

@@ -5,15 +5,26 @@ Built with ``egomotion.settings.load_settings(cls, config_file, **flags)``: defa
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AfterValidator, Field, field_validator
 
 from ..estimator_options import EstimatorFields, parse_size
+from ..foxglove.address import parse_address
 from ..protocol.keys import ID_PATTERN, is_valid_id
 from . import ZenohSettings
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _foxglove_address(value: str | None) -> str | None:
+    if value is not None:
+        parse_address(value)  # checked here so the error names the setting, not when the server starts
+    return value
+
+
+# HOST:PORT of Foxglove's live WebSocket server (egomotion.foxglove.live), or None for none
+FoxgloveAddress = Annotated[str | None, AfterValidator(_foxglove_address)]
 
 
 class RouterSettings(ZenohSettings):
@@ -72,6 +83,8 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     depth_encoding: Literal["f16-zlib", "f32-zlib"] = Field(default="f16-zlib", description="depth map encoding")
     connect_wait_s: float = Field(default=30.0, ge=0.0, le=3600.0,
                                   description="keep retrying to reach the router this long at start")
+    foxglove: FoxgloveAddress = Field(default=None, description="HOST:PORT: run Foxglove's live WebSocket server "
+                                                                "there, each vehicle's channels under /VEHICLE")
 
     @field_validator("worker_id")
     @classmethod
@@ -90,6 +103,8 @@ class StreamSettings(StreamingZenohSettings):
     send_size: str | None = Field(default=None, description="resize on the vehicle before sending, e.g. 448x128")
     result_timeout_s: float = Field(default=10.0, gt=0, description="how long to wait for a frame's result")
     worker_wait_s: float = Field(default=10.0, ge=0, description="how long to wait for a worker to serve the vehicle")
+    foxglove: FoxgloveAddress = Field(default=None, description="HOST:PORT: run Foxglove's live WebSocket server "
+                                                                "there with the vehicle's results (egomotion stream)")
 
     @field_validator("send_size")
     @classmethod

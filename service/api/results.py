@@ -1,4 +1,4 @@
-"""``/v1/jobs/{id}/...``: a finished job's poses, per-frame motion, metrics, plots, masks and depth."""
+"""``/v1/jobs/{id}/...``: a finished job's poses, per-frame motion, metrics, plots, masks, depth and MCAP recording."""
 from __future__ import annotations
 
 import csv
@@ -96,6 +96,17 @@ def metrics(job_id: str, request: Request, principal: Principal = Depends(requir
 def trajectory(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
     job, out = _finished(request, job_id, principal)
     return FileResponse(_output_file(out, "trajectory.png", job.id), media_type="image/png")
+
+
+@router.get("/run.mcap", summary="The run as MCAP for Foxglove: images, inliers, depth, pose, path, /tf, ground truth",
+            response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "MCAP file (docs/foxglove.md; layout: docs/foxglove-layout.json)"},
+                       **_PROBLEMS})
+def run_mcap(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
+    job, out = _finished(request, job_id, principal)
+    return FileResponse(_output_file(out, "run.mcap", job.id), media_type="application/octet-stream",
+                        filename="run.mcap")
 
 
 def job_sequence(request: Request, job: JobRecord):
