@@ -7,7 +7,7 @@ with McapRecording(out / "run.mcap", sequence) as recording:
 ```
 
 The pairs are drawn and written on a thread of the recording's own, beside the estimation (decoding the left
-image, the overlay and two JPEGs: ~10-15 ms a pair at KITTI's native size). The file is written as
+image again, the overlay, two JPEGs). The file is written as
 ``run.mcap.partial`` and renamed once complete: a failed or cancelled run leaves no ``run.mcap`` behind.
 """
 from __future__ import annotations
