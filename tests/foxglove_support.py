@@ -73,3 +73,21 @@ async def receive_topics(uri: str, wanted: list[str], count: int, timeout: float
             topic, cls = subscriptions[sub_id]
             received[topic].append((log_time, cls.FromString(frame[13:])))
     return received
+
+
+async def server_info(uri: str, timeout: float) -> dict:
+    """The ``serverInfo`` message a Foxglove server sends first, retrying the connection until ``timeout``."""
+    from websockets.asyncio.client import connect
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            async with connect(uri, subprotocols=SUBPROTOCOLS, max_size=None) as socket:
+                while True:
+                    text = json.loads(await asyncio.wait_for(socket.recv(), timeout=timeout))
+                    if text.get("op") == "serverInfo":
+                        return text
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)

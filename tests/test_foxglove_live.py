@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -23,15 +22,10 @@ from egomotion.settings import SettingsError, load_settings
 from egomotion.settings.streaming import StreamSettings, WorkerSettings
 from egomotion.transport import start_router
 from foxglove_support import receive_topics
-from stream_support import FAST_ESTIMATOR, REPO, free_endpoint
+from service_harness import free_port
+from stream_support import REPO, free_endpoint
 
 SIZE = (448, 128)
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def position(message) -> list[float]:

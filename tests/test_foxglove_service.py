@@ -1,14 +1,17 @@
 """The batch service records each job as run.mcap: ``GET /v1/jobs/{id}/run.mcap`` serves it under the same rules
-as the other results (owner and admins only, 409 before success), and the job page links it."""
+as the other results (owner and admins only, 409 before success), and the job page links it; ``egomotion serve
+--foxglove`` gives its stream worker the live Foxglove server."""
 from __future__ import annotations
 
+import asyncio
 import io
 from collections import Counter
 
 import httpx
 from mcap.reader import make_reader
 
-from service_harness import ADMIN_KEY, FAST, OTHER_KEY, USER_KEY, ServiceProcess, auth, sign_in, wait_job
+from foxglove_support import server_info
+from service_harness import ADMIN_KEY, FAST, OTHER_KEY, USER_KEY, ServiceProcess, auth, free_port, sign_in, wait_job
 
 FRAMES = 4
 
@@ -45,3 +48,12 @@ def test_a_job_s_run_mcap_is_served_to_its_owner_and_linked_from_its_page(tmp_pa
         with sign_in(server.url, USER_KEY) as browser:
             page = browser.get(f"/ui/jobs/{job_id}").text
         assert f'href="/v1/jobs/{job_id}/run.mcap"' in page
+
+
+def test_serve_foxglove_gives_its_stream_worker_the_live_server(tmp_path):
+    zenoh_port, foxglove_port = free_port(), free_port()
+    command = ["-m", "egomotion", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}",
+               "--foxglove", f"127.0.0.1:{foxglove_port}"]
+    with ServiceProcess(tmp_path / "serve", command=command):  # ready: its stream worker serves
+        info = asyncio.run(server_info(f"ws://127.0.0.1:{foxglove_port}", timeout=30))
+    assert info["name"].startswith("egomotion worker ")
