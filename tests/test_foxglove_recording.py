@@ -112,7 +112,8 @@ def test_run_mcap_images_are_the_left_frames_the_overlay_and_metric_depth(record
     assert np.abs(decoded.astype(int) - first).mean() < 3  # the pair's first frame, JPEG-close
     _, overlay = messages["/egomotion/inliers"][0]
     tinted = cv2.imdecode(np.frombuffer(overlay.data, np.uint8), cv2.IMREAD_COLOR)
-    assert tinted.shape == (*first.shape, 3) and (tinted[..., 1].astype(int) - tinted[..., 2]).max() > 50  # green
+    assert tinted.shape == (128, 448, 3)  # at the mask's size, the processing size
+    assert (tinted[..., 1].astype(int) - tinted[..., 2]).max() > 50  # inliers are green
     _, depth = messages["/egomotion/depth"][0]
     assert (depth.width, depth.height, depth.encoding, depth.step) == (448, 128, "32FC1", 448 * 4)
     metres = np.frombuffer(depth.data, "<f4").reshape(128, 448)

@@ -5,7 +5,8 @@ Shared by the MCAP recording (:mod:`egomotion.foxglove.recording`) and the live 
 (docs/foxglove-layout.json) shows both. Topics, with their Foxglove schemas:
 
 - ``/camera/left`` (``foxglove.CompressedImage``): the pair's first left image, JPEG;
-- ``/egomotion/inliers`` (``foxglove.CompressedImage``): the same image tinted, inliers green, rejected red;
+- ``/egomotion/inliers`` (``foxglove.CompressedImage``): that image at the processing size, inliers green,
+  rejected red;
 - ``/egomotion/depth`` (``foxglove.RawImage``): depth of that image, ``32FC1`` metres, 0 = no disparity;
 - ``/egomotion/pose`` (``foxglove.PoseInFrame``): the left camera's pose after the pair, in ``odom``;
 - ``/egomotion/path`` (``foxglove.PosesInFrame``): the estimated path so far, in ``odom``;
@@ -225,10 +226,13 @@ class RunChannels:
 
     def _log_images(self, pair: PairView, when: Any, log_time: int) -> None:
         from ..evaluation.plots import inlier_overlay
+        from ..images import resize
 
         self.left.log(jpeg_message(pair.left, self.camera, when), log_time=log_time)
         if pair.inlier_mask is not None:
-            overlay = inlier_overlay(pair.left, pair.inlier_mask, pair.valid_mask)
+            # drawn at the mask's own size (the processing size): all it says, for a fraction of the work
+            height, width = pair.inlier_mask.shape
+            overlay = inlier_overlay(resize(pair.left, width, height), pair.inlier_mask, pair.valid_mask)
             self.inliers.log(jpeg_message(overlay, self.camera, when), log_time=log_time)
         if pair.depth is not None:
             self.depth.log(depth_message(pair.depth, self.camera, when), log_time=log_time)

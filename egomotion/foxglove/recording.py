@@ -68,7 +68,12 @@ class McapRecording:
         self._pose = np.eye(4)
         self._context = foxglove.Context()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = foxglove.open_mcap(self.partial, allow_overwrite=True, context=self._context)
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        # zstd at its fastest level: the JPEGs do not shrink, the depth does; higher levels cost ~2x the time
+        options = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_level=1)
+        self._writer = foxglove.open_mcap(self.partial, allow_overwrite=True, context=self._context,
+                                          writer_options=options)
         self._writer.write_metadata("egomotion", {"sequence": str(sequence.sequence),
                                                   "frames": str(len(sequence)), **(metadata or {})})
         self._channels = RunChannels(self._context, ground_truth=self.ground_truth is not None,
