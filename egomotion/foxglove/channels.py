@@ -40,7 +40,7 @@ CAMERA_FRAME = "camera"
 # the columns are odom's axes (right, down, forward) in world's (forward, left, up)
 WORLD_FROM_ODOM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
-DEFAULT_PATH_POSES = 2000  # a path message's poses at most: a long drive is thinned, not cut
+DEFAULT_PATH_POSES = 1000  # a path message's poses at most: a long drive is thinned, not cut
 JPEG_QUALITY = 90
 NANOSECONDS = 1_000_000_000
 
@@ -71,9 +71,10 @@ class PairView:
 
 
 class PathHistory:
-    """The poses of a path so far, in at most ``max_poses`` (bounded memory, for a drive of any length): every
-    ``stride``-th pose is kept, the stride doubling (and every other kept pose dropped) when they would not fit;
-    :meth:`poses` adds the latest pose, so the path always ends where the camera is."""
+    """The poses of a path so far (any objects: the channels keep each pose's message, converted once), in at
+    most ``max_poses`` (bounded memory, for a drive of any length): every ``stride``-th pose is kept, the stride
+    doubling (and every other kept pose dropped) when they would not fit; :meth:`poses` adds the latest pose, so
+    the path always ends where the camera is."""
 
     def __init__(self, max_poses: int = DEFAULT_PATH_POSES) -> None:
         if max_poses < 2:
@@ -81,10 +82,10 @@ class PathHistory:
         self.max_poses = max_poses
         self.stride = 1
         self.count = 0
-        self._kept: list[np.ndarray] = []
-        self._latest: np.ndarray | None = None
+        self._kept: list[Any] = []
+        self._latest: Any = None
 
-    def add(self, pose: np.ndarray) -> None:
+    def add(self, pose: Any) -> None:
         if self.count % self.stride == 0:
             self._kept.append(pose)
             if len(self._kept) >= self.max_poses:  # room for the latest beside them
@@ -93,7 +94,7 @@ class PathHistory:
         self._latest = pose
         self.count += 1
 
-    def poses(self) -> list[np.ndarray]:
+    def poses(self) -> list[Any]:
         if self._latest is None:
             return []
         tail = [] if self._kept and self._kept[-1] is self._latest else [self._latest]
@@ -187,7 +188,7 @@ class RunChannels:
         self.estimated_path = PathHistory(max_path_poses)
         self.true_path = PathHistory(max_path_poses)
         for path in (self.estimated_path, self.true_path):  # both begin at the first frame: odom's origin
-            path.add(np.eye(4))
+            path.add(pose_message(np.eye(4)))
         self._world_from_odom = np.eye(4)
         self._world_from_odom[:3, :3] = WORLD_FROM_ODOM
 
@@ -207,17 +208,16 @@ class RunChannels:
 
         when = stamp(pair.stamp_s)
         log_time = int(round(pair.stamp_s * NANOSECONDS))
-        self.estimated_path.add(pair.pose)
+        pose = pose_message(pair.pose)
+        self.estimated_path.add(pose)
         if pair.left is not None and self.watched():
             self._log_images(pair, when, log_time)
-        self.pose.log(PoseInFrame(timestamp=when, frame_id=self.odom, pose=pose_message(pair.pose)),
+        self.pose.log(PoseInFrame(timestamp=when, frame_id=self.odom, pose=pose), log_time=log_time)
+        self.path.log(PosesInFrame(timestamp=when, frame_id=self.odom, poses=self.estimated_path.poses()),
                       log_time=log_time)
-        self.path.log(PosesInFrame(timestamp=when, frame_id=self.odom,
-                                   poses=[pose_message(p) for p in self.estimated_path.poses()]), log_time=log_time)
         if self.ground_truth is not None and pair.ground_truth is not None:
-            self.true_path.add(pair.ground_truth)
-            self.ground_truth.log(PosesInFrame(timestamp=when, frame_id=self.odom,
-                                               poses=[pose_message(p) for p in self.true_path.poses()]),
+            self.true_path.add(pose_message(pair.ground_truth))
+            self.ground_truth.log(PosesInFrame(timestamp=when, frame_id=self.odom, poses=self.true_path.poses()),
                                   log_time=log_time)
         self.tf.log(FrameTransforms(transforms=[
             transform_message(self.world, self.odom, self._world_from_odom, when),
