@@ -184,7 +184,7 @@ def test_path_history_is_bounded_and_keeps_the_start_and_the_latest_pose():
 
 def test_the_layout_in_docs_is_generated_and_shows_every_channel():
     path = REPO / "docs" / "foxglove-layout.json"
-    assert path.read_text() == layout_json(), "regenerate: python -m egomotion.foxglove.layout docs/foxglove-layout.json"
+    assert path.read_text() == layout_json(), "run: python -m egomotion.foxglove.layout docs/foxglove-layout.json"
     configs = layout()["configById"]
     shown = {cfg["imageMode"]["imageTopic"] for key, cfg in configs.items() if key.startswith("Image!")}
     shown |= set(configs["3D!egomotion"]["topics"])
