@@ -7,8 +7,8 @@ with McapRecording(out / "run.mcap", sequence) as recording:
 ```
 
 The pairs are drawn and written on a thread of the recording's own, beside the estimation (decoding the left
-image again, the overlay, two JPEGs). The file is written as
-``run.mcap.partial`` and renamed once complete: a failed or cancelled run leaves no ``run.mcap`` behind.
+image again, the overlay, two JPEGs). The file is written as ``run.mcap.partial`` and renamed once complete: a
+failed or cancelled run leaves no ``run.mcap`` behind.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ _BACKLOG = 8  # pairs waiting to be written before the estimation waits for the 
 
 
 class RecordingError(RuntimeError):
-    """The recording could not be written (the run's other files are not affected)."""
+    """The recording could not be written, or was not given every pair once (``add``, ``close``)."""
 
 
 def frame_time(sequence: "KittiSequence", position: int) -> float:
@@ -45,17 +45,17 @@ def frame_time(sequence: "KittiSequence", position: int) -> float:
 
 
 class McapRecording:
-    """Records the pairs of a run of ``sequence`` into ``path`` (``run.mcap``), in sequence order.
+    """Records the pairs of a run of ``sequence`` into ``path`` (``run.mcap``), written in sequence order.
 
     Feed it every pair's motion with its per-pixel maps (``progress`` as ``run_sequence``'s progress callback, in
     one process; or ``add`` with each pair's position); then :meth:`close` (the file appears) or :meth:`abort`
-    (nothing remains). As a context
-    manager it closes on success and aborts on an exception. ``metadata`` (strings) is written into the file's
-    ``egomotion`` metadata record."""
+    (nothing remains). As a context manager it closes on success and aborts on an exception. ``metadata``
+    (strings) is written into the file's ``egomotion`` metadata record."""
 
     def __init__(self, path: str | Path, sequence: "KittiSequence", metadata: dict[str, str] | None = None,
                  max_path_poses: int = DEFAULT_PATH_POSES) -> None:
         import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
         from ..pipeline import rebased_ground_truth
 
@@ -68,9 +68,7 @@ class McapRecording:
         self._pose = np.eye(4)
         self._context = foxglove.Context()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        # zstd at its fastest level: the JPEGs do not shrink, the depth does; higher levels cost ~2x the time
+        # zstd at its fastest level: the JPEGs do not shrink and the depth shrinks nearly as much as at higher ones
         options = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_level=1)
         self._writer = foxglove.open_mcap(self.partial, allow_overwrite=True, context=self._context,
                                           writer_options=options)
