@@ -124,6 +124,24 @@ def test_a_worker_with_the_foxglove_setting_shows_each_vehicle_live(frames):
     assert (depth.width, depth.height, depth.encoding) == (*SIZE, "32FC1")
 
 
+def test_a_worker_whose_foxglove_port_is_taken_does_not_start_and_leaves_zenoh():
+    from clients.stream import list_workers
+    from egomotion.transport import open_session
+    from worker.worker import Worker
+
+    endpoint = free_endpoint()
+    with start_router(endpoint), LiveServer("127.0.0.1:0") as taken:
+        worker = Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-taken", hypotheses=30,
+                                       linear_only=True, foxglove=f"127.0.0.1:{taken.port}"))
+        with pytest.raises(OSError, match=f"cannot listen on 127.0.0.1:{taken.port}"):
+            worker.start()
+        session = open_session(StreamSettings(zenoh_connect=[endpoint]))
+        try:
+            assert list_workers(session, timeout=1.0) == []  # no status, no token: nobody thinks it serves
+        finally:
+            session.close()
+
+
 def test_egomotion_stream_foxglove_serves_the_vehicle_live(sample_root, tmp_path):
     from worker.worker import Worker
 

@@ -122,11 +122,6 @@ class Worker:
         if self.estimator is None:
             self.estimator = estimator_from_settings(self.settings)
         self.device = EstimatorOptions.from_fields(self.settings).resolved_device()
-        if self.settings.foxglove is not None and self.foxglove is None:
-            from egomotion.foxglove.live import LiveServer
-
-            self.foxglove = LiveServer(self.settings.foxglove, name=f"egomotion worker {self.worker_id}")
-            log.info("Foxglove live server on ws://%s", self.foxglove.address, extra={"worker_id": self.worker_id})
         if self._session is None:
             self._session = open_session(self.settings)
         session = self._session
@@ -139,6 +134,8 @@ class Worker:
                 if reply.ok is not None:
                     self._member(kind, str(reply.ok.key_expr), alive=True)
         self._declared.append(session.declare_queryable(keys.worker_status_key(self.worker_id), self._on_status_query))
+        if self.settings.foxglove is not None and self.foxglove is None:
+            self._start_foxglove()
         self._token = liveliness.declare_token(keys.worker_token_key(self.worker_id))
         self._beat = time.monotonic()
         for name, target in (("processing", self._processing_loop), ("control", self._control_loop),
@@ -154,6 +151,18 @@ class Worker:
                  self.settings.behind_policy,
                  extra={"worker_id": self.worker_id})
         return self
+
+    def _start_foxglove(self) -> None:
+        """The live Foxglove server of ``settings.foxglove``; where it cannot start (its port taken), the worker
+        leaves zenoh again and the error is raised: a worker never runs without the viewer it was asked for."""
+        from egomotion.foxglove.live import LiveServer
+
+        try:
+            self.foxglove = LiveServer(self.settings.foxglove, name=f"egomotion worker {self.worker_id}")
+        except OSError:
+            self.stop()
+            raise
+        log.info("Foxglove live server on ws://%s", self.foxglove.address, extra={"worker_id": self.worker_id})
 
     def stop(self) -> None:
         """Stop serving and leave zenoh (idempotent). The token disappears, so the vehicles move to survivors."""
