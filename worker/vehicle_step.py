@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
+
+import numpy as np
 
 from egomotion.camera import Camera
 from egomotion.concurrency import concurrently
 from egomotion.estimator import Estimator, Measurement
 from egomotion.images import ImageError
+from egomotion.motion import Motion
 from egomotion.protocol import (
     EncodedDepth,
     Frame,
@@ -33,11 +37,12 @@ log = logging.getLogger("egomotion.worker")
 class VehicleStep:
     """Estimates the frames of the vehicles a worker serves (processing thread only)."""
 
-    def __init__(self, context: ServingContext, estimator: Estimator, limits: FrameLimits) -> None:
+    def __init__(self, context: ServingContext, estimator: Estimator, limits: FrameLimits, viewer: Any = None) -> None:
         self.settings, self.worker_id, self.stats, self.results = (context.settings, context.worker_id,
                                                                    context.stats, context.results)
         self.estimator = estimator
         self.limits = limits
+        self.viewer = viewer  # the live Foxglove server (egomotion.foxglove.live.LiveServer), or None
 
     def prepare_ahead(self, vehicle: str, state: VehicleState | None) -> None:
         """While nothing waits: the per-frame work of the vehicle's next step (resize, SGBM disparity) on the
@@ -126,9 +131,23 @@ class VehicleStep:
         )
         self.results.publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                              motion.valid_mask if self.settings.send_valid_mask else None)
+        if self.viewer is not None:
+            self._show(vehicle, header, previous.left, motion, state.accumulated)
         # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
         state.odometry.refine(previous.index, header.seq, measurement, motion)
         return True
+
+    def _show(self, vehicle: str, header: FrameHeader, left: np.ndarray, motion: Motion, pose: np.ndarray) -> None:
+        """The answered pair on the vehicle's live Foxglove channels (after the answer: never in its way)."""
+        from egomotion.foxglove.channels import PairView
+
+        try:
+            self.viewer.log(vehicle, PairView(pose=pose, stamp_s=header.capture_time, left=left,
+                                              inlier_mask=motion.inlier_mask, valid_mask=motion.valid_mask,
+                                              depth=motion.depth))
+        except Exception:  # a viewer's trouble must not stop the vehicle's results
+            log.exception("could not show a result in Foxglove", extra={"worker_id": self.worker_id,
+                                                                        "vehicle_id": vehicle})
 
     def _encoded_depth(self, measurement: Measurement) -> EncodedDepth | None:
         """The step's depth map in the result's encoding (the same map ``Motion.depth`` holds), if sent."""

@@ -86,6 +86,7 @@ class Worker:
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
         self._token: Any = None
+        self.foxglove: Any = None  # the live Foxglove server (settings.foxglove), started by start()
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -95,6 +96,8 @@ class Worker:
 
         if self.estimator is None:
             self.estimator = estimator_from_settings(self.settings)
+        if self.settings.foxglove is not None and self.foxglove is None:
+            self._start_foxglove()  # before joining zenoh: a worker never serves without the viewer it was asked for
         self.device = EstimatorOptions.from_fields(self.settings).resolved_device()
         if self._session is None:
             self._session = open_session(self.settings)
@@ -102,7 +105,7 @@ class Worker:
         self._results = ResultPublisher(session, self.worker_id, self.settings.depth_encoding, self.stats)
         context = ServingContext(self.settings, self.worker_id, self.stats, self._results)
         processing = Processing(context, self._work, self.inbox, self.ownership,
-                                VehicleStep(context, self.estimator, self.limits), self.heartbeat)
+                                VehicleStep(context, self.estimator, self.limits, self.foxglove), self.heartbeat)
         liveliness = session.liveliness()
         self._declared.append(liveliness.declare_subscriber(keys.WORKER_TOKENS, self._on_worker_token, history=True))
         self._declared.append(liveliness.declare_subscriber(keys.VEHICLE_TOKENS, self._on_vehicle_token, history=True))
@@ -147,7 +150,16 @@ class Worker:
                 pass
         if self._own_session and self._session is not None:
             self._session.close()
+        if self.foxglove is not None:
+            self.foxglove.stop()
         log.info("worker stopped", extra={"worker_id": self.worker_id})
+
+    def _start_foxglove(self) -> None:
+        """The live Foxglove server of ``settings.foxglove``; an ``OSError`` (its port taken) is raised."""
+        from egomotion.foxglove.live import LiveServer
+
+        self.foxglove = LiveServer(self.settings.foxglove, name=f"egomotion worker {self.worker_id}")
+        log.info("Foxglove live server on ws://%s", self.foxglove.address, extra={"worker_id": self.worker_id})
 
     def __enter__(self) -> "Worker":
         return self.start()
