@@ -18,7 +18,8 @@ from mcap.reader import make_reader
 from egomotion.data.kitti import open_kitti_sequence
 from egomotion.foxglove import channels as ch
 from egomotion.foxglove.layout import layout, layout_json
-from egomotion.foxglove.recording import McapRecording, RecordingError, frame_time
+from egomotion.data.sequence import frame_times
+from egomotion.foxglove.recording import McapRecording, RecordingError
 from egomotion.motion import Motion
 from egomotion.pipeline import rebased_ground_truth
 from egomotion.poses import read_kitti_poses
@@ -140,7 +141,7 @@ def test_pairs_out_of_order_are_recorded_in_order_and_timed_by_times_txt(tmp_pat
     times = [0.0, 0.103, 0.207, 0.311]
     (seq_dir / "times.txt").write_text("".join(f"{t:e}\n" for t in times))
     sequence = open_kitti_sequence(root, "06")
-    assert [frame_time(sequence, k) for k in range(4)] == times
+    assert frame_times(sequence) == times
     recording = McapRecording(tmp_path / "out" / "run.mcap", sequence)
     for pair in (2, 0, 1):  # as a Ray run's chunks may finish
         recording.add(pair, _motion(pair + 1.0))

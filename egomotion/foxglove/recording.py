@@ -19,29 +19,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..data.sequence import frame_times
 from ..images import ImageError
 from ..poses import accumulate
 from .channels import DEFAULT_PATH_POSES, PairView, RunChannels
 
 if TYPE_CHECKING:
-    from ..data.kitti import KittiSequence
+    from ..data.sequence import StereoSequence
     from ..motion import Motion
 
 MCAP_NAME = "run.mcap"
-DEFAULT_RATE_HZ = 10.0  # KITTI's camera rate: the clock of a sequence whose frames carry no time
 _BACKLOG = 8  # pairs waiting to be written before the estimation waits for the writer
 
 
 class RecordingError(RuntimeError):
     """The recording could not be written, or was not given every pair once (``add``, ``close``)."""
-
-
-def frame_time(sequence: "KittiSequence", position: int) -> float:
-    """Seconds of the frame at ``position``: the input's own clock where it has one (KITTI's ``times.txt``),
-    else its frame index at :data:`DEFAULT_RATE_HZ`."""
-    if sequence.timestamps:
-        return float(sequence.timestamps[position])
-    return sequence.frame_indices[position] / DEFAULT_RATE_HZ
 
 
 class McapRecording:
@@ -52,7 +44,7 @@ class McapRecording:
     (nothing remains). As a context manager it closes on success and aborts on an exception. ``metadata``
     (strings) is written into the file's ``egomotion`` metadata record."""
 
-    def __init__(self, path: str | Path, sequence: "KittiSequence", metadata: dict[str, str] | None = None,
+    def __init__(self, path: str | Path, sequence: "StereoSequence", metadata: dict[str, str] | None = None,
                  max_path_poses: int = DEFAULT_PATH_POSES) -> None:
         import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -62,6 +54,7 @@ class McapRecording:
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.sequence = sequence
+        self._times = frame_times(sequence)  # the input's own clock, else the frame indices at 10 Hz
         self.ground_truth = rebased_ground_truth(sequence)
         self.pairs = 0  # pairs handed to the writer, in order
         self._waiting: dict[int, "Motion"] = {}  # pairs that came before an earlier one
@@ -116,7 +109,7 @@ class McapRecording:
         except ImageError:  # a skipped frame: sequence.unreadable names it; no image messages for the pair
             left = None
         truth = None if self.ground_truth is None else self.ground_truth[position + 1]
-        return PairView(pose=pose, stamp_s=frame_time(self.sequence, position + 1), left=left,
+        return PairView(pose=pose, stamp_s=self._times[position + 1], left=left,
                         inlier_mask=motion.inlier_mask, valid_mask=motion.valid_mask, depth=motion.depth,
                         ground_truth=truth)
 
