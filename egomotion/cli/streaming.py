@@ -104,7 +104,8 @@ def cmd_stream(args: argparse.Namespace) -> int:
                  result_timeout_s=args.timeout, worker_wait_s=args.worker_wait, foxglove=args.foxglove)
     settings = load_settings(StreamSettings, args.config, **flags)
     configure_logging(settings.log_level, settings.log_json)
-    sequence = open_input_from_args(args, ground_truth=settings.foxglove is not None).truncated(args.max_frames)  # the truth: for the live view only
+    # the ground truth only where the live Foxglove view draws it
+    sequence = open_input_from_args(args, ground_truth=settings.foxglove is not None).truncated(args.max_frames)
     server = None if settings.foxglove is None else _start_foxglove(settings.foxglove, sequence)
     try:
         summary = replay_sequence(sequence, settings, Path(args.out), rate_hz=args.rate, quiet=args.quiet,
