@@ -168,6 +168,8 @@ def result_files(job: Job) -> dict[str, tuple[str, dict[str, Any] | None]]:
     for name in (job.results.files if job.results else []):
         if name == "poses.txt":
             sources[name] = (f"{base}/poses", None)
+        elif name in ("poses.tum", "run.mcap"):
+            sources[name] = (f"{base}/{name}", None)
         elif name == "motion.csv":
             sources[name] = (f"{base}/motion", {"format": "csv"})
         elif name == "metrics.json":

@@ -36,8 +36,8 @@ def _submit(client, options: dict, sequence: str = "06", path: str = "kitti", ke
 
 
 def _cli_run(out: Path, options: dict) -> Path:
-    """``egomotion run`` in this process with the same settings."""
-    argv = ["run", "--data", str(SAMPLE_DATA_ROOT / "kitti"), "--sequence", "06", "--out", str(out), "--quiet"]
+    """``egomotion run --mcap`` in this process with the same settings (a service job records its run.mcap too)."""
+    argv = ["run", "--data", str(SAMPLE_DATA_ROOT / "kitti"), "--sequence", "06", "--out", str(out), "--quiet", "--mcap"]
     for name, value in options.items():
         argv += [f"--{name.replace('_', '-')}", str(value)]
     assert egomotion_main(argv) == 0

@@ -71,7 +71,7 @@ def test_submit_without_saved_frames_writes_what_run_writes(server, client, data
     flags = ["--size", FAST["size"], "--hypotheses", str(FAST["hypotheses"]), "--quiet"]
     data = ["--data", str(data_root / "good"), "--sequence", "06"]
     assert egomotion_main(["submit", "--server", server.url, *data, "--out", str(tmp_path / "submit"), *flags]) == 0
-    assert egomotion_main(["run", *data, "--out", str(tmp_path / "run"), *flags]) == 0
+    assert egomotion_main(["run", *data, "--out", str(tmp_path / "run"), *flags, "--mcap"]) == 0  # as a job records
     written = {p.name for p in (tmp_path / "submit").iterdir()}
     assert written == {p.name for p in (tmp_path / "run").iterdir()} and "poses.txt" in written
     assert (tmp_path / "submit" / "poses.txt").read_text() == (tmp_path / "run" / "poses.txt").read_text()

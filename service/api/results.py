@@ -64,6 +64,15 @@ def poses(job_id: str, request: Request, principal: Principal = Depends(require_
                         filename="poses.txt")
 
 
+@router.get("/poses.tum", response_class=PlainTextResponse,
+            summary="Poses, TUM format (timestamp tx ty tz qx qy qz qw, seconds on the input's clock)",
+            responses={200: {"content": {"text/plain": {}}}, **_PROBLEMS})
+def poses_tum(job_id: str, request: Request, principal: Principal = Depends(require_principal)) -> FileResponse:
+    job, out = _finished(request, job_id, principal)
+    return FileResponse(_output_file(out, "poses.tum", job.id), media_type="text/plain; charset=utf-8",
+                        filename="poses.tum")
+
+
 @router.get("/motion", summary="Per-frame motion, status, inlier ratio and timings (JSON or CSV)",
             responses={200: {"model": list[MotionRow], "content": {"text/csv": {}}}, **_PROBLEMS})
 def motion(job_id: str, request: Request, principal: Principal = Depends(require_principal),
