@@ -50,12 +50,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_cpu_processes_train_in_ddp_to_identical_weights(tmp_path, shared_data):
+def test_two_cpu_processes_train_in_ddp_to_identical_weights(tmp_path, sample_root):
     from safetensors.torch import load_file
 
     from egomotion.models import load_checkpoint
 
-    src = shared_data / "kitti_odom_06_stereo_f000-050" / "sequences" / "06"
+    src = sample_root / "sequences" / "06"
     seq = tmp_path / "kitti" / "sequences" / "06"
     for cam in ("image_0", "image_1"):
         (seq / cam).mkdir(parents=True)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -40,15 +41,24 @@ def texture() -> np.ndarray:
     return np.ascontiguousarray(smooth)
 
 
-def test_kitti_frames_decode_exactly_as_opencv(sample_root, shared_data):
-    paths = sorted((sample_root / "sequences/06/image_0").glob("*.png"))[:3]
-    paths += sorted((shared_data / "kitti_odom_00_stereo_f000-099/sequences/00/image_1").glob("*.png"))[:3]
+def _decodes_exactly_as_opencv(paths: list[Path]) -> None:
+    assert paths
     for path in paths:
         data = path.read_bytes()
         assert _row_filters(data) == {1}  # KITTI writes every row with the Sub filter: the fast case
         ours = decode_png(data)
         assert ours is not None, path
         np.testing.assert_array_equal(ours, cv2.imread(str(path), cv2.IMREAD_UNCHANGED))
+
+
+def test_sample_frames_of_both_cameras_decode_exactly_as_opencv(sample_root):
+    _decodes_exactly_as_opencv([path for camera in ("image_0", "image_1")
+                                for path in sorted((sample_root / "sequences/06" / camera).glob("*.png"))[:3]])
+
+
+def test_kitti_00_frames_decode_exactly_as_opencv(shared_data):
+    right = shared_data / "kitti_odom_00_stereo_f000-099/sequences/00/image_1"
+    _decodes_exactly_as_opencv(sorted(right.glob("*.png"))[:3])
 
 
 @pytest.mark.parametrize("filters", [cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_FILTER_SUB,

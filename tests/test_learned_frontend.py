@@ -31,8 +31,8 @@ def checkpoint(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def frames(shared_data):
-    seq = open_kitti_sequence(shared_data / "kitti_odom_06_stereo_f000-050", "06")
+def frames(sample_root):
+    seq = open_kitti_sequence(sample_root, "06")
     f0, f1 = seq.frame(0), seq.frame(1)
     cam = seq.camera.scaled(448, 128)
     return [resize(x, 448, 128) for x in (f0.left, f0.right, f1.left)], cam, seq
@@ -74,7 +74,7 @@ def test_other_training_size_is_rescaled(tmp_path, frames):
     assert out.disparity.mean() == pytest.approx(2.0 * raw.mean(), rel=0.02)
 
 
-def test_estimator_and_run_command(checkpoint, frames, shared_data, tmp_path):
+def test_estimator_and_run_command(checkpoint, frames, sample_root, tmp_path):
     images, cam, seq = frames
     frontend = make_frontend("learned", checkpoint=str(checkpoint[0]))
     f0, f1 = seq.frame(0), seq.frame(1)
@@ -82,7 +82,7 @@ def test_estimator_and_run_command(checkpoint, frames, shared_data, tmp_path):
     assert motion.frontend == "learned" and motion.model_id == checkpoint[1]
     assert motion.inlier_mask.shape == (128, 448) and np.isfinite(motion.pose).all()
     out = tmp_path / "run"
-    code = main(["run", "--data", str(shared_data / "kitti_odom_06_stereo_f000-050"), "--sequence", "06",
+    code = main(["run", "--data", str(sample_root), "--sequence", "06",
                  "--max-frames", "3", "--frontend", "learned", "--checkpoint", str(checkpoint[0]),
                  "--out", str(out), "--quiet"])
     assert code == 0

@@ -20,9 +20,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def real_batch(shared_data):
-    """Two real KITTI 06 samples (two stereo pairs each) at 224x64, grey."""
-    sources = find_sources([shared_data / "kitti_odom_06_stereo_f000-050"])
+def real_batch(sample_root):
+    """Two real KITTI 06 samples of the bundled sample (two stereo pairs each) at 224x64, grey."""
+    sources = find_sources([sample_root])
     pairs = build_pairs(sources, both_directions=False)[10:12]
     dataset = StereoPairDataset(sources, pairs, SIZE, channels=1)
     items = [dataset[i] for i in range(len(dataset))]

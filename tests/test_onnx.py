@@ -36,10 +36,10 @@ def networks():
     return nets.eval()
 
 
-def _frames(shared_data):
+def _frames(sample_root):
     import cv2
 
-    seq = shared_data / "kitti_odom_00_stereo_f000-099" / "sequences" / "00" / "image_0"
+    seq = sample_root / "sequences" / "06" / "image_0"
     out = []
     for name in ("000010.png", "000011.png"):
         grey = cv2.resize(read_image(seq / name), (448, 128), interpolation=cv2.INTER_AREA)
@@ -47,8 +47,8 @@ def _frames(shared_data):
     return out
 
 
-def test_onnx_matches_torch_on_real_frames(networks, shared_data):
-    image0, image1 = _frames(shared_data)
+def test_onnx_matches_torch_on_real_frames(networks, sample_root):
+    image0, image1 = _frames(sample_root)
     runner = OnnxNetworks(export_onnx(networks, "test"), threads=1)
     with torch.no_grad():
         t_flow = networks.flow(torch.from_numpy(np.concatenate((image0, image1), axis=1)))[0].numpy()

@@ -90,8 +90,8 @@ def test_vocabulary_parser_names_what_is_wrong(tmp_path):
         voc.training_frames(tmp_path)
 
 
-def test_settings_file_is_two_pinhole_cameras_at_the_processing_size(shared_data):
-    camera = open_kitti_sequence(shared_data / CLIP_06, "06").camera.scaled(448, 128)
+def test_settings_file_is_two_pinhole_cameras_at_the_processing_size(sample_root):
+    camera = open_kitti_sequence(sample_root, "06").camera.scaled(448, 128)
     fs = cv2.FileStorage(settings_yaml(camera), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     assert fs.getNode("Camera.type").string() == "PinHole"
     assert fs.getNode("Camera.width").real() == 448 and fs.getNode("Camera.height").real() == 128

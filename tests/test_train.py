@@ -24,9 +24,9 @@ TINY = (112, 32)  # the smallest sensible size (7 x 2 at the bottleneck): keeps 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def few_frames_root(tmp_path: Path, shared_data: Path, frames: range, name: str = "06") -> Path:
-    """A KITTI odometry root with links to a few real frames of the 06 extract."""
-    src = shared_data / "kitti_odom_06_stereo_f000-050" / "sequences" / "06"
+def few_frames_root(tmp_path: Path, sample_root: Path, frames: range, name: str = "06") -> Path:
+    """A KITTI odometry root with links to a few real frames of the bundled 06 sample."""
+    src = sample_root / "sequences" / "06"
     root = tmp_path / "kitti"
     seq = root / "sequences" / name
     for cam in ("image_0", "image_1"):
@@ -37,9 +37,9 @@ def few_frames_root(tmp_path: Path, shared_data: Path, frames: range, name: str 
     return root
 
 
-def raw_root(tmp_path: Path, shared_data: Path, frames: range) -> Path:
-    """A KITTI raw layout (date/drive/image_02/data) over real 06 frames, with a calib_cam_to_cam.txt."""
-    src = shared_data / "kitti_odom_06_stereo_f000-050" / "sequences" / "06"
+def raw_root(tmp_path: Path, sample_root: Path, frames: range) -> Path:
+    """A KITTI raw layout (date/drive/image_02/data) over the bundled sample's 06 frames, with a calib_cam_to_cam.txt."""
+    src = sample_root / "sequences" / "06"
     rows = {line.split(":")[0]: line.split(":")[1] for line in (src / "calib.txt").read_text().splitlines() if ":" in line}
     date = tmp_path / "raw" / "2011_09_30"
     drive = date / "2011_09_30_drive_0020_sync"
@@ -80,8 +80,8 @@ def test_lists_and_exclusion_formats(tmp_path):
     assert len(read_exclusions([p for p in PAPER_EXCLUSION_FILES if p.is_file()])) > 600
 
 
-def test_pairs_respect_exclusions_radius_and_holes(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(0, 6))
+def test_pairs_respect_exclusions_radius_and_holes(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(0, 6))
     (root / "sequences" / "06" / "image_0" / "000003.png").unlink()
     (root / "sequences" / "06" / "image_1" / "000003.png").unlink()  # a hole: frames 0,1,2,4,5
     sources = find_sources([root])
@@ -94,8 +94,8 @@ def test_pairs_respect_exclusions_radius_and_holes(tmp_path, shared_data):
     assert build_pairs(sources, 1, exclusions={("06", 4)}, exclude_radius=1, both_directions=False) == pairs[:2]
 
 
-def test_dataset_items_and_raw_layout(tmp_path, shared_data):
-    root = raw_root(tmp_path, shared_data, range(0, 4))
+def test_dataset_items_and_raw_layout(tmp_path, sample_root):
+    root = raw_root(tmp_path, sample_root, range(0, 4))
     sources = find_sources([root])
     assert [(s.name, s.layout, len(s)) for s in sources] == [("2011_09_30_drive_0020_sync", "raw", 4)]
     assert sources[0].camera.baseline == pytest.approx(0.537, abs=1e-3)
@@ -128,11 +128,11 @@ def test_sampler_is_reproducible_and_splits_ranks():
 
 
 @pytest.mark.slow
-def test_overfitting_real_frames_lowers_photometric_loss(tmp_path, shared_data):
+def test_overfitting_real_frames_lowers_photometric_loss(tmp_path, sample_root):
     """Three real KITTI 06 frames (four stereo-pair samples): >= 30 % lower photometric loss within 600 steps
     (a step budget, not a time one: a loaded machine takes longer for the same steps), measured on all four samples
     without augmentation."""
-    root = few_frames_root(tmp_path, shared_data, range(20, 23))
+    root = few_frames_root(tmp_path, sample_root, range(20, 23))
     trainer = Trainer(tiny_config(root, tmp_path / "out", size=(224, 64), steps=100_000, lr=1e-3, augment=False,
                                   refinement=False))
     assert len(trainer.dataset) == 4
@@ -160,13 +160,13 @@ def test_overfitting_real_frames_lowers_photometric_loss(tmp_path, shared_data):
     assert after <= 0.7 * before
 
 
-def test_resume_continues_step_count_and_optimizer(tmp_path, shared_data):
+def test_resume_continues_step_count_and_optimizer(tmp_path, sample_root):
     """3 steps, then a resumed run to 5, equals an uninterrupted 5-step run (refinement on from step 2).
 
     A constant learning rate: the schedule's milestones are fractions of --steps, so a run that was
     really interrupted (same --steps) keeps them; a 3-step run standing in for it would not.
     """
-    root = few_frames_root(tmp_path, shared_data, range(0, 4))
+    root = few_frames_root(tmp_path, sample_root, range(0, 4))
     common = dict(steps=5, refine_from_step=2, seed=1, lr_decay_at=())
     straight = Trainer(tiny_config(root, tmp_path / "straight", **common))
     straight.run()
@@ -195,8 +195,8 @@ def test_resume_continues_step_count_and_optimizer(tmp_path, shared_data):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
 
 
-def test_train_command_writes_log_checkpoint_and_tensorboard(tmp_path, shared_data, capsys):
-    root = few_frames_root(tmp_path, shared_data, range(0, 3))
+def test_train_command_writes_log_checkpoint_and_tensorboard(tmp_path, sample_root, capsys):
+    root = few_frames_root(tmp_path, sample_root, range(0, 3))
     out = tmp_path / "run"
     code = main(["train", "--data", str(root), "--sequences", "06", "--size", "112x32", "--steps", "2",
                  "--batch-size", "2", "--refine-from-step", "1", "--image-every", "1", "--threads", "1",
@@ -241,8 +241,8 @@ def test_gpu_script_runs_on_cpu(tmp_path, shared_data, capsys):
     assert json.loads((tmp_path / "gpu" / "summary.json").read_text())["model_id"] == result["model_id"]
 
 
-def test_phases_and_schedule_follow_the_paper(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(0, 5))  # 8 pairs: 4 steps an epoch at batch 2
+def test_phases_and_schedule_follow_the_paper(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(0, 5))  # 8 pairs: 4 steps an epoch at batch 2
     by_steps = Trainer(tiny_config(root, tmp_path / "a", steps=50, lr=1e-4))
     assert by_steps.refine_start == 8  # the paper's 8 of 50 epochs, as a fraction of --steps
     assert [by_steps.lr_at(s) for s in (0, 29, 30, 39, 40)] == pytest.approx([1e-4, 1e-4, 5e-5, 5e-5, 2.5e-5])
@@ -252,12 +252,12 @@ def test_phases_and_schedule_follow_the_paper(tmp_path, shared_data):
     assert not ablation.refining(10 ** 9)
 
 
-def test_bf16_autocast_where_the_cpu_computes_it(tmp_path, shared_data):
+def test_bf16_autocast_where_the_cpu_computes_it(tmp_path, sample_root):
     """--amp auto: bf16 for the networks on a CPU with bf16 hardware (this machine's AMX), float32 elsewhere;
     the networks then really run in bf16 and the weights stay float32."""
     from egomotion.train.trainer import cpu_computes_bf16
 
-    root = few_frames_root(tmp_path, shared_data, range(0, 3))
+    root = few_frames_root(tmp_path, sample_root, range(0, 3))
     auto = Trainer(tiny_config(root, tmp_path / "auto", device="cpu"))
     assert auto.amp == cpu_computes_bf16()
     assert not Trainer(tiny_config(root, tmp_path / "off", device="cpu", amp="off")).amp

@@ -23,8 +23,8 @@ from tests.test_train import TINY, few_frames_root, tiny_config
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def test_teacher_labels_are_the_classical_front_ends_and_need_no_ground_truth(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(10, 13))
+def test_teacher_labels_are_the_classical_front_ends_and_need_no_ground_truth(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(10, 13))
     assert not (root / "poses").exists()  # nothing to read: the labels come from the images alone
     trainer = Trainer(tiny_config(root, tmp_path / "out", size=(224, 64), teacher=True, photometric_from_step=4))
     labels = trainer.dataset.teacher
@@ -59,8 +59,8 @@ def test_teacher_loss_is_zero_at_the_labels_and_masked():
     assert float(masked) < 1e-2
 
 
-def test_teacher_phase_trains_only_on_labels_then_the_paper_losses_join(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(10, 13))
+def test_teacher_phase_trains_only_on_labels_then_the_paper_losses_join(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(10, 13))
     trainer = Trainer(tiny_config(root, tmp_path / "out", teacher=True, photometric_from_step=2, refine_from_step=3,
                                   steps=4, lr=1e-3))
     assert [trainer.phase(s) for s in range(4)] == ["teacher", "teacher", "base", "refinement"]
@@ -75,7 +75,7 @@ def test_teacher_phase_trains_only_on_labels_then_the_paper_losses_join(tmp_path
     assert summary["steps"] == 4
 
 
-def test_stereo_disparity_network_sees_both_images(tmp_path, shared_data):
+def test_stereo_disparity_network_sees_both_images(tmp_path):
     config = NetworkConfig(image_channels=1, input_size=TINY, disparity_input="stereo")
     nets = Networks.build(config)
     assert nets.disparity.net.conv1[0].in_channels == 2
@@ -127,8 +127,8 @@ def test_training_ransac_draws_new_samples_each_step_and_sample():
     assert not torch.equal(steps[0], steps[1])  # ... and now a new draw each step (reproducibly)
 
 
-def test_resume_without_a_checkpoint_is_refused_and_keeps_the_log(tmp_path, shared_data, capsys):
-    root = few_frames_root(tmp_path, shared_data, range(0, 3))
+def test_resume_without_a_checkpoint_is_refused_and_keeps_the_log(tmp_path, sample_root, capsys):
+    root = few_frames_root(tmp_path, sample_root, range(0, 3))
     out = tmp_path / "run"
     out.mkdir()
     (out / "train_log.jsonl").write_text('{"step": 1}\n')
@@ -139,8 +139,8 @@ def test_resume_without_a_checkpoint_is_refused_and_keeps_the_log(tmp_path, shar
     assert (out / "train_log.jsonl").read_text() == '{"step": 1}\n'
 
 
-def test_recipe_runs_its_stages_in_order_and_resumes(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(0, 3))
+def test_recipe_runs_its_stages_in_order_and_resumes(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(0, 3))
     stages = (Stage("a", (112, 32), steps=2, batch_size=2, lr=1e-3, teacher_only=True),
               Stage("b", (224, 64), steps=2, batch_size=2, lr=1e-4, teacher_only=False, teacher_weight=0.1))
     base = tiny_config(root, tmp_path / "recipe", channels=1, disparity_input="stereo")
@@ -207,8 +207,8 @@ def test_zoom_augment_moves_the_labels_with_the_images():
     torch.testing.assert_close(out["teacher_flow"][:, 0], torch.full((2, height, width), -shift))
 
 
-def test_left_only_sequences_train_the_flow_network_only(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(10, 13))
+def test_left_only_sequences_train_the_flow_network_only(tmp_path, sample_root, shared_data):
+    root = few_frames_root(tmp_path, sample_root, range(10, 13))
     mono = tmp_path / "mono"
     src = shared_data / "kitti_odom_07_mono_f000-159" / "sequences" / "07"
     (mono / "sequences" / "07" / "image_0").mkdir(parents=True)
@@ -230,8 +230,8 @@ def test_left_only_sequences_train_the_flow_network_only(tmp_path, shared_data):
         Trainer(tiny_config(root, tmp_path / "bad2", teacher=True, flow_sequences=["99"], photometric_from_step=4))
 
 
-def test_max_pairs_keeps_an_even_spread(tmp_path, shared_data):
-    root = few_frames_root(tmp_path, shared_data, range(0, 6))  # 10 pairs (5 steps, both time orders)
+def test_max_pairs_keeps_an_even_spread(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(0, 6))  # 10 pairs (5 steps, both time orders)
     trainer = Trainer(tiny_config(root, tmp_path / "out", max_pairs=3))
     everything = Trainer(tiny_config(root, tmp_path / "all"))
     assert len(everything.pairs) == 10 and len(trainer.pairs) == 3

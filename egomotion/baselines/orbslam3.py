@@ -300,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         size = parse_size(args.size)
         sequence = open_kitti_sequence(args.data, args.sequence).truncated(args.max_frames)
+        require_pyorbslam3()  # before the vocabulary: without the wheel, training it (or missing its frames) is moot
         vocabulary = _vocabulary(args.vocabulary_data, args.data)
         run = run_orbslam3(sequence, size, vocabulary, Path(args.out), pace=args.pace)
     except (ValueError, MissingExtraError, OrbSlamError, VocabularyError) as error:  # DatasetError is a ValueError
