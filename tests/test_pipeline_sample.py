@@ -20,9 +20,9 @@ R_REL_BOUND_DEG_PER_100M = 3.5
 def test_run_on_the_bundled_sample(sample_root, tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["run", "--data", str(sample_root), "--sequence", "06", "--out", str(out),
-                 "--size", "448x128", "--frontend", "classical", "--quiet"])
+                 "--size", "448x128", "--frontend", "classical", "--quiet", "--json"])
     assert code == 0
-    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = json.loads(capsys.readouterr().out)  # --json: the metrics line alone
 
     frames = len(list((sample_root / "sequences" / "06" / "image_0").glob("*.png")))
     assert frames == 51

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -85,14 +84,15 @@ def sample_root() -> Path:
     return Path(__file__).resolve().parent.parent / "sample" / "kitti"
 
 
-def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=None) -> dict | None:
+def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=None, title: str | None = None) -> None:
     """The main job: ``estimator`` (default: the one the estimator flags describe) over the sequence, results in
-    ``args.out``, one summary line on stderr; returns the metrics (None without ground truth)."""
+    ``args.out``, its summary printed by ``egomotion.cli.summary`` (``title``: its first line)."""
     from tqdm import tqdm
 
     from ..data.kitti import open_kitti_sequence
     from ..estimator_options import EstimatorOptions
     from ..pipeline import run_sequence
+    from .summary import RunOutcome, print_outcome, skipped_frame_warnings
 
     sequence = open_kitti_sequence(data, sequence_name).truncated(args.max_frames)
     sequence.skip_unreadable = True  # one bad frame is reported and bridged over, not the end of the run
@@ -109,26 +109,22 @@ def _run(args: argparse.Namespace, data: Path, sequence_name: str, estimator=Non
                               processes=args.processes, progress_maps=False)  # the bar shows ratios only
     finally:
         bar.close()
-    for index, problem in sorted(sequence.unreadable.items()):
-        print(f"warning: frame {index} skipped, the trajectory bridges over it: {problem}", file=sys.stderr)
+    reasons = [None if m.ok else (m.reason or m.status) for m in result.motions]
     if not any(m.ok for m in result.motions):
+        for warning in skipped_frame_warnings(reasons):
+            print(warning, file=sys.stderr)
         reason = next((m.reason for m in result.motions if m.reason), "no reason given")
         raise UserError(f"no frame pair could be estimated (first reason: {reason}); output in {args.out}")
-    failed = sum(not m.ok for m in result.motions)
-    print(f"{len(result.motions)} frame pairs in {result.wall_s:.1f} s "
-          f"({len(result.motions) / max(result.wall_s, 1e-9):.1f} frames/s), {failed} without estimate; "
-          f"{estimator.frontend.name} front end, model_id {estimator.frontend.model_id}", file=sys.stderr)
-    if not args.quiet:
-        for name, path in result.files.items():
-            print(f"  wrote {path}", file=sys.stderr)
-    return result.metrics
+    frontend = estimator.frontend
+    title = title or (f"sequence {sequence_name} of {data}, {len(sequence)} frames, {frontend.name} front end")
+    print_outcome(RunOutcome(title=title, out=Path(args.out), reasons=reasons, seconds=result.wall_s,
+                             metrics=result.metrics, files=result.files,
+                             detail=f"{frontend.name} front end, model_id {frontend.model_id}"),
+                  quiet=args.quiet, as_json=getattr(args, "json", False))
 
 
 def cmd_run(args: argparse.Namespace, estimator=None) -> int:
-    metrics = _run(args, Path(args.data), args.sequence, estimator)
-    if metrics is not None:
-        print(json.dumps({k: metrics[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m",
-                                                  "path_length_ratio") if k in metrics}))
+    _run(args, Path(args.data), args.sequence, estimator)
     return 0
 
 
@@ -136,16 +132,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     root = sample_root()
     if not root.is_dir():
         raise FileNotFoundError(f"bundled sample not found at {root}")
-    metrics = _run(args, root, "06")
-    out = Path(args.out).resolve()
-    print("KITTI odometry 06, frames 0-50 (bundled sample), classical front end, exact refinement")
-    if metrics:
-        print(f"  t_rel {metrics['t_rel_percent']:.2f} %   r_rel {metrics['r_rel_deg_per_100m']:.2f} deg/100 m   "
-              f"ATE {metrics['ate_rmse_m']:.3f} m   path x{metrics['path_length_ratio']:.3f} of the ground truth's   "
-              f"(segments {', '.join(str(int(v)) for v in metrics['lengths'])} m)")
-    print(f"  trajectory plot: {out / 'trajectory.png'}")
-    print(f"  inlier overlays: {', '.join(sorted(p.name for p in out.glob('inliers_*.png')))}")
-    print(f"  poses: {out / 'poses.txt'}   metrics: {out / 'metrics.json'}")
+    _run(args, root, "06", title="KITTI odometry 06, frames 0-50 (bundled sample), classical front end, "
+                                 "exact refinement")
     return 0
 
 
@@ -159,6 +147,9 @@ def add_sequence_options(run: argparse.ArgumentParser) -> None:
                      help="t_rel segment lengths: metres, comma-separated, or 'kitti' (100,...,800), 'ours' "
                           "(10,...,50) or 'auto' (default: kitti for a ground-truth path of 200 m or more, else ours)")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
+    run.add_argument("--json", action="store_true",
+                     help="print the metrics as one JSON line (t_rel_percent, r_rel_deg_per_100m, ate_rmse_m, "
+                          "path_length_ratio) instead of the summary")
     add_processes_option(run)
 
 

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import uuid
 from pathlib import Path
 
 from . import CommandParsers, UserError, output_folder
 from .run import add_estimator_options, parse_lengths
+from .summary import RunOutcome, print_outcome
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -102,6 +102,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
             print(f"job {job.id} {job.state} ({job.frames_total} frame pairs)", file=sys.stderr, flush=True)
             job = client.wait(job.id, progress=not args.quiet, timeout=args.timeout)
             files = client.download_results(job.id, args.out)
+            rows = client.motion(job.id)
             metrics = client.metrics(job.id) if job.results and job.results.has_metrics else None
     except ApiError as exc:
         hint = ""
@@ -116,16 +117,14 @@ def cmd_submit(args: argparse.Namespace) -> int:
     except (httpx.TransportError, httpx.InvalidURL) as exc:  # no server there, bad URL, network down
         where = client.server if "client" in locals() else args.server
         raise UserError(f"cannot reach the batch server {where}: {type(exc).__name__}: {exc}") from None
-    fps = job.timings.frames_per_second
-    print(f"{job.frames_done} frame pairs in {job.timings.run_s or 0:.1f} s"
-          + (f" ({fps:.1f} frames/s)" if fps else "") + f", attempts {job.attempts}", file=sys.stderr)
-    if not args.quiet:
-        for path in files.values():
-            print(f"  wrote {path}", file=sys.stderr)
-    if metrics is not None:
-        dumped = metrics.model_dump()
-        print(json.dumps({k: dumped[k] for k in ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m")
-                          if dumped.get(k) is not None}))
+    frames = (metrics.frames if metrics is not None and metrics.frames else len(rows) + 1)
+    print_outcome(RunOutcome(title=f"sequence {args.sequence} of {args.data}, {frames} frames, "
+                                   f"{job.options.frontend} front end (job {job.id} on {client.server})",
+                             out=Path(args.out), reasons=[None if r.status == "ok" else (r.reason or r.status)
+                                                          for r in rows],
+                             seconds=job.timings.run_s, metrics=metrics.model_dump() if metrics else None,
+                             files=files, detail=f"attempts {job.attempts}"),
+                  quiet=args.quiet, as_json=args.json)
     return 0
 
 
@@ -154,5 +153,7 @@ def register(parsers: CommandParsers) -> None:
     submit.add_argument("--timeout", type=float, default=None, help="give up waiting after this many seconds")
     submit.add_argument("--http-timeout", type=float, default=300.0, help="seconds per HTTP request (uploads)")
     submit.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
+    submit.add_argument("--json", action="store_true", help="print the metrics as one JSON line, as `egomotion run "
+                                                            "--json`, instead of the summary")
     add_estimator_options(submit, local=False)  # the server chooses its device
     submit.set_defaults(func=cmd_submit)
