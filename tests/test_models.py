@@ -16,7 +16,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_model_info_json(capsys):
-    assert main(["model-info"]) == 0
+    assert main(["model-info", "--channels", "3"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["bottleneck"] == [256, 8, 28]
     assert info["total_params"] == info["flow_params"] + info["disparity_params"]

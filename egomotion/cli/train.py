@@ -135,21 +135,26 @@ def cmd_ship_model(args: argparse.Namespace) -> int:
 
 
 def cmd_model_info(args: argparse.Namespace) -> int:
+    """JSON: the networks of ``--checkpoint``, of the model that ships (no flag), or of an untrained network
+    with ``--channels`` inputs (the architecture against the paper's)."""
     from ..models.checkpoint import CheckpointError, read_header
+    from ..models.default_model import default_checkpoint
     from ..models.networks import NetworkConfig, model_info
 
-    if args.checkpoint:
-        try:
-            header = read_header(args.checkpoint)
-        except CheckpointError as exc:
-            raise UserError(str(exc)) from None
-        config = NetworkConfig.from_dict(header["network"])
-        info = model_info(config)
-        info["model_id"] = header.get("model_id")
-        info["step"] = header.get("step")
-    else:
-        info = model_info(NetworkConfig(image_channels=args.channels))
-    print(json.dumps(info))
+    if args.channels is not None:
+        if args.checkpoint:
+            raise UserError("give --checkpoint or --channels, not both (--channels describes an untrained network)")
+        print(json.dumps({"model_id": None, "checkpoint": None,
+                          **model_info(NetworkConfig(image_channels=args.channels))}))
+        return 0
+    try:
+        path = args.checkpoint or default_checkpoint()
+        header = read_header(path)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    info = model_info(NetworkConfig.from_dict(header["network"]))
+    print(json.dumps({"model_id": header.get("model_id"), "checkpoint": str(path), "shipped": not args.checkpoint,
+                      "step": header.get("step"), "image_channels": info["config"]["image_channels"], **info}))
     return 0
 
 
@@ -274,9 +279,13 @@ def register(parsers: CommandParsers) -> None:
     ship.add_argument("--fp32", action="store_true", help="keep float32 weights")
     ship.set_defaults(func=cmd_ship_model)
 
-    info = parsers.root.add_parser("model-info", help="parameter counts and bottleneck of the networks (JSON)")
-    info.add_argument("--checkpoint", default=None, help="describe this checkpoint's networks")
-    info.add_argument("--channels", type=int, choices=[1, 3], default=3, help="input channels without a checkpoint")
+    info = parsers.root.add_parser("model-info", help="model_id, input channels, parameter counts and bottleneck "
+                                                      "of the model that ships, or of a checkpoint (JSON)")
+    info.add_argument("--checkpoint", default=None, help="describe this checkpoint's networks (default: the model "
+                                                         "that ships, egomotion/models/default)")
+    info.add_argument("--channels", type=int, choices=[1, 3], default=None,
+                      help="describe an untrained network with this many input channels instead (the architecture "
+                           "against the paper's)")
     info.set_defaults(func=cmd_model_info)
 
     export = parsers.root.add_parser("export-onnx", help="write flow.onnx and disparity.onnx from a checkpoint")
