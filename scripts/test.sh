@@ -1,11 +1,5 @@
 #!/usr/bin/env bash
-# The README's test command: install everything and run the whole suite. In an active virtual environment
-# ($VIRTUAL_ENV) it installs into that one; otherwise it makes (once) and uses ./.venv.
+# The README's test command: the test tools added to the project's one environment (scripts/venv.sh: the active
+# virtual environment, or ./.venv), then the whole suite there; arguments go to pytest.
 set -euo pipefail
-cd "$(dirname "$0")/.."
-if [ -z "${VIRTUAL_ENV:-}" ]; then
-    [ -x .venv/bin/python ] || python3 -m venv .venv
-    . .venv/bin/activate
-fi
-python -m pip install -q -e ".[dev]"
-python -m pytest -q "$@"
+exec bash "$(dirname "$0")/venv.sh" --dev python -m pytest -q "$@"
