@@ -38,7 +38,7 @@ def few_frames_root(tmp_path: Path, sample_root: Path, frames: range, name: str 
 
 
 def raw_root(tmp_path: Path, sample_root: Path, frames: range) -> Path:
-    """A KITTI raw layout (date/drive/image_02/data) over the bundled sample's 06 frames, with a calib_cam_to_cam.txt."""
+    """A KITTI raw layout (date/drive/image_02/data) over the bundled 06 frames, with a calib_cam_to_cam.txt."""
     src = sample_root / "sequences" / "06"
     rows = {line.split(":")[0]: line.split(":")[1] for line in (src / "calib.txt").read_text().splitlines() if ":" in line}
     date = tmp_path / "raw" / "2011_09_30"
