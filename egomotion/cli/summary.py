@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 JSON_METRICS = ("t_rel_percent", "r_rel_deg_per_100m", "ate_rmse_m", "path_length_ratio")
-# The no-estimate reasons egomotion.data.kitti.KittiSequence.skipped_pair_reason writes for a frame it skipped.
+# The no-estimate reasons the data layer (skipped_pair_reason) writes for a pair whose frame was skipped.
 _SKIPPED_FRAME = re.compile(r"^frame \d+(?: skipped: |: no readable frame before it)")
 
 
