@@ -5,7 +5,7 @@
 Sized for one H100 in under 8 minutes: on CUDA the defaults are 448x128, batch 16, bf16 autocast, at most
 6000 steps or 330 s of training (whichever comes first), refinement from 16 % of the steps (the paper's
 8/50), then the evaluation (about a minute on the CPU side). On a CPU the defaults shrink to 20 steps at
-224x64, batch 2, so the same command finishes in a minute or two (tests/test_train.py runs it with 2 steps).
+224x64, batch 2, so the same command finishes in a minute or two (tests/train/test_train.py runs it with 2 steps).
 
 It prints the device, steps/s and the loss curve, saves ``OUT/last.ckpt`` (+ ``train_log.jsonl``), runs
 ``egomotion run``'s pipeline with the learned front end (onnxruntime on the CPU) and the classical one on

@@ -199,7 +199,7 @@ class EstimatorOptions(EstimatorFields):
     @property
     def uses_motion_prior(self) -> bool:
         """What ``build().uses_motion_prior`` will say, without building: the classical front end takes the prior,
-        unless it is off or ``linear_only`` (tests/test_motion_prior.py checks the two agree)."""
+        unless it is off or ``linear_only`` (tests/odometry/test_motion_prior.py checks the two agree)."""
         return self.motion_prior and not self.linear_only and self.frontend == "classical"
 
     def build(self) -> "Estimator":

@@ -4,7 +4,7 @@ with None, Sub or Up. Everything else (and anything odd) is left to OpenCV: :fun
 Why: at 448x128 decoding the two 1241x376 PNGs of a KITTI frame was ~8 of the ~47 ms of CPU a frame, and 3.3 of
 each 4 ms went to zlib's inflate. ISA-L's inflate (``isal``, the same DEFLATE stream) takes 1.0 ms, and KITTI's
 rows all use the Sub filter, whose reversal is one running sum per row (numpy, 1 ms): 2.2 instead of 4.3 ms an
-image (docs/benchmarks.md). The output equals OpenCV's to the byte (tests/test_fast_png.py), except that colour
+image (docs/benchmarks.md). The output equals OpenCV's to the byte (tests/core/test_fast_png.py), except that colour
 comes as RGB, the order PNG stores (OpenCV's is BGR).
 
 Integrity is checked as libpng does: every chunk's CRC, the zlib stream's Adler-32 and the inflated size;

@@ -1,7 +1,7 @@
 """Write ``docs/configuration.md``: every setting of every settings class, from the pydantic models themselves.
 
     python scripts/gen_config_docs.py           # rewrite docs/configuration.md
-    python scripts/gen_config_docs.py --check   # exit 1 if it is out of date (tests/test_settings.py runs this)
+    python scripts/gen_config_docs.py --check   # exit 1 if it is out of date (tests/settings/test_settings.py runs this)
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Test harness: a throwaway PostgreSQL server on loopback (initdb + pg_ctl in a temporary folder).
 
-Not a test module; imported by ``tests/test_service_postgres.py``. The server binaries come from the machine
+Not a test module; imported by ``tests/service/test_service_postgres.py``. The server binaries come from the machine
 (Debian's ``postgresql`` package; ``.ci/run`` installs it where it is missing): without them the tests that
 need the server are skipped, naming what is missing. PostgreSQL refuses to run as root, so under root the
 server runs as the ``postgres`` system user that the package creates.

@@ -1,6 +1,6 @@
 """Test harness of the batch service: a real ``python -m service`` process (uvicorn on loopback, SQLite file).
 
-Not a test module; imported by ``tests/test_service_*.py``.
+Not a test module; imported by ``tests/service/test_service_*.py``.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 ``LearnedFrontend(checkpoint, runtime="onnx")`` exports both networks to ONNX in memory at load time
 (about a second) and runs them with onnxruntime on the CPU; ``runtime="torch"`` runs them eagerly
 (optionally on CUDA, optionally channels-last). Both give the same numbers to float32 rounding
-(tests/test_onnx.py states the tolerance).
+(tests/models/test_onnx.py states the tolerance).
 
 Images arrive at the processing size (the estimator resizes them); if that differs from the size the
 networks were trained at, they are resized to it and the flow and disparity are scaled back, so the

@@ -105,7 +105,7 @@ class _Upconv(nn.Module):
     Computed at the low resolution: nearest x2 repeats each input pixel 2x2, so each of the four output phases
     (row and column parity) of the 3x3 convolution is a 2x2 convolution of the input with summed taps. One 2x2
     convolution with 4x the channels, the phases cut out and interleaved (pixel shuffle), gives the same numbers
-    (summation order aside; tests/test_models.py) for 2.25x fewer multiply-adds, and no nearest-upsampling pass in
+    (summation order aside; tests/models/test_models.py) for 2.25x fewer multiply-adds, and no nearest-upsampling pass in
     the backward: forward + backward of the 194 -> 32 layer at batch 16, 2 threads, 171-256 -> 63-78 ms; in
     onnxruntime (one core, 208 -> 32 at 16x56) 3.9 -> 1.7 ms. The parameters stay the 3x3 convolution's.
     """

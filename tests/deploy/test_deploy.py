@@ -33,11 +33,11 @@ import yaml
 
 from egomotion.settings import all_settings_classes, env_names
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DOCKER = REPO / "docker"
 DOCKERFILES = [DOCKER / "Dockerfile", DOCKER / "Dockerfile.cuda"]
 COMPOSE = DOCKER / "compose.yaml"
-SCHEMA = REPO / "tests" / "schemas" / "compose-spec.json"
+SCHEMA = Path(__file__).resolve().parent / "schemas" / "compose-spec.json"
 API_KEY = "deploy-test-key"
 
 

@@ -58,7 +58,7 @@ def _look_at_the_panel(url: str, tmp_path: Path) -> None:
     except ImportError:
         chromium = None
     if chromium is None:
-        return  # the JSON above is what the page shows; tests/test_dashboard_browser.py says why it skips
+        return  # the JSON above is what the page shows; tests/service/test_dashboard_browser.py says why it skips
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
         try:

@@ -13,7 +13,7 @@ import pytest
 from egomotion.cli import main
 from egomotion.poses import read_kitti_poses, write_kitti_poses
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture()

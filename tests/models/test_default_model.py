@@ -15,7 +15,7 @@ from egomotion.estimator_options import EstimatorOptions
 from egomotion.models import load_checkpoint, read_header
 from egomotion.models.default_model import DEFAULT_MODEL_PATH, default_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MODEL_CARD = REPO / "docs" / "model-card.md"
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -13,7 +13,7 @@ from service import job_process
 from service.job_process import JobCall, close_standbys, run_in_process, standby_pids, warm_up
 from service_harness import FAST, wait_for
 
-SAMPLE = Path(__file__).resolve().parents[1] / "egomotion" / "sample"
+SAMPLE = Path(__file__).resolve().parents[2] / "egomotion" / "sample"
 
 
 @pytest.fixture()

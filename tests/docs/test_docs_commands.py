@@ -7,7 +7,7 @@ from pathlib import Path
 
 from egomotion.cli import build_parser
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _commands() -> dict[str, set[str]]:

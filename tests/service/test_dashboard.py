@@ -1,5 +1,5 @@
 """The web dashboard over real HTTP (a ``python -m service`` process): sign-in, sessions, CSRF, ownership, the
-pages' hooks and the offline assets. The browser end-to-end run is in ``tests/test_dashboard_browser.py``."""
+pages' hooks and the offline assets. The browser end-to-end run is in ``tests/service/test_dashboard_browser.py``."""
 from __future__ import annotations
 
 import json

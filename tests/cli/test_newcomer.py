@@ -11,7 +11,7 @@ import pytest
 
 from egomotion.cli import main
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "egomotion" / "sample" / "kitti"
 
 

@@ -1,6 +1,6 @@
 """DDP: two CPU processes under ``torchrun`` (gloo, loopback) train a few steps and end with identical weights.
 
-This file is also the worker script: ``torchrun ... tests/test_ddp.py ROOT OUT`` trains and writes each
+This file is also the worker script: ``torchrun ... tests/train/test_ddp.py ROOT OUT`` trains and writes each
 rank's final weights and the batches it drew.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STEPS = 3
 
 

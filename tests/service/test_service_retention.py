@@ -18,7 +18,7 @@ def _job() -> JobRecord:
 
 
 def check_delete_expired(store: JobStore) -> None:
-    """Shared by the SQLite test here and the PostgreSQL one (tests/test_service_postgres.py)."""
+    """Shared by the SQLite test here and the PostgreSQL one (tests/service/test_service_postgres.py)."""
     def finished(state: str, ago_s: float) -> str:
         job = store.create(_job())[0]
         claimed = store.claim_next("runner-1")

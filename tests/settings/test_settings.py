@@ -14,7 +14,7 @@ from pydantic import AliasChoices, Field, SecretStr
 from egomotion.settings import (EgomotionSettings, SettingsError, ZenohSettings, all_settings_classes, env_names,
                                 load_settings)
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(autouse=True)

@@ -3,7 +3,7 @@
     python tests/golden/make_golden.py
 
 Run it only when the protocol version changes: the committed ``.bin`` files are the reference that every
-implementation (this one included, in tests/test_protocol.py) must decode to the committed ``.json``.
+implementation (this one included, in tests/protocol/test_protocol.py) must decode to the committed ``.json``.
 Images and arrays are described by shape, dtype and the SHA-256 of their decoded C-order bytes.
 """
 from __future__ import annotations

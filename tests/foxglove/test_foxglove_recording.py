@@ -25,7 +25,7 @@ from egomotion.pipeline import rebased_ground_truth
 from egomotion.poses import read_kitti_poses
 from foxglove_support import message_class
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FRAMES = 5
 
 

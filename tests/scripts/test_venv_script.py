@@ -8,7 +8,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 # A python that logs its arguments; as ``python3 -m venv --clear .venv`` it makes a ./.venv of the same kind.
 FAKE_PYTHON = """#!/bin/sh

@@ -96,7 +96,7 @@ def test_results_carry_the_offline_mask_depth_and_accumulated_pose(served, sampl
 
 
 def test_a_worker_guides_a_restart_without_a_sparse_pose_by_the_vehicles_previous_motion():
-    """The synthetic lead vehicle (tests/test_motion_prior.py): the chain restarts at seq 8, where KLT + PnP find no
+    """The synthetic lead vehicle (tests/odometry/test_motion_prior.py): the chain restarts at seq 8, where KLT + PnP find no
     pose. The worker guides that pair by the vehicle's previous motion, as ``egomotion run`` does, so its answer is
     the offline one and the rig's motion, not the truck's."""
     from egomotion.data.synthetic import make_following_scene, render_sequence

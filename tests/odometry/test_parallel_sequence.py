@@ -272,7 +272,7 @@ def _write_synthetic(tmp_path, frames) -> None:
 
 
 def test_a_chunk_whose_restart_falls_back_on_the_previous_motion_first_estimates_that_motions_chain(tmp_path):
-    """The synthetic lead vehicle (tests/test_motion_prior.py): the restart at frame 8, where the two processes'
+    """The synthetic lead vehicle (tests/odometry/test_motion_prior.py): the restart at frame 8, where the two processes'
     chunks meet, finds no sparse pose, so one process guides it by pair 7's motion. The second chunk has no pair 7 of
     its own: it estimates pairs 0-7 first without sending them (``warm_start_position``), and the split run gives
     one process's motions exactly, the rig's at the restart."""
