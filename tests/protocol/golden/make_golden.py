@@ -1,6 +1,6 @@
 """Write the protocol v1 golden vectors: ``NAME.bin`` (the exact wire bytes) and ``NAME.json`` (what they mean).
 
-    python tests/golden/make_golden.py
+    python tests/protocol/golden/make_golden.py
 
 Run it only when the protocol version changes: the committed ``.bin`` files are the reference that every
 implementation (this one included, in tests/protocol/test_protocol.py) must decode to the committed ``.json``.
