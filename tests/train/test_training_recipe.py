@@ -18,7 +18,7 @@ from egomotion.models.networks import NetworkConfig, Networks
 from egomotion.train.recipe import Stage, run_recipe
 from egomotion.train.teacher import compute_teacher_labels, teacher_loss
 from egomotion.train.trainer import ResumeError, Trainer
-from tests.test_train import TINY, few_frames_root, tiny_config
+from test_train import TINY, few_frames_root, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
