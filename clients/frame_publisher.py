@@ -30,7 +30,7 @@ class FramePublisher(SessionOwner):
                  encoding: str | None = None, send_size: tuple[int, int] | None = None) -> None:
         import zenoh
 
-        from egomotion.estimator import parse_size
+        from egomotion.estimator_options import parse_size
 
         settings = stream_settings(settings)
         self.vehicle_id = keys.check_id(vehicle_id)

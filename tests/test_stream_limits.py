@@ -16,8 +16,10 @@ CAMERA = Camera(fx=90.5, fy=90.5, cx=23.5, cy=15.75, baseline=0.54, width=48, he
 def test_a_worker_serves_at_most_max_vehicles_and_names_the_refused_ones():
     endpoint = free_endpoint()
     settings = StreamSettings(zenoh_connect=[endpoint])
+    # answer_refused off: the refused vehicle has no subscriber at all (test_stream_overload.py: answered refused)
     with start_router(endpoint), Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-cap", max_vehicles=2,
-                                                       hypotheses=30, linear_only=True)) as worker:
+                                                       hypotheses=30, linear_only=True,
+                                                       answer_refused=False)) as worker:
         session = open_session(settings)
         vehicles = [FramePublisher(f"car-{i}", CAMERA, settings, session=session) for i in range(3)]
         try:

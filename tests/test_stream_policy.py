@@ -1,4 +1,5 @@
-"""When frames come faster than the estimator: skip to the newest (default) or queue; every frame is answered."""
+"""When frames come faster than the estimator: skip to the newest (default) or queue; every frame is answered (a dropped
+one ``stale`` or ``overloaded``)."""
 from __future__ import annotations
 
 import pytest
@@ -28,7 +29,7 @@ def burst(policy: str, max_queue: int, frames) -> dict[int, object]:
     endpoint = free_endpoint()
     with start_router(endpoint), Worker(WorkerSettings(
             zenoh_connect=[endpoint], worker_id=f"w-{policy}", hypotheses=30, linear_only=True,
-            behind_policy=policy, max_queue=max_queue)):
+            behind_policy=policy, max_queue=max_queue, max_age_ms=0)):
         with VehicleClient(f"car-{policy}", camera, StreamSettings(zenoh_connect=[endpoint])) as client:
             client.wait_for_worker(10)
             payloads = [client.publisher.encode(left, right)[1] for left, right in images]
@@ -51,18 +52,19 @@ def check_chain(results: dict) -> list[int]:
 def test_newest_policy_skips_and_reports_every_skipped_frame(frames):
     results = burst("newest", 16, frames)
     processed = check_chain(results)
-    skipped = [s for s, r in results.items() if r.status == "skipped"]
-    assert skipped and sorted(processed + skipped) == list(range(BURST))
+    stale = [s for s, r in results.items() if r.status == "stale"]
+    assert stale and sorted(processed + stale) == list(range(BURST))
     assert processed[-1] == BURST - 1  # the newest frame is always served
-    for seq in skipped:
+    for seq in stale:
         assert results[seq].reason.startswith("worker behind: superseded by newer frame seq")
+        assert results[seq].header.late_ms >= 0
 
 
 def test_queue_policy_serves_every_frame_in_order_up_to_max_queue(frames):
     results = burst("queue", 16, frames)
     assert check_chain(results) == list(range(BURST))
     bounded = burst("queue", 2, frames)
-    skipped = [s for s, r in bounded.items() if r.status == "skipped"]
+    skipped = [s for s, r in bounded.items() if r.status == "overloaded"]
     assert skipped, "a queue of 2 must overflow with this burst"
     assert all("more than 2 frames pending" in bounded[s].reason for s in skipped)
     assert sorted(check_chain(bounded) + skipped) == list(range(BURST))

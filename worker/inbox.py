@@ -101,5 +101,10 @@ class Inbox:
 
     def pending(self) -> int:
         """How many frames wait, all vehicles together."""
+        return self.backlog()[0]
+
+    def backlog(self) -> tuple[int, int]:
+        """(frames waiting, all vehicles together; the most waiting for one vehicle)."""
         with self._lock:
-            return sum(len(box) for box in self._boxes.values())
+            sizes = [len(box) for box in self._boxes.values()]
+        return sum(sizes), max(sizes, default=0)

@@ -1,6 +1,7 @@
 """Which vehicles this worker serves: the control thread follows the liveliness tokens, recomputes the owner of every
 vehicle (rendezvous hashing, ``worker.sharding``), keeps to ``max_vehicles`` and subscribes to / leaves the frames
-of the vehicles it gains / loses."""
+of the vehicles it gains / loses. With ``answer_refused`` it subscribes to the vehicles it owns beyond
+``max_vehicles`` too, only for the processing thread to answer each of their frames ``refused``."""
 from __future__ import annotations
 
 import logging
@@ -21,8 +22,10 @@ class Ownership:
     undeclared on release); ``release(vehicle, reason, at)`` hands a lost vehicle to the processing thread."""
 
     def __init__(self, worker_id: str, max_vehicles: int, subscribe: Callable[[str], Any],
-                 release: Callable[[str, str, float], None], stats: Counter[str]) -> None:
+                 release: Callable[[str, str, float], None], stats: Counter[str],
+                 answer_refused: bool = False) -> None:
         self.worker_id = worker_id
+        self.answer_refused = answer_refused
         self.max_vehicles = max_vehicles
         self.membership = Membership(worker_id)
         self.changed = threading.Event()
@@ -46,6 +49,12 @@ class Ownership:
         """(vehicles served, vehicles refused beyond ``max_vehicles``), sorted."""
         with self._lock:
             return sorted(self._owned), sorted(self._refused)
+
+    def is_refused(self, vehicle: str) -> bool:
+        """True while ``vehicle`` is owned by hashing but beyond ``max_vehicles`` (its frames are answered
+        ``refused``)."""
+        with self._lock:
+            return vehicle in self._refused
 
     def acquired_reason(self, vehicle: str) -> str:
         """Why this worker serves ``vehicle`` ("appeared" or "reassigned: ..."), reported at its first reset."""
@@ -78,7 +87,12 @@ class Ownership:
                     reason = (f"reassigned: worker {before} left" if before not in workers
                               else f"reassigned from worker {before} (a worker joined or left)")
                 self._acquire(vehicle, reason)
-            for vehicle in sorted(self._owned - owned):
+            heard = refused if self.answer_refused else set()
+            for vehicle in sorted(heard - set(self._subscribers)):
+                self._subscribers[vehicle] = self._subscribe(vehicle)
+            for vehicle in sorted((self._owned | self._refused) - owned - heard):
+                if vehicle not in self._subscribers:
+                    continue
                 new_owner = owner(vehicle, workers) if vehicle in vehicles else None
                 self._release(vehicle, f"vehicle moved to worker {new_owner}" if new_owner else "vehicle left")
             with self._lock:  # together: the status never shows a refused vehicle freed but not yet served
@@ -102,7 +116,8 @@ class Ownership:
     def _acquire(self, vehicle: str, reason: str) -> None:
         with self._lock:
             self._acquired[vehicle] = reason
-        self._subscribers[vehicle] = self._subscribe(vehicle)
+        if vehicle not in self._subscribers:  # a refused vehicle answered so far is subscribed already
+            self._subscribers[vehicle] = self._subscribe(vehicle)
         log.info("serving vehicle (%s)", reason, extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
 
     def _release(self, vehicle: str, reason: str) -> None:

@@ -1,6 +1,14 @@
 """The processing thread: takes vehicles round-robin from the work queue, reads their frames' headers, puts the frames
-back in sequence order (``worker.reorder``), skips or queues per the behind policy and hands the chosen ones to the
-vehicle's step; it alone touches per-vehicle state, the Estimator and the publishers."""
+back in sequence order (``worker.reorder``), applies the overload policy (docs/streaming.md, "Overload") and hands
+the chosen ones to the vehicle's step, alone or (a front end that batches) in one forward with other vehicles';
+it alone touches per-vehicle state, the Estimator and the publishers.
+
+The overload policy: each vehicle has its bounded queue (``worker.inbox``) and gets its turn in round-robin order,
+one frame estimated a turn, so no vehicle waits for another's backlog. Of a vehicle's pending frames the newest is
+kept and the older ones are answered ``stale`` ("newest" policy); a frame that waited longer than ``max_age_ms``
+is answered ``stale`` too, one pushed out of a full queue ``overloaded``, one of a vehicle beyond ``max_vehicles``
+``refused``; each with how late or why. A dropped frame breaks the vehicle's chain of motion priors (the sequence
+layer's rule for a skipped frame): the pair that bridges over it is not guided by a motion over another span."""
 from __future__ import annotations
 
 import heapq
@@ -10,6 +18,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from egomotion.batched import batches, measure_batch
 from egomotion.odometry import SequenceOdometry
 from egomotion.protocol import FrameHeader, ProtocolError, decode_frame_header
 from egomotion.protocol.envelope import header_prefix
@@ -19,7 +28,7 @@ from .inbox import Inbox, Pending
 from .ownership import Ownership
 from .reorder import Arrival, Reorder, fingerprint
 from .state import VehicleState
-from .vehicle_step import VehicleStep
+from .vehicle_step import PairInWork, VehicleStep
 from .watchdog import Heartbeat
 
 log = logging.getLogger("egomotion.worker")
@@ -35,12 +44,18 @@ class Processing:
         self.work, self.inbox, self.ownership, self.step, self.heartbeat = work, inbox, ownership, step, heartbeat
         self._states: dict[str, VehicleState] = {}
         self._timers: list[tuple[float, str]] = []  # (when, vehicle): held frames to serve anyway
+        self.batch_size = self.settings.batch_size if batches(step.estimator) else 1
+        self._batch: list[PairInWork] = []  # pairs waiting for one front-end forward (batch_size > 1)
+        self._batch_due = 0.0  # when the batch runs even if not full (time.time())
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop``, beating the heartbeat each time round."""
         while not stop.is_set():
             self.heartbeat.beat()
-            wait = 0.2 if not self._timers else min(0.2, max(0.0, self._timers[0][0] - time.time()))
+            due = [self._timers[0][0]] if self._timers else []
+            if self._batch:
+                due.append(self._batch_due)
+            wait = min([0.2, *(max(0.0, when - time.time()) for when in due)])
             try:
                 item = self.work.get(timeout=wait)
             except queue.Empty:
@@ -48,6 +63,10 @@ class Processing:
             self._serve_due()
             if item is not None:
                 self._guarded(item[1], self._handle_release if item[0] == "release" else self._turn, *item[1:])
+            if self._batch and (len(self._batch) >= self.batch_size or time.time() >= self._batch_due
+                                or (self.work.empty() and self.settings.batch_wait_ms == 0)):
+                self._guarded("-", self._run_batch)
+        self._guarded("-", self._run_batch)  # the pairs already begun are answered before the worker stops
 
     def _guarded(self, vehicle: str, action: Callable[..., None], *args: Any) -> None:
         """Run one piece of serving; a failure is logged and counted, and serving goes on for every other vehicle."""
@@ -61,10 +80,14 @@ class Processing:
     def _turn(self, vehicle: str) -> None:
         """A vehicle's turn: its pending frames, then (while nothing waits) the preparation of its next step."""
         self._handle_vehicle(vehicle)
-        if self.settings.prepare_ahead and self.work.empty():
+        if self.settings.prepare_ahead and self.work.empty() and not self._batch:
             self.step.prepare_ahead(vehicle, self._states.get(vehicle))
 
     def _handle_vehicle(self, vehicle: str) -> None:
+        if self.ownership.is_refused(vehicle):
+            for item in self.inbox.take(vehicle, one=False):
+                self._each_frame(vehicle, None, item, self._refuse, vehicle, item)
+            return
         state = self._state(vehicle)
         for item in self.inbox.take(vehicle, one=self.settings.behind_policy == "queue"):
             self._each_frame(vehicle, None, item, self._offer, vehicle, item, state)
@@ -139,17 +162,68 @@ class Processing:
 
     def _serve_one(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState, action: str,
                    newest: int | None) -> None:
-        """Answer one released frame: report a flagged one, skip one that is not chosen, or process it."""
+        """Answer one released frame: report a flagged one, drop one that is not chosen or waited too long, or
+        process it (at once, or in the next batch)."""
+        if any(pair.vehicle == vehicle for pair in self._batch):  # this frame follows the vehicle's batched pair
+            self._run_batch()
+        waited_ms = (time.time() - item.received) * 1e3
+        max_age = self.settings.max_age_ms
         if item.oversize is not None:
             self.results.error(vehicle, header, item, "oversized",
                                f"frame is {item.oversize} bytes, the limit is {self.inbox.max_bytes}")
         elif item.overflow:
-            self.results.skipped(vehicle, header, item, f"worker behind: more than {self.settings.max_queue} "
-                                                        "frames pending for this vehicle")
+            self._drop(state, vehicle, header, item, "overloaded", f"worker behind: more than "
+                       f"{self.settings.max_queue} frames pending for this vehicle")
         elif action == "skip":
-            self.results.skipped(vehicle, header, item, f"worker behind: superseded by newer frame seq {newest}")
+            self._drop(state, vehicle, header, item, "stale", f"worker behind: superseded by newer frame seq "
+                       f"{newest} after waiting {waited_ms:.0f} ms", waited_ms)
+        elif max_age and waited_ms > max_age:
+            self._drop(state, vehicle, header, item, "stale", f"worker behind: waited {waited_ms:.0f} ms, over "
+                       f"max_age_ms {max_age:g}", waited_ms)
+        elif self.batch_size > 1:
+            pair = self.step.begin(vehicle, header, item, state)
+            if pair is False:
+                state.order.reopen(header.seq)
+            elif isinstance(pair, PairInWork):
+                if not self._batch:
+                    self._batch_due = time.time() + self.settings.batch_wait_ms / 1e3
+                self._batch.append(pair)
         elif not self.step.process(vehicle, header, item, state):
             state.order.reopen(header.seq)  # its content was bad, not its header: a whole copy may follow
+
+    def _drop(self, state: VehicleState, vehicle: str, header: FrameHeader, item: Pending, status: str,
+              reason: str, late_ms: float | None = None) -> None:
+        """Answer a frame the overload policy dropped; the vehicle's chain of motion priors breaks there (the pair
+        bridging over the frame spans more frames than the motion before it)."""
+        state.odometry.break_chain()
+        self.results.dropped(vehicle, header, item, status, reason, late_ms)
+
+    def _refuse(self, vehicle: str, item: Pending) -> None:
+        """Answer a frame of a vehicle beyond ``max_vehicles`` ``refused`` (its header read, nothing decoded)."""
+        try:
+            header = decode_frame_header(item.payload)
+        except ProtocolError as exc:
+            self.results.error(vehicle, None, item, exc.code, exc.detail)
+            return
+        self.results.dropped(vehicle, header, item, "refused", f"worker {self.worker_id} serves "
+                             f"{self.settings.max_vehicles} vehicles already (max_vehicles); more workers are needed")
+
+    def _run_batch(self) -> None:
+        """One front-end forward for the pairs waiting (several vehicles'), then each pair's geometry and answer;
+        if the batched forward fails, each pair is measured alone (so that only a bad pair is answered so)."""
+        pairs, self._batch = self._batch, []
+        if not pairs:
+            return
+        try:
+            measurements: list = measure_batch(self.step.estimator, [self.step.batched_pair(p) for p in pairs])
+            self.stats["batches"] += 1
+            self.stats["batched_pairs"] += len(pairs)
+        except Exception:
+            log.debug("batched front end failed: measuring each pair alone", exc_info=True,
+                      extra={"worker_id": self.worker_id})
+            measurements = [self.step.measure(pair) for pair in pairs]
+        for pair, measurement in zip(pairs, measurements):
+            self._each_frame(pair.vehicle, pair.header, pair.item, self.step.finish, pair, measurement)
 
     def _state(self, vehicle: str) -> VehicleState:
         state = self._states.get(vehicle)
@@ -160,6 +234,7 @@ class Processing:
         return state
 
     def _handle_release(self, vehicle: str, reason: str, at: float) -> None:
+        self._run_batch()  # a pair of the vehicle in the batch is answered before its state goes
         for item in self.inbox.drop_received_until(vehicle, at):  # received but never to be served: say so
             try:
                 header = decode_frame_header(item.payload)

@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
+from typing import Any
 
+from egomotion.batched import BatchedPair
 from egomotion.camera import Camera
 from egomotion.concurrency import concurrently
 from egomotion.estimator import Estimator, Measurement
 from egomotion.images import ImageError
+from egomotion.odometry import HeldFrame
 from egomotion.protocol import (
     EncodedDepth,
     Frame,
@@ -76,6 +80,16 @@ class VehicleStep:
 
         False when the frame was rejected for its content (its blobs or calibration: ``ProtocolError``), before the
         pairing saw it; True otherwise."""
+        pair = self.begin(vehicle, header, item, state)
+        if isinstance(pair, PairInWork):
+            self.finish(pair, self.measure(pair))
+            return True
+        return pair
+
+    def begin(self, vehicle: str, header: FrameHeader, item: Pending, state: VehicleState) -> PairInWork | bool:
+        """The first part of :meth:`process`: decode the frame and pair it. A frame that is not estimated (rejected
+        for its content: False; a reset, answered ``no_estimate``: True) is answered here; else the pair to
+        measure (then :meth:`finish`), alone (:meth:`measure`) or batched with other vehicles' pairs."""
         started = time.time()
         timings = {"queue": (started - item.received) * 1e3}
         t0 = time.perf_counter()
@@ -99,36 +113,55 @@ class VehicleStep:
                                   refined_poses=self._refined_poses(state), **base)
             self.results.publish(vehicle, result)
             return True
-        previous = state.previous
+        return PairInWork(vehicle, header, item, state, frame, camera, state.previous, timings, started, base)
+
+    def measure(self, pair: PairInWork) -> Measurement | Exception:
+        """The pair's front end alone (the vehicle's sequence guides it), or the exception it raised."""
         try:
-            measurement = state.odometry.measure(header.seq, frame.left, camera)
+            return pair.state.odometry.measure(pair.header.seq, pair.frame.left, pair.camera)
+        except Exception as exc:  # answered by finish(), like a failure of the geometry
+            return exc
+
+    def batched_pair(self, pair: PairInWork) -> BatchedPair:
+        """The pair as :func:`egomotion.batched.measure_batch` takes it (front ends that batch take no guide)."""
+        held = pair.previous
+        return BatchedPair(held.left, held.right, pair.frame.left, pair.camera, held.prepared)
+
+    def finish(self, pair: PairInWork, measurement: Measurement | Exception) -> None:
+        """The second part of :meth:`process`: the geometry on the pair's ``measurement`` (or the front end's
+        failure), the vehicle's sequence advanced and the answer published, then the windowed refinement."""
+        vehicle, header, item, state = pair.vehicle, pair.header, pair.item, pair.state
+        try:
+            if isinstance(measurement, Exception):
+                raise measurement
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
                                          lambda: self.estimator.solve(measurement))
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self.results.error(vehicle, header, item, "wrong_shape", str(exc))
-            return True
+            return
         except Exception as exc:
-            log.exception("estimator failed", extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
+            log.error("estimator failed: %s: %s", type(exc).__name__, exc, exc_info=exc,
+                      extra={"worker_id": self.worker_id, "vehicle_id": vehicle})
             state.fail("the estimator failed on the previous frame")
             self.results.error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
-            return True
-        state.advance(header.seq, frame.left, frame.right, camera, motion)
+            return
+        previous, timings = pair.previous, pair.timings
+        state.advance(header.seq, pair.frame.left, pair.frame.right, pair.camera, motion)
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(
             status=motion.status, reason=motion.reason, prev_seq=previous.index, pose=pose_list(motion.pose),
             v=[float(x) for x in motion.v], w=[float(x) for x in motion.w],
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
-            inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, started),
-            refined_poses=self._refined_poses(state), **base,
+            inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, pair.started),
+            refined_poses=self._refined_poses(state), **pair.base,
         )
         self.results.publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                              motion.valid_mask if self.settings.send_valid_mask else None)
         # the windowed refinement once the answer is out: what it changes goes with the vehicle's next answer
         state.odometry.refine(previous.index, header.seq, measurement, motion)
-        return True
 
     def _encoded_depth(self, measurement: Measurement) -> EncodedDepth | None:
         """The step's depth map in the result's encoding (the same map ``Motion.depth`` holds), if sent."""
@@ -147,3 +180,19 @@ class VehicleStep:
     def _finish(timings: dict[str, float], started: float) -> dict[str, float]:
         timings["worker_total"] = timings.get("queue", 0.0) + (time.time() - started) * 1e3
         return timings
+
+
+@dataclass
+class PairInWork:
+    """A frame decoded and paired with the vehicle's held frame, waiting for its front end (alone or batched)."""
+
+    vehicle: str
+    header: FrameHeader
+    item: Pending
+    state: VehicleState
+    frame: Frame
+    camera: Camera
+    previous: HeldFrame  # the held frame the pair starts from
+    timings: dict[str, float]
+    started: float  # worker clock when the step began
+    base: dict[str, Any]  # the answer's fields known at the start

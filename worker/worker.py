@@ -27,12 +27,13 @@ import zenoh
 
 from egomotion.estimator import Estimator
 from egomotion.estimator_options import EstimatorOptions
-from egomotion.protocol import FrameLimits, keys
+from egomotion.protocol import DROP_STATUSES, FrameLimits, keys
 from egomotion.security.identity import checked_worker_id, client_certificate_name
 from egomotion.settings.streaming import WorkerSettings
 
 from .context import ServingContext
 from .inbox import Inbox
+from .load import AnswerWindow, serve_metrics
 from .ownership import Ownership
 from .publishing import ResultPublisher
 from .serving import Processing
@@ -79,7 +80,10 @@ class Worker:
         self.inbox = Inbox(self._work, settings.max_queue, self.limits.max_bytes, self.stats)
         self.ownership = Ownership(self.worker_id, settings.max_vehicles, self._subscribe,
                                    lambda vehicle, reason, at: self._work.put(("release", vehicle, reason, at)),
-                                   self.stats)
+                                   self.stats, answer_refused=settings.answer_refused)
+        self.answers = AnswerWindow()
+        self.metrics_port: int | None = None  # the port the metrics endpoint bound (start(), metrics_port set)
+        self._metrics_server: Any = None
         self.membership = self.ownership.membership
         self._results: ResultPublisher | None = None  # with the session, in start()
         self._stop = threading.Event()
@@ -99,7 +103,8 @@ class Worker:
         if self._session is None:
             self._session = open_session(self.settings)
         session = self._session
-        self._results = ResultPublisher(session, self.worker_id, self.settings.depth_encoding, self.stats)
+        self._results = ResultPublisher(session, self.worker_id, self.settings.depth_encoding, self.stats,
+                                        self.answers, self.settings.legacy_drop_status)
         context = ServingContext(self.settings, self.worker_id, self.stats, self._results)
         processing = Processing(context, self._work, self.inbox, self.ownership,
                                 VehicleStep(context, self.estimator, self.limits), self.heartbeat)
@@ -123,6 +128,9 @@ class Worker:
             self._threads.append(thread)
         self.ownership.changed.set()
         self.ownership.ready.wait(5.0)
+        if self.settings.metrics_port is not None:
+            self._metrics_server, self.metrics_port = serve_metrics(
+                self.worker_id, self.load, self.settings.metrics_port, self.settings.metrics_host)
         log.info("worker serving via %s (frontend %s, model %s, size %s, device %s, policy %s)",
                  ", ".join(self.settings.zenoh_connect) or self.settings.zenoh_mode, self.estimator.frontend.name,
                  self.estimator.frontend.model_id, self.settings.size, self.device,
@@ -147,6 +155,9 @@ class Worker:
                 pass
         if self._own_session and self._session is not None:
             self._session.close()
+        if self._metrics_server is not None:
+            self._metrics_server.shutdown()
+            self._metrics_server.server_close()
         log.info("worker stopped", extra={"worker_id": self.worker_id})
 
     def __enter__(self) -> "Worker":
@@ -171,10 +182,22 @@ class Worker:
         except Exception:  # the session is closing anyway
             log.debug("token undeclare failed", exc_info=True)
 
+    def load(self) -> dict:
+        """How loaded the worker is now: its backlog, its answers of the last minute (rate, share dropped) and of
+        all time by status, the vehicles it serves and refuses (the Prometheus gauges: ``worker.load``)."""
+        backlog, longest = self.inbox.backlog()
+        answers_per_s, drop_ratio = self.answers.rates()
+        owned, refused = self.ownership.served()
+        counted = ("ok", "no_estimate", "skipped", "error", *DROP_STATUSES)
+        return {"backlog_frames": backlog, "max_vehicle_backlog": longest, "answers_per_s": round(answers_per_s, 3),
+                "drop_ratio": round(drop_ratio, 4), "served": len(owned), "refused": len(refused),
+                "answers": {status: self.stats.get(status, 0) for status in counted}}
+
     def status(self) -> dict:
         """JSON-able status (also served on ``egomotion/v1/workers/{id}/status``)."""
         _, workers, vehicles = self.membership.snapshot()
         owned, refused = self.ownership.served()
+        load = self.load()
         return {
             "worker_id": self.worker_id, "protocol": 1, "uptime_s": round(time.time() - self.started_at, 3),
             "live_workers": sorted(workers), "live_vehicles": sorted(vehicles), "owned_vehicles": owned,
@@ -185,6 +208,8 @@ class Worker:
             "frontend": self.estimator.frontend.name if self.estimator else None,
             "model_id": self.estimator.frontend.model_id if self.estimator else None,
             "size": self.settings.size, "device": self.device, "behind_policy": self.settings.behind_policy,
+            "max_age_ms": self.settings.max_age_ms, "answers_per_s": load["answers_per_s"],
+            "drop_ratio": load["drop_ratio"], "max_vehicle_backlog": load["max_vehicle_backlog"],
         }
 
     # ----------------------------------------------------------------------------------- zenoh callbacks

@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence, Union
 
 import cv2
 import numpy as np
@@ -26,6 +27,8 @@ from .base import FrontendOutput
 from .classical import ClassicalConfig, inside_border
 
 RUNTIMES = ("onnx", "torch")
+# One pair of :meth:`LearnedFrontend.predict_batch`: (left_t, right_t, left_t1, camera, prepared or None).
+BatchPair = tuple[np.ndarray, Union[np.ndarray, None], np.ndarray, Camera, Union["PreparedLeft", None]]
 
 
 class LearnedFrontend:
@@ -137,6 +140,40 @@ class LearnedFrontend:
         paper's Monodepth-style disparity network (it may be None then) but, when given, is checked for
         consistency; a stereo disparity network (``uses_right_image``) needs it.
         ``prepared``: :meth:`prepare` of this very ``left_t`` array (else ignored), whose disparity is used."""
+        return self.predict_batch([(left_t, right_t, left_t1, camera, prepared)])[0]
+
+    def predict_batch(self, pairs: Sequence[BatchPair]) -> list[FrontendOutput]:
+        """:meth:`predict` of several pairs (of one sequence or of many) with one network forward each: one flow
+        run on the stacked pairs, one disparity run on those without a prepared disparity. Each output is that
+        pair's :meth:`predict` to float32 rounding (a batched convolution may sum in another order); the
+        timings are the batch's, with ``batch_pairs`` its size."""
+        inputs = [self._inputs(*pair) for pair in pairs]
+        if not inputs:
+            return []
+        t0 = time.perf_counter()
+        todo = [i for i, item in enumerate(inputs) if item.disparity is None]
+        if todo:
+            stacked = np.concatenate([inputs[i].disparity_input for i in todo], axis=0)
+            for i, disparity in zip(todo, self._disparity(stacked)):
+                inputs[i].disparity = disparity[None]
+        disparity_ms = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        flows = self._flow(np.concatenate([item.left for item in inputs], axis=0),
+                           np.concatenate([item.following for item in inputs], axis=0))
+        flow_ms = (time.perf_counter() - t0) * 1e3
+        outputs = []
+        for item, flow in zip(inputs, flows):
+            timings = {"network_preprocess": item.preprocess_ms, "flow": flow_ms}
+            if item.disparity_input is not None:  # its disparity was this batch's work, not prepared ahead
+                timings["disparity"] = disparity_ms
+            if len(inputs) > 1:
+                timings["batch_pairs"] = float(len(inputs))
+            outputs.append(self._output(flow[None], item.disparity, item.width, item.height, timings))
+        return outputs
+
+    def _inputs(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
+                prepared: PreparedLeft | None) -> _NetworkInputs:
+        """One pair checked and made network inputs (its prepared disparity, if any, taken over)."""
         height, width = left_t.shape[:2]
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
             if image is not None and image.shape[:2] != (height, width):
@@ -146,17 +183,14 @@ class LearnedFrontend:
             prepared = None
         t0 = time.perf_counter()
         left = prepared.tensor if prepared is not None else self._tensor(left_t, "left_t")
-        nxt = self._tensor(left_t1, "left_t1")
-        timings = {"network_preprocess": (time.perf_counter() - t0) * 1e3}
-        if prepared is None:
-            t0 = time.perf_counter()
-            disparity = self._disparity(self._disparity_input(left, right_t))
-            timings["disparity"] = (time.perf_counter() - t0) * 1e3
-        else:
-            disparity = prepared.disparity
-        t0 = time.perf_counter()
-        flow = self._flow(left, nxt)
-        timings["flow"] = (time.perf_counter() - t0) * 1e3
+        following = self._tensor(left_t1, "left_t1")
+        disparity_input = None if prepared is not None else self._disparity_input(left, right_t)
+        return _NetworkInputs(width, height, left, following, disparity_input,
+                              None if prepared is None else prepared.disparity, (time.perf_counter() - t0) * 1e3)
+
+    def _output(self, flow: np.ndarray, disparity: np.ndarray, width: int, height: int,
+                timings: dict[str, float]) -> FrontendOutput:
+        """The networks' (1, 2, h, w) flow and disparity as a front-end output at the processing size."""
         flow = flow[0].transpose(1, 2, 0)  # (h, w, 2)
         disp = disparity[0, 0]
         net_w, net_h = self.input_size
@@ -174,6 +208,19 @@ class LearnedFrontend:
         disparity_valid = (disp > 0) & (xs - disp >= 0)  # the matching right pixel is inside the image
         return FrontendOutput(flow=flow, disparity=disp, flow_valid=flow_valid, disparity_valid=disparity_valid,
                               timings_ms=timings)
+
+
+@dataclass
+class _NetworkInputs:
+    """One pair's network inputs in a batch (``disparity``: prepared ahead, or filled in by the batch)."""
+
+    width: int
+    height: int
+    left: np.ndarray  # (1, C, h, w)
+    following: np.ndarray  # (1, C, h, w)
+    disparity_input: np.ndarray | None  # (1, C or 2C, h, w) when the batch must run the disparity network
+    disparity: np.ndarray | None  # (1, 2, h, w)
+    preprocess_ms: float
 
 
 @dataclass(frozen=True, eq=False)

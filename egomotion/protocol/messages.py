@@ -22,7 +22,10 @@ from .keys import ID_PATTERN
 VERSION = envelope.VERSION
 MAX_SIDE = 16384  # no image side beyond this is accepted, whatever the limits
 
-Status = Literal["ok", "no_estimate", "error", "skipped"]
+Status = Literal["ok", "no_estimate", "error", "skipped", "stale", "overloaded", "refused"]
+# The answers to frames a worker received and dropped without estimating them (its overload policy,
+# docs/streaming.md "Overload"): each is an answer the vehicle sees, never a silent loss.
+DROP_STATUSES: tuple[str, ...] = ("stale", "overloaded", "refused")
 Identifier = Annotated[str, Field(pattern=ID_PATTERN)]
 Vector3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Pose = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
@@ -114,6 +117,10 @@ class ResultHeader(_Model):
     worker paired for the vehicle since the last reset). ``reset`` says the pairing restarted at this frame
     (``reset_reason``: start, sequence gap, calibration change, new owner after a worker change).
 
+    ``stale``, ``overloaded`` and ``refused`` (``DROP_STATUSES``) answer a frame the worker's overload policy
+    dropped unestimated: superseded by a newer frame or waited too long (``late_ms`` says how long), pushed out of
+    a full queue, or the vehicle is beyond the worker's ``max_vehicles``.
+
     ``refined_poses``, only from a worker with the windowed refinement on (``window``): the earlier pairs of this
     frame's window, oldest first, with the poses the window refined them to (``RefinedPose``). ``pose`` stays this
     pair's two-frame estimate, sent at once; ``accumulated_pose`` chains the answers' ``pose``s, not the refined
@@ -143,6 +150,9 @@ class ResultHeader(_Model):
     depth: ArrayInfo | None = None
     # absent from the header unless sent, as valid_mask, so that older receivers still read every result
     refined_poses: list[RefinedPose] | None = None
+    # for ``stale``: how long the frame had waited at the worker when it was dropped (ms, worker clock); absent
+    # otherwise, as valid_mask
+    late_ms: Annotated[float, Field(ge=0)] | None = None
     timings_ms: dict[str, float] = Field(default_factory=dict)
     worker_id: str
     frontend: str | None = None
@@ -155,7 +165,7 @@ class ResultHeader(_Model):
     @model_serializer(mode="wrap")
     def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
-        for name in ("valid_mask", "refined_poses"):
+        for name in ("valid_mask", "refined_poses", "late_ms"):
             if name in data and data[name] is None:  # a header without it is exactly the one of before the field
                 del data[name]
         return data

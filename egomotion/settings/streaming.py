@@ -61,6 +61,23 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     max_vehicles: int = Field(default=256, ge=1, le=100_000,
                               description="vehicles this worker serves (subscribers, inboxes, state) at most; the "
                                           "ones beyond are refused, named in the status, and not served")
+    max_age_ms: float = Field(default=500.0, ge=0.0, le=3_600_000.0,
+                              description="a frame that waited longer than this at the worker when its turn comes is "
+                                          "answered stale, not estimated (bounds the answered frames' latency; "
+                                          "0: never)")
+    answer_refused: bool = Field(default=True, description="subscribe to the vehicles beyond max_vehicles too, only "
+                                                           "to answer each of their frames refused")
+    legacy_drop_status: bool = Field(default=False, description="answer stale, overloaded and refused frames as "
+                                                                "skipped, for SDKs from before those statuses")
+    batch_size: int = Field(default=1, ge=1, le=256,
+                            description="learned front end: run one network forward for up to this many vehicles' "
+                                        "frames (1: each frame alone)")
+    batch_wait_ms: float = Field(default=5.0, ge=0.0, le=1000.0,
+                                 description="how long a batch waits for more vehicles' frames once it has one")
+    metrics_port: int | None = Field(default=None, ge=0, le=65535,
+                                     description="serve Prometheus metrics (backlog, drop rate) on this port "
+                                                 "(unset: off)")
+    metrics_host: str = Field(default="0.0.0.0", description="address the metrics endpoint listens on")
     max_frame_bytes: int = Field(default=16 * 1024 * 1024, gt=0, description="larger frame messages are rejected")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="larger images are rejected")
     prepare_ahead: bool = Field(default=True, description="between frames, do the next step's per-frame work "
