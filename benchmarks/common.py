@@ -104,6 +104,15 @@ def machine_description() -> str:
             f"OpenCV threads {cv2.getNumThreads()}, {platform.system()}")
 
 
+def write_json(path: str | Path, report: dict) -> None:
+    """Write a benchmark's figures as indented JSON (the folder made if needed) and say where."""
+    import json
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
 def format_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     """A plain-text table with right-aligned columns (first column left-aligned)."""
     cells = [[str(h) for h in header]] + [[_cell(v) for v in row] for row in rows]

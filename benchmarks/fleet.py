@@ -27,7 +27,6 @@ router and workers share its cores (the machine is named in the output; say it w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -38,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import REPO, format_table, machine_description
+from benchmarks.common import REPO, format_table, machine_description, write_json
 
 ANSWERED = ("ok", "no_estimate")
 DROPPED = ("stale", "overloaded", "refused", "skipped")
@@ -149,8 +148,19 @@ def warm_up(session, workers: list[str], camera, images, settings, ledger: Ledge
         pub.close()
 
 
-def stream_row(session, count: int, camera, images, args, settings, ledger: Ledger, workers: list[str]) -> dict:
-    """One row: ``count`` vehicles, ``args.frames`` frames each at ``args.rate`` Hz."""
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used, from /proc (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stream_row(session, count: int, camera, images, args, settings, ledger: Ledger, workers: list[str],
+               pids: dict[str, int]) -> dict:
+    """One row: ``count`` vehicles, ``args.frames`` frames each at ``args.rate`` Hz. ``pids``: each worker's
+    process, whose CPU time the row measures (frames per CPU second: the capacity of a core, on a shared one)."""
     from egomotion.protocol import encode_frame
     from worker.sharding import owner
 
@@ -173,6 +183,7 @@ def stream_row(session, count: int, camera, images, args, settings, ledger: Ledg
     if wait < 0:
         raise RuntimeError("encoding the row's frames took longer than planned")
     time.sleep(wait)
+    cpu_before = {w: cpu_s(pid) for w, pid in pids.items()}
     late_sends = 0
     for when, vehicle, (seq, payload) in encoded:
         delay = when - time.time()
@@ -186,6 +197,7 @@ def stream_row(session, count: int, camera, images, args, settings, ledger: Ledg
     deadline = last_sent + args.timeout
     while time.time() < deadline and any(k not in ledger.answers for k in keys):
         time.sleep(0.05)
+    cpu = {w: cpu_s(pid) - cpu_before[w] for w, pid in pids.items()}
     for pub in pubs.values():
         pub.close()
     captures = {(vehicle, seq): when for when, vehicle, (seq, _) in encoded}
@@ -212,6 +224,9 @@ def stream_row(session, count: int, camera, images, args, settings, ledger: Ledg
         "vehicle_share": {v: round(n / max(1, len(answered)), 4) for v, n in per_vehicle.items()},
         "vehicles_per_worker": {w: sum(owner(v, workers) == w for v in ids) for w in sorted(workers)},
         "worker_share": {w: round(n / max(1, len(answered)), 4) for w, n in sorted(per_worker.items())},
+        "worker_cpu_s": {w: round(c, 2) for w, c in cpu.items()},
+        # frames answered (with a pose) per CPU second of the workers that answered them: a core's capacity
+        "answered_per_cpu_s": len(answered) / max(1e-9, sum(cpu.values())),
         "stale_late_ms_p50": float(np.percentile(stale_late, 50)) if stale_late else None,
         "late_sends": late_sends, "duplicate_answers": ledger.duplicates,
         "payload_bytes_mean": float(np.mean([len(p) for _, _, (_, p) in encoded])),
@@ -327,7 +342,7 @@ def run(argv: list[str] | None = None) -> int:
                     print(f"[fleet] {count} vehicle(s) x {args.frames} frames at {args.rate:g} Hz ...",
                           file=sys.stderr, flush=True)
                     report["rows"].append(stream_row(session, count, camera, images, args, settings, ledger,
-                                                     workers))
+                                                     workers, {f"fleet-w{i}": p.pid for i, p in enumerate(procs)}))
                     time.sleep(1.0)  # the workers' queues empty between rows
         finally:
             subscriber.close()
@@ -345,15 +360,13 @@ def run(argv: list[str] | None = None) -> int:
     if report["rows"]:
         print(format_table(
             ["vehicles", "workers", "sent", "answered", "dropped", "errors", "silent loss", "p50 ms", "p99 ms",
-             "answered/s", "vehicles per worker", "vehicle shares"],
+             "answered/s", "per CPU s", "vehicles per worker", "vehicle shares"],
             [[r["vehicles"], r["workers"], r["sent"], r["answered"], r["dropped"], r["errors"], r["silent_loss"],
-              r["p50_ms"], r["p99_ms"], r["answered_per_s"],
+              r["p50_ms"], r["p99_ms"], r["answered_per_s"], r["answered_per_cpu_s"],
               "/".join(str(n) for n in r["vehicles_per_worker"].values()),
               " ".join(f"{s:.2f}" for s in r["vehicle_share"].values())] for r in report["rows"]]))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        write_json(args.json, report)
     return 0
 
 

@@ -20,7 +20,6 @@ before its frame arrives, so that time is in neither), and paced p99 / offline p
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -30,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import REPO, format_table, machine_description
+from benchmarks.common import REPO, format_table, machine_description, write_json
 
 
 def percentiles(values_ms: list[float]) -> dict[str, float | None]:
@@ -267,9 +266,7 @@ def run(argv: list[str] | None = None) -> int:
                         "e2e/offline-1", "outside est. ms", "outside/offline", f"{args.rate:g}Hz p50 ms", f"{args.rate:g}Hz p99 ms", "skipped",
                         "p99/offline"], rows))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        write_json(args.json, report)
     return 0
 
 

@@ -40,6 +40,11 @@ class ReplaySummary:
     def count(self, status: str) -> int:
         return sum(r.status == status for r in self.results.values())
 
+    @property
+    def dropped(self) -> int:
+        """Frames the workers' overload policy answered without estimating them."""
+        return sum(r.dropped for r in self.results.values())
+
     def latencies_ms(self) -> np.ndarray:
         return np.array([r.latency_s * 1e3 for r in self.results.values() if r.latency_s is not None])
 
@@ -47,7 +52,8 @@ class ReplaySummary:
         lat = self.latencies_ms()
         text = (f"{self.frames} frames in {self.wall_s:.1f} s ({self.frames / max(self.wall_s, 1e-9):.1f} frames/s): "
                 f"{self.count('ok')} ok, {self.count('no_estimate')} no_estimate, {self.count('skipped')} skipped, "
-                f"{self.count('error')} error, {self.frames - self.answered} unanswered")
+                f"{self.dropped} dropped (stale, overloaded, refused), {self.count('error')} error, "
+                f"{self.frames - self.answered} unanswered")
         if lat.size:
             text += f"; end-to-end latency p50 {np.percentile(lat, 50):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms"
         return text

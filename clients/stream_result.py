@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egomotion.protocol import ResultHeader, ResultMessage
+from egomotion.protocol import DROP_STATUSES, ResultHeader, ResultMessage
 
 from .stream_errors import StreamError
 
@@ -38,6 +38,17 @@ class StreamResult:
     @property
     def ok(self) -> bool:
         return self.message.ok
+
+    @property
+    def dropped(self) -> bool:
+        """The worker's overload policy answered this frame without estimating it (``stale``, ``overloaded``,
+        ``refused``: docs/protocol.md, "Drop answers")."""
+        return self.status in DROP_STATUSES
+
+    @property
+    def late_ms(self) -> float | None:
+        """For a ``stale`` answer: how long the frame had waited at the worker when it was dropped (ms)."""
+        return self.message.header.late_ms
 
     @property
     def reason(self) -> str | None:

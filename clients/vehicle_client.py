@@ -82,7 +82,8 @@ class VehicleClient(SessionOwner):
 
     def request(self, left: np.ndarray, right: np.ndarray, timeout: float | None = None,
                 capture_time: float | None = None) -> StreamResult:
-        """Send one pair and wait for its answer (any status: ok, no_estimate, skipped or error)."""
+        """Send one pair and wait for its answer (any status: ok, no_estimate, skipped, stale, overloaded, refused or
+        error)."""
         return self.result(self.send(left, right, capture_time), timeout)
 
     async def asend(self, left: np.ndarray, right: np.ndarray, capture_time: float | None = None) -> int:

@@ -131,7 +131,7 @@ def test_the_motion_prior_restarts_after_a_dropped_frame(clip):
     endpoint = free_endpoint()
     settings = WorkerSettings(zenoh_connect=[endpoint], worker_id="w-prior", hypotheses=30, max_age_ms=0,
                               reorder_wait_ms=5000, prepare_ahead=False)
-    with start_router(endpoint), Worker(settings) as worker:
+    with start_router(endpoint), Worker(settings):
         with VehicleClient("car-prior", camera, StreamSettings(zenoh_connect=[endpoint])) as client:
             client.wait_for_worker(10)
             payloads = [client.publisher.encode(*image)[1] for image in images[:7]]
@@ -144,7 +144,6 @@ def test_the_motion_prior_restarts_after_a_dropped_frame(clip):
                 time.sleep(0.3)
                 client.publisher.publish(payloads[hole])
                 answers.update({seq: client.result(seq, timeout=60) for seq in (hole, *after)})
-        estimator = worker.estimator
     assert [answers[s].status for s in (1, 2, 4, 5)] == ["stale"] * 4
     assert answers[3].header.prev_seq == 0 and answers[6].header.prev_seq == 3
     assert "estimator_sparse_guide" in answers[6].header.timings_ms  # no prior: its own sparse guide
