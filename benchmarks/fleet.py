@@ -291,11 +291,19 @@ def soak(session, count: int, camera, images, args, settings, ledger: Ledger, pr
         thread.join(10)
         for pub in pubs.values():
             pub.close()
+    deadline = time.time() + args.timeout  # then every frame's answer, or the timeout: the silent loss
+    while time.time() < deadline:
+        with ledger.lock:
+            heard = sum(1 for v, _ in ledger.answers if v.startswith("fleet-soak"))
+        if heard >= sent[0]:
+            break
+        time.sleep(0.2)
     span = samples[-1]["t_s"] - samples[0]["t_s"] if len(samples) > 1 else 0.0
     answered_rate = samples[-1]["answered"] / max(1e-9, span)
     return {"seconds": args.soak, "vehicles": count, "rate_hz": args.rate, "offered_per_s": count * args.rate,
             "answered_per_s": answered_rate,
-            "overload_factor": count * args.rate / answered_rate if answered_rate else None, "samples": samples}
+            "overload_factor": count * args.rate / answered_rate if answered_rate else None,
+            "sent": sent[0], "silent_loss": sent[0] - heard, "samples": samples}
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -337,6 +345,7 @@ def run(argv: list[str] | None = None) -> int:
             warm_up(session, workers, camera, images, settings, ledger)
             if args.soak:
                 report["soak"] = soak(session, counts[-1], camera, images, args, settings, ledger, procs, workers)
+                print(f"[soak] {report['soak']['sent']} frames sent, silent loss {report['soak']['silent_loss']}")
             else:
                 for count in counts:
                     print(f"[fleet] {count} vehicle(s) x {args.frames} frames at {args.rate:g} Hz ...",

@@ -78,7 +78,7 @@ def test_a_swapped_pair_a_duplicate_and_a_late_frame_through_a_worker(frames):
         from worker.worker import Worker
 
         with Worker(WorkerSettings(zenoh_connect=[endpoint], worker_id="w-order", hypotheses=30, linear_only=True,
-                                   behind_policy="queue", reorder_wait_ms=500)):
+                                   behind_policy="queue", reorder_wait_ms=500, max_age_ms=0)):
             client.wait_for_worker(10)
             payloads = [client.publisher.encode(left, right, seq=i)[1] for i, (left, right) in enumerate(images)]
             results = {}
