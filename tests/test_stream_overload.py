@@ -188,3 +188,16 @@ def test_an_sdk_from_before_the_drop_statuses_gets_them_as_skipped(clip):
                 answer = refused.request(*images[0], timeout=30)
     assert answer.status == "skipped" and answer.reason.startswith("refused: ")
     assert "late_ms" not in answer.message.header.model_dump()  # the header an older schema reads
+
+
+def test_the_drop_statuses_travel_with_late_ms_and_leave_the_older_header_unchanged():
+    from egomotion.protocol import DROP_STATUSES, ResultHeader, decode_result, encode_result
+
+    assert DROP_STATUSES == ("stale", "overloaded", "refused")
+    stale = decode_result(encode_result(ResultHeader(vehicle_id="car-1", seq=3, status="stale", reason="r",
+                                                     worker_id="w", late_ms=612.5))).header
+    assert stale.status == "stale" and stale.late_ms == 612.5
+    ok = ResultHeader(vehicle_id="car-1", seq=3, status="ok", worker_id="w")
+    assert "late_ms" not in ok.model_dump(mode="json")  # absent unless set: older receivers read it as before
+    with pytest.raises(ValueError):
+        ResultHeader(vehicle_id="car-1", seq=3, status="stale", worker_id="w", late_ms=-1.0)
