@@ -57,7 +57,7 @@ def test_a_header_too_deep_for_the_parser_is_malformed_and_the_frame_behind_it_i
         client.send(*images[1])
         client.publisher.publish(deeply_nested("frame", vehicle_id='"car-deep"', seq=2))
         good = client.send(*images[2])
-        assert client.result(1).status in ("ok", "skipped")  # skipped: superseded by frame 2 in the same turn
+        assert client.result(1).status in ("ok", "stale")  # stale: superseded by frame 2 in the same turn
         bad = next(r for r in client.results.iter(timeout=60) if r.seq is None)
         assert bad.status == "error" and bad.header.error_code == "malformed" and "nests" in bad.reason, bad.header
         answer = client.result(good)
