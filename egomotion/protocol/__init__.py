@@ -31,7 +31,8 @@ from .messages import (
 PROTOCOL_VERSION = VERSION
 
 __all__ = [
-    "ArrayInfo", "CameraModel", "DROP_STATUSES", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits", "ImageInfo", "MAGIC",
+    "ArrayInfo", "CameraModel", "DROP_STATUSES", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits",
+    "ImageInfo", "MAGIC",
     "PROTOCOL_VERSION", "ProtocolError", "RefinedPose", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
     "decode_frame_header", "decode_result", "encode_depth_blob", "encode_frame", "encode_result", "keys", "pose_list",
 ]
