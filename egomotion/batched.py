@@ -38,7 +38,7 @@ def batches(estimator: Estimator) -> bool:
 def measure_batch(estimator: Estimator, pairs: Sequence[BatchedPair]) -> list[Measurement]:
     """:meth:`Estimator.measure` of each pair, the front end run once for all of them (one flow forward, one
     disparity forward for the pairs without a prepared disparity). Each measurement is that pair's own
-    ``measure`` to float32 rounding (tests/test_fleet_batching.py); ``measure_ms`` is the batch's wall time.
+    ``measure`` to float32 rounding (tests/stream/test_fleet_batching.py); ``measure_ms`` is the batch's wall time.
     Raises ``ValueError`` for an estimator whose front end does not batch, and what ``measure`` raises for a bad
     pair (then for the whole batch: measure the pairs alone to find which)."""
     if not batches(estimator):
