@@ -18,7 +18,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 
-from egomotion.protocol import ProtocolError, decode_result, keys
+from egomotion.protocol import DROP_STATUSES, ProtocolError, decode_result, keys
 
 from ..sessions import Session
 from .auth import page_session
@@ -103,8 +103,8 @@ class VehicleMonitor:
             view.last_seen, view.results = time.time(), view.results + 1
             view.seq, view.status, view.reason, view.worker_id = header.seq, header.status, header.reason, \
                 header.worker_id
-            if header.status == "skipped":
-                return  # no estimate, no latency worth showing
+            if header.status == "skipped" or header.status in DROP_STATUSES:
+                return  # a frame not estimated (skipped, or dropped by the overload policy): no latency to show
             view.latency_ms = header.timings_ms.get("worker_total")
             if header.inlier_ratio is not None:
                 view.inlier_ratio = header.inlier_ratio
