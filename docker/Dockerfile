@@ -8,23 +8,42 @@
 #
 # torch is pinned (==2.13.0) and comes from the PyTorch CPU wheel index: PyPI's default Linux wheel of torch
 # is the CUDA build and pulls several GB of nvidia-* wheels. The build fails if a CUDA torch got in anyway.
-# Behind a mirror, pass --build-arg TORCH_INDEX_URL=<your mirror of the CPU index>.
+# Build arguments say where things come from (docs/deployment.md, "Building and running the images"):
+#   PYTHON_IMAGE      the base of both stages: Debian bookworm (Python 3.11) with python3, python3-venv,
+#                     ca-certificates and useradd, e.g. python:3.11-slim-bookworm or a local mmdebstrap image
+#   TORCH_INDEX_URL   the index of the CPU torch wheel (behind a mirror: your mirror of the CPU index)
+#   TORCH_FIND_LINKS  instead of that index: a folder or page of wheels holding the CPU torch wheel, e.g. a host
+#                     folder mounted into the build (buildah bud -v /srv/wheels:/wheels:ro --build-arg
+#                     TORCH_FIND_LINKS=/wheels); torch itself then comes from there only, its dependencies
+#                     from PIP_INDEX_URL
+#   PIP_INDEX_URL     the index of everything else (default PyPI)
+#   PIP_CERT          the CA bundle pip trusts (behind a TLS-intercepting proxy: its bundle, mounted into the build)
+# scripts/build-images.sh builds the image with podman/buildah and runs it.
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 # ---- build: a virtual environment with the project and its dependencies --------------------------------------------
 FROM ${PYTHON_IMAGE} AS build
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG TORCH_FIND_LINKS=""
 ARG TORCH_VERSION=2.13.0
+# pip reads these as its own settings (PIP_*) in every RUN of this stage; none of them reaches the runtime stage.
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_CERT=/etc/ssl/certs/ca-certificates.crt
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     PYTHONDONTWRITEBYTECODE=1
-RUN python -m venv /opt/venv
+RUN python3 -m venv /opt/venv
 ENV PATH="/opt/venv/bin:${PATH}"
 WORKDIR /src
 
-# CPU torch first, from its own index, so that nothing below can resolve torch to a CUDA build.
-RUN pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
+# CPU torch first, from its own index (or wheel folder), so that nothing below can resolve torch to a CUDA build.
+RUN if [ -n "${TORCH_FIND_LINKS}" ]; then \
+        pip install --no-cache-dir --no-index --no-deps --find-links "${TORCH_FIND_LINKS}" "torch==${TORCH_VERSION}" \
+        && pip install --no-cache-dir "torch==${TORCH_VERSION}"; \
+    else \
+        pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"; \
+    fi
 
 # The dependencies as a layer of their own: it is rebuilt only when pyproject.toml changes.
 # EXTRAS: optional dependency groups of pyproject.toml to add, comma-separated (e.g. ray for the Ray executor).
