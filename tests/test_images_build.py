@@ -8,8 +8,10 @@ skipped with the reason. The option check at the end needs none of that.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -18,7 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "build-images.sh"
 TAG = "localhost/egomotion:cpu-build-test"
 TOOLS = ("podman", "buildah", "mmdebstrap")
-BUILD_LIMIT_S = 5400  # the script's own step limits add up to 85 min
+BUILD_LIMIT_S = 6000  # the script's own step limits add up to 100 min
+TORCH_PIN = next(d.split("==", 1)[1] for d in tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
+    "dependencies"] if d.startswith("torch=="))
 
 
 def build_skip_reason() -> str | None:
@@ -63,12 +67,13 @@ def test_script_builds_the_cpu_image_and_runs_demo_and_healthcheck_in_it():
     output = proc.stdout + proc.stderr
     assert proc.returncode == 0, output[-6000:]
     # torch in the image is the pinned CPU build; the demo ran the bundled sample and wrote its files
-    assert "torch 2.13.0+cpu cuda None" in output, output[-6000:]
+    assert re.search(rf"python 3\.11\.\d+ torch {re.escape(TORCH_PIN)}\+cpu cuda None\n", output), output[-6000:]
     assert "user 10001:10001" in output, "the checks ran as the image's non-root user"
     assert "KITTI odometry 06" in output and "metrics.json: t_rel_percent" in output
     # the HEALTHCHECK failed with nothing serving, then passed against the default command; the worker check too
-    assert "is unhealthy, as it should be" in output
-    assert output.count("healthy\n") >= 2, output[-3000:]
+    assert "with nothing serving, egomotion-healthcheck http says: unhealthy: " in output, output[-3000:]
+    assert "with egomotion serve running, egomotion-healthcheck http says: healthy (try " in output, output[-3000:]
+    assert "egomotion-healthcheck worker (its embedded worker) says: healthy\n" in output, output[-3000:]
     assert "build-images: OK in" in output
     assert check_containers() == before, "the script's working containers are gone"
     assert buildah("inspect", "--type", "image", TAG).returncode != 0, "--remove-image removed the image"
@@ -82,7 +87,7 @@ def test_script_fails_clearly_on_a_bad_torch_wheel_folder(tmp_path):
     proc = subprocess.run(["bash", str(SCRIPT), "--tag", TAG], capture_output=True, text=True, timeout=1500,
                           env=script_env(EGOMOTION_TORCH_WHEELS=str(tmp_path)))
     assert proc.returncode == 1
-    assert f"FAILED: EGOMOTION_TORCH_WHEELS={tmp_path} holds no torch-2.13.0+cpu" in proc.stderr, proc.stderr
+    assert f"FAILED: EGOMOTION_TORCH_WHEELS={tmp_path} holds no torch-{TORCH_PIN}+cpu" in proc.stderr, proc.stderr
     assert "== build" not in proc.stdout
 
 
