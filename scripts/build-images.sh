@@ -63,10 +63,15 @@ step() { STEP_START=$SECONDS; echo; say "== $* =="; }
 done_step() { local took=$((SECONDS - STEP_START)); SUMMARY+=("$1 ${took} s"); say "$1 in ${took} s"; }
 
 # bounded LIMIT_S WHAT COMMAND...: the command with a time limit; a failure names WHAT and whether time ran out.
+# It runs in the background and is waited for, so that an INT or TERM is handled at once (the trap stops it).
+CHILD=""
 bounded() {
     local limit="$1" what="$2" rc=0
     shift 2
-    timeout --kill-after=30 "$limit" "$@" || rc=$?
+    timeout --kill-after=30 "$limit" "$@" &
+    CHILD=$!
+    wait "$CHILD" || rc=$?
+    CHILD=""
     if [ "$rc" -eq 124 ] || [ "$rc" -eq 137 ]; then
         fail "$what took longer than its limit of ${limit} s"
     elif [ "$rc" -ne 0 ]; then
@@ -86,8 +91,15 @@ cleanup() {
     rm -f "$WORKDIR/root.tar"
     exit "$rc"
 }
+interrupted() {
+    if [ -n "$CHILD" ]; then
+        kill -TERM "$CHILD" 2> /dev/null || true  # timeout passes it on to the command
+        wait "$CHILD" 2> /dev/null || true
+    fi
+    fail "interrupted"
+}
 trap cleanup EXIT
-trap 'fail "interrupted"' INT TERM
+trap interrupted INT TERM
 
 install_tools() {
     step "tools: podman, buildah, mmdebstrap"
