@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "scripts" / "build-images.sh"
 TAG = "localhost/egomotion:cpu-build-test"
 TOOLS = ("podman", "buildah", "mmdebstrap")
