@@ -99,6 +99,8 @@ def _run(args: argparse.Namespace, estimator=None, title: str | None = None) -> 
 
     sequence = open_input_from_args(args).truncated(args.max_frames)
     sequence.skip_unreadable = True  # one bad frame is reported and bridged over, not the end of the run
+    if estimator is None and getattr(args, "adapt_minutes", None) is not None:
+        args.checkpoint = _adapted_checkpoint(args)
     estimator = estimator or EstimatorOptions.from_args(args).build()
     bar = tqdm(total=len(sequence) - 1, unit="frame", desc=f"seq {sequence.sequence}", file=sys.stderr,
                disable=args.quiet)
@@ -136,6 +138,31 @@ def _run(args: argparse.Namespace, estimator=None, title: str | None = None) -> 
                              metrics=result.metrics, files=result.files,
                              detail=f"{frontend.name} front end, model_id {frontend.model_id}"),
                   quiet=args.quiet, as_json=getattr(args, "json", False))
+
+
+def _adapted_checkpoint(args: argparse.Namespace) -> str:
+    """``--adapt-minutes``: the learned model (``--checkpoint``, else the shipped one) adapted to the sequence it is
+    about to run on (:func:`egomotion.train.adapt.adapt`, no ground truth read), written to ``OUT/adapt``; its
+    checkpoint's path."""
+    from ..data.kitti import DatasetError
+    from ..models.checkpoint import CheckpointError
+    from ..train.adapt import adapt
+
+    if args.frontend != "learned":
+        raise UserError("--adapt-minutes adapts the learned front end's model: add --frontend learned")
+    if args.adapt_minutes <= 0:
+        raise UserError(f"--adapt-minutes must be > 0, got {args.adapt_minutes:g}")
+    if args.calib or args.left_topic or args.right_topic:
+        raise UserError("--adapt-minutes reads inputs that need no --calib or topic flags (egomotion adapt's)")
+    try:
+        result = adapt(args.data, args.sequence, Path(args.out) / "adapt", args.adapt_minutes, init=args.checkpoint,
+                       progress=not args.quiet)
+    except (DatasetError, CheckpointError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"adapted the model to this sequence in {result.seconds:.0f} s ({result.steps} steps): photometric loss "
+          f"{result.photometric_before:.4f} -> {result.photometric_after:.4f}, model_id {result.model_id} (from "
+          f"{result.initial_model_id})", file=sys.stderr)
+    return result.checkpoint
 
 
 def _open_recording(args: argparse.Namespace, sequence, estimator):
@@ -185,6 +212,10 @@ def register(parsers: CommandParsers) -> None:
     run.add_argument("--mcap", action="store_true",
                      help="also write OUT/run.mcap for Foxglove: images, inliers, depth, pose, path, /tf, ground "
                           "truth (docs/foxglove.md)")
+    run.add_argument("--adapt-minutes", type=float, default=None, metavar="M",
+                     help="with --frontend learned: first adapt the model (or --checkpoint) to this very sequence "
+                          "for M minutes of self-supervised training (egomotion adapt; OUT/adapt/model.ckpt), then "
+                          "run it (docs/training.md, \"Adaptation\")")
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 

@@ -79,6 +79,7 @@ def test_partial_ground_truth_runs_without_metrics_and_warns(sample_root, tmp_pa
     out = tmp_path / "o"
     with caplog.at_level(logging.WARNING, logger="egomotion.data.kitti"):
         assert main(["run", "--data", str(data), "--sequence", "06", "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["model_id"] == adapted["model_id"]  # run with it
     assert len((out / "poses.txt").read_text().splitlines()) == 4
     assert not (out / "metrics.json").exists()
     warning = " ".join(r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
@@ -111,3 +112,44 @@ def test_estimator_rejects_images_that_do_not_match_the_camera(sample_root):
     bad[5, 5] = np.nan
     with pytest.raises(ImageError, match="left_t1: image has NaN"):
         estimator.step(frame.left, frame.right, bad, seq.camera)
+
+
+def test_adapt_minutes_is_refused_without_the_learned_front_end_or_with_a_bad_duration(sample_root, tmp_path, capsys):
+    """``--adapt-minutes`` adapts the learned model to the sequence before the run: with the classical front end,
+    or with no time to adapt, it is a one-line error (exit 2) before anything is trained or written."""
+    base = ["run", "--data", str(sample_root), "--sequence", "06", "--max-frames", "3", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--adapt-minutes", "1"]) == 2
+    assert "--adapt-minutes adapts the learned front end's model: add --frontend learned" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "b"), "--frontend", "learned", "--adapt-minutes", "0"]) == 2
+    assert "--adapt-minutes must be > 0, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "a" / "adapt").exists() and not (tmp_path / "b" / "adapt").exists()
+
+
+@pytest.mark.slow  # the pseudo-labels, two photometric evaluations and a few seconds of training
+def test_adapt_minutes_adapts_the_model_to_the_sequence_then_runs_it(sample_root, tmp_path):
+    """``egomotion run --frontend learned --adapt-minutes M``: one command adapts the shipped model on the very
+    frames it then runs (``OUT/adapt/model.ckpt``) and runs them with it (the run's model_id is the adapted one)."""
+    import json
+    import shutil
+
+    from egomotion.models.checkpoint import read_header
+    from egomotion.models.default_model import default_checkpoint
+
+    src, root = sample_root / "sequences" / "06", tmp_path / "kitti"
+    for cam in ("image_0", "image_1"):
+        (root / "sequences" / "06" / cam).mkdir(parents=True)
+        for i in range(4):
+            shutil.copy(src / cam / f"{i:06d}.png", root / "sequences" / "06" / cam / f"{i:06d}.png")
+    shutil.copy(src / "calib.txt", root / "sequences" / "06" / "calib.txt")
+    (root / "poses").mkdir()
+    poses = (sample_root / "poses" / "06.txt").read_text().splitlines()[:4]
+    (root / "poses" / "06.txt").write_text("\n".join(poses) + "\n")
+    out = tmp_path / "run"
+    assert main(["run", "--data", str(root), "--sequence", "06", "--out", str(out), "--frontend", "learned",
+                 "--adapt-minutes", "0.02", "--processes", "1", "--quiet"]) == 0
+    adapted = json.loads((out / "adapt" / "adapt.json").read_text())
+    assert (out / "adapt" / "model.ckpt").is_file() and adapted["steps"] >= 1
+    assert adapted["initial_model_id"] == read_header(default_checkpoint())["model_id"] != adapted["model_id"]
+    assert json.loads((out / "metrics.json").read_text())["model_id"] == adapted["model_id"]  # run with it
+    assert len((out / "poses.txt").read_text().splitlines()) == 4
+    assert [line.split(",")[1] for line in (out / "motion.csv").read_text().splitlines()[1:]] == ["ok"] * 3
