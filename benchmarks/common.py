@@ -22,6 +22,7 @@ class StereoClip:
     name: str  # the folder name under the data root, e.g. kitti_odom_06_stereo_f000-050
     root: Path
     sequence: str
+    frame_step: int = 1  # its consecutive frames are this many frames of the drive apart (a wide-protocol condition)
 
 
 def discover_stereo_clips(data_root: str | Path = SHARED_DATA) -> list[StereoClip]:

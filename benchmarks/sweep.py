@@ -9,6 +9,15 @@ Each ``--set GROUP.FIELD=V1,V2,...`` names a field of ``ClassicalConfig`` (``cla
 every combination is run (the defaults first). Frames are decoded once per clip and reused, so the
 per-stage times (medians, ms) compare settings, not disk reads. Choose settings on the pooled figure
 (all segments of all clips in one mean, as the devkit pools sequences), never on one clip.
+
+    python -m benchmarks.sweep --protocol wide --size 448x128,native --set classical.disparity_max_width=None
+
+``--protocol wide`` runs every setting on the wide protocol's conditions (``benchmarks.wide_protocol``: each clip at
+frame steps 1, 2, 3, mirrored and not, forwards and backwards, plus the synthetic turn and follow scenes) at each
+size given, and prints per setting the pooled t_rel, the worst condition, the condition that got most worse
+against the defaults (ratio) and whether the setting passes the protocol's rule (the pooled figure improves and no
+condition gets more than 5 % worse), then every condition's t_rel by setting. Frames are read from disk for each
+run there (the conditions are too many to keep decoded).
 """
 from __future__ import annotations
 
@@ -16,7 +25,9 @@ import argparse
 import ast
 import itertools
 import sys
+import tempfile
 from dataclasses import fields, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -24,6 +35,7 @@ from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
 from .common import (SHARED_DATA, cpu_seconds, discover_stereo_clips, format_table, guided_motions, machine_description,
                      segment_step)
+from .wide_protocol import add_arguments
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
@@ -95,9 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frame-step", type=int, default=1,
                         help="pair every K-th frame (K times the motion a pair: a faster drive; segments start "
                              "every 10/K pairs)")
+    add_arguments(parser)
+    parser.add_argument("--clips", default=None,
+                        help="only clips whose folder name contains one of these (comma-separated)")
     args = parser.parse_args(argv)
     if args.frame_step < 1:
         parser.error("--frame-step must be >= 1")
+    if args.protocol == "wide" and args.frame_step != 1:
+        parser.error("--protocol wide sets the frame steps itself: use --frame-steps, not --frame-step")
 
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry, pool_sequences
@@ -107,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(str(error))
     clips = discover_stereo_clips(args.data)
+    if args.clips:
+        wanted = [w.strip() for w in args.clips.split(",") if w.strip()]
+        clips = [c for c in clips if any(w in c.name for w in wanted)]
+    if args.protocol == "wide":
+        return sweep_wide(args, settings, clips, parser)
     if not clips:
         print(f"no KITTI stereo extract with ground truth under {args.data}", file=sys.stderr)
         return 1
@@ -143,6 +165,73 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sweep at {args.size}, pairs {args.frame_step} frame(s) apart, on {machine_description()}; segments "
           f"{', '.join(f'{v:g}' for v in LENGTHS)} m")
     print(format_table(header, rows))
+    return 0
+
+
+def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser: argparse.ArgumentParser) -> int:
+    """``--protocol wide``: every combination of ``settings`` on every condition at every size of ``--size``."""
+    from egomotion.data.kitti import open_kitti_sequence
+    from egomotion.evaluation.odometry import evaluate_odometry
+
+    from .wide_protocol import (conditions_at, keeps, pool_conditions, protocol_from_arguments, worst_change,
+                                worst_condition)
+
+    try:
+        conditions, scenes = protocol_from_arguments(args)
+    except ValueError as error:
+        parser.error(str(error))
+    sizes = [s.strip() for s in args.size.split(",") if s.strip()]
+    keys = [(g, f) for g, f, _ in settings]
+    combos = [()] + list(itertools.product(*(values for _, _, values in settings))) if settings else [()]
+    per_combo: list[tuple[str, dict[str, float | None], object, dict[str, float]]] = []
+    with tempfile.TemporaryDirectory(prefix="sweep-wide-") as work:
+        played = []  # (size, label, sequence, gt, frame step)
+        for size in sizes:
+            for wide in conditions_at(size, clips, scenes, conditions, Path(work), args.max_frames,
+                                      args.synthetic_frames):
+                sequence = open_kitti_sequence(wide.clip.root, wide.clip.sequence)
+                played.append((size, f"{size} {wide.label}", sequence, sequence.gt_poses, wide.condition.frame_step))
+        if not played:
+            print(f"no clip or synthetic scene to play (data {args.data})", file=sys.stderr)
+            return 1
+        for combo in combos:
+            overrides = dict(zip(keys, combo))
+            label = ", ".join(f"{g}.{f}={v!r}" for (g, f), v in overrides.items()) or "defaults"
+            metrics, t_rel, stage_rows = {}, {}, []
+            for size in sizes:
+                try:
+                    estimator = build_estimator(size, overrides)
+                except (TypeError, ValueError) as error:
+                    parser.error(str(error))
+                for played_size, name, sequence, gt, step in played:
+                    if played_size != size:
+                        continue
+                    frames = [sequence.frame(i) for i in range(len(sequence))]
+                    poses, stages = run_clip(estimator, sequence, frames)
+                    metrics[name] = evaluate_odometry(gt, poses, lengths=LENGTHS, step=segment_step(step))
+                    t_rel[name] = metrics[name].t_rel_percent
+                    stage_rows.append(stages)
+            pooled = pool_conditions(metrics)
+            cpu = float(np.mean([s.get("cpu", 0.0) for s in stage_rows]))
+            per_combo.append((label, t_rel, pooled, {"cpu": cpu}))
+            print(f"  {label}: pooled t_rel {pooled.t_rel_percent:.3f} %", file=sys.stderr, flush=True)
+    base_label, base_t_rel, base_pooled, _ = per_combo[0]
+    rows = []
+    for label, t_rel, pooled, extra in per_combo:
+        worst = worst_condition(t_rel)
+        change = worst_change(t_rel, base_t_rel)
+        verdict = "-" if label == base_label else ("keep" if keeps(pooled.t_rel_percent, base_pooled.t_rel_percent,
+                                                                    change) else "reject")
+        rows.append([label, pooled.t_rel_percent, pooled.r_rel_deg_per_100m, worst and worst[1], worst and worst[0],
+                     None if label == base_label else change and change[1],
+                     None if label == base_label else change and change[0], verdict, extra["cpu"]])
+    print(f"wide-protocol sweep at {', '.join(sizes)}: {len(base_t_rel)} conditions, on {machine_description()}; "
+          f"segments {', '.join(f'{v:g}' for v in LENGTHS)} m; rule: pooled improves, no condition > 5 % worse")
+    print(format_table(["setting", "pooled t_rel %", "pooled r_rel", "worst t_rel %", "worst condition",
+                        "most worse (x defaults)", "where", "verdict", "CPU ms a pair"], rows))
+    print()
+    print(format_table(["condition", *(label for label, *_ in per_combo)],
+                       [[name, *(t_rel.get(name) for _, t_rel, *_ in per_combo)] for name in base_t_rel]))
     return 0
 
 

@@ -1,0 +1,116 @@
+"""The wide protocol (benchmarks.wide_protocol, ``--protocol wide`` of benchmarks.odometry and benchmarks.sweep):
+its conditions written once and read by every method, pooling across frame steps, the worst condition and the
+keep-or-reject rule, end to end on the bundled sample."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from benchmarks.common import REPO, discover_stereo_clips
+from benchmarks.wide_protocol import (choose_conditions, keeps, materialise, parse_steps, pool_conditions,
+                                      render_size, synthetic_clip, worst_change, worst_condition)
+from egomotion.data.conditions import condition_poses
+from egomotion.data.kitti import open_kitti_sequence
+from egomotion.evaluation.odometry import evaluate_odometry, pool_sequences
+
+SAMPLE_DATA = REPO / "egomotion" / "sample"  # holds kitti/: the bundled 06 extract, found by layout
+
+
+def _run(module: str, *args: str, timeout: float = 900) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_every_condition_of_a_clip_is_written_once_with_its_own_ground_truth(tmp_path):
+    clip = discover_stereo_clips(SAMPLE_DATA)[0]
+    conditions = choose_conditions((1, 2, 3))
+    played = materialise([("06", clip)], conditions, tmp_path, max_frames=31)
+    assert [w.label for w in played] == [f"06 {c.label}" for c in conditions] and len(played) == 12
+    source = open_kitti_sequence(clip.root, clip.sequence).truncated(31)
+    for wide in played:
+        sequence = open_kitti_sequence(wide.clip.root, wide.clip.sequence)
+        assert wide.clip.frame_step == wide.condition.frame_step
+        assert len(sequence) == len(range(0, 31, wide.condition.frame_step))
+        np.testing.assert_allclose(sequence.gt_poses, condition_poses(source.gt_poses, wide.condition,
+                                                                      source.camera.baseline), atol=1e-8)
+    written = [p for p in tmp_path.rglob("*.png") if not p.is_symlink()]
+    assert len(written) == 2 * 31  # the mirrored clip once; every other condition links to its images
+
+
+def test_conditions_pool_across_frame_steps_and_the_rule_keeps_only_a_change_that_hurts_nothing(sample_root):
+    gt = open_kitti_sequence(sample_root, "06").gt_poses
+    noisy = gt.copy()
+    noisy[:, 0, 3] += np.linspace(0, 1.5, len(gt))  # a sideways drift
+    per_condition = {"k1": evaluate_odometry(gt, noisy, step=10), "k2": evaluate_odometry(gt[::2], noisy[::2], step=5)}
+    with pytest.raises(ValueError, match="pool only like with like"):
+        pool_sequences(per_condition)
+    pooled = pool_conditions(per_condition)
+    assert pooled.num_segments == sum(m.num_segments for m in per_condition.values())
+    low, high = sorted(m.t_rel_percent for m in per_condition.values())
+    assert low <= pooled.t_rel_percent <= high
+    assert worst_condition({"a": 1.0, "b": 3.0, "c": None}) == ("b", 3.0)
+    assert worst_condition({"a": None}) is None
+    base = {"a": 2.0, "b": 4.0}
+    assert worst_change({"a": 1.0, "b": 4.1}, base) == ("b", pytest.approx(1.025))
+    assert keeps(2.9, 3.0, ("b", 1.025))  # pooled better, nothing more than 5 % worse
+    assert not keeps(2.9, 3.0, ("b", 1.06))  # one condition 6 % worse
+    assert not keeps(3.1, 3.0, ("b", 0.9))  # the pool worse
+    assert parse_steps("1, 3") == (1, 3) and render_size("native") == (1241, 376) and render_size("448x128") == (
+        448, 128)
+    for bad in ("0,1", "a", ""):
+        with pytest.raises(ValueError, match="frame steps"):
+            parse_steps(bad)
+    assert [c.label for c in choose_conditions((2,), "mirrored", "backwards")] == ["k2 mirrored reversed"]
+    with pytest.raises(ValueError, match="mirror must be one of"):
+        choose_conditions((1,), "sideways")
+
+
+def test_a_synthetic_scene_is_rendered_once_into_its_cache(tmp_path):
+    first = synthetic_clip("turn", (96, 32), frames=4, cache=tmp_path)
+    sequence = open_kitti_sequence(first.root, first.sequence)
+    assert len(sequence) == 4 and sequence.camera.size == (96, 32) and sequence.gt_poses.shape == (4, 4, 4)
+    stamp = (first.root / "poses" / "00.txt").stat().st_mtime_ns
+    again = synthetic_clip("turn", (96, 32), frames=4, cache=tmp_path)
+    assert again == first and (first.root / "poses" / "00.txt").stat().st_mtime_ns == stamp
+    assert [p.name for p in tmp_path.iterdir()] == [first.root.name]  # no half-written folder left behind
+    with pytest.raises(ValueError, match="synthetic scene must be one of"):
+        synthetic_clip("roundabout", (96, 32), cache=tmp_path)
+
+
+def test_the_odometry_benchmark_runs_the_wide_protocol_and_reports_pooled_and_worst(tmp_path):
+    out = tmp_path / "wide.json"
+    done = _run("benchmarks.odometry", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--sizes", "448x128",
+                "--methods", "exact,peer", "--frame-steps", "2", "--max-frames", "21", "--synthetic", "",
+                "--processes", "1", "--json", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    for text in ("wide protocol at 448x128: 4 conditions", "06 k2 mirrored reversed", "pooled", "worst condition"):
+        assert text in done.stdout
+    report = json.loads(out.read_text())
+    assert report["protocol"] == "wide" and len(report["results"]) == 8
+    summary = report["summary"]["448x128"]
+    for method in ("exact", "peer"):
+        rows = {r["condition"]: r["t_rel_percent"] for r in report["results"] if r["method"] == method}
+        assert summary[method]["conditions"] == 4 and summary[method]["without_figure"] == []
+        assert summary[method]["worst_t_rel_percent"] == max(rows.values())
+        assert rows[summary[method]["worst_condition"]] == summary[method]["worst_t_rel_percent"]
+        assert min(rows.values()) <= summary[method]["pooled_t_rel_percent"] <= max(rows.values())
+    bad = _run("benchmarks.odometry", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--frame-step", "2")
+    assert bad.returncode == 2 and "use --frame-steps" in bad.stderr
+
+
+def test_the_sweep_judges_a_setting_on_the_wide_protocol(tmp_path):
+    done = _run("benchmarks.sweep", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--size", "448x128",
+                "--frame-steps", "3", "--max-frames", "19", "--direction", "forwards", "--synthetic", "",
+                "--set", "exact.reselect_rounds=1")
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    assert "2 conditions" in lines[0] and "no condition > 5 % worse" in lines[0]
+    setting = next(line for line in lines if line.startswith("exact.reselect_rounds=1"))
+    assert setting.split()[-2] in ("keep", "reject")
+    assert any(line.startswith("448x128 06 k3 mirrored ") for line in lines)
