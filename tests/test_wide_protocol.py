@@ -114,3 +114,18 @@ def test_the_sweep_judges_a_setting_on_the_wide_protocol(tmp_path):
     setting = next(line for line in lines if line.startswith("exact.reselect_rounds=1"))
     assert setting.split()[-2] in ("keep", "reject")
     assert any(line.startswith("448x128 06 k3 mirrored ") for line in lines)
+
+
+def test_an_orbslam3_crash_on_a_condition_is_counted_not_fatal(tmp_path):
+    # ORB-SLAM3 never initialises on a tiny render (too few stereo ORB matches) and crashes saving its trajectory
+    from benchmarks.odometry import run_orbslam3
+    from egomotion.baselines.orbslam3 import OrbSlamError, available
+
+    if not available():
+        pytest.skip("the baselines extra (pyorbslam3) is not installed")
+    clip = synthetic_clip("turn", (96, 32), frames=4, cache=tmp_path)
+    row = run_orbslam3(clip, "native", None, runs=1, keep_going=True)
+    assert row["failed_runs"] == 1 and row["t_rel_percent"] is None and row["odometry"] is None
+    assert "ORB-SLAM3 on 00 at native" in row["failures"][0] and row["no_estimate_frames"] == 4
+    with pytest.raises(OrbSlamError):
+        run_orbslam3(clip, "native", None, runs=1)
