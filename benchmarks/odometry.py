@@ -92,7 +92,7 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
     return {
         "odometry": odometry, "poses": result.poses,  # for pooling the clips and benchmarks.scale; not in --json
         "clip": clip.name, "sequence": clip.sequence, "size": size, "method": method,
-        "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"),
+        "frames": len(sequence), "t_rel_percent": metrics.get("t_rel_percent"), "segments": metrics.get("num_segments"),
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
         "path_length_ratio": metrics.get("path_length_ratio"), "no_estimate_frames": metrics.get("no_estimate_frames"),
         "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None,
@@ -138,7 +138,7 @@ def run_orbslam3(clip: StereoClip, size: str, max_frames: int | None, runs: int 
     metrics, summary = odometry.to_dict(), run.summary
     return {
         **row, "odometry": odometry, "poses": run.poses, "odometry_gt": gt,
-        "t_rel_percent": metrics.get("t_rel_percent"),
+        "t_rel_percent": metrics.get("t_rel_percent"), "segments": metrics.get("num_segments"),
         "r_rel_deg_per_100m": metrics.get("r_rel_deg_per_100m"), "ate_rmse_m": metrics.get("ate_rmse_m"),
         "path_length_ratio": metrics.get("path_length_ratio"), "no_estimate_frames": summary["untracked_frames"],
         "frames_per_second": summary["frames_per_second"], "cpu_ms_per_frame": summary["cpu_ms_per_frame"],
@@ -243,6 +243,9 @@ def wide_tables(results: list[dict], methods: Sequence[str]) -> tuple[str, dict]
         summary[size] = {}
         pooled_row, worst_row, worst_name_row = ["pooled"], ["worst condition"], ["(which)"]
         missing_row = ["conditions without a figure"]
+        # the peers compared on the same footing: only the conditions where every method has a figure
+        common = [c for c in labels if all(t_rel.get((c, m)) is not None for m in shown)]
+        common_row, common_worst_row = [f"pooled, the {len(common)} conditions all have"], ["worst of those"]
         for m in shown:
             per = {r["condition"]: r["odometry"] for r in rows_of if r["method"] == m and r["odometry"] is not None}
             pooled = pool_conditions(per) if per else None
@@ -254,6 +257,14 @@ def wide_tables(results: list[dict], methods: Sequence[str]) -> tuple[str, dict]
                                 "without_figure": [r["condition"] for r in rows_of
                                                    if r["method"] == m and r["t_rel_percent"] is None]}
             missing_row.append(len(summary[size][m]["without_figure"]))
+            shared = pool_conditions({c: per[c] for c in common}) if common else None
+            shared_worst = worst_condition({c: t_rel[(c, m)] for c in common})
+            summary[size][m].update({"common_conditions": len(common),
+                                     "common_pooled_t_rel_percent": shared and shared.t_rel_percent,
+                                     "common_worst_condition": shared_worst and shared_worst[0],
+                                     "common_worst_t_rel_percent": shared_worst and shared_worst[1]})
+            common_row.append(shared and shared.t_rel_percent)
+            common_worst_row.append(shared_worst and shared_worst[1])
             pooled_row.append(pooled and pooled.t_rel_percent)
             worst_row.append(worst and worst[1])
             worst_name_row.append(worst and worst[0])
@@ -263,8 +274,11 @@ def wide_tables(results: list[dict], methods: Sequence[str]) -> tuple[str, dict]
         worst_row += [_ratio(mine_worst, summary[size][p]["worst_t_rel_percent"]) for p in peers]
         worst_name_row += [None] * len(peers)
         missing_row += [None] * len(peers)
+        for row, key in ((common_row, "common_pooled_t_rel_percent"), (common_worst_row, "common_worst_t_rel_percent")):
+            row += [_ratio(summary[size][ours][key], summary[size][p][key]) for p in peers]
+        extra = [common_row, common_worst_row] if len(common) < len(labels) else []
         text.append(f"wide protocol at {size}: {len(labels)} conditions\n"
-                    + format_table(header, rows + [pooled_row, worst_row, worst_name_row, missing_row]))
+                    + format_table(header, rows + [pooled_row, worst_row, worst_name_row, missing_row, *extra]))
     return "\n\n".join(text), summary
 
 

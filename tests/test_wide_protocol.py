@@ -129,3 +129,26 @@ def test_an_orbslam3_crash_on_a_condition_is_counted_not_fatal(tmp_path):
     assert "ORB-SLAM3 on 00 at native" in row["failures"][0] and row["no_estimate_frames"] == 4
     with pytest.raises(OrbSlamError):
         run_orbslam3(clip, "native", None, runs=1)
+
+
+def test_the_table_compares_the_methods_also_on_the_conditions_they_all_have(sample_root):
+    from benchmarks.odometry import wide_tables
+
+    gt = open_kitti_sequence(sample_root, "06").gt_poses
+    drifting = gt.copy()
+    drifting[:, 0, 3] += np.linspace(0, 1.0, len(gt))
+    ours, theirs = evaluate_odometry(gt, drifting), evaluate_odometry(gt, gt)
+
+    def row(condition, method, metrics):
+        return {"size": "448x128", "condition": condition, "method": method, "odometry": metrics,
+                "t_rel_percent": None if metrics is None else metrics.t_rel_percent}
+
+    results = [row("a", "exact", ours), row("a", "orbslam3", theirs), row("b", "exact", theirs),
+               row("b", "orbslam3", None)]  # ORB-SLAM3 crashed on b
+    text, summary = wide_tables(results, ["exact", "orbslam3"])
+    assert "pooled, the 1 conditions all have" in text
+    mine, orb = summary["448x128"]["exact"], summary["448x128"]["orbslam3"]
+    assert mine["conditions"] == 2 and orb["conditions"] == 1 and orb["without_figure"] == ["b"]
+    assert mine["common_pooled_t_rel_percent"] == pytest.approx(ours.t_rel_percent)
+    assert mine["pooled_t_rel_percent"] == pytest.approx(ours.t_rel_percent / 2)  # b's segments have no error
+    assert mine["worst_condition"] == mine["common_worst_condition"] == "a"
