@@ -87,6 +87,52 @@ def pack_sequence(root: str | Path, sequence: str, max_frames: int | None = None
     return dest
 
 
+_EUROC_FOLDERS = ("cam0", "cam1", "state_groundtruth_estimate0")  # what a EuRoC run reads of mav0/
+_STORED = {".png", ".jpg", ".jpeg", ".bag", ".mcap", ".db3"}  # already compressed, or frames: zipped as they are
+
+
+def _input_files(path: Path, kind: str) -> list[Path]:
+    """The files of a bag, EuRoC or stereo folder input that its reader may open (a ``.bag``/``.mcap``: itself)."""
+    if path.is_file():
+        return [path]
+    if kind == "euroc":
+        mav0 = path if path.name == "mav0" else path / "mav0"
+        folders = [mav0 / name for name in _EUROC_FOLDERS if (mav0 / name).is_dir()]
+        return sorted(f for folder in folders for f in folder.rglob("*") if f.is_file())
+    return sorted(f for f in path.rglob("*") if f.is_file() and not f.name.startswith("."))
+
+
+def pack_input(path: str | Path, sequence: str | None = None, max_frames: int | None = None,
+               dest: str | Path | None = None) -> tuple[Path, str | None]:
+    """Zip an input ``egomotion run --data PATH`` reads without further flags, for an upload: ``(zip, sequence)``.
+
+    A KITTI root: :func:`pack_sequence` of ``sequence`` (or the root's one sequence), which the upload names. A ROS
+    bag (a ROS 2 bag folder, a ``.bag``, an ``.mcap``), a EuRoC folder (its ``mav0/cam0``, ``cam1`` and ground
+    truth) or a stereo folder with its calibration file in it: its files as they are, under its own name, with
+    ``sequence`` None (the server reads them as ``egomotion run`` does; ``max_frames`` is applied there). The input
+    is opened here first, so that what the server would refuse is an ``InputError`` before anything is sent."""
+    from egomotion.data.inputs import input_kind, kitti_sequence_name, open_input
+
+    path = Path(path)
+    kind = input_kind(path)
+    if kind == "kitti":
+        root, name = (path, kitti_sequence_name(path, sequence)) if (path / "sequences").is_dir() else \
+            (path.parent.parent, path.name)
+        return pack_sequence(root, name, max_frames, dest), name
+    open_input(path, sequence, ground_truth=False)  # refuses what is no input, or needs flags, in its own words
+    if dest is None:
+        handle, name = tempfile.mkstemp(prefix=f"egomotion-{path.stem}-", suffix=".zip")
+        os.close(handle)
+        dest = name
+    dest = Path(dest)
+    with zipfile.ZipFile(dest, "w") as archive:
+        for file in _input_files(path, kind):
+            method = zipfile.ZIP_STORED if file.suffix.lower() in _STORED else zipfile.ZIP_DEFLATED
+            archive.write(file, (Path(path.name) / file.relative_to(path)).as_posix() if path.is_dir() else path.name,
+                          compress_type=method)
+    return dest, None
+
+
 # ---- the calls, described once -----------------------------------------------------------------------
 @dataclass
 class _Call:
@@ -116,8 +162,10 @@ def _job(r: httpx.Response) -> Job:
 
 class _ops:
     @staticmethod
-    def submit_path(path: str, sequence: str, options, key: str | None) -> _Call:
-        body = {"path": str(path), "sequence": sequence, "options": _options(options).model_dump(mode="json")}
+    def submit_path(path: str, sequence: str | None, options, key: str | None) -> _Call:
+        body = {"path": str(path), "options": _options(options).model_dump(mode="json")}
+        if sequence is not None:  # a KITTI root's; none for any other input
+            body["sequence"] = sequence
         return _Call("POST", "/v1/jobs", _job, json=body, headers=_idem(key))
 
     @staticmethod
@@ -378,23 +426,27 @@ class EgomotionClient(_Common):
         return call.parse(response)
 
     # submit
-    def submit_path(self, path: str, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
-                    idempotency_key: str | None = None) -> Job:
-        """A job on a sequence under the server's data root (``path`` relative to it)."""
+    def submit_path(self, path: str, sequence: str | None = None,
+                    options: JobOptions | Mapping[str, Any] | None = None, idempotency_key: str | None = None) -> Job:
+        """A job on an input under the server's data root (``path`` relative to it): a KITTI root with its
+        ``sequence`` (None where it holds one), a ROS bag, a EuRoC folder, a stereo folder with its calibration
+        (``sequence`` None)."""
         return self._call(_ops.submit_path(path, sequence, options, idempotency_key))
 
     def submit_archive(self, archive: str | Path, sequence: str | None = None,
                        options: JobOptions | Mapping[str, Any] | None = None,
                        idempotency_key: str | None = None) -> Job:
-        """Upload a zip or tar of a KITTI-layout sequence."""
+        """Upload a zip or tar of a KITTI-layout sequence, or of a ROS bag, EuRoC folder or stereo folder as it is
+        (``sequence`` None)."""
         with open(archive, "rb") as handle:
             return self._call(_ops.submit_archive(handle, Path(archive).name, sequence, options, idempotency_key))
 
-    def submit_folder(self, root: str | Path, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
-                      idempotency_key: str | None = None) -> Job:
-        """Pack ``ROOT/sequences/SEQUENCE`` (only the frames ``max_frames`` keeps) and upload it."""
+    def submit_folder(self, root: str | Path, sequence: str | None = None,
+                      options: JobOptions | Mapping[str, Any] | None = None, idempotency_key: str | None = None) -> Job:
+        """Pack the input at ``root`` (:func:`pack_input`: of a KITTI root only ``sequences/SEQUENCE``'s frames
+        ``max_frames`` keeps) and upload it."""
         opts = _options(options)
-        packed = pack_sequence(root, sequence, opts.max_frames)
+        packed, sequence = pack_input(root, sequence, opts.max_frames)
         try:
             return self.submit_archive(packed, sequence, opts, idempotency_key)
         finally:
@@ -510,7 +562,8 @@ class AsyncEgomotionClient(_Common):
         _raise_for_problem(response)
         return call.parse(response)
 
-    async def submit_path(self, path: str, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
+    async def submit_path(self, path: str, sequence: str | None = None,
+                          options: JobOptions | Mapping[str, Any] | None = None,
                           idempotency_key: str | None = None) -> Job:
         return await self._call(_ops.submit_path(path, sequence, options, idempotency_key))
 
@@ -520,11 +573,11 @@ class AsyncEgomotionClient(_Common):
         data = Path(archive).read_bytes()  # httpx's async multipart needs bytes or an async stream
         return await self._call(_ops.submit_archive(data, Path(archive).name, sequence, options, idempotency_key))
 
-    async def submit_folder(self, root: str | Path, sequence: str,
+    async def submit_folder(self, root: str | Path, sequence: str | None = None,
                             options: JobOptions | Mapping[str, Any] | None = None,
                             idempotency_key: str | None = None) -> Job:
         opts = _options(options)
-        packed = await asyncio.to_thread(pack_sequence, root, sequence, opts.max_frames)
+        packed, sequence = await asyncio.to_thread(pack_input, root, sequence, opts.max_frames)
         try:
             return await self.submit_archive(packed, sequence, opts, idempotency_key)
         finally:
@@ -608,5 +661,5 @@ class AsyncEgomotionClient(_Common):
         return written
 
 
-__all__ = ["ApiError", "AsyncEgomotionClient", "EgomotionClient", "JobFailed", "pack_sequence", "parse_poses",
-           "decode_depth_png", "result_files"]
+__all__ = ["ApiError", "AsyncEgomotionClient", "EgomotionClient", "JobFailed", "pack_input", "pack_sequence",
+           "parse_poses", "decode_depth_png", "result_files"]

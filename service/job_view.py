@@ -28,7 +28,7 @@ def job_model(job: JobRecord) -> Job:
                              has_metrics=bool(job.results.get("has_metrics")), model=job.results.get("model"),
                              adaptation=job.results.get("adaptation"))
     return Job(
-        id=job.id, state=job.state, source=job.source, sequence=job.sequence,
+        id=job.id, state=job.state, source=job.source, sequence=job.sequence, input=job.input_kind or "kitti",
         options=JobOptions.model_construct(**job.options),
         created_at=created, updated_at=as_utc(job.updated_at), started_at=started, finished_at=finished,
         frames_done=job.frames_done, frames_total=job.frames_total, attempts=job.attempts,

@@ -58,9 +58,11 @@ def _job_bodies(schema: dict[str, Any]) -> None:
         "type": "object", "required": ["archive"],
         "properties": {
             "archive": {"type": "string", "format": "binary",
-                        "description": "zip or tar (.gz/.bz2/.xz) of a KITTI-layout sequence"},
+                        "description": "zip or tar (.gz/.bz2/.xz) of a KITTI-layout sequence, or of a ROS bag, EuRoC "
+                                       "folder or stereo folder as it is"},
             "sequence": {"type": "string", "pattern": SEQUENCE_PATTERN,
-                         "description": "sequence name (optional when the archive holds one)"},
+                         "description": "KITTI sequence name (optional when the archive holds one; none for "
+                                        "any other input)"},
             "options": {"type": "string", "description": "JobOptions as a JSON object string"},
         },
     }

@@ -10,9 +10,10 @@ windowed refinement the overlap grows to what the window needs (``estimate_on_ra
 owns have their whole windows. The pipeline then writes the files exactly as ``egomotion run`` does (the
 stitched motions are written by ``egomotion.pipeline.write_results``, as a local run's are).
 
-Actors read the frames themselves, so the data (upload folder or data root) must be visible at the same path
-on every Ray node (one machine, or a shared filesystem). The Estimator is the CLI's: each actor builds it from
-the job's ``EstimatorOptions`` (sent as ``model_dump()``).
+Actors read the frames themselves (each reopens the job's input, :class:`service.job_input.JobInput`), so the
+data (upload folder or data root) must be visible at the same path on every Ray node (one machine, or a shared
+filesystem). The Estimator is the CLI's: each actor builds it from the job's ``EstimatorOptions`` (sent as
+``model_dump()``).
 """
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ from egomotion.settings.service import ServiceSettings
 
 if TYPE_CHECKING:
     from egomotion.estimator_options import EstimatorOptions
+
+    from .job_input import JobInput
 
 log = logging.getLogger(__name__)
 _connect_lock = threading.Lock()
@@ -143,15 +146,13 @@ def _actor():
 
                 self.estimator = EstimatorOptions.from_fields(estimator_options).build()
 
-            def run_chunk(self, root: str, sequence: str, cameras: str, start: int, stop: int,
-                          confine_to: str | None = None, skip_unreadable: bool = False,
-                          max_pixels: int | None = None) -> list:
-                from egomotion.data.kitti import open_kitti_sequence
+            def run_chunk(self, source: dict, start: int, stop: int) -> list:
                 from egomotion.odometry import estimate_sequence, warm_start_position
 
-                # the driver's confinement and unreadable-frame policy, on every file the actor opens
-                whole = open_kitti_sequence(root, sequence, cameras, confine_to=confine_to, max_pixels=max_pixels)
-                whole.skip_unreadable = skip_unreadable
+                from service.job_input import JobInput
+
+                # opened as the driver opened it: its confinement, frame bound and unreadable-frame policy
+                whole = JobInput(**source).open(ground_truth=False)
                 # a restart that falls back on the previous motion in a local run: from where that motion's chain began
                 begin = warm_start_position(whole, self.estimator, start)
                 window = whole.window(begin, stop)
@@ -162,12 +163,14 @@ def _actor():
     return _actor_class
 
 
-def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: int, chunk_frames: int,
+def estimate_on_ray(sequence, source: "JobInput", estimator_options: "EstimatorOptions", *, actors: int,
+                    chunk_frames: int,
                     overlap: int, progress: Callable | None = None,
                     should_cancel: Callable[[], bool] | None = None,
                     on_motion: Callable | None = None, keep_maps: Callable[[int], bool] | None = None,
                     ) -> tuple[list, dict]:
-    """All frame-pair motions of ``sequence`` from Ray actors, stitched. Returns ``(motions, report)``;
+    """All frame-pair motions of ``sequence`` (``source`` opened, and truncated) from Ray actors, each reopening
+    ``source`` itself, stitched. Returns ``(motions, report)``;
     the report gives the chunks and how far the two estimates of shared pairs differ (translation, m).
 
     ``on_motion(position, motion)`` sees each stitched motion whole once, as its chunk arrives (chunks finish in
@@ -200,10 +203,7 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
         while todo or pending:
             while idle and todo:
                 k, actor = todo.pop(), idle.pop()
-                ref = actor.run_chunk.remote(str(sequence.root), sequence.sequence, sequence.cameras,
-                                             chunks[k].start, chunks[k].stop,
-                                             None if sequence.confine_to is None else str(sequence.confine_to),
-                                             sequence.skip_unreadable, sequence.max_pixels)
+                ref = actor.run_chunk.remote(source.as_dict(), chunks[k].start, chunks[k].stop)
                 pending[ref] = (k, actor)
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
             if should_cancel is not None and should_cancel():
@@ -238,12 +238,12 @@ def estimate_on_ray(sequence, estimator_options: "EstimatorOptions", *, actors: 
     return motions, report
 
 
-def run_sequence_on_ray(sequence, estimator_options: "EstimatorOptions", out_dir: str | Path, *,
+def run_sequence_on_ray(sequence, source: "JobInput", estimator_options: "EstimatorOptions", out_dir: str | Path, *,
                         lengths: Sequence[float], settings: ServiceSettings, progress: Callable | None = None,
                         on_frame: Callable | None = None, should_cancel: Callable[[], bool] | None = None,
                         overlays: int = 3):
     """The main job on Ray: like ``run_sequence`` (same files, same ``SequenceResult``, the maps kept where
-    the overlays are drawn), chunked over actors.
+    the overlays are drawn), chunked over actors that each open ``source`` (whose sequence ``sequence`` is).
 
     ``progress(done, total, motion)`` follows the chunks; ``on_frame(position + 1, total, motion)`` sees every
     stitched motion whole once, as its chunk arrives."""
@@ -255,7 +255,7 @@ def run_sequence_on_ray(sequence, estimator_options: "EstimatorOptions", out_dir
     total = len(sequence) - 1
     kept = set(overlay_positions(total, overlays))
     on_motion = None if on_frame is None else (lambda position, motion: on_frame(position + 1, total, motion))
-    motions, report = estimate_on_ray(sequence, estimator_options, actors=settings.ray_actors,
+    motions, report = estimate_on_ray(sequence, source, estimator_options, actors=settings.ray_actors,
                                       chunk_frames=settings.ray_chunk_frames, overlap=settings.ray_overlap_frames,
                                       progress=progress, should_cancel=should_cancel, on_motion=on_motion,
                                       keep_maps=kept.__contains__)

@@ -1,4 +1,4 @@
-"""What one job does: open its sequence, build the Estimator as the CLI does (``EstimatorOptions``), run the main job.
+"""What one job does: open its input (:mod:`service.job_input`), build the Estimator as the CLI does (``EstimatorOptions``), run the main job.
 
 The files are those of ``egomotion run --mcap`` (``egomotion.pipeline.run_sequence`` writes them, and
 ``egomotion.foxglove.recording`` the ``run.mcap``), plus every frame's mask and depth (``frames/``) for the
@@ -18,6 +18,7 @@ from egomotion.foxglove.recording import MCAP_NAME, McapRecording
 from egomotion.settings.service import ServiceSettings
 
 from .frames import FrameStore, FrameWriter
+from .job_input import JobInput
 from .motion_log import MotionLog
 
 ProgressFn = Callable[[int, int, object], None]
@@ -71,17 +72,17 @@ def input_root(settings: ServiceSettings, job_id: str, data_path: str | Path) ->
     return settings.data_root.resolve()
 
 
-def open_job_sequence(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str,
-                      max_frames: int | None):
-    """A job's input sequence as every part of the service opens it: confined to :func:`input_root` (each file
-    checked as it is opened), frames bounded by ``max_frame_pixels`` (from their headers), and an unreadable
-    frame bridged over as ``egomotion run`` does."""
-    from egomotion.data.kitti import open_kitti_sequence
+def job_input(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str | None) -> JobInput:
+    """A job's input as every part of the service opens it: confined to :func:`input_root` (each file checked as
+    it is opened) and frames bounded by ``max_frame_pixels`` (from their headers)."""
+    return JobInput.of_job(data_path, sequence_name, input_root(settings, job_id, data_path), settings.max_frame_pixels)
 
-    sequence = open_kitti_sequence(data_path, sequence_name, confine_to=input_root(settings, job_id, data_path),
-                                   max_pixels=settings.max_frame_pixels).truncated(max_frames)
-    sequence.skip_unreadable = True  # one policy with `egomotion run`: reported in motion.csv, not the job's end
-    return sequence
+
+def open_job_sequence(settings: ServiceSettings, job_id: str, data_path: str | Path, sequence_name: str | None,
+                      max_frames: int | None):
+    """A job's input sequence (:func:`job_input`, opened), its first ``max_frames`` frames, an unreadable frame
+    bridged over as ``egomotion run`` does."""
+    return job_input(settings, job_id, data_path, sequence_name).open().truncated(max_frames)
 
 
 def resolve_checkpoint(name: str | None, settings: ServiceSettings) -> str | None:
@@ -127,7 +128,8 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
         raise ValueError("this server has no models folder (EGOMOTION_MODELS_DIR): an adaptation has nowhere to go")
     # opened as every job is (a bad sequence fails here, before any training); the trainer then reads each file
     # itself, confined to the same root and bounded alike at the moment it opens it
-    open_job_sequence(settings, job_id, data_path, sequence_name, None)
+    source = job_input(settings, job_id, data_path, sequence_name)
+    source.open()
     paths = job_paths(settings, job_id)
     shutil.rmtree(paths.output, ignore_errors=True)  # a restarted attempt starts clean
     total = max(1, round(options.adapt_minutes * 60))
@@ -142,7 +144,7 @@ def run_adapt_job(job_id: str, data_path: str, sequence_name: str, options: JobO
         cancelled["asked"] = should_cancel()
         return cancelled["asked"]
 
-    result = adapt(data_path, sequence_name, paths.output, options.adapt_minutes,
+    result = adapt(data_path, source.sequence, paths.output, options.adapt_minutes,
                    init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop,
                    confine_to=input_root(settings, job_id, data_path), max_pixels=settings.max_frame_pixels)
     if cancelled["asked"]:
@@ -168,7 +170,8 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
     paths = job_paths(settings, job_id)
     for folder in (paths.output, paths.frames.folder):  # a restarted attempt starts clean
         shutil.rmtree(folder, ignore_errors=True)
-    sequence = open_job_sequence(settings, job_id, data_path, sequence_name, options.max_frames)
+    source = job_input(settings, job_id, data_path, sequence_name)
+    sequence = source.open().truncated(options.max_frames)
     frames = paths.frames
     motions = paths.motion_log
 
@@ -190,7 +193,7 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
         if settings.executor == "ray":
             from .ray_executor import run_sequence_on_ray
 
-            result = run_sequence_on_ray(sequence, estimator_options(options, settings), paths.output,
+            result = run_sequence_on_ray(sequence, source, estimator_options(options, settings), paths.output,
                                          lengths=options.lengths, progress=progress, on_frame=save_frame,
                                          should_cancel=should_cancel, settings=settings)
         else:

@@ -52,7 +52,8 @@ class JobRecord(Base):
     owner: Mapped[str] = mapped_column(String(64), index=True)
     state: Mapped[str] = mapped_column(String(16), index=True)
     source: Mapped[str] = mapped_column(String(8))
-    sequence: Mapped[str] = mapped_column(String(64))
+    sequence: Mapped[str] = mapped_column(String(64))  # the KITTI sequence, or the input's own name
+    input_kind: Mapped[str | None] = mapped_column(String(16), nullable=True)  # input_kind(); None: kitti (older rows)
     data_path: Mapped[str] = mapped_column(Text)  # dataset root on the server (extracted upload or data root path)
     options: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), index=True)
@@ -104,9 +105,28 @@ class JobStore:
         if self.is_sqlite:
             event.listen(self.engine, "connect", _sqlite_pragmas)
         Base.metadata.create_all(self.engine)
+        self._add_new_columns()
         self._session = sessionmaker(self.engine, expire_on_commit=False)
         # Told the id of every job whose row changed here (committed): the events streams wake on it.
         self.on_change: Callable[[str], None] | None = None
+
+    def _add_new_columns(self) -> None:
+        """Columns added since a store was created (all nullable), added to an older ``jobs`` table in place."""
+        from sqlalchemy import inspect
+        from sqlalchemy.exc import DBAPIError
+
+        def present() -> set[str]:
+            return {column["name"] for column in inspect(self.engine).get_columns(JobRecord.__tablename__)}
+
+        for column in [c for c in JobRecord.__table__.columns if c.name not in present()]:
+            kind = column.type.compile(dialect=self.engine.dialect)
+            try:
+                with self.engine.begin() as conn:
+                    conn.execute(text(f"ALTER TABLE {JobRecord.__tablename__} ADD COLUMN {column.name} {kind}"))
+            except DBAPIError:
+                if column.name not in present():  # not another process adding it at the same moment
+                    raise
+            log.info("job store: added column %s to an older jobs table", column.name)
 
     def _changed(self, job_id: str) -> None:
         if self.on_change is not None:

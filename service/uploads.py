@@ -1,4 +1,5 @@
-"""Uploaded sequences: safe extraction of zip / tar archives and finding the KITTI layout inside.
+"""Uploaded inputs: safe extraction of zip / tar archives and finding the input inside (a KITTI layout, or a ROS
+bag, EuRoC folder or stereo folder as it is: :func:`locate_input`).
 
 Nothing in an archive can write outside the destination: absolute names, ``..``, backslashes, links
 (symbolic or hard), devices and FIFOs are refused, the whole archive with them. Expansion is bounded by
@@ -249,5 +250,41 @@ def locate_dataset(root: str | Path, sequence: str | None) -> tuple[Path, str]:
             shutil.copyfile(moved / "poses.txt", dataset / "poses" / f"{name}.txt")
         return dataset, name
 
-    raise UploadError("archive has no KITTI sequence: expected sequences/SS/{calib.txt,image_0,image_1} "
-                      "or a sequence folder with calib.txt", slug="not-a-sequence")
+    raise UploadError("archive has no KITTI sequence nor any other input this service reads: expected "
+                      "sequences/SS/{calib.txt,image_0,image_1} or a sequence folder with calib.txt, a ROS 2 bag "
+                      "folder (metadata.yaml and its storage files), a ROS 1 .bag, an .mcap file, a EuRoC folder "
+                      "(mav0/cam0, mav0/cam1) or a stereo folder (left/, right/) with its calibration file in it",
+                      slug="not-a-sequence")
+
+
+OTHER_INPUTS = ("bag", "euroc", "stereo-folder")  # what an upload may hold besides a KITTI layout
+
+
+def _other_input(root: Path) -> Path | None:
+    """The ROS bag, EuRoC folder or stereo folder an extracted upload is or holds alone (at the top or inside
+    single wrapping folders), or None."""
+    from egomotion.data.inputs import input_kind
+
+    base = root
+    for _ in range(3):
+        if input_kind(base) in OTHER_INPUTS:
+            return base
+        entries = _visible(base)
+        if len(entries) != 1:
+            return None
+        if input_kind(entries[0]) in OTHER_INPUTS:
+            return entries[0]
+        if not entries[0].is_dir():
+            return None
+        base = entries[0]
+    return None
+
+
+def locate_input(root: str | Path, sequence: str | None) -> tuple[Path, str | None]:
+    """The input in an extracted upload: ``(path, sequence)``. A ROS bag (a ROS 2 bag folder, a ``.bag``, an
+    ``.mcap``), EuRoC folder or stereo folder uploaded as it is: its path and ``sequence`` as given (which does not
+    apply to it: opening it says so); else the KITTI layout :func:`locate_dataset` finds."""
+    found = _other_input(Path(root))
+    if found is not None:
+        return found, sequence
+    return locate_dataset(root, sequence)

@@ -61,6 +61,7 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
     from egomotion.estimator_options import EstimatorOptions
     from egomotion.pipeline import run_sequence
     from egomotion.settings.service import ServiceSettings
+    from service.job_input import JobInput
     from service.ray_executor import disconnect, run_sequence_on_ray
 
     # every pair on its own: chunks where the settings put them (the motion prior moves them: the test below)
@@ -78,7 +79,8 @@ def test_local_ray_matches_local_executor(tmp_path: Path, sample_root: Path) -> 
         frames[done] = motion.inlier_mask
 
     try:
-        remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings,
+        remote = run_sequence_on_ray(sequence, JobInput(str(sample_root), "06"), options, tmp_path / "ray",
+                                     lengths=(10, 20), settings=settings,
                                      progress=lambda done, total, motion: seen.append(done), on_frame=on_frame)
     finally:
         disconnect()  # stops the local Ray instance and every process it started
@@ -102,13 +104,15 @@ def _local_and_ray(options, sample_root: Path, tmp_path: Path, frames: int = 19)
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.pipeline import run_sequence
     from egomotion.settings.service import ServiceSettings
+    from service.job_input import JobInput
     from service.ray_executor import disconnect, run_sequence_on_ray
 
     sequence = open_kitti_sequence(sample_root, "06").truncated(frames)
     local = run_sequence(sequence, options.build(), tmp_path / "local", overlays=0, plots=False, processes=1)
     settings = ServiceSettings(ray_actors=2, ray_chunk_frames=8, ray_overlap_frames=2, state_dir=tmp_path)
     try:
-        remote = run_sequence_on_ray(sequence, options, tmp_path / "ray", lengths=(10, 20), settings=settings)
+        remote = run_sequence_on_ray(sequence, JobInput(str(sample_root), "06"), options, tmp_path / "ray",
+                                     lengths=(10, 20), settings=settings)
     finally:
         disconnect()
     return local, remote

@@ -150,11 +150,16 @@ def register(parsers: CommandParsers) -> None:
     add_foxglove_option(serve, "the vehicles its stream worker serves")
     serve.set_defaults(func=cmd_serve)
 
-    submit = parsers.root.add_parser("submit", help="run a sequence on a batch server; writes what `run` writes")
+    submit = parsers.root.add_parser("submit", help="run an input on a batch server; writes what `run` writes")
     submit.add_argument("--server", default=None, help="service URL (default $EGOMOTION_SERVER or "
                                                        "http://127.0.0.1:8000); key from $EGOMOTION_API_KEY")
-    submit.add_argument("--data", required=True, help="dataset ROOT (uploaded), or a server path with --server-path")
-    submit.add_argument("--sequence", required=True, help="sequence name, e.g. 06")
+    submit.add_argument("--data", required=True,
+                        help="what to run, uploaded: a KITTI odometry root (its sequence's frames), a ROS 2 bag folder, "
+                             "a ROS 1 .bag, an .mcap, a EuRoC folder or a stereo folder with its calibration file in "
+                             "it (their files as they are); or a path under the server's data root with --server-path")
+    submit.add_argument("--sequence", default=None,
+                        help="KITTI sequence name, e.g. 06 (may be left out where the root holds one; none for any "
+                             "other input)")
     submit.add_argument("--out", type=output_folder, required=True, help="output folder")
     submit.add_argument("--server-path", action="store_true",
                         help="--data is a path under the server's data root: nothing is uploaded")

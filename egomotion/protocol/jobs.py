@@ -51,14 +51,22 @@ class JobOptions(EstimationFields):
         return value
 
 
+InputKind = Literal["kitti", "bag", "euroc", "stereo-folder"]  # what egomotion.data.inputs.input_kind names
+
+
 class JobCreate(BaseModel):
-    """A job on a sequence already on the server, under its data root."""
+    """A job on an input already on the server, under its data root: any input ``egomotion run --data PATH``
+    reads without further flags (docs/your-camera.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
     path: str = Field(min_length=1, max_length=1024,
-                      description="dataset root (with sequences/SS), relative to the server's data root")
-    sequence: str = Field(pattern=SEQUENCE_PATTERN, description="sequence name, e.g. 06")
+                      description="relative to the server's data root: a KITTI odometry root (sequences/SS), a ROS 2 "
+                                  "bag folder, a ROS 1 .bag, an .mcap file, a EuRoC folder (mav0/) or a stereo folder "
+                                  "with its calibration file in it")
+    sequence: str | None = Field(default=None, pattern=SEQUENCE_PATTERN,
+                                 description="KITTI only: the sequence name, e.g. 06 (may be left out where the root "
+                                             "holds one); not given for any other input")
     options: JobOptions = Field(default_factory=JobOptions)
 
 
@@ -86,7 +94,9 @@ class Job(BaseModel):
     id: str
     state: JobState
     source: Literal["upload", "path"]
-    sequence: str
+    sequence: str = Field(description="the KITTI sequence, or the input's own name (a bag's, a EuRoC folder's)")
+    input: InputKind = Field(default="kitti", description="what the input is: a KITTI root, a ROS bag (ROS 2 folder, "
+                                                          ".bag, .mcap), a EuRoC folder or a stereo folder")
     options: JobOptions
     created_at: datetime
     updated_at: datetime

@@ -13,11 +13,13 @@ from ..store import IdempotencyConflict, JobRecord
 from .idempotency import key_reused
 
 
-def new_record(principal: Principal, job_id: str, source: str, sequence: str, data_path: Path, options: JobOptions,
-               frames: int, key: str | None, digest: str) -> JobRecord:
-    """The record of a job on ``frames`` frames (``max_frames`` applied), queued."""
+def new_record(principal: Principal, job_id: str, source: str, sequence: str, kind: str, data_path: Path,
+               options: JobOptions, frames: int, key: str | None, digest: str) -> JobRecord:
+    """The record of a job on ``frames`` frames (``max_frames`` applied), queued; ``sequence`` is the KITTI
+    sequence or the input's own name, ``kind`` what the input is (``egomotion.data.inputs.input_kind``)."""
     usable = frames if options.max_frames is None else min(frames, options.max_frames)
-    return JobRecord(id=job_id, owner=principal.owner, state="queued", source=source, sequence=sequence,
+    return JobRecord(id=job_id, owner=principal.owner, state="queued", source=source, sequence=sequence[:64],
+                     input_kind=kind,
                      data_path=str(data_path), options=options.model_dump(mode="json"), frames_total=usable - 1,
                      frames_done=0, attempts=0, restarted=False, cancel_requested=False,
                      idempotency_key=key, request_hash=digest)

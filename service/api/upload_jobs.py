@@ -1,4 +1,5 @@
-"""A job on an uploaded archive: stored, extracted within the limits, its sequence checked, then queued."""
+"""A job on an uploaded archive: stored, extracted within the limits, its input (a KITTI sequence, a ROS bag, a
+EuRoC or stereo folder as it is) checked, then queued."""
 from __future__ import annotations
 
 import hashlib
@@ -7,6 +8,7 @@ import uuid
 
 from starlette.datastructures import UploadFile
 
+from egomotion.data.inputs import input_kind
 from egomotion.protocol.jobs import JobOptions
 
 from ..context import ServiceContext
@@ -14,11 +16,11 @@ from ..errors import ProblemError
 from ..runner import job_paths
 from ..security import Principal
 from ..store import JobRecord
-from ..uploads import ExtractLimits, UploadError, extract_archive, locate_dataset
+from ..uploads import ExtractLimits, UploadError, extract_archive, locate_input
 from .idempotency import replayed_job, request_hash
 from .option_checks import check_options
 from .queueing import enqueue, new_record
-from .submitted_sequence import open_submitted_sequence
+from .submitted_sequence import open_submitted_input
 
 _CHUNK = 1024 * 1024
 
@@ -49,10 +51,11 @@ def upload_job(ctx: ServiceContext, principal: Principal, archive: UploadFile, s
                                settings.max_compression_ratio)
         extract_archive(stored, paths.input, limits)
         stored.unlink()
-        dataset, name = locate_dataset(paths.input, sequence)
-        opened = open_submitted_sequence(settings, dataset, name, "archive", confine_to=paths.root,
-                                         shown={paths.input: "<archive>"})
-        record = new_record(principal, job_id, "upload", name, dataset, options, len(opened), key, submission)
+        dataset, name = locate_input(paths.input, sequence)
+        opened = open_submitted_input(settings, dataset, name, "archive", confine_to=paths.root,
+                                      shown={paths.input: "<archive>"})
+        record = new_record(principal, job_id, "upload", opened.sequence, input_kind(dataset) or "kitti", dataset,
+                            options, len(opened), key, submission)
     except UploadError as exc:
         shutil.rmtree(paths.root, ignore_errors=True)
         raise ProblemError(exc.status, exc.detail, field=exc.field, slug=exc.slug) from None

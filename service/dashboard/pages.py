@@ -24,7 +24,7 @@ from ..runner import job_paths
 from ..sessions import Session
 from .auth import page_session
 from .render import SECURITY_HEADERS, render
-from .views import job_so_far, metric_rows, read_metrics, server_sequences, shown_frames
+from .views import job_so_far, metric_rows, read_metrics, server_inputs, server_sequences, shown_frames
 
 router = APIRouter(include_in_schema=False)
 PAGE_SIZE = 20
@@ -85,7 +85,7 @@ async def jobs_events(request: Request, session: Session = Depends(page_session)
 def new_job_page(request: Request, session: Session = Depends(page_session)) -> Response:
     ctx = context(request)
     defaults = JobOptions()
-    sequences = server_sequences(ctx.settings.data_root)
+    sequences = server_sequences(ctx.settings.data_root) + server_inputs(ctx.settings.data_root)
     return _page(request, session, "new_job.html", "new", {
         "sequences": sequences, "usable": [s for s in sequences if not s["unusable"]],
         "has_data_root": ctx.settings.data_root is not None,

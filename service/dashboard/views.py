@@ -1,5 +1,5 @@
 """What the pages show, computed from the same records and result files as ``/v1``: metric rows, the server's
-sequences (and why one cannot run), a job's metrics, and a job's frames and motions so far."""
+sequences and other inputs (and why one cannot run), a job's metrics, and a job's frames and motions so far."""
 from __future__ import annotations
 
 import json
@@ -153,4 +153,48 @@ def server_sequences(data_root: Path | None) -> list[dict[str, str | None]]:
             if (seq / "calib.txt").is_file() and len(found) < MAX_LISTED_SEQUENCES:
                 found.append({"path": base.relative_to(root).as_posix(), "sequence": seq.name,
                               "unusable": why_not_runnable(seq, root)})
+    return found
+
+
+LISTED_INPUTS = {"bag": "ROS bag", "euroc": "EuRoC folder"}  # what the form offers besides KITTI sequences
+
+
+def why_input_cannot_run(path: Path, kind: str, root: Path) -> str | None:
+    """Why a job on this bag or EuRoC folder cannot run, or None: it and its files must lie inside the (resolved)
+    data ``root``, as a path job's files must, and a EuRoC folder needs both cameras (``mav0/cam0``, ``mav0/cam1``).
+    What opening it finds (its image topics, CameraInfo) a submission reports."""
+    parts = [path, *(p for p in path.iterdir() if not p.name.startswith("."))] if kind == "bag" and path.is_dir() \
+        else [path]
+    if any(not p.resolve().is_relative_to(root) for p in parts):
+        return "outside the data root: a link to elsewhere, which path jobs may not follow"
+    if kind == "euroc":
+        mav0 = path if path.name == "mav0" else path / "mav0"
+        if not (mav0 / "cam1").is_dir():
+            return "monocular: mav0/cam0 without mav0/cam1, a job needs both cameras of a stereo pair"
+    return None
+
+
+def server_inputs(data_root: Path | None) -> list[dict[str, str | None]]:
+    """ROS bags (a ROS 2 bag folder, a ``.bag``, an ``.mcap``) and EuRoC folders a path job may name: the data root
+    itself or what lies up to two folders below it, never inside another input (``path`` relative to the data root,
+    ``sequence`` None, ``kind`` and ``label`` what it is, ``unusable`` as for :func:`server_sequences`)."""
+    from egomotion.data.inputs import input_kind
+
+    if data_root is None or not data_root.is_dir():
+        return []
+    root = data_root.resolve()
+    found: list[dict[str, str | None]] = []
+
+    def visit(entry: Path, depth: int) -> None:
+        if len(found) >= MAX_LISTED_SEQUENCES or (entry != root and entry.name.startswith(".")):
+            return
+        kind = input_kind(entry)
+        if kind in LISTED_INPUTS:
+            found.append({"path": entry.relative_to(root).as_posix(), "sequence": None, "kind": kind,
+                          "label": LISTED_INPUTS[kind], "unusable": why_input_cannot_run(entry, kind, root)})
+        elif kind is None and depth < 2 and entry.is_dir():
+            for child in sorted(entry.iterdir()):
+                visit(child, depth + 1)
+
+    visit(root, 0)
     return found

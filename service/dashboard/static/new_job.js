@@ -69,9 +69,10 @@
       body.append("options", JSON.stringify(options()));
       request = { method: "POST", body };
     } else {
-      const [path, sequence] = form.elements.server_sequence.value.split("|");
-      request = { method: "POST", headers: { "Content-Type": "application/json" },
-                  body: JSON.stringify({ path, sequence, options: options() }) };
+      const choice = form.elements.server_sequence.value;  // "path|sequence", or "path|" for a bag or EuRoC folder
+      const path = choice.slice(0, choice.lastIndexOf("|")), sequence = choice.slice(choice.lastIndexOf("|") + 1);
+      const job = sequence ? { path, sequence, options: options() } : { path, options: options() };
+      request = { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(job) };
     }
     button.disabled = true;
     status.textContent = "Submitting…";
