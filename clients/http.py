@@ -64,6 +64,23 @@ def _raise_for_problem(response: httpx.Response) -> None:
 
 
 # ---- packing a sequence ------------------------------------------------------------------------------
+_STORED = {".png", ".jpg", ".jpeg", ".bag", ".mcap", ".db3"}  # already compressed, or frames: zipped as they are
+
+
+def _zip(files: list[tuple[Path, str]], dest: str | Path | None, name: str) -> Path:
+    """``files`` (each a file and its name in the archive) zipped at ``dest`` (default: a new temporary file named
+    after ``name``); frames and recordings stored as they are, text deflated."""
+    if dest is None:
+        handle, dest = tempfile.mkstemp(prefix=f"egomotion-{name}-", suffix=".zip")
+        os.close(handle)
+    dest = Path(dest)
+    with zipfile.ZipFile(dest, "w") as archive:
+        for path, arcname in files:
+            method = zipfile.ZIP_STORED if path.suffix.lower() in _STORED else zipfile.ZIP_DEFLATED
+            archive.write(path, arcname, compress_type=method)
+    return dest
+
+
 def pack_sequence(root: str | Path, sequence: str, max_frames: int | None = None,
                   dest: str | Path | None = None) -> Path:
     """Zip what the service needs of ``ROOT/sequences/SEQUENCE`` (calib, times, the first ``max_frames``
@@ -75,20 +92,10 @@ def pack_sequence(root: str | Path, sequence: str, max_frames: int | None = None
     seq_dir = root / "sequences" / sequence
     files = [*seq.left_paths, *seq.right_paths, seq_dir / "calib.txt"]
     files += [p for p in (seq_dir / "times.txt", root / "poses" / f"{sequence}.txt") if p.is_file()]
-    if dest is None:
-        handle, name = tempfile.mkstemp(prefix=f"egomotion-{sequence}-", suffix=".zip")
-        os.close(handle)
-        dest = name
-    dest = Path(dest)
-    with zipfile.ZipFile(dest, "w") as archive:
-        for path in files:
-            method = zipfile.ZIP_STORED if path.suffix.lower() in (".png", ".jpg", ".jpeg") else zipfile.ZIP_DEFLATED
-            archive.write(path, Path(path).relative_to(root).as_posix(), compress_type=method)
-    return dest
+    return _zip([(Path(p), Path(p).relative_to(root).as_posix()) for p in files], dest, sequence)
 
 
 _EUROC_FOLDERS = ("cam0", "cam1", "state_groundtruth_estimate0")  # what a EuRoC run reads of mav0/
-_STORED = {".png", ".jpg", ".jpeg", ".bag", ".mcap", ".db3"}  # already compressed, or frames: zipped as they are
 
 
 def _input_files(path: Path, kind: str) -> list[Path]:
@@ -111,26 +118,23 @@ def pack_input(path: str | Path, sequence: str | None = None, max_frames: int | 
     truth) or a stereo folder with its calibration file in it: its files as they are, under its own name, with
     ``sequence`` None (the server reads them as ``egomotion run`` does; ``max_frames`` is applied there). The input
     is opened here first, so that what the server would refuse is an ``InputError`` before anything is sent."""
+    from egomotion.data.base import InputError
     from egomotion.data.inputs import input_kind, kitti_sequence_name, open_input
 
     path = Path(path)
     kind = input_kind(path)
     if kind == "kitti":
-        root, name = (path, kitti_sequence_name(path, sequence)) if (path / "sequences").is_dir() else \
-            (path.parent.parent, path.name)
+        if (path / "sequences").is_dir():
+            root, name = path, kitti_sequence_name(path, sequence)
+        elif sequence in (None, path.name):  # a sequence folder itself
+            root, name = path.parent.parent, path.name
+        else:
+            raise InputError(f"{path} is the folder of sequence {path.name}, not of {sequence}")
         return pack_sequence(root, name, max_frames, dest), name
     open_input(path, sequence, ground_truth=False)  # refuses what is no input, or needs flags, in its own words
-    if dest is None:
-        handle, name = tempfile.mkstemp(prefix=f"egomotion-{path.stem}-", suffix=".zip")
-        os.close(handle)
-        dest = name
-    dest = Path(dest)
-    with zipfile.ZipFile(dest, "w") as archive:
-        for file in _input_files(path, kind):
-            method = zipfile.ZIP_STORED if file.suffix.lower() in _STORED else zipfile.ZIP_DEFLATED
-            archive.write(file, (Path(path.name) / file.relative_to(path)).as_posix() if path.is_dir() else path.name,
-                          compress_type=method)
-    return dest, None
+    files = [(f, (Path(path.name) / f.relative_to(path)).as_posix() if path.is_dir() else path.name)
+             for f in _input_files(path, kind)]
+    return _zip(files, dest, path.stem), None
 
 
 # ---- the calls, described once -----------------------------------------------------------------------

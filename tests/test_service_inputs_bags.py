@@ -71,7 +71,8 @@ def test_a_path_job_on_a_ros2_bag_gives_the_poses_of_egomotion_run(client, runs)
     poses, tum = _poses(client, job["id"])
     np.testing.assert_array_equal(poses.reshape(-1, 3, 4), read_kitti_poses(runs["bag"] / "poses.txt")[:, :3])
     assert tum == (runs["bag"] / "poses.tum").read_text()  # stamped on the bag's own clock, as the run's
-    assert client.get("/v1/jobs", params={"limit": 100}).json()["items"][0]["input"] in ("bag", "euroc", "kitti")
+    listed = {j["id"]: j for j in client.get("/v1/jobs", params={"limit": 100}).json()["items"]}
+    assert listed[job["id"]]["input"] == "bag"  # the list says it too
 
 
 def test_a_ros1_bag_and_a_euroc_folder_run_as_path_jobs(client, runs):

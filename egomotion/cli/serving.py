@@ -154,9 +154,10 @@ def register(parsers: CommandParsers) -> None:
     submit.add_argument("--server", default=None, help="service URL (default $EGOMOTION_SERVER or "
                                                        "http://127.0.0.1:8000); key from $EGOMOTION_API_KEY")
     submit.add_argument("--data", required=True,
-                        help="what to run, uploaded: a KITTI odometry root (its sequence's frames), a ROS 2 bag folder, "
-                             "a ROS 1 .bag, an .mcap, a EuRoC folder or a stereo folder with its calibration file in "
-                             "it (their files as they are); or a path under the server's data root with --server-path")
+                        help="what to run, uploaded: a KITTI odometry root (its sequence's frames), a ROS 2 bag "
+                             "folder, a ROS 1 .bag, an .mcap, a EuRoC folder or a stereo folder with its calibration "
+                             "file in it (their files as they are); or a path under the server's data root with "
+                             "--server-path")
     submit.add_argument("--sequence", default=None,
                         help="KITTI sequence name, e.g. 06 (may be left out where the root holds one; none for any "
                              "other input)")
