@@ -40,3 +40,15 @@ class JobInput:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def input_warnings(sequence: StereoSequence) -> list[str]:
+    """What ``egomotion run`` warns of about an input: frames its reader left out (unpaired left/right frames) and
+    rectified rows that do not line up (``egomotion.data.row_check``: a bad calibration must not pass silently)."""
+    from egomotion.data.row_check import check_rows
+
+    warnings = list(sequence.meta.get("warnings", []))
+    check = check_rows(sequence)
+    if check is not None and check.warning():
+        warnings.append(check.warning())
+    return warnings

@@ -26,7 +26,7 @@ def job_model(job: JobRecord) -> Job:
     if job.results is not None:
         results = JobResults(files=list(job.results.get("files", [])), frames=list(job.results.get("frames", [])),
                              has_metrics=bool(job.results.get("has_metrics")), model=job.results.get("model"),
-                             adaptation=job.results.get("adaptation"))
+                             adaptation=job.results.get("adaptation"), warnings=list(job.results.get("warnings", [])))
     return Job(
         id=job.id, state=job.state, source=job.source, sequence=job.sequence, input=job.input_kind or "kitti",
         options=JobOptions.model_construct(**job.options),

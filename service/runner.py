@@ -1,4 +1,5 @@
-"""What one job does: open its input (:mod:`service.job_input`), build the Estimator as the CLI does (``EstimatorOptions``), run the main job.
+"""What one job does: open its input (:mod:`service.job_input`), build the Estimator as the CLI does
+(``EstimatorOptions``), run the main job.
 
 The files are those of ``egomotion run --mcap`` (``egomotion.pipeline.run_sequence`` writes them, and
 ``egomotion.foxglove.recording`` the ``run.mcap``), plus every frame's mask and depth (``frames/``) for the
@@ -18,7 +19,8 @@ from egomotion.foxglove.recording import MCAP_NAME, McapRecording
 from egomotion.settings.service import ServiceSettings
 
 from .frames import FrameStore, FrameWriter
-from .job_input import JobInput
+from .errors import hide_paths
+from .job_input import JobInput, input_warnings
 from .motion_log import MotionLog
 
 ProgressFn = Callable[[int, int, object], None]
@@ -172,6 +174,7 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
         shutil.rmtree(folder, ignore_errors=True)
     source = job_input(settings, job_id, data_path, sequence_name)
     sequence = source.open().truncated(options.max_frames)
+    warnings = [hide_paths(w, settings, {paths.input: "<archive>"}) for w in input_warnings(sequence)]  # as `run`
     frames = paths.frames
     motions = paths.motion_log
 
@@ -201,4 +204,5 @@ def run_job(job_id: str, data_path: str, sequence_name: str, options: JobOptions
                                   lengths=options.lengths, progress=on_frame, should_cancel=should_cancel)
     return {"files": sorted([*result.files, MCAP_NAME]), "frames": frames.frames(),
             "has_metrics": result.metrics is not None,
+            "warnings": warnings,
             "frames_per_second": len(result.motions) / result.wall_s if result.wall_s > 0 else None}

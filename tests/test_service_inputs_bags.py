@@ -27,7 +27,9 @@ def data(sample_root, tmp_path_factory) -> dict[str, Path]:
     (root / "bags").mkdir()
     paths = {"root": root, "kitti": clip.root, "bag": write_bag(clip, root / "bags" / "drive", "sqlite3"),
              "ros1": write_bag(clip, root / "bags" / "clip.bag", "ros1"), "euroc": write_euroc(clip, root / "euroc"),
-             "outside": write_bag(clip, base / "elsewhere", "mcap")}
+             "outside": write_bag(clip, base / "elsewhere", "mcap"),
+             "dropped": write_bag(clip, root / "dropped", "mcap", skip_right=(3,)),  # 1 of 8: too many
+             "gappy": write_bag(make_clip(sample_root, base / "long", 24), root / "gappy", "mcap", skip_right=(11,))}
     (root / "bags" / "linked").symlink_to(paths["outside"], target_is_directory=True)
     return paths
 
@@ -68,11 +70,30 @@ def test_a_path_job_on_a_ros2_bag_gives_the_poses_of_egomotion_run(client, runs)
     assert job["state"] == "succeeded", job
     assert job["frames_total"] == CLIP_FRAMES - 1 and job["input"] == "bag"
     assert {"poses.txt", "poses.tum", "run.mcap"} <= set(job["results"]["files"])
+    assert job["results"]["warnings"] == []  # every frame paired, rows aligned
     poses, tum = _poses(client, job["id"])
     np.testing.assert_array_equal(poses.reshape(-1, 3, 4), read_kitti_poses(runs["bag"] / "poses.txt")[:, :3])
     assert tum == (runs["bag"] / "poses.tum").read_text()  # stamped on the bag's own clock, as the run's
     listed = {j["id"]: j for j in client.get("/v1/jobs", params={"limit": 100}).json()["items"]}
     assert listed[job["id"]]["input"] == "bag"  # the list says it too
+
+
+def test_a_job_warns_as_egomotion_run_of_unpaired_frames(server, client):
+    created = client.post("/v1/jobs", json={"path": "gappy", "options": {**OPTIONS, "max_frames": 3}})
+    assert created.status_code == 202 and created.json()["frames_total"] == 2, created.text
+    job = wait_job(client, created.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert job["results"]["warnings"] == [
+        "/stereo/left/image_raw at 10 Hz (24 frames), /stereo/right/image_raw at 10 Hz (23 frames): 1 frames "
+        "unpaired (stamps 5 ms apart at most pair up); the unpaired frames are left out"], job["results"]
+    with sign_in(server.url, USER_KEY) as browser:
+        page = browser.get(f"/ui/jobs/{job['id']}").text
+    assert "ROS bag <strong>gappy</strong>" in page and "warning: /stereo/left/image_raw at 10 Hz (24 frames)" in page
+    # one frame in eight without a partner is no recording to run on: the reader's words, naming path
+    refused = client.post("/v1/jobs", json={"path": "dropped", "options": OPTIONS})
+    assert refused.status_code == 422 and refused.json()["field"] == "path", refused.text
+    assert "left and right do not pair up by timestamp" in refused.json()["detail"]
+    assert "(8 frames), /stereo/right/image_raw at 10 Hz (7 frames): 1 frames unpaired" in refused.json()["detail"]
 
 
 def test_a_ros1_bag_and_a_euroc_folder_run_as_path_jobs(client, runs):

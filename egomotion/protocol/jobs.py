@@ -86,6 +86,9 @@ class JobResults(BaseModel):
     has_metrics: bool = False
     model: str | None = Field(default=None, description="adapt: the checkpoint written to the models folder")
     adaptation: dict | None = Field(default=None, description="adapt: photometric loss before/after, steps, model ids")
+    warnings: list[str] = Field(default_factory=list,
+                                description="what egomotion run warns of about the input: frames left out unpaired, "
+                                            "rectified rows that do not line up (a calibration to check)")
 
 
 class Job(BaseModel):
