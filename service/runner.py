@@ -18,8 +18,8 @@ from egomotion.protocol.jobs import JobOptions
 from egomotion.foxglove.recording import MCAP_NAME, McapRecording
 from egomotion.settings.service import ServiceSettings
 
-from .frames import FrameStore, FrameWriter
 from .errors import hide_paths
+from .frames import FrameStore, FrameWriter
 from .job_input import JobInput, input_warnings
 from .motion_log import MotionLog
 
