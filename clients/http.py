@@ -64,6 +64,23 @@ def _raise_for_problem(response: httpx.Response) -> None:
 
 
 # ---- packing a sequence ------------------------------------------------------------------------------
+_STORED = {".png", ".jpg", ".jpeg", ".bag", ".mcap", ".db3"}  # already compressed, or frames: zipped as they are
+
+
+def _zip(files: list[tuple[Path, str]], dest: str | Path | None, name: str) -> Path:
+    """``files`` (each a file and its name in the archive) zipped at ``dest`` (default: a new temporary file named
+    after ``name``); frames and recordings stored as they are, text deflated."""
+    if dest is None:
+        handle, dest = tempfile.mkstemp(prefix=f"egomotion-{name}-", suffix=".zip")
+        os.close(handle)
+    dest = Path(dest)
+    with zipfile.ZipFile(dest, "w") as archive:
+        for path, arcname in files:
+            method = zipfile.ZIP_STORED if path.suffix.lower() in _STORED else zipfile.ZIP_DEFLATED
+            archive.write(path, arcname, compress_type=method)
+    return dest
+
+
 def pack_sequence(root: str | Path, sequence: str, max_frames: int | None = None,
                   dest: str | Path | None = None) -> Path:
     """Zip what the service needs of ``ROOT/sequences/SEQUENCE`` (calib, times, the first ``max_frames``
@@ -75,16 +92,49 @@ def pack_sequence(root: str | Path, sequence: str, max_frames: int | None = None
     seq_dir = root / "sequences" / sequence
     files = [*seq.left_paths, *seq.right_paths, seq_dir / "calib.txt"]
     files += [p for p in (seq_dir / "times.txt", root / "poses" / f"{sequence}.txt") if p.is_file()]
-    if dest is None:
-        handle, name = tempfile.mkstemp(prefix=f"egomotion-{sequence}-", suffix=".zip")
-        os.close(handle)
-        dest = name
-    dest = Path(dest)
-    with zipfile.ZipFile(dest, "w") as archive:
-        for path in files:
-            method = zipfile.ZIP_STORED if path.suffix.lower() in (".png", ".jpg", ".jpeg") else zipfile.ZIP_DEFLATED
-            archive.write(path, Path(path).relative_to(root).as_posix(), compress_type=method)
-    return dest
+    return _zip([(Path(p), Path(p).relative_to(root).as_posix()) for p in files], dest, sequence)
+
+
+_EUROC_FOLDERS = ("cam0", "cam1", "state_groundtruth_estimate0")  # what a EuRoC run reads of mav0/
+
+
+def _input_files(path: Path, kind: str) -> list[Path]:
+    """The files of a bag, EuRoC or stereo folder input that its reader may open (a ``.bag``/``.mcap``: itself)."""
+    if path.is_file():
+        return [path]
+    if kind == "euroc":
+        mav0 = path if path.name == "mav0" else path / "mav0"
+        folders = [mav0 / name for name in _EUROC_FOLDERS if (mav0 / name).is_dir()]
+        return sorted(f for folder in folders for f in folder.rglob("*") if f.is_file())
+    return sorted(f for f in path.rglob("*") if f.is_file() and not f.name.startswith("."))
+
+
+def pack_input(path: str | Path, sequence: str | None = None, max_frames: int | None = None,
+               dest: str | Path | None = None) -> tuple[Path, str | None]:
+    """Zip an input ``egomotion run --data PATH`` reads without further flags, for an upload: ``(zip, sequence)``.
+
+    A KITTI root: :func:`pack_sequence` of ``sequence`` (or the root's one sequence), which the upload names. A ROS
+    bag (a ROS 2 bag folder, a ``.bag``, an ``.mcap``), a EuRoC folder (its ``mav0/cam0``, ``cam1`` and ground
+    truth) or a stereo folder with its calibration file in it: its files as they are, under its own name, with
+    ``sequence`` None (the server reads them as ``egomotion run`` does; ``max_frames`` is applied there). The input
+    is opened here first, so that what the server would refuse is an ``InputError`` before anything is sent."""
+    from egomotion.data.base import InputError
+    from egomotion.data.inputs import input_kind, kitti_sequence_name, open_input
+
+    path = Path(path)
+    kind = input_kind(path)
+    if kind == "kitti":
+        if (path / "sequences").is_dir():
+            root, name = path, kitti_sequence_name(path, sequence)
+        elif sequence in (None, path.name):  # a sequence folder itself
+            root, name = path.parent.parent, path.name
+        else:
+            raise InputError(f"{path} is the folder of sequence {path.name}, not of {sequence}")
+        return pack_sequence(root, name, max_frames, dest), name
+    open_input(path, sequence, ground_truth=False)  # refuses what is no input, or needs flags, in its own words
+    files = [(f, (Path(path.name) / f.relative_to(path)).as_posix() if path.is_dir() else path.name)
+             for f in _input_files(path, kind)]
+    return _zip(files, dest, path.stem), None
 
 
 # ---- the calls, described once -----------------------------------------------------------------------
@@ -116,8 +166,10 @@ def _job(r: httpx.Response) -> Job:
 
 class _ops:
     @staticmethod
-    def submit_path(path: str, sequence: str, options, key: str | None) -> _Call:
-        body = {"path": str(path), "sequence": sequence, "options": _options(options).model_dump(mode="json")}
+    def submit_path(path: str, sequence: str | None, options, key: str | None) -> _Call:
+        body = {"path": str(path), "options": _options(options).model_dump(mode="json")}
+        if sequence is not None:  # a KITTI root's; none for any other input
+            body["sequence"] = sequence
         return _Call("POST", "/v1/jobs", _job, json=body, headers=_idem(key))
 
     @staticmethod
@@ -378,23 +430,27 @@ class EgomotionClient(_Common):
         return call.parse(response)
 
     # submit
-    def submit_path(self, path: str, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
-                    idempotency_key: str | None = None) -> Job:
-        """A job on a sequence under the server's data root (``path`` relative to it)."""
+    def submit_path(self, path: str, sequence: str | None = None,
+                    options: JobOptions | Mapping[str, Any] | None = None, idempotency_key: str | None = None) -> Job:
+        """A job on an input under the server's data root (``path`` relative to it): a KITTI root with its
+        ``sequence`` (None where it holds one), a ROS bag, a EuRoC folder, a stereo folder with its calibration
+        (``sequence`` None)."""
         return self._call(_ops.submit_path(path, sequence, options, idempotency_key))
 
     def submit_archive(self, archive: str | Path, sequence: str | None = None,
                        options: JobOptions | Mapping[str, Any] | None = None,
                        idempotency_key: str | None = None) -> Job:
-        """Upload a zip or tar of a KITTI-layout sequence."""
+        """Upload a zip or tar of a KITTI-layout sequence, or of a ROS bag, EuRoC folder or stereo folder as it is
+        (``sequence`` None)."""
         with open(archive, "rb") as handle:
             return self._call(_ops.submit_archive(handle, Path(archive).name, sequence, options, idempotency_key))
 
-    def submit_folder(self, root: str | Path, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
-                      idempotency_key: str | None = None) -> Job:
-        """Pack ``ROOT/sequences/SEQUENCE`` (only the frames ``max_frames`` keeps) and upload it."""
+    def submit_folder(self, root: str | Path, sequence: str | None = None,
+                      options: JobOptions | Mapping[str, Any] | None = None, idempotency_key: str | None = None) -> Job:
+        """Pack the input at ``root`` (:func:`pack_input`: of a KITTI root only ``sequences/SEQUENCE``'s frames
+        ``max_frames`` keeps) and upload it."""
         opts = _options(options)
-        packed = pack_sequence(root, sequence, opts.max_frames)
+        packed, sequence = pack_input(root, sequence, opts.max_frames)
         try:
             return self.submit_archive(packed, sequence, opts, idempotency_key)
         finally:
@@ -510,7 +566,8 @@ class AsyncEgomotionClient(_Common):
         _raise_for_problem(response)
         return call.parse(response)
 
-    async def submit_path(self, path: str, sequence: str, options: JobOptions | Mapping[str, Any] | None = None,
+    async def submit_path(self, path: str, sequence: str | None = None,
+                          options: JobOptions | Mapping[str, Any] | None = None,
                           idempotency_key: str | None = None) -> Job:
         return await self._call(_ops.submit_path(path, sequence, options, idempotency_key))
 
@@ -520,11 +577,11 @@ class AsyncEgomotionClient(_Common):
         data = Path(archive).read_bytes()  # httpx's async multipart needs bytes or an async stream
         return await self._call(_ops.submit_archive(data, Path(archive).name, sequence, options, idempotency_key))
 
-    async def submit_folder(self, root: str | Path, sequence: str,
+    async def submit_folder(self, root: str | Path, sequence: str | None = None,
                             options: JobOptions | Mapping[str, Any] | None = None,
                             idempotency_key: str | None = None) -> Job:
         opts = _options(options)
-        packed = await asyncio.to_thread(pack_sequence, root, sequence, opts.max_frames)
+        packed, sequence = await asyncio.to_thread(pack_input, root, sequence, opts.max_frames)
         try:
             return await self.submit_archive(packed, sequence, opts, idempotency_key)
         finally:
@@ -608,5 +665,5 @@ class AsyncEgomotionClient(_Common):
         return written
 
 
-__all__ = ["ApiError", "AsyncEgomotionClient", "EgomotionClient", "JobFailed", "pack_sequence", "parse_poses",
-           "decode_depth_png", "result_files"]
+__all__ = ["ApiError", "AsyncEgomotionClient", "EgomotionClient", "JobFailed", "pack_input", "pack_sequence",
+           "parse_poses", "decode_depth_png", "result_files"]

@@ -26,9 +26,9 @@ def job_model(job: JobRecord) -> Job:
     if job.results is not None:
         results = JobResults(files=list(job.results.get("files", [])), frames=list(job.results.get("frames", [])),
                              has_metrics=bool(job.results.get("has_metrics")), model=job.results.get("model"),
-                             adaptation=job.results.get("adaptation"))
+                             adaptation=job.results.get("adaptation"), warnings=list(job.results.get("warnings", [])))
     return Job(
-        id=job.id, state=job.state, source=job.source, sequence=job.sequence,
+        id=job.id, state=job.state, source=job.source, sequence=job.sequence, input=job.input_kind or "kitti",
         options=JobOptions.model_construct(**job.options),
         created_at=created, updated_at=as_utc(job.updated_at), started_at=started, finished_at=finished,
         frames_done=job.frames_done, frames_total=job.frames_total, attempts=job.attempts,
