@@ -214,7 +214,8 @@ class _ops:
 
 
 def result_files(job: Job) -> dict[str, tuple[str, dict[str, Any] | None]]:
-    """Output file name -> (API path, query) to fetch it with: the files ``egomotion run`` writes."""
+    """Output file name -> (API path, query) to fetch it with: the files ``egomotion run`` writes (with
+    ``--adapt-minutes``, ``adapt/model.ckpt`` and ``adapt/adapt.json`` too)."""
     base = f"/v1/jobs/{job.id}"
     sources: dict[str, tuple[str, dict[str, Any] | None]] = {}
     for name in (job.results.files if job.results else []):
@@ -230,7 +231,17 @@ def result_files(job: Job) -> dict[str, tuple[str, dict[str, Any] | None]]:
             sources[name] = (f"{base}/trajectory.png", None)
         elif name.startswith("inliers_") and name.endswith(".png") and name[8:-4].isdigit():
             sources[name] = (f"{base}/inliers/{int(name[8:-4])}.png", None)
+        elif name in ("adapt/model.ckpt", "adapt/adapt.json"):  # an adapt-estimate job's, as run writes OUT/adapt
+            sources[name] = (f"{base}/{name}", None)
     return sources
+
+
+def _write_result(out: Path, name: str, data: bytes) -> Path:
+    """One result file of :func:`result_files` written under ``out`` (``adapt/...`` in its own folder)."""
+    path = out / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
 
 
 def parse_poses(text: str):
@@ -532,13 +543,12 @@ class EgomotionClient(_Common):
 
     def download_results(self, job_id: str, out_dir: str | Path) -> dict[str, Path]:
         """Write the files ``egomotion run`` writes (poses.txt, motion.csv, metrics.json, trajectory.png,
-        inlier overlays) into ``out_dir``."""
+        inlier overlays; an adapt-estimate job's adapt/model.ckpt and adapt/adapt.json) into ``out_dir``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         written = {}
         for name, (path, params) in result_files(self.get_job(job_id)).items():
-            (out / name).write_bytes(self._call(_ops.raw(path, params)))
-            written[name] = out / name
+            written[name] = _write_result(out, name, self._call(_ops.raw(path, params)))
         return written
 
 
@@ -660,8 +670,7 @@ class AsyncEgomotionClient(_Common):
         out.mkdir(parents=True, exist_ok=True)
         written = {}
         for name, (path, params) in result_files(await self.get_job(job_id)).items():
-            (out / name).write_bytes(await self._call(_ops.raw(path, params)))
-            written[name] = out / name
+            written[name] = _write_result(out, name, await self._call(_ops.raw(path, params)))
         return written
 
 

@@ -22,14 +22,18 @@ MODEL_NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$"
 class JobOptions(EstimationFields):
     """How to estimate: the estimator's own options (``EstimationFields``: the flags of ``egomotion run``, with
     the same bounds), the frames and the t_rel lengths; or, with ``task`` ``adapt``, how to fine-tune the learned
-    model on the sequence (``egomotion adapt``). Where a job runs (device, threads) is the server's choice."""
+    model on the sequence (``egomotion adapt``); or, with ``adapt-estimate``, both: the model adapted to the
+    sequence, then the sequence estimated with it (``egomotion run --adapt-minutes``). Where a job runs (device,
+    threads) is the server's choice."""
 
     model_config = ConfigDict(extra="forbid")
 
-    task: Literal["estimate", "adapt"] = Field(
-        default="estimate", description="estimate the trajectory, or adapt the learned model to the sequence "
-                                        "(self-supervised; its result a checkpoint in the models folder)")
-    adapt_minutes: float = Field(default=5.0, gt=0, le=240, description="adapt: training minutes")
+    task: Literal["estimate", "adapt", "adapt-estimate"] = Field(
+        default="estimate", description="estimate the trajectory; adapt the learned model to the sequence "
+                                        "(self-supervised; its result a checkpoint in the models folder); or "
+                                        "adapt-estimate: adapt the learned model (frontend learned) to the sequence, "
+                                        "then estimate with it (the adapted checkpoint stays in the job's results)")
+    adapt_minutes: float = Field(default=5.0, gt=0, le=240, description="adapt, adapt-estimate: training minutes")
     model_name: str | None = Field(
         default=None, pattern=MODEL_NAME_PATTERN,
         description="adapt: the checkpoint's file name in the models folder, which later jobs name as "
@@ -85,7 +89,8 @@ class JobResults(BaseModel):
     frames: list[int] = Field(default_factory=list, description="frame indices t served by /inliers and /depth")
     has_metrics: bool = False
     model: str | None = Field(default=None, description="adapt: the checkpoint written to the models folder")
-    adaptation: dict | None = Field(default=None, description="adapt: photometric loss before/after, steps, model ids")
+    adaptation: dict | None = Field(default=None, description="adapt, adapt-estimate: photometric loss before/after, "
+                                                              "steps, model ids, the checkpoint")
     warnings: list[str] = Field(default_factory=list,
                                 description="what egomotion run warns of about the input: frames left out unpaired, "
                                             "rectified rows that do not line up (a calibration to check)")

@@ -1,4 +1,5 @@
-"""``/v1/jobs/{id}/...``: a finished job's poses, per-frame motion, metrics, plots, masks, depth and MCAP recording."""
+"""``/v1/jobs/{id}/...``: a finished job's poses, per-frame motion, metrics, plots, masks, depth, MCAP recording
+and adapted model."""
 from __future__ import annotations
 
 import csv
@@ -115,6 +116,22 @@ def run_mcap(job_id: str, request: Request, principal: Principal = Depends(requi
     job, out = _finished(request, job_id, principal)
     return FileResponse(_output_file(out, "run.mcap", job.id), media_type="application/octet-stream",
                         filename="run.mcap")
+
+
+@router.get("/adapt/{name}", summary="The adaptation's checkpoint (model.ckpt) or losses (adapt.json)",
+            response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {}, "application/json": {}},
+                             "description": "model.ckpt (for options.checkpoint or egomotion run --checkpoint) or "
+                                            "adapt.json"}, **_PROBLEMS})
+def adaptation_file(job_id: str, request: Request, name: Literal["model.ckpt", "adapt.json"],
+                    principal: Principal = Depends(require_principal)) -> FileResponse:
+    """What an ``adapt-estimate`` job's adaptation wrote (``adapt/model.ckpt``, ``adapt/adapt.json`` among its
+    files), or an ``adapt`` job's (its ``model.ckpt``, ``adapt.json``); 404 for any other job."""
+    job, _out = _finished(request, job_id, principal)
+    path = job_paths(service_context(request).settings, job.id).adaptation_file(job.options.get("task", "estimate"),
+                                                                                 name)
+    media = "application/json" if name.endswith(".json") else "application/octet-stream"
+    return FileResponse(_output_file(path.parent, name, job.id), media_type=media, filename=name)
 
 
 def job_sequence(request: Request, job: JobRecord):

@@ -1,5 +1,6 @@
 """The learned model in the batch service: an adaptation job writes a checkpoint into the models folder that a
-later job names; a learned job without a checkpoint uses the model shipped in the package."""
+later job names; an adapt-estimate job adapts the model and estimates with it in one job, its checkpoint among its
+own results; a learned job without a checkpoint uses the model shipped in the package."""
 from __future__ import annotations
 
 import shutil
@@ -10,7 +11,7 @@ import torch
 
 from egomotion.models import NetworkConfig, Networks, load_checkpoint, save_checkpoint
 from egomotion.models.default_model import DEFAULT_MODEL_PATH
-from service_harness import SAMPLE_DATA_ROOT, ServiceProcess, wait_for, wait_job
+from service_harness import FAST, SAMPLE_DATA_ROOT, ServiceProcess, wait_for, wait_job
 
 TINY_MODEL = "tiny.ckpt"
 
@@ -55,6 +56,67 @@ def test_adaptation_job_writes_a_model_that_later_jobs_use(server) -> None:
         assert len(motion) == 3
 
 
+ADAPT_ESTIMATE = {"task": "adapt-estimate", "frontend": "learned", "checkpoint": TINY_MODEL, "adapt_minutes": 0.05,
+                  "max_frames": 5, **FAST}
+
+
+def test_an_adapt_estimate_job_estimates_with_the_model_it_adapted(server, tmp_path) -> None:
+    models_before = sorted(p.name for p in server.models.iterdir())
+    initial = load_checkpoint(server.models / TINY_MODEL).model_id
+    with server.client() as client:
+        response = _submit(client, ADAPT_ESTIMATE)
+        assert response.status_code == 202, response.text
+        job = wait_job(client, response.json()["id"], timeout=300)
+        assert job["state"] == "succeeded", job.get("error")
+        assert job["frames_done"] == job["frames_total"] == 4  # the frame pairs counted last, not the seconds
+        results = job["results"]
+        assert {"poses.txt", "motion.csv", "metrics.json", "run.mcap", "adapt/model.ckpt",
+                "adapt/adapt.json"} <= set(results["files"])
+        assert results["frames"] and results["model"] is None  # nothing named in the models folder
+        adaptation = results["adaptation"]
+        assert adaptation["steps"] >= 1 and adaptation["photometric_before"] > 0 and adaptation["photometric_after"] > 0
+        assert adaptation["initial_model_id"] == initial != adaptation["model_id"]
+        assert adaptation["checkpoint"] == "adapt/model.ckpt"
+        # the run used the adapted model
+        metrics = client.get(f"/v1/jobs/{job['id']}/metrics").json()
+        assert metrics["model_id"] == adaptation["model_id"], metrics
+        assert len(client.get(f"/v1/jobs/{job['id']}/motion").json()) == 4
+        # the adapted checkpoint is the job's own download
+        ckpt = client.get(f"/v1/jobs/{job['id']}/adapt/model.ckpt")
+        assert ckpt.status_code == 200, ckpt.text
+        (tmp_path / "model.ckpt").write_bytes(ckpt.content)
+        assert load_checkpoint(tmp_path / "model.ckpt").model_id == adaptation["model_id"]
+        assert client.get(f"/v1/jobs/{job['id']}/adapt/adapt.json").json()["model_id"] == adaptation["model_id"]
+    assert sorted(p.name for p in server.models.iterdir()) == models_before
+
+
+def test_an_adapt_estimate_job_needs_the_learned_front_end(server) -> None:
+    with server.client() as client:
+        response = _submit(client, {**ADAPT_ESTIMATE, "frontend": "classical"})
+        assert response.status_code == 422, response.text
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert response.json()["field"] == "options.frontend" and "learned" in response.json()["detail"]
+        named = _submit(client, {**ADAPT_ESTIMATE, "model_name": "kept.ckpt"})
+        assert named.status_code == 422 and named.json()["field"] == "options.model_name", named.text
+
+
+def test_an_adapt_estimate_job_is_cancelled_while_it_adapts(server) -> None:
+    with server.client() as client:
+        response = _submit(client, {**ADAPT_ESTIMATE, "adapt_minutes": 5})
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+
+        def training() -> bool:  # counting seconds of training (300), past the first
+            job = client.get(f"/v1/jobs/{job_id}").json()
+            return job["frames_total"] == 300 and job["frames_done"] >= 1
+
+        wait_for(training, 180, interval=0.1, what="the adaptation to train")
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 202
+        job = wait_job(client, job_id, timeout=120)
+        assert job["state"] == "cancelled", job
+        assert job["results"] is None
+
+
 def test_an_adaptation_refuses_a_frame_linked_out_of_the_root_after_it_started(server, tmp_path) -> None:
     """Item 8 for adaptation jobs: the trainer's own reads are confined, at the moment each file is opened."""
     data = tmp_path / "data"
@@ -83,9 +145,16 @@ def test_an_adaptation_refuses_a_frame_linked_out_of_the_root_after_it_started(s
 
 
 def test_adaptation_needs_a_models_folder(tmp_path) -> None:
+    """An adapt job writes into the models folder; an adapt-estimate job from the shipped model needs none."""
     with ServiceProcess(tmp_path / "bare") as service, service.client() as client:
         response = _submit(client, {"task": "adapt"})
         assert response.status_code == 422 and "models folder" in response.text
+        accepted = _submit(client, {"task": "adapt-estimate", "frontend": "learned"})
+        assert accepted.status_code == 202, accepted.text
+        assert client.delete(f"/v1/jobs/{accepted.json()['id']}").status_code in (200, 202)
+        assert wait_job(client, accepted.json()["id"])["state"] == "cancelled"
+        named = _submit(client, {"task": "adapt-estimate", "frontend": "learned", "checkpoint": TINY_MODEL})
+        assert named.status_code == 422 and named.json()["field"] == "options.checkpoint"
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="this checkout has no shipped model file")
