@@ -148,10 +148,7 @@ def _adapted_checkpoint(args: argparse.Namespace) -> str:
     from ..models.checkpoint import CheckpointError
     from ..train.adapt import adapt
 
-    if args.frontend != "learned":
-        raise UserError("--adapt-minutes adapts the learned front end's model: add --frontend learned")
-    if args.adapt_minutes <= 0:
-        raise UserError(f"--adapt-minutes must be > 0, got {args.adapt_minutes:g}")
+    check_adapt_minutes(args)
     if args.calib or args.left_topic or args.right_topic:
         raise UserError("--adapt-minutes reads inputs that need no --calib or topic flags (egomotion adapt's)")
     try:
@@ -159,10 +156,25 @@ def _adapted_checkpoint(args: argparse.Namespace) -> str:
                        progress=not args.quiet)
     except (DatasetError, CheckpointError, ValueError) as exc:
         raise UserError(str(exc)) from None
-    print(f"adapted the model to this sequence in {result.seconds:.0f} s ({result.steps} steps): photometric loss "
-          f"{result.photometric_before:.4f} -> {result.photometric_after:.4f}, model_id {result.model_id} (from "
-          f"{result.initial_model_id})", file=sys.stderr)
+    print_adaptation(result.to_dict())
     return result.checkpoint
+
+
+def check_adapt_minutes(args: argparse.Namespace) -> None:
+    """``--adapt-minutes`` (of ``run`` and ``submit``) with what it needs: the learned front end and a positive
+    duration; a ``UserError`` saying which is missing otherwise."""
+    if args.frontend != "learned":
+        raise UserError("--adapt-minutes adapts the learned front end's model: add --frontend learned")
+    if args.adapt_minutes <= 0:
+        raise UserError(f"--adapt-minutes must be > 0, got {args.adapt_minutes:g}")
+
+
+def print_adaptation(figures: dict) -> None:
+    """One line on stderr of what an adaptation did (``AdaptResult.to_dict()``, or a job's
+    ``results.adaptation``)."""
+    print(f"adapted the model to this sequence in {figures['seconds']:.0f} s ({figures['steps']} steps): "
+          f"photometric loss {figures['photometric_before']:.4f} -> {figures['photometric_after']:.4f}, model_id "
+          f"{figures['model_id']} (from {figures['initial_model_id']})", file=sys.stderr)
 
 
 def _open_recording(args: argparse.Namespace, sequence, estimator):
@@ -205,6 +217,14 @@ def add_sequence_options(run: argparse.ArgumentParser) -> None:
     add_processes_option(run)
 
 
+def add_adapt_minutes_option(parser: argparse.ArgumentParser, model: str) -> None:
+    """``--adapt-minutes M`` (``run``; ``submit``, whose job does the same on the server)."""
+    parser.add_argument("--adapt-minutes", type=float, default=None, metavar="M",
+                        help=f"with --frontend learned: first adapt {model} to this very sequence for M minutes of "
+                             f"self-supervised training (egomotion adapt; OUT/adapt/model.ckpt), then run it "
+                             f"(docs/training.md, \"Adaptation\")")
+
+
 def register(parsers: CommandParsers) -> None:
     run = parsers.root.add_parser(
         "run", help="estimate the trajectory of a stereo sequence (KITTI, ROS bag, EuRoC, stereo folder)")
@@ -212,10 +232,7 @@ def register(parsers: CommandParsers) -> None:
     run.add_argument("--mcap", action="store_true",
                      help="also write OUT/run.mcap for Foxglove: images, inliers, depth, pose, path, /tf, ground "
                           "truth (docs/foxglove.md)")
-    run.add_argument("--adapt-minutes", type=float, default=None, metavar="M",
-                     help="with --frontend learned: first adapt the model (or --checkpoint) to this very sequence "
-                          "for M minutes of self-supervised training (egomotion adapt; OUT/adapt/model.ckpt), then "
-                          "run it (docs/training.md, \"Adaptation\")")
+    add_adapt_minutes_option(run, "the model (or --checkpoint)")
     add_estimator_options(run)
     run.set_defaults(func=cmd_run)
 

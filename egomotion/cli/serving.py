@@ -7,7 +7,7 @@ import uuid
 from pathlib import Path
 
 from . import CommandParsers, UserError, output_folder
-from .run import add_estimator_options, parse_lengths
+from .run import add_adapt_minutes_option, add_estimator_options, check_adapt_minutes, parse_lengths, print_adaptation
 from .streaming import add_foxglove_option
 from .summary import RunOutcome, print_outcome
 
@@ -96,9 +96,13 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from ..protocol.jobs import JobOptions
     from .model_flags import flag_name
 
+    # --adapt-minutes: the job adapts the model to its input, then runs it, as `egomotion run --adapt-minutes`
+    adapting = {} if args.adapt_minutes is None else {"task": "adapt-estimate", "adapt_minutes": args.adapt_minutes}
+    if adapting:
+        check_adapt_minutes(args)
     try:  # the flags of add_estimator_options, checked by the job's own model before anything is sent
         options = JobOptions(**{name: getattr(args, name) for name in EstimationFields.model_fields},
-                             max_frames=args.max_frames, lengths=parse_lengths(args.lengths))
+                             max_frames=args.max_frames, lengths=parse_lengths(args.lengths), **adapting)
     except ValidationError as exc:
         raise UserError(validation_message(exc, flag_name)) from None
     key = args.idempotency_key or uuid.uuid4().hex  # a retried submit (network error) never runs twice
@@ -126,6 +130,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
     except (httpx.TransportError, httpx.InvalidURL) as exc:  # no server there, bad URL, network down
         where = client.server if "client" in locals() else args.server
         raise UserError(f"cannot reach the batch server {where}: {type(exc).__name__}: {exc}") from None
+    if job.results and job.results.adaptation:
+        print_adaptation(job.results.adaptation)
     frames = (metrics.frames if metrics is not None and metrics.frames else len(rows) + 1)
     print_outcome(RunOutcome(title=f"sequence {args.sequence} of {args.data}, {frames} frames, "
                                    f"{job.options.frontend} front end (job {job.id} on {client.server})",
@@ -171,5 +177,6 @@ def register(parsers: CommandParsers) -> None:
     submit.add_argument("--quiet", action="store_true", help="no progress bar, no list of the files written")
     submit.add_argument("--json", action="store_true", help="print the metrics as one JSON line, as `egomotion run "
                                                             "--json`, instead of the summary")
+    add_adapt_minutes_option(submit, "the model (or --checkpoint, a file of the server's models folder)")
     add_estimator_options(submit, local=False)  # the server chooses its device
     submit.set_defaults(func=cmd_submit)

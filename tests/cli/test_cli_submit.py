@@ -74,3 +74,18 @@ def test_submit_explains_a_missing_t_rel(server, tmp_path, capsys, monkeypatch):
                                   "--sequence", "06", "--max-frames", "3", "--out", str(tmp_path / "short"), *FLAGS])
     assert submit[1].startswith("  t_rel -   r_rel -   ATE ")
     assert submit[2].startswith("  no t_rel or r_rel: they are measured over stretches of 10 m or more")
+
+
+def test_submit_adapt_minutes_needs_the_learned_front_end_before_anything_is_sent(tmp_path, capsys):
+    """``--adapt-minutes`` is refused as ``egomotion run`` refuses it, before the server is asked: none listens here,
+    so a request would have failed with "cannot reach the batch server"."""
+    from service_harness import free_port
+
+    base = ["submit", "--server", f"http://127.0.0.1:{free_port()}", "--data", str(SAMPLE_DATA_ROOT / "kitti"),
+            "--sequence", "06", "--out", str(tmp_path / "out")]
+    assert main([*base, "--adapt-minutes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--adapt-minutes adapts the learned front end's model: add --frontend learned" in err
+    assert "cannot reach" not in err
+    assert main([*base, "--frontend", "learned", "--adapt-minutes", "0"]) == 2
+    assert "--adapt-minutes must be > 0, got 0" in capsys.readouterr().err

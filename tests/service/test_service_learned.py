@@ -9,9 +9,10 @@ import httpx
 import pytest
 import torch
 
+from clients.http import EgomotionClient
 from egomotion.models import NetworkConfig, Networks, load_checkpoint, save_checkpoint
 from egomotion.models.default_model import DEFAULT_MODEL_PATH
-from service_harness import FAST, SAMPLE_DATA_ROOT, ServiceProcess, wait_for, wait_job
+from service_harness import FAST, SAMPLE_DATA_ROOT, USER_KEY, ServiceProcess, wait_for, wait_job
 
 TINY_MODEL = "tiny.ckpt"
 
@@ -87,6 +88,12 @@ def test_an_adapt_estimate_job_estimates_with_the_model_it_adapted(server, tmp_p
         (tmp_path / "model.ckpt").write_bytes(ckpt.content)
         assert load_checkpoint(tmp_path / "model.ckpt").model_id == adaptation["model_id"]
         assert client.get(f"/v1/jobs/{job['id']}/adapt/adapt.json").json()["model_id"] == adaptation["model_id"]
+    # the SDK writes it where egomotion run --adapt-minutes does: OUT/adapt/
+    with EgomotionClient(server.url, api_key=USER_KEY) as sdk:
+        written = sdk.download_results(job["id"], tmp_path / "out")
+    assert written["adapt/model.ckpt"] == tmp_path / "out" / "adapt" / "model.ckpt"
+    assert load_checkpoint(written["adapt/model.ckpt"]).model_id == adaptation["model_id"]
+    assert (tmp_path / "out" / "poses.txt").is_file()
     assert sorted(p.name for p in server.models.iterdir()) == models_before
 
 

@@ -144,3 +144,41 @@ def test_ray_chunks_reach_far_enough_for_the_window_to_give_the_local_run(tmp_pa
     local, remote = _local_and_ray(EstimatorOptions(size="224x64", hypotheses=30, window=pairs), sample_root, tmp_path)
     assert remote.metrics["ray"]["chunks"][0] == [0, 8 + pairs]  # the overlap grew from 2 frames to the window's
     np.testing.assert_allclose(remote.poses, local.poses, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_an_adapt_estimate_job_on_ray_adapts_in_the_driver_and_estimates_on_the_actors(tmp_path: Path,
+                                                                                      sample_root: Path) -> None:
+    """As an adapt job, the adaptation runs whole in the driver; the actors then build the Estimator from the
+    adapted checkpoint in the job's own results (the results folder is seen by every node, as uploads need)."""
+    pytest.importorskip("ray")
+    import torch
+
+    from egomotion.models import NetworkConfig, Networks, load_checkpoint, save_checkpoint
+    from egomotion.protocol.jobs import JobOptions
+    from egomotion.settings.service import ServiceSettings
+    from service.ray_executor import disconnect
+    from service.runner import job_paths, run_job
+
+    models = tmp_path / "models"
+    models.mkdir()
+    torch.manual_seed(0)
+    save_checkpoint(models / "tiny.ckpt", Networks.build(NetworkConfig(image_channels=1, input_size=(112, 32),
+                                                                       disparity_input="stereo")))
+    settings = ServiceSettings(executor="ray", ray_actors=2, ray_chunk_frames=4, ray_overlap_frames=2,
+                               state_dir=tmp_path / "state", data_root=sample_root.parent, models_dir=models)
+    options = JobOptions(task="adapt-estimate", frontend="learned", checkpoint="tiny.ckpt", adapt_minutes=0.05,
+                         max_frames=7, size="224x64", hypotheses=30)
+    seen: list[tuple[int, int]] = []
+    try:
+        results = run_job("ray-adapt", str(sample_root), "06", options, settings,
+                          lambda done, total, _motion: seen.append((done, total)), lambda: False)
+    finally:
+        disconnect()
+    adaptation = results["adaptation"]
+    assert adaptation["model_id"] != load_checkpoint(models / "tiny.ckpt").model_id
+    assert {"poses.txt", "motion.csv", "adapt/model.ckpt"} <= set(results["files"])
+    metrics = (job_paths(settings, "ray-adapt").output / "metrics.json").read_text()
+    assert adaptation["model_id"] in metrics and '"chunks"' in metrics  # estimated on the actors, with it
+    assert seen[0] == (0, 3) and seen[-1] == (6, 6)  # the adaptation's 3 seconds, then the 6 frame pairs
+    assert sorted(p.name for p in models.iterdir()) == ["tiny.ckpt"]
