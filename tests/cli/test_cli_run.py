@@ -79,7 +79,6 @@ def test_partial_ground_truth_runs_without_metrics_and_warns(sample_root, tmp_pa
     out = tmp_path / "o"
     with caplog.at_level(logging.WARNING, logger="egomotion.data.kitti"):
         assert main(["run", "--data", str(data), "--sequence", "06", "--out", str(out), "--quiet"]) == 0
-    assert json.loads((out / "metrics.json").read_text())["model_id"] == adapted["model_id"]  # run with it
     assert len((out / "poses.txt").read_text().splitlines()) == 4
     assert not (out / "metrics.json").exists()
     warning = " ".join(r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
