@@ -117,9 +117,12 @@ def test_no_vehicle_starves_while_another_floods_the_worker(clip):
     dropped = {v: sum(1 for (vehicle, _), s in answers.items() if vehicle == v and s in ("stale", "overloaded"))
                for v in rates}
     assert dropped["hog"] > 0, "the hog must overload the worker for this test to mean anything"
-    # round-robin, one frame estimated a turn: the hog's ten times the frames buy it no more turns than the others
-    assert estimated["hog"] <= 1.5 * max(estimated["car-a"], estimated["car-b"]) + 2, estimated
-    for vehicle in ("car-a", "car-b"):  # and the others are served while it floods
+    for vehicle in ("car-a", "car-b"):  # the others are served while it floods
+        if estimated[vehicle] == len(payloads[vehicle]):
+            continue  # every frame estimated: the hog had only the turns this car did not need
+        # round-robin, one frame estimated a turn: where a car lost frames, the hog's ten times the frames bought
+        # it no more turns than that car had
+        assert estimated["hog"] <= 1.5 * estimated[vehicle] + 2, estimated
         assert estimated[vehicle] >= max(2, 0.6 * estimated["hog"]), estimated
 
 
