@@ -116,9 +116,11 @@ def estimate_in_one_process(
                         preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready,
                                              odometry.guide(*pair)), pair)
-                elif not overlap:
+                elif not overlap and odometry.uses_guides:
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera,
                                              guide=odometry.guide(*pair)), pair)
+                elif not overlap:  # an estimator that takes no guide (the OpenCV peer)
+                    finish(estimator.measure(previous.left, previous.right, frame.left, camera), pair)
                 else:  # no guides: the next pair's front end runs while this pair's geometry does
                     ready_pair, measuring = measuring, (frontend.submit(
                         estimator.measure, previous.left, previous.right, frame.left, camera), pair)

@@ -48,3 +48,16 @@ def test_peer_rejects_bad_images():
     good = np.zeros((128, 224), dtype=np.uint8)
     with pytest.raises(ImageError, match="does not match"):
         OpenCVStereoVO(OpenCVVOConfig(size=None)).step(good, good[:, :200], good, camera)
+
+
+def test_peer_split_over_two_processes_gives_one_process_motions(sample):
+    """The sequence layer drives the peer, which takes no guide, in processes as in one (a chunk's pairs are
+    measured one by one there: a guide must not be passed to it)."""
+    from egomotion.odometry import estimate_sequence
+
+    vo = OpenCVStereoVO(OpenCVVOConfig(size=(448, 128)))
+    short = sample.truncated(12)
+    one = estimate_sequence(short, vo, processes=1)
+    two = estimate_sequence(short, vo, processes=2)
+    assert len(one) == len(two) == 11 and all(m.ok for m in two)
+    np.testing.assert_allclose([m.pose for m in two], [m.pose for m in one], atol=1e-12)
