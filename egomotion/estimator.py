@@ -214,8 +214,8 @@ class Estimator:
             prepared = self.prepare(left_t, right_t, camera)
         guiding = time.perf_counter()
         following = self._prepare(left_t1, "left_t1", camera)  # resized once, for the guess and the front end
-        # with a fallback, a pair whose corners give no pose takes it rather than a yaw search's rotation alone
-        prior = self._own_guide(prepared, following, camera, rotation_alone=fallback is None)
+        # a pair whose corners give no pose is guided by a search scored beside the fallback, or by the fallback
+        prior = self._own_guide(prepared, following, camera, fallback=fallback)
         if prior is None:
             prior = fallback
         guide_ms = (time.perf_counter() - guiding) * 1e3
@@ -229,11 +229,12 @@ class Estimator:
         return measurement
 
     def _own_guide(self, prepared: PreparedFrame, following: np.ndarray, camera: Camera,
-                   rotation_alone: bool) -> np.ndarray | None:
+                   fallback: np.ndarray | None = None, corners_only: bool = False) -> np.ndarray | None:
         """The sparse estimate of the pair's motion that guides it (``following``: ``left_t1`` prepared), or None
-        where there is none or it may not guide (:func:`egomotion.guide.guiding_pose`)."""
+        where there is none or it may not guide (:func:`egomotion.guide.guiding_pose`); ``fallback`` and
+        ``corners_only`` as the front end's ``sparse_motion`` takes them."""
         guess = self.frontend.sparse_motion(prepared.frontend_state, following, self.processing_camera(camera),
-                                            rotation_alone=rotation_alone)
+                                            fallback=fallback, corners_only=corners_only)
         return guiding_pose(guess)
 
     def guides_itself(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
@@ -246,7 +247,7 @@ class Estimator:
             return True
         prepared = self.prepare(left_t, right_t, camera)
         following = self._prepare(left_t1, "left_t1", camera)
-        return self._own_guide(prepared, following, camera, rotation_alone=False) is not None
+        return self._own_guide(prepared, following, camera, corners_only=True) is not None
 
     def _measure(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
                  prepared: PreparedFrame | None, prior: np.ndarray | None,

@@ -135,7 +135,9 @@ def test_a_sharp_turn_without_a_prior_gets_a_sparse_guide(sharp_pair):
     assert _angle_deg(truth) > 10.0
     results = {}
     for search in (False, True):
-        estimator = Estimator(ClassicalFrontend(sparse_yaw_search=search), EstimatorConfig(size=None))
+        # the corners' guide alone: the photometric search, the last resort after them, is tested on its own
+        frontend = ClassicalFrontend(sparse_yaw_search=search, sparse_photometric_search=False)
+        estimator = Estimator(frontend, EstimatorConfig(size=None))
         prepared = estimator.prepare(f.left, f.right, f.camera)
         guide = estimator.frontend.sparse_motion(prepared.frontend_state, g.left, f.camera)
         motion = estimator.step(f.left, f.right, g.left, f.camera)  # no prior: the chain's first pair

@@ -270,9 +270,31 @@ def test_a_restart_whose_corners_give_no_pose_is_guided_by_the_previous_motion_n
     prepared = estimator.prepare(start.left, start.right, camera)
     # the premise: this restart's sparse guide finds nothing (else the scene no longer tests the fallback)
     assert estimator.frontend.sparse_motion(prepared.frontend_state, following.left, camera,
-                                            rotation_alone=False) is None
+                                            corners_only=True) is None
     fallback = _guide_after(estimator, frames[7].pose, 8)  # the previous pair's motion, as a run would have it
     assert fallback.prior is None and fallback.restart_fallback is not None
     motion = estimator.solve(estimator.measure(start.left, start.right, following.left, camera, prepared, fallback))
     assert np.linalg.norm(motion.pose[:3, 3] - start.pose[:3, 3]) < 0.05
     assert np.count_nonzero(motion.inlier_mask & start.moving_mask) < 0.01 * np.count_nonzero(motion.inlier_mask)
+
+
+def test_a_first_pair_whose_corners_give_no_pose_is_guided_by_the_motion_the_images_agree_with():
+    """The first pair of the lead-vehicle scene two frames apart (seed 0, ~1.8 m): KLT + PnP find no pose and there
+    is no previous motion. Guided by the yaw search's rotation alone (``sparse_photometric_search=False``) DIS
+    measured the truck's standstill (measured: 0.91 m of 1.77, every inlier on the truck, and the chain after it
+    followed the truck to the restart); guided by the photometric search, the rig's motion (measured: 1.77 m, no
+    inlier on the truck)."""
+    frames = render_sequence(3, 448, 128, seed=0, scene=make_following_scene(0))
+    start, following, camera = frames[0], frames[2], frames[0].camera
+    truth = start.pose @ frames[1].pose
+    results = {}
+    for search in (False, True):
+        estimator = Estimator(ClassicalFrontend(sparse_photometric_search=search), EstimatorConfig(size=None))
+        prepared = estimator.prepare(start.left, start.right, camera)
+        assert estimator.frontend.sparse_motion(prepared.frontend_state, following.left, camera,
+                                                corners_only=True) is None  # the premise
+        motion = estimator.solve(estimator.measure(start.left, start.right, following.left, camera, prepared))
+        on_truck = np.count_nonzero(motion.inlier_mask & start.moving_mask) / np.count_nonzero(motion.inlier_mask)
+        results[search] = (np.linalg.norm(motion.pose[:3, 3] - truth[:3, 3]), on_truck)
+    assert results[False][0] > 0.5 and results[False][1] > 0.5  # the failure the search is for
+    assert results[True][0] < 0.05 and results[True][1] < 0.01

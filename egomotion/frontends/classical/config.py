@@ -59,6 +59,14 @@ class ClassicalConfig:
     either (docs/benchmarks.md, "Turns at native"). It runs only where KLT failed. False: such a pair runs
     unguided.
 
+    ``sparse_photometric_search``: where KLT + PnP still find no pose, the guide is the forward motion (with the
+    yaw search's rotation, or none) under which the next image, warped by the pair's SGBM depth, agrees with this
+    one on the most textured pixels (:func:`egomotion.geometry.photometric_search.search_forward_motion`), the
+    previous pair's motion at a chain's restart scored beside it. Unguided, or rotation alone, a lead vehicle at
+    the rig's speed whose image hardly moves outweighs a world whose flow DIS loses at 2-3 m a pair; brightness
+    under the wrong motion disagrees on the world, most of the image (docs/benchmarks.md, "Wide protocol"). It
+    runs only where KLT failed twice. False: such a pair is guided by the rotation alone, or the previous motion.
+
     ``unguided_retry_valid``: a pair measured without a prior (``--no-motion-prior``, ``linear_only``, or a guide
     the estimator found implausible) whose flow passes the checks on fewer than this fraction of the pixels inside
     the border is measured again guided by the rotation of a yaw search (as ``sparse_yaw_search``), and the result
@@ -109,6 +117,7 @@ class ClassicalConfig:
     guided_flow_margin: float | None = 32.0
     guided_retry_valid: float | None = 0.15
     sparse_yaw_search: bool = True
+    sparse_photometric_search: bool = True
     unguided_retry_valid: float | None = 0.05
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
@@ -163,4 +172,5 @@ class ClassicalConfig:
                 + (f"-g{self.guided_flow_margin:g}" if self.guided_flow_margin is not None else "")
                 + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else "")
                 + ("" if self.sparse_yaw_search else "-noyaw")
+                + ("-ps" if self.sparse_photometric_search else "")
                 + (f"-ur{self.unguided_retry_valid:g}" if self.unguided_retry_valid is not None else ""))

@@ -81,14 +81,17 @@ class ClassicalFrontend:
         return self.dis.prior_flow(disparity, valid, camera, pose)
 
     def sparse_motion(self, prepared: "PreparedDisparity", left_t1: np.ndarray, camera: Camera,
-                      rotation_alone: bool = True) -> np.ndarray | None:
-        """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1``
-        (:func:`egomotion.frontends.classical.sparse_guide.sparse_motion`; ``sparse_yaw_search``), or None: the
-        guide of a pair that has no previous motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``;
-        it passes ``rotation_alone=False`` where it has a better fallback, the previous motion at a chain's
-        restart)."""
+                      fallback: np.ndarray | None = None, corners_only: bool = False) -> np.ndarray | None:
+        """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1``, else from a search of
+        the motion the images agree with (:func:`egomotion.frontends.classical.sparse_guide.sparse_motion`;
+        ``sparse_yaw_search``, ``sparse_photometric_search``), or None: the guide of a pair that has no previous
+        motion (``Estimator``, ``EstimatorConfig.sparse_guided_restarts``). ``fallback``: the previous pair's
+        motion at a chain's restart, scored beside the search's candidates (or, without the search, the caller's
+        to use where the corners give no pose). ``corners_only``: whether the corners alone give a pose, the
+        pair's own guide whatever came before it."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
-        return sparse_motion(prepared, following, camera, self.config.sparse_yaw_search, rotation_alone)
+        return sparse_motion(prepared, following, camera, self.config.sparse_yaw_search,
+                             self.config.sparse_photometric_search, fallback, corners_only)
 
     # -- the unguided retry ----------------------------------------------------------------------
     def _retry_unguided(self, valid: np.ndarray) -> bool:

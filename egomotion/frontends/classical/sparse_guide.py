@@ -1,11 +1,13 @@
 """The guide of a pair that has no previous motion: its motion from sparse corners (KLT, then PnP on the prepared
-disparity, the OpenCV peer's step), tracked again from a yaw search's rotation where KLT loses a sharp turn."""
+disparity, the OpenCV peer's step), tracked again from a yaw search's rotation where KLT loses a sharp turn, and
+where both fail the forward motion under which the images agree best."""
 from __future__ import annotations
 
 import math
 import numpy as np
 
 from ...camera import Camera
+from ...geometry.photometric_search import search_forward_motion
 from ...geometry.rotation_search import search_yaw
 from ...geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from .sizes import resize_disparity
@@ -19,23 +21,36 @@ YAW_GUIDE_MIN_DEG = 1.0
 
 
 def sparse_motion(prepared: PreparedDisparity, following: np.ndarray, camera: Camera, yaw_search: bool,
-                  rotation_alone: bool) -> np.ndarray | None:
+                  photometric_search: bool, fallback: np.ndarray | None = None,
+                  corners_only: bool = False) -> np.ndarray | None:
     """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``following`` (grey ``left_t1`` at the
     camera's size), or None. Where KLT loses the corners and ``yaw_search`` is set, they are tracked again from a
-    yaw search's rotation, and with ``rotation_alone`` that rotation alone guides (where it turns by at least
-    ``YAW_GUIDE_MIN_DEG``)."""
+    yaw search's rotation. Where that finds no pose either (and not ``corners_only``): with
+    ``photometric_search``, the forward motion the images agree with best (:func:`search_forward_motion`, the
+    ``fallback``, the previous pair's motion, scored beside it); without, None where there is a ``fallback`` (the
+    caller's to use), else the yaw search's rotation alone (where it turns by at least ``YAW_GUIDE_MIN_DEG``)."""
     disparity, valid = prepared.disparity, prepared.valid
     if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
         disparity, valid = resize_disparity(disparity, valid, camera.size)
     depth = camera.depth_from_disparity(disparity)
     sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP)
-    if sparse.pose is not None or not yaw_search:
+    if sparse.pose is not None:
         return sparse.pose
-    # a turn beyond KLT's reach: the images say which yaw it was; track again from where it takes each corner
-    rotation = search_yaw(prepared.grey_left, following, camera)
-    sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
-    if sparse.pose is not None or not rotation_alone:
-        return sparse.pose
+    rotation = None
+    if yaw_search:  # a turn beyond KLT's reach: the images say which yaw it was; track again from where it takes
+        rotation = search_yaw(prepared.grey_left, following, camera)
+        sparse = sparse_pnp_motion(prepared.grey_left, following, depth, valid, camera, GUIDE_PNP, rotation)
+        if sparse.pose is not None:
+            return sparse.pose
+    if corners_only:
+        return None
+    if photometric_search:
+        rotations = [np.eye(3)] if rotation is None else [rotation, np.eye(3)]
+        extra = [] if fallback is None else [fallback]
+        return search_forward_motion(prepared.grey_left, following, disparity, valid, camera, rotations,
+                                     extra).pose
+    if fallback is not None or rotation is None:
+        return None
     if np.trace(rotation) > 1.0 + 2.0 * math.cos(math.radians(YAW_GUIDE_MIN_DEG)):
         return None  # about no turn: what unguided DIS handles anyway
     pose = np.eye(4)
