@@ -83,6 +83,13 @@ class ClassicalConfig:
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
     stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Native at the working size").
 
+    ``disparity_refine_iterations``: Gauss-Newton steps of a 1-D Lucas-Kanade alignment that refine SGBM's
+    sub-pixel disparity, which its interpolation pulls towards whole pixels
+    (:func:`egomotion.frontends.classical.stereo.refine_subpixel`), over a ``disparity_refine_window`` px box (None:
+    ``block_size``) at SGBM's working size. Off (0): on the wide protocol one step lowers the pooled t_rel by 6 %
+    and KITTI 02 and 06 by 20-25 % at both sizes, but raises a few synthetic conditions by more than the protocol's
+    5 % (docs/benchmarks.md, "Wide protocol").
+
     ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
     ``predict`` returns the flow and disparity at that working size instead of bringing them back to the
     image's, and the geometry runs there (``Estimator``: its camera scaled, the depth and masks brought back to the
@@ -107,6 +114,8 @@ class ClassicalConfig:
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
     disparity_max_width: int | None = 640
+    disparity_refine_iterations: int = 0
+    disparity_refine_window: int | None = None
     maps_at_working_size: bool = True
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
@@ -166,6 +175,8 @@ class ClassicalConfig:
                 f"-u{self.uniqueness}-s{self.speckle_window}/{self.speckle_range}-lr{self.disp12_max_diff}"
                 f"-c{self.pre_filter_cap}"
                 + (f"-w{self.disparity_max_width}" if self.disparity_max_width is not None else "")
+                + (f"-rf{self.disparity_refine_iterations}w{self.disparity_refine_window or self.block_size}"
+                   if self.disparity_refine_iterations else "")
                 + ("" if self.maps_at_working_size else "-fullmaps")
                 + f"+dis-{self.dis_preset}-w{self.dis_finest_width}"
                 f"-{fb}-m{self.border:g}"

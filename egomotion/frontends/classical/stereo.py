@@ -66,6 +66,10 @@ class SgbmDisparity:
         disparity = raw.astype(np.float32) * (1.0 / 16.0)
         valid = (raw > 0) & (disparity <= self._column_indices(height, width))  # the match lies inside the right image
         disparity[~valid] = 0.0
+        if self.config.disparity_refine_iterations:
+            disparity, valid = refine_subpixel(left, right, disparity, valid,
+                                               self.config.disparity_refine_window or self.config.block_size,
+                                               self.config.disparity_refine_iterations)
         return disparity, valid
 
     def _column_indices(self, height: int, width: int) -> np.ndarray:
@@ -74,6 +78,42 @@ class SgbmDisparity:
             self._columns[(height, width)] = np.meshgrid(np.arange(width, dtype=np.float32),
                                                          np.arange(height, dtype=np.float32))[0]
         return self._columns[(height, width)]
+
+
+def refine_subpixel(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, valid: np.ndarray, window: int,
+                    iterations: int, max_step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """``disparity`` refined below SGBM's sub-pixel interpolation, which pulls matches towards whole pixels (pixel
+    locking): per pixel, ``iterations`` Gauss-Newton steps of a 1-D Lucas-Kanade alignment of the right image onto
+    the left over a ``window`` x ``window`` box, the box's means removed (a brightness offset between the cameras;
+    a gain is not modelled), each step at most ``max_step`` px; where the window has no texture or leaves the
+    image the disparity stays as it was."""
+    left_f = left.astype(np.float32)
+    right_f = right.astype(np.float32)
+    gradient = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
+    height, width = left.shape
+    columns, rows = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    weight = valid.astype(np.float32)
+    box = (window, window)
+
+    def mean(image: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(image * weight, -1, box, normalize=False)
+
+    count = np.maximum(mean(np.ones_like(weight)), 1.0)
+    refined = disparity.copy()
+    for _ in range(iterations):
+        x = columns - refined
+        warped = cv2.remap(right_f, x, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        slope = cv2.remap(gradient, x, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        error = left_f - warped
+        g_mean, e_mean = mean(slope) / count, mean(error) / count
+        cross = mean(slope * error) / count - g_mean * e_mean
+        energy = mean(slope * slope) / count - g_mean * g_mean
+        textured = valid & (energy > 1.0) & (x > 1.0)
+        step = np.where(textured, -cross / np.maximum(energy, 1e-6), 0.0).astype(np.float32)
+        refined = refined + np.clip(step, -max_step, max_step)
+    keep = valid & (refined > 0)
+    refined[~keep] = 0.0
+    return refined, keep
 
 
 @dataclass(frozen=True, eq=False)
