@@ -186,8 +186,8 @@ class Estimator:
         ``T(t->t+1)`` (the sequence layer's :meth:`egomotion.odometry.SequenceOdometry.guide`), used by front ends
         that take one and only when :attr:`uses_motion_prior`. With a ``guide.prior`` the front end starts from it.
         Without one, an estimator with :attr:`sparse_guides` guides the pair by a sparse estimate of its own motion
-        (timing ``sparse_guide``), or where that finds no pose by ``guide.restart_fallback``, rather than by a yaw
-        search's rotation alone or by nothing. Calls must come in sequence order from one thread at a time (the
+        (timing ``sparse_guide``: its corners, else the motion its images agree with, ``guide.restart_fallback``
+        scored beside it), or where that finds nothing by ``guide.restart_fallback``, rather than by nothing. Calls must come in sequence order from one thread at a time (the
         resize cache and the front end's buffers are per estimator); :meth:`solve` may run on another thread
         meanwhile, which is how :func:`egomotion.odometry.estimate_sequence` overlaps the front end of one pair
         with the geometry of the previous one."""
