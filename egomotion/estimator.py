@@ -187,8 +187,9 @@ class Estimator:
         that take one and only when :attr:`uses_motion_prior`. With a ``guide.prior`` the front end starts from it.
         Without one, an estimator with :attr:`sparse_guides` guides the pair by a sparse estimate of its own motion
         (timing ``sparse_guide``: its corners, else the motion its images agree with, ``guide.restart_fallback``
-        scored beside it), or where that finds nothing by ``guide.restart_fallback``, rather than by nothing. Calls must come in sequence order from one thread at a time (the
-        resize cache and the front end's buffers are per estimator); :meth:`solve` may run on another thread
+        scored beside it), or where that finds nothing by ``guide.restart_fallback``, rather than by nothing.
+        Calls must come in sequence order from one thread at a time (the resize cache and the front end's buffers
+        are per estimator); :meth:`solve` may run on another thread
         meanwhile, which is how :func:`egomotion.odometry.estimate_sequence` overlaps the front end of one pair
         with the geometry of the previous one."""
         if guide.prior is None and self.sparse_guides:
