@@ -49,6 +49,13 @@
     const value = (name) => form.elements[name].value.trim();
     const chosen = { frontend: value("frontend"), size: value("size"), motion_prior: form.elements.motion_prior.checked };
     if (value("checkpoint")) chosen.checkpoint = value("checkpoint");
+    if (value("task") !== "estimate") {
+      chosen.task = value("task");
+      if (value("adapt_minutes")) {
+        const minutes = Number(value("adapt_minutes"));
+        chosen.adapt_minutes = Number.isFinite(minutes) ? minutes : value("adapt_minutes"); // the API says what is wrong
+      }
+    }
     if (value("max_frames")) {
       const n = Number(value("max_frames"));
       chosen.max_frames = Number.isInteger(n) ? n : value("max_frames"); // the API says what is wrong with it

@@ -1,0 +1,57 @@
+"""The dashboard's new-job form asks for an adapt-estimate job, in a real headless Chromium (Playwright): with the
+classical front end the API's 422 is shown beside the front end; with the learned one the job adapts the model,
+estimates with it, and its page says what the adaptation did."""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+
+import pytest
+
+from inputs_support import make_clip
+from service_harness import USER_KEY, ServiceProcess, wait_job
+
+CHROMIUM = os.environ.get("EGOMOTION_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+if CHROMIUM is None:
+    pytest.skip("no Chromium here (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
+TIMEOUT_MS = 120_000
+
+
+@pytest.mark.slow  # the pseudo-labels and two photometric evaluations of the shipped model before the run
+def test_the_form_submits_an_adapt_estimate_job_and_the_job_page_shows_the_adaptation(tmp_path, sample_root):
+    make_clip(sample_root, tmp_path / "data" / "clip", 4)
+    with ServiceProcess(tmp_path / "state", env={"EGOMOTION_DATA_ROOT": str(tmp_path / "data")}) as server, \
+            sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        try:
+            page = browser.new_context().new_page()
+            page.set_default_timeout(TIMEOUT_MS)
+            page.goto(f"{server.url}/ui/login")
+            page.fill('input[name="api_key"]', USER_KEY)
+            page.click('button[type="submit"]')
+            page.wait_for_url(f"{server.url}/ui/jobs")
+            page.goto(f"{server.url}/ui/jobs/new")
+            page.select_option("#task", "adapt-estimate")
+            page.fill("#adapt_minutes", "0.02")
+            page.fill("#max_frames", "3")
+            page.click("[data-submit]")  # still the classical front end: refused, and said where
+            page.wait_for_selector("#frontend-error:not([hidden])")
+            assert "options.frontend must be learned" in page.inner_text("#frontend-error")
+            page.select_option("#frontend", "learned")
+            page.click("[data-submit]")
+            page.wait_for_url(re.compile(rf"{re.escape(server.url)}/ui/jobs/[0-9a-f]{{32}}$"))
+            job_id = page.url.rsplit("/", 1)[-1]
+            with server.client(USER_KEY) as api:
+                job = wait_job(api, job_id, timeout=300)
+            page.reload()
+            shown = page.inner_text('[data-field="adaptation"]')
+            page.screenshot(path=str(tmp_path / "adapted-job.png"), full_page=True)
+        finally:
+            browser.close()
+    assert job["state"] == "succeeded" and job["options"]["task"] == "adapt-estimate", job
+    adaptation = job["results"]["adaptation"]
+    assert adaptation["model_id"] != adaptation["initial_model_id"] and adaptation["steps"] >= 1
+    assert adaptation["model_id"] in shown and "then estimated with it" in shown
+    assert job["frames_total"] == 2
