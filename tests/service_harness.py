@@ -153,6 +153,19 @@ def sign_in(url: str, key: str) -> Iterator[httpx.Client]:
 
 
 # ---- archives ---------------------------------------------------------------------------------------------
+def open_signed_in_page(browser, url: str, key: str = USER_KEY, timeout_ms: int = 60_000, viewport=None):
+    """A Playwright page of ``browser`` signed in to the dashboard at ``url`` with ``key`` (on the jobs list), and
+    its context, which the caller closes."""
+    context = browser.new_context(viewport=viewport) if viewport else browser.new_context()
+    context.set_default_timeout(timeout_ms)
+    page = context.new_page()
+    page.goto(f"{url}/ui/login")
+    page.fill('input[name="api_key"]', key)
+    page.click('button[type="submit"]')
+    page.wait_for_url(f"{url}/ui/jobs")
+    return context, page
+
+
 def zip_bytes(entries: dict[str, bytes], symlinks: dict[str, str] | None = None) -> bytes:
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:

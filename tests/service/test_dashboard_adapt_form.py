@@ -10,7 +10,7 @@ import shutil
 import pytest
 
 from inputs_support import make_clip
-from service_harness import USER_KEY, ServiceProcess, wait_job
+from service_harness import USER_KEY, ServiceProcess, open_signed_in_page, wait_job
 
 CHROMIUM = os.environ.get("EGOMOTION_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
@@ -26,12 +26,7 @@ def test_the_form_submits_an_adapt_estimate_job_and_the_job_page_shows_the_adapt
             sync_api.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         try:
-            page = browser.new_context().new_page()
-            page.set_default_timeout(TIMEOUT_MS)
-            page.goto(f"{server.url}/ui/login")
-            page.fill('input[name="api_key"]', USER_KEY)
-            page.click('button[type="submit"]')
-            page.wait_for_url(f"{server.url}/ui/jobs")
+            _, page = open_signed_in_page(browser, server.url, USER_KEY, TIMEOUT_MS)
             page.goto(f"{server.url}/ui/jobs/new")
             page.select_option("#task", "adapt-estimate")
             page.fill("#adapt_minutes", "0.02")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from service_harness import FAST, USER_KEY, ServiceProcess, sample_entries, wait_job, zip_bytes
+from service_harness import FAST, USER_KEY, ServiceProcess, open_signed_in_page, sample_entries, wait_job, zip_bytes
 
 CHROMIUM = os.environ.get("EGOMOTION_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
@@ -308,14 +308,7 @@ def test_dashboard_end_to_end(server, browser) -> None:
 
 
 def _signed_in(browser, server):
-    context = browser.new_context(viewport=DESKTOP)
-    context.set_default_timeout(TIMEOUT_MS)
-    page = context.new_page()
-    page.goto(f"{server.url}/ui/login")
-    page.fill('input[name="api_key"]', USER_KEY)
-    page.click('button[type="submit"]')
-    page.wait_for_url(f"{server.url}/ui/jobs")
-    return context, page
+    return open_signed_in_page(browser, server.url, USER_KEY, TIMEOUT_MS, viewport=DESKTOP)
 
 
 def test_frame_viewer_loads_one_frame_at_a_time(server, browser) -> None:
