@@ -12,7 +12,6 @@ sub-pixel fractions under a quarter pixel (SGBM's pull towards whole pixels make
 from __future__ import annotations
 
 import argparse
-import itertools
 
 import numpy as np
 
@@ -21,7 +20,7 @@ from egomotion.frontends.classical import ClassicalFrontend
 from egomotion.images import to_gray
 
 from .common import format_table, machine_description
-from .sweep import parse_setting
+from .sweep import parse_setting, setting_overrides
 
 
 def scene_for(name: str, seed: int):
@@ -59,16 +58,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if any(group != "classical" for group, _, _ in settings):
         parser.error("--set takes classical.FIELD=V1,V2 only: the disparity is the classical front end's")
-    names = [field for _, field, _ in settings]
-    combos = [{}] + [dict(zip(names, values)) for values in itertools.product(*(v for _, _, v in settings))]
+    runs = [{field: value for (_, field), value in overrides.items()} for overrides in setting_overrides(settings)]
     rows = []
     for size in args.sizes.split(","):
         width, height = (int(v) for v in size.lower().split("x"))
         for seed in (int(s) for s in args.seeds.split(",")):
             frame = render_sequence(1, width, height, seed=seed, scene=scene_for(args.scene, seed))[0]
-            for combo in combos:
-                label = ", ".join(f"{k}={v}" for k, v in combo.items()) or "defaults"
-                rows.append([size, seed, label, *disparity_errors(ClassicalFrontend(**combo), frame)])
+            for fields in runs:
+                label = ", ".join(f"{k}={v}" for k, v in fields.items()) or "defaults"
+                rows.append([size, seed, label, *disparity_errors(ClassicalFrontend(**fields), frame)])
     print(f"disparity of the synthetic {args.scene} scene's first frame against its exact disparity, on "
           f"{machine_description()}")
     print(format_table(["size", "seed", "setting", "median |err| px", "mean |err| px", "median err px",

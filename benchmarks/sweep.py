@@ -61,6 +61,14 @@ def parse_setting(text: str) -> tuple[str, str, list]:
     return group, field, [literal(v.strip()) for v in values.split(",")]
 
 
+def setting_overrides(settings: list[tuple[str, str, list]]) -> list[dict[tuple[str, str], object]]:
+    """The overrides ((group, field) -> value) of every run of ``settings`` (:func:`parse_setting`'s): none, the
+    defaults, first; then each combination of the settings' values."""
+    keys = [(group, field) for group, field, _ in settings]
+    combos = itertools.product(*(values for _, _, values in settings)) if settings else ()
+    return [{}] + [dict(zip(keys, combo)) for combo in combos]
+
+
 def build_estimator(size: str, overrides: dict[tuple[str, str], object]):
     """classical + exact with the CLI's defaults, then ``overrides`` ((group, field) -> value)."""
     from egomotion.estimator import Estimator
@@ -139,11 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses
         loaded.append((clip, sequence, [sequence.frame(i) for i in range(len(sequence))], gt))
 
-    keys = [(g, f) for g, f, _ in settings]
-    combos = [()] + list(itertools.product(*(values for _, _, values in settings))) if settings else [()]
     rows = []
-    for combo in combos:
-        overrides = dict(zip(keys, combo))
+    for overrides in setting_overrides(settings):
         try:
             estimator = build_estimator(args.size, overrides)
         except (TypeError, ValueError) as error:
@@ -181,8 +186,6 @@ def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser:
     except ValueError as error:
         parser.error(str(error))
     sizes = [s.strip() for s in args.size.split(",") if s.strip()]
-    keys = [(g, f) for g, f, _ in settings]
-    combos = [()] + list(itertools.product(*(values for _, _, values in settings))) if settings else [()]
     per_combo: list[tuple[str, dict[str, float | None], object, dict[str, float]]] = []
     with tempfile.TemporaryDirectory(prefix="sweep-wide-") as work:
         played = []  # (size, label, sequence, gt, frame step)
@@ -194,8 +197,7 @@ def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser:
         if not played:
             print(f"no clip or synthetic scene to play (data {args.data})", file=sys.stderr)
             return 1
-        for combo in combos:
-            overrides = dict(zip(keys, combo))
+        for overrides in setting_overrides(settings):
             label = ", ".join(f"{g}.{f}={v!r}" for (g, f), v in overrides.items()) or "defaults"
             metrics, t_rel, stage_rows = {}, {}, []
             for size in sizes:
