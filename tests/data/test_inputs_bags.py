@@ -10,19 +10,9 @@ from egomotion.data.bags import open_bag
 from egomotion.data.base import InputError
 from egomotion.data.inputs import open_input
 from egomotion.poses import read_kitti_poses, read_tum_poses
-from inputs_support import CLIP_FRAMES, STAMP0_NS, clip_and_run, make_clip, run, write_bag
+from inputs_support import CLIP_FRAMES, STAMP0_NS, make_clip, run, write_bag
 
 FRAMES = CLIP_FRAMES
-
-
-@pytest.fixture(scope="module")
-def clip_run(sample_root, tmp_path_factory):
-    return clip_and_run(sample_root, tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def clip(clip_run):
-    return clip_run[0]
 
 
 @pytest.fixture(scope="module")

@@ -14,20 +14,10 @@ import yaml
 from egomotion.data.inputs import open_input
 from egomotion.data.row_check import check_rows
 from egomotion.poses import read_kitti_poses, read_tum_poses
-from inputs_support import (CLIP_FRAMES, STAMP0_NS, clip_and_run, distort, raw_models, run, write_euroc,
+from inputs_support import (CLIP_FRAMES, STAMP0_NS, distort, raw_models, run, write_euroc,
                             write_opencv_calibration, write_stereo_folder)
 
 FRAMES = CLIP_FRAMES
-
-
-@pytest.fixture(scope="module")
-def clip_run(sample_root, tmp_path_factory):
-    return clip_and_run(sample_root, tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def clip(clip_run):
-    return clip_run[0]
 
 
 @pytest.fixture(scope="module")
