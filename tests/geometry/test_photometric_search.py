@@ -31,7 +31,7 @@ def _forward(metres: float) -> np.ndarray:
 def test_the_true_motion_agrees_with_more_of_the_image_than_the_trucks_standstill(fast_pair):
     grey, following, disparity, valid, camera, truth = fast_pair
     scores = photometric_agreement(grey, following, disparity, valid, camera, np.stack([truth, np.eye(4)]))
-    # measured 0.79 against 0.32: the truck, a third of the image, is all that agrees with standing still
+    # measured 0.81 against 0.42: only the truck (a third of the image) and far points agree with standing still
     assert scores[0] > 0.6 and scores[1] < 0.45
 
 
@@ -46,7 +46,7 @@ def test_the_search_finds_the_forward_motion_the_corners_could_not(fast_pair):
     grey, following, disparity, valid, camera, truth = fast_pair
     found = search_forward_motion(grey, following, disparity, valid, camera, [np.eye(3)])
     assert found.pose is not None
-    # measured 1.80 m against the true 1.77 m forward (the grid's 5 cm, the sideways 0.13 m not searched)
+    # measured 1.85 m against the true 1.76 m forward (the grid's 5 cm, the sideways 0.13 m not searched)
     assert abs(found.pose[2, 3] - truth[2, 3]) < 0.15
     # a wrong whole pose offered beside the grid (a previous motion taken from the truck) does not win
     offered = search_forward_motion(grey, following, disparity, valid, camera, [np.eye(3)], [_forward(0.3)])
