@@ -40,6 +40,7 @@ def config_from_args(args: argparse.Namespace):
         ransac_threshold=args.threshold, loss=loss, teacher=args.teacher, teacher_weight=args.teacher_weight,
         photometric_from_step=args.photometric_from_step, disparity_input=args.disparity_input,
         geometric_augment=args.geometric_augment, flow_sequences=parse_sequences(args.flow_sequences) or [],
+        mirrored=args.mirrored, synthetic=args.synthetic,
     )
 
 
@@ -78,7 +79,8 @@ def cmd_train_recipe(args: argparse.Namespace) -> int:
     base = TrainConfig(data=list(args.data), out=args.out, sequences=parse_sequences(args.sequences), channels=1,
                        flow_sequences=parse_sequences(args.flow_sequences) or [],
                        disparity_input="stereo", seed=args.seed, threads=args.threads, tensorboard=False,
-                       progress=not args.quiet, log_every=50, checkpoint_every=250)
+                       progress=not args.quiet, log_every=50, checkpoint_every=250, max_gap=args.max_gap,
+                       mirrored=args.mirrored, synthetic=args.synthetic)
     try:
         result = run_recipe(base, time_limit_s=args.time_limit)
     except (DatasetError, ResumeError, ValueError) as exc:
@@ -167,6 +169,21 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_pair_options(parser: argparse.ArgumentParser, max_gap: int = 1, mirrored: bool = False,
+                      synthetic: int = 0) -> None:
+    """The options that widen the training pairs: frame gaps, mirrored sequences, synthetic streets."""
+    parser.add_argument("--max-gap", type=int, default=max_gap,
+                        help=f"t1 - t0 in frames is 1..MAX_GAP (default {max_gap})")
+    mirror = parser.add_mutually_exclusive_group()
+    mirror.add_argument("--mirrored", dest="mirrored", action="store_true", default=mirrored,
+                        help="also play every stereo sequence mirrored (cameras swapped, images flipped)"
+                             + (" (the default)" if mirrored else ""))
+    mirror.add_argument("--no-mirrored", dest="mirrored", action="store_false", help="no mirrored sequences")
+    parser.add_argument("--synthetic", type=int, default=synthetic, metavar="N",
+                        help=f"mix in N rendered synthetic streets labelled with their exact flow and disparity "
+                             f"(needs the teacher; default {synthetic})")
+
+
 def _add_run_options(parser: argparse.ArgumentParser) -> None:
     """The options every training command beside ``train`` takes: threads, seed, progress bar, output folder."""
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -196,7 +213,7 @@ def register(parsers: CommandParsers) -> None:
                        help="network input channels (default: 1 if all images are grey, else 3)")
     train.add_argument("--resize", default="area", choices=["area", "bilinear"],
                        help="area (as the estimator does at inference; default) or bilinear (the paper)")
-    train.add_argument("--max-gap", type=int, default=1, help="t1 - t0 in frames is 1..MAX_GAP (default 1)")
+    _add_pair_options(train)
     train.add_argument("--batch-size", type=int, default=4, help="samples (two stereo pairs each) per rank")
     length = train.add_mutually_exclusive_group()
     length.add_argument("--steps", type=int, default=None, help="optimizer steps in all")
@@ -252,6 +269,7 @@ def register(parsers: CommandParsers) -> None:
                         help="left-only sequences (e.g. 07) for the flow network in the teacher stages")
     recipe.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="training time of this call at most; run again to continue")
+    _add_pair_options(recipe)
     _add_run_options(recipe)
     recipe.set_defaults(func=cmd_train_recipe)
 

@@ -21,7 +21,9 @@ class TrainConfig(DictConfig):
     loss towards the classical front end's pseudo-labels (:mod:`egomotion.train.teacher`; no ground truth), weighted
     ``teacher_weight``; ``photometric_from_step`` trains on that loss alone before the paper's base losses start,
     with ``geometric_augment`` zooming, cropping and mirroring those samples with their labels; ``flow_sequences``
-    adds left-only sequences (temporal pairs for the flow network) to such teacher-only runs.
+    adds left-only sequences (temporal pairs for the flow network) to such teacher-only runs. ``mirrored`` adds every
+    stereo sequence played mirrored (cameras swapped, images flipped: a left turn becomes a right turn), ``synthetic``
+    that many rendered streets whose labels are their exact flow and disparity.
     ``disparity_input`` builds a new model's disparity network on the left image (the paper) or on the stereo pair.
     Schedule: Adam at ``lr``, multiplied by ``lr_gamma`` at each fraction of the run in ``lr_decay_at``
     (Monodepth's halving at 30 and 40 of 50 epochs).
@@ -73,6 +75,8 @@ class TrainConfig(DictConfig):
     teacher_weight: float = 1.0
     photometric_from_step: int = 0
     flow_sequences: list[str] = field(default_factory=list)  # left-only sequences for the flow network (teacher only)
+    mirrored: bool = False  # each stereo sequence also played mirrored (sources.mirrored_source)
+    synthetic: int = 0  # synthetic streets with exact labels mixed in (synthetic_sources; needs the teacher)
     geometric_augment: bool = False  # teacher phase: random zoom-and-crop and mirrored flow pairs (augment.zoom_augment)
     disparity_input: str = "left"
     loss: LossConfig = field(default_factory=LossConfig)

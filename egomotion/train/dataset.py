@@ -32,7 +32,8 @@ class Pair:
 
 def build_pairs(sources: list[StereoSource], max_gap: int = 1, exclusions: set[tuple[str, int]] | None = None,
                 exclude_radius: int = 0, both_directions: bool = True) -> list[Pair]:
-    """Every usable (t0, t1) of every source; a pair is dropped if either frame is within
+    """Every usable (t0, t1) of every source (gaps up to ``max_gap`` or the source's own ``max_gap``, both time
+    orders unless the source has labels one way only); a pair is dropped if either frame is within
     ``exclude_radius`` frames of an excluded ``(sequence, frame)``."""
     if max_gap < 1:
         raise ValueError(f"max_gap must be >= 1, got {max_gap}")
@@ -42,14 +43,14 @@ def build_pairs(sources: list[StereoSource], max_gap: int = 1, exclusions: set[t
         banned = {f + d for (name, f) in exclusions if name == source.name
                   for d in range(-exclude_radius, exclude_radius + 1)}
         for i0 in range(len(source)):
-            for gap in range(1, max_gap + 1):
+            for gap in range(1, min(max_gap, source.max_gap or max_gap) + 1):
                 i1 = i0 + gap
                 if i1 >= len(source) or source.frames[i0] in banned or source.frames[i1] in banned:
                     continue
                 if source.frames[i1] - source.frames[i0] != gap:
                     continue  # a hole in the frame numbering: not a gap-frame step
                 pairs.append(Pair(s, i0, i1))
-                if both_directions:
+                if both_directions and source.both_directions:
                     pairs.append(Pair(s, i1, i0))
     return pairs
 
@@ -88,7 +89,7 @@ class StereoPairDataset(Dataset):
         return len(self.pairs)
 
     def _image(self, source: StereoSource, path) -> np.ndarray:
-        key = str(path)
+        key = source.key(path)
         image = self._cache.get(key)
         if image is not None:
             return image

@@ -7,7 +7,10 @@ of :func:`egomotion.data.inputs.open_input` (a ROS bag, a EuRoC folder, a stereo
   ``ROOT/DATE/calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, or ``P_rect_00``/``P_rect_01``).
 
 A source is a list of frames (left path, right path, frame number; a :class:`FrameKey` for an input whose frames
-are no files of their own, read through its sequence, rectified) and its camera at native size. Every frame is
+are no files of their own, read through its sequence, rectified) and its camera at native size. A source may be
+played mirrored (:func:`mirrored_source`: the images flipped left-right and the cameras swapped, a rectified pair
+of the mirrored world, as the wide protocol's mirrored conditions) or be a rendered synthetic street with exact
+labels (:mod:`egomotion.train.synthetic_sources`). Every frame is
 read through :meth:`StereoSource.read`: with ``confine_to`` (the service's adaptation jobs) each file is checked to
 lie inside that folder as it is opened, as :func:`egomotion.data.kitti.confined` does for the estimation.
 """
@@ -54,9 +57,17 @@ class StereoSource:
     confine_to: Path | None = None  # resolved folder every frame must lie in when it is read (None: no check)
     max_pixels: int | None = None  # frames declaring more pixels are refused before decoding (None: no bound)
     frames_from: object | None = None  # the FrameSequence that reads FrameKey frames (None: frames are files)
+    mirrored: bool = False  # every image read is flipped left-right (``left`` / ``right`` are already swapped)
+    exact_labels: object | None = None  # a synthetic street's exact flow and disparity (``labels(i0, i1)``)
+    max_gap: int | None = None  # this source's own bound on a pair's frame gap (None: the run's)
+    both_directions: bool = True  # False: only t0 < t1 pairs (exact labels exist only forwards)
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def key(self, path: "Path | FrameKey") -> str:
+        """The cache key of one of this source's images: its path, told apart from the same file mirrored."""
+        return f"{'mirrored:' if self.mirrored else ''}{path}"
 
     def read(self, path: "Path | FrameKey") -> np.ndarray:
         """Decode one of this source's frames (``egomotion.images.read_image``), checked against ``confine_to``
@@ -65,8 +76,25 @@ class StereoSource:
         from ..images import read_image
 
         if isinstance(path, FrameKey):
-            return self.frames_from.image(path.position, path.right)
-        return read_image(confined(path, self.confine_to), self.max_pixels)
+            image = self.frames_from.image(path.position, path.right)
+        else:
+            image = read_image(confined(path, self.confine_to), self.max_pixels)
+        return np.ascontiguousarray(image[:, ::-1]) if self.mirrored else image
+
+
+def mirrored_source(source: StereoSource) -> StereoSource:
+    """``source`` played mirrored: each new left image is the old right one flipped left-right (and the new right
+    the old left), the camera's principal point mirrored (:func:`egomotion.data.conditions.mirror_camera`): a
+    rectified stereo sequence of the mirrored world, where a left turn is a right turn. Pseudo-labels computed on
+    it are the classical front end's on those images, so they are as exact as the original's."""
+    from dataclasses import replace
+
+    from ..data.conditions import mirror_camera
+
+    if source.mirrored or not source.stereo:
+        raise ValueError(f"{source.name}: only an unmirrored stereo source can be mirrored")
+    return replace(source, name=f"{source.name} mirrored", left=list(source.right), right=list(source.left),
+                   camera=mirror_camera(source.camera), mirrored=True)
 
 
 def detect_layout(root: Path) -> str:

@@ -4,7 +4,8 @@ For every training pair ``(t0, t1)`` the classical estimator (SGBM disparity, DI
 exactly as ``egomotion run`` does: a first step gives the pair's motion, then the front end runs again guided by
 that motion (the estimator's motion prior, the most accurate flow it makes). What it keeps: the flow ``t0 -> t1``
 where the forward-backward check passed, and the left disparity at ``t0`` where SGBM's checks passed; a left-only
-sequence (``StereoSource.stereo`` False) gets unguided DIS flow and no disparity label. No ground truth is read. The networks are then pulled towards these labels with a masked robust loss
+sequence (``StereoSource.stereo`` False) gets unguided DIS flow and no disparity label; a synthetic street
+(:mod:`egomotion.train.synthetic_sources`) its exact flow and disparity instead. No ground truth of a real clip is read. The networks are then pulled towards these labels with a masked robust loss
 (:func:`teacher_loss`) beside, or before, the paper's photometric losses: a small network on two CPU cores learns
 flow from the teacher in minutes where the photometric loss alone left it near zero flow (docs/training.md).
 """
@@ -66,13 +67,16 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
     images: dict[str, np.ndarray] = {}
 
     def image(source: StereoSource, path) -> np.ndarray:
-        key = str(path)
+        key = source.key(path)
         if key not in images:
             images[key] = source.read(path)
         return images[key]
 
     for pair in pairs:
         source = sources[pair.source]
+        if source.exact_labels is not None:
+            _add_exact(labels, source.exact_labels.labels(pair.i0, pair.i1), size)
+            continue
         if not source.stereo:
             _add_flow_only(labels, estimator.frontend, image(source, source.left[pair.i0]),
                            image(source, source.left[pair.i1]), size)
@@ -95,6 +99,17 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
     log.info("teacher labels for %d pairs in %.1f s, coverage %s", len(pairs), time.perf_counter() - started,
              labels.coverage())
     return labels
+
+
+def _add_exact(labels: TeacherLabels, exact: tuple[np.ndarray, ...], size: tuple[int, int]) -> None:
+    """A synthetic pair's exact labels (``flow, flow_valid, disparity, disparity_valid``), rendered at ``size``."""
+    flow, flow_valid, disparity, disparity_valid = exact
+    if (flow.shape[1], flow.shape[0]) != tuple(size):
+        raise ValueError(f"exact labels of {flow.shape[1]}x{flow.shape[0]} for a training size of {size[0]}x{size[1]}")
+    labels.flow.append(np.where(flow_valid[..., None], flow, 0).astype(np.float16))
+    labels.flow_valid.append(flow_valid.astype(bool))
+    labels.disparity.append(np.where(disparity_valid, disparity, 0).astype(np.float16))
+    labels.disparity_valid.append(disparity_valid.astype(bool))
 
 
 def _add_flow_only(labels: TeacherLabels, frontend, left0: np.ndarray, left1: np.ndarray,

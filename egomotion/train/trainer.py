@@ -29,7 +29,7 @@ from ..models.networks import NetworkConfig, Networks, check_size
 from .augment import photometric_augment, zoom_augment
 from .config import PAPER_EPOCHS, TrainConfig
 from .dataset import EpochBatchSampler, StereoPairDataset, build_pairs, steps_per_epoch
-from .sources import StereoSource, find_flow_sources, find_sources
+from .sources import StereoSource, find_flow_sources, find_sources, mirrored_source
 from .splits import PAPER_EXCLUSION_FILES, read_exclusions
 
 log = logging.getLogger(__name__)
@@ -114,6 +114,14 @@ class Trainer:
             if not cfg.teacher:
                 raise ValueError("flow_sequences (left-only) need the teacher: the paper's losses need stereo pairs")
             self.sources += find_flow_sources(cfg.data, cfg.flow_sequences)
+        if cfg.mirrored:
+            self.sources += [mirrored_source(s) for s in self.sources if s.stereo]
+        if cfg.synthetic:
+            if not cfg.teacher:
+                raise ValueError("synthetic streets need the teacher: their exact labels are what they add")
+            from .synthetic_sources import synthetic_sources
+
+            self.sources += synthetic_sources(cfg.synthetic, tuple(cfg.size))
         files = list(cfg.exclude)
         if cfg.paper_exclusions and any(s.layout == "raw" for s in self.sources):
             files += [str(p) for p in PAPER_EXCLUSION_FILES if p.is_file()]
