@@ -19,6 +19,10 @@ stage (ms); then ours (exact) against the peer side by side with the ratio. Ever
 and backwards, plus the synthetic turn and follow scenes played the same ways; printed per size: each condition's
 t_rel by method (ours exact, the OpenCV peer, ORB-SLAM3 where its wheel is installed) with ours over each peer,
 then the pooled figure (all conditions' segments in one mean) and the worst condition.
+
+``--methods learned`` (never in the default set) is the learned front end with the exact refinement, as
+``egomotion run --frontend learned``: the shipped model, or ``--checkpoint CKPT`` (a leave-one-clip-out model with
+``--clips`` naming the clip it left out).
 """
 from __future__ import annotations
 
@@ -40,7 +44,8 @@ from .common import (SHARED_DATA, StereoClip, cpu_seconds, discover_stereo_clips
 from .wide_protocol import add_arguments
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
-METHODS = ("linear", "exact", "peer", "orbslam3")
+METHODS = ("linear", "exact", "peer", "orbslam3", "learned")
+DEFAULT_METHODS = ("linear", "exact", "peer", "orbslam3")  # the learned front end only when asked for
 ORB_RUNS = 3  # ORB-SLAM3 runs a clip and size; the row is the median run by t_rel
 
 # The project's targets for classical + exact (t_rel %, by KITTI sequence and size): reported, never tuned on.
@@ -48,9 +53,10 @@ TARGETS = {("06", "native"): 0.8, ("00", "native"): 2.5, ("06", "448x128"): 2.0,
 MIN_FPS = {"448x128": 40.0, "native": 8.0}
 
 
-def build(method: str, size: str, blas_threads: int | None = 1, motion_prior: bool = True):
+def build(method: str, size: str, blas_threads: int | None = 1, motion_prior: bool = True,
+          checkpoint: str | None = None):
     """The estimator for a method, built exactly as the CLI builds it (same defaults; ``motion_prior=False`` as
-    ``--no-motion-prior``)."""
+    ``--no-motion-prior``; ``checkpoint``: the learned method's model, None for the shipped one)."""
     if method == "peer":
         from egomotion.baselines import OpenCVStereoVO, OpenCVVOConfig
         from egomotion.estimator_options import parse_size
@@ -58,13 +64,14 @@ def build(method: str, size: str, blas_threads: int | None = 1, motion_prior: bo
         return OpenCVStereoVO(OpenCVVOConfig(size=parse_size(size)))
     from egomotion.estimator_options import EstimatorOptions
 
-    return EstimatorOptions(frontend="classical", size=size, linear_only=method == "linear",
-                            blas_threads=blas_threads, motion_prior=motion_prior).build()
+    return EstimatorOptions(frontend="learned" if method == "learned" else "classical", size=size,
+                            linear_only=method == "linear", blas_threads=blas_threads, motion_prior=motion_prior,
+                            checkpoint=checkpoint if method == "learned" else None).build()
 
 
 def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, blas_threads: int | None = 1,
             processes: int = 1, frame_step: int = 1, motion_prior: bool = True, orb_runs: int = ORB_RUNS,
-            keep_going: bool = False) -> dict:
+            keep_going: bool = False, checkpoint: str | None = None) -> dict:
     """One method on one clip at one size (its pairs shared by ``processes`` processes, as ``egomotion run
     --processes``; pairs ``frame_step`` frames apart, on top of the clip's own ``frame_step``): metrics,
     throughput and stage times. ``keep_going``: ORB-SLAM3 crashes are counted, not raised (``run_orbslam3``)."""
@@ -76,7 +83,7 @@ def run_one(clip: StereoClip, size: str, method: str, max_frames: int | None, bl
         return run_orbslam3(clip, size, max_frames, orb_runs, keep_going)
     sequence = open_kitti_sequence(clip.root, clip.sequence).truncated(max_frames)
     sequence = sequence.window(0, len(sequence), frame_step)
-    estimator = build(method, size, blas_threads, motion_prior)
+    estimator = build(method, size, blas_threads, motion_prior, checkpoint)
     with tempfile.TemporaryDirectory(prefix="bench-odometry-") as out:
         cpu_before = cpu_seconds()
         result = run_sequence(sequence, estimator, out, lengths=LENGTHS, overlays=0, plots=False,
@@ -307,7 +314,8 @@ def run_wide(args, methods: list[str], clips: list[StereoClip]) -> int:
                                       args.synthetic_frames):
                 for method in methods:
                     result = run_one(wide.clip, size, method, None, args.blas_threads or None, args.processes,
-                                     motion_prior=args.motion_prior, orb_runs=args.orb_runs, keep_going=True)
+                                     motion_prior=args.motion_prior, orb_runs=args.orb_runs, keep_going=True,
+                                     checkpoint=args.checkpoint)
                     result["condition"] = wide.label
                     results.append(result)
                     print(f"  {size} {wide.label} {method}: t_rel {result['t_rel_percent']}", file=sys.stderr,
@@ -329,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=str(SHARED_DATA), help="folder holding the KITTI-layout extracts")
     parser.add_argument("--sizes", default="448x128,native", help="comma-separated processing sizes")
     parser.add_argument("--methods", default=None,
-                        help=f"subset of {','.join(METHODS)} (default: all; orbslam3 where the baselines extra is "
+                        help=f"subset of {','.join(METHODS)} (default: all but learned; orbslam3 where the baselines extra is "
                              f"installed)")
     parser.add_argument("--clips", default=None, help="only clips whose folder name contains one of these (comma-separated)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each clip")
@@ -343,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="pair every K-th frame (K times the motion a pair: a faster drive, for robustness)")
     parser.add_argument("--no-motion-prior", dest="motion_prior", action="store_false",
                         help="ours without the motion prior (every pair on its own; egomotion run --no-motion-prior)")
+    parser.add_argument("--checkpoint", default=None, metavar="CKPT",
+                        help="the learned method's model (default: the shipped one)")
     parser.add_argument("--orb-runs", type=int, default=ORB_RUNS,
                         help="ORB-SLAM3 runs a clip (or condition) and size; the row is the median by t_rel")
     add_arguments(parser)
@@ -357,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [s.strip() for s in args.sizes.split(",") if s.strip()]
     from egomotion.baselines.orbslam3 import EXTRA_HINT, available
 
-    default_methods = [m for m in METHODS if args.protocol == "clips" or m != "linear"]
+    default_methods = [m for m in DEFAULT_METHODS if args.protocol == "clips" or m != "linear"]
     methods = default_methods if args.methods is None else [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
@@ -386,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         for size in sizes:
             for method in methods:
                 result = run_one(clip, size, method, args.max_frames, args.blas_threads or None, args.processes,
-                                 args.frame_step, args.motion_prior)
+                                 args.frame_step, args.motion_prior, checkpoint=args.checkpoint)
                 results.append(result)
                 print(f"  {clip.name} {size} {method}: t_rel {result['t_rel_percent']}, "
                       f"{result['frames_per_second']:.1f} frames/s", file=sys.stderr, flush=True)

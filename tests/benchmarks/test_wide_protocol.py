@@ -152,3 +152,23 @@ def test_the_table_compares_the_methods_also_on_the_conditions_they_all_have(sam
     assert mine["common_pooled_t_rel_percent"] == pytest.approx(ours.t_rel_percent)
     assert mine["pooled_t_rel_percent"] == pytest.approx(ours.t_rel_percent / 2)  # b's segments have no error
     assert mine["worst_condition"] == mine["common_worst_condition"] == "a"
+
+
+def test_the_learned_method_runs_the_protocol_with_the_model_it_is_given(tmp_path):
+    from egomotion.models import save_checkpoint
+    from egomotion.models.checkpoint import model_id_of
+    from egomotion.models.networks import NetworkConfig, Networks
+
+    networks = Networks.build(NetworkConfig(image_channels=1, input_size=(224, 64), disparity_input="stereo"))
+    checkpoint = tmp_path / "untrained.ckpt"
+    save_checkpoint(checkpoint, networks)
+    out = tmp_path / "wide.json"
+    done = _run("benchmarks.odometry", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--sizes", "448x128",
+                "--methods", "exact,learned", "--checkpoint", str(checkpoint), "--frame-steps", "2",
+                "--mirror", "plain", "--direction", "forwards", "--max-frames", "11", "--synthetic", "",
+                "--processes", "1", "--json", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = {r["method"]: r for r in json.loads(out.read_text())["results"]}
+    assert results["learned"]["model_id"] == model_id_of(networks)  # the model named, not the shipped one
+    assert results["exact"]["model_id"] != results["learned"]["model_id"]
+    assert "learned t_rel %" in done.stdout
