@@ -47,16 +47,32 @@ class AdaptResult:
         return dict(vars(self))
 
 
-def mean_photometric(trainer, indices: list[int]) -> float:
-    """The base loss's full-resolution photometric term, averaged over the dataset items ``indices``, in eval mode
-    and without augmentation (the same pairs before and after, so the two figures compare)."""
+def fine_tune_config(init: str | Path, out: str | Path, minutes: float, teacher_weight: float = 0.1,
+                     steps: int = 10 ** 9, **options) -> TrainConfig:
+    """The training of an adaptation: the recipe's last stage (Adam at ``ADAPT_LR``, no decay, the refinement
+    losses from the first step, the teacher's pseudo-labels at ``teacher_weight``, 0: none) from the weights
+    ``init``, for ``minutes`` or ``steps``, whichever ends first; no checkpoints or TensorBoard on the way (the
+    caller saves the result). ``options``: other :class:`TrainConfig` fields (``data`` defaults to none: the
+    trainer is then given its sources)."""
+    fields = {"data": [], "batch_size": ADAPT_BATCH, "tensorboard": False, "progress": False, **options}
+    return TrainConfig(out=str(out), steps=steps, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(),
+                       init=str(init), teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0,
+                       checkpoint_every=10 ** 9, **fields)
+
+
+def mean_photometric(trainer, indices: list[int], dataset=None) -> float:
+    """The base loss's full-resolution photometric term, averaged over the items ``indices`` of ``dataset`` (default:
+    the trainer's own; another :class:`~egomotion.train.dataset.StereoPairDataset` at the trainer's size: pairs held
+    back from training), in eval mode and without augmentation (the same pairs before and after, so the two figures
+    compare)."""
+    dataset = trainer.dataset if dataset is None else dataset
     trainer.flow_model.eval()
     trainer.disparity_model.eval()
     stereo = trainer.networks.config.disparity_input == "stereo"
     values = []
     with torch.no_grad():
         for k in indices:
-            item = trainer.dataset[k]
+            item = dataset[k]
             pairs = StereoPairs(*(item[key][None].to(trainer.device) for key in ("left0", "right0", "left1", "right1")))
             flows = trainer.flow_model(pairs.flow_inputs())
             disps = trainer.disparity_model(pairs.disparity_inputs(stereo))
@@ -90,14 +106,11 @@ def adapt(data: str | Path, sequence: str | None, out: str | Path, minutes: floa
     init = Path(init) if init is not None else default_checkpoint()
     header = read_header(init)
     size = tuple(header["network"]["input_size"])
-    config = TrainConfig(
-        data=[str(data)], out=str(out / "train"), sequences=None if sequence is None else [sequence], size=size,
-        batch_size=ADAPT_BATCH,
-        max_pairs=MAX_PAIRS,
-        steps=10 ** 9, time_limit_s=60.0 * minutes, lr=ADAPT_LR, lr_decay_at=(), init=str(init),
-        teacher=teacher_weight > 0, teacher_weight=teacher_weight, refine_from_step=0, seed=seed, threads=threads,
-        tensorboard=False, progress=progress, checkpoint_every=10 ** 9,
-        confine_to=None if confine_to is None else str(confine_to), max_pixels=max_pixels,
+    config = fine_tune_config(
+        init, out / "train", minutes, teacher_weight, data=[str(data)],
+        sequences=None if sequence is None else [sequence], size=size, max_pairs=MAX_PAIRS, seed=seed,
+        threads=threads, progress=progress, confine_to=None if confine_to is None else str(confine_to),
+        max_pixels=max_pixels,
     )
     started = time.perf_counter()
     trainer = Trainer(config)

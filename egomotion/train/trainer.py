@@ -89,7 +89,9 @@ def cpu_computes_bf16() -> bool:
 class Trainer:
     """Builds data, networks and optimizer from a :class:`TrainConfig`; :meth:`run` trains."""
 
-    def __init__(self, config: TrainConfig) -> None:
+    def __init__(self, config: TrainConfig, sources: list[StereoSource] | None = None) -> None:
+        """``sources``: train on these (frames held in memory: a stream's recent frames) instead of finding the
+        sequences of ``config.data``; the other data options (flow sequences, mirrored, synthetic) add to them."""
         self.cfg = cfg = config
         check_size(*cfg.size)
         if cfg.batch_size < 1:
@@ -109,7 +111,8 @@ class Trainer:
         self.out = Path(cfg.out)
 
         # Data.
-        self.sources = find_sources(cfg.data, cfg.sequences, cfg.cameras, cfg.confine_to, cfg.max_pixels)
+        self.sources = (list(sources) if sources is not None else
+                        find_sources(cfg.data, cfg.sequences, cfg.cameras, cfg.confine_to, cfg.max_pixels))
         if cfg.flow_sequences:
             if not cfg.teacher:
                 raise ValueError("flow_sequences (left-only) need the teacher: the paper's losses need stereo pairs")
