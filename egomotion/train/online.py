@@ -1,0 +1,198 @@
+"""Online adaptation: fine-tune a stream's model on the stream's own recent frames, and keep the new weights only
+if they explain frames they were not trained on better.
+
+A :class:`FrameRing` holds a stream's last frames, at the model's input size (what the networks see of them
+anyway), as consecutive pairs. :func:`adapt_round` splits a snapshot of it (:func:`split_held_back`): the most
+recent ``held_back`` pairs are not trained on; the older frames are, with the adaptation's training
+(:func:`egomotion.train.adapt.fine_tune_config`: the paper's losses, the RANSAC refinement losses, the classical
+front end's pseudo-labels at 0.1) from the stream's current weights. The photometric loss of the old and the new
+weights on the held-back pairs (:func:`egomotion.train.adapt.mean_photometric`) decides (:func:`should_swap`).
+No ground truth is read. The streaming worker runs such rounds in the background (``worker.adaptation``).
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+
+from ..camera import Camera
+from ..images import resize
+from .sources import FrameKey, StereoSource
+
+NAME = "stream"  # the in-memory source's name (its cache keys); one source per round, so one name serves
+
+
+@dataclass(frozen=True)
+class RingFrame:
+    """One frame of a stream as the ring keeps it: its sequence number and its images at the ring's size."""
+
+    seq: int
+    left: np.ndarray
+    right: np.ndarray
+
+
+@dataclass(frozen=True)
+class RingSnapshot:
+    """The ring's frames at one moment (oldest first; each one follows the frame before it) and their camera."""
+
+    frames: tuple[RingFrame, ...]
+    camera: Camera  # at the ring's size
+
+
+class FrameRing:
+    """The last ``capacity`` frames of one stream, resized to ``size`` (width, height), each paired with the one
+    before it. Bounded: ``capacity`` frames of two images at ``size``. Not thread-safe: its stream's thread adds,
+    and hands :meth:`snapshot` (immutable) to whoever trains."""
+
+    def __init__(self, capacity: int, size: tuple[int, int]) -> None:
+        if capacity < 2:
+            raise ValueError(f"a ring holds at least one pair (2 frames), got {capacity}")
+        self.capacity, self.size = capacity, (int(size[0]), int(size[1]))
+        self._frames: deque[RingFrame] = deque(maxlen=capacity)
+        self._camera: Camera | None = None  # the native camera of the frames held
+        self.fresh = 0  # frames added since the last snapshot
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    @property
+    def full(self) -> bool:
+        return len(self._frames) == self.capacity
+
+    def add(self, seq: int, left: np.ndarray, right: np.ndarray, camera: Camera) -> None:
+        """Keep this frame, paired with the last one held; a frame with another calibration starts the ring anew
+        (a pair needs one camera)."""
+        if self._camera is not None and camera != self._camera:
+            self.clear()
+        self._camera = camera
+        self._frames.append(RingFrame(seq, resize(left, *self.size), resize(right, *self.size)))
+        self.fresh += 1
+
+    def clear(self) -> None:
+        """Forget every frame: the next frame added does not pair with the last one (the stream restarted)."""
+        self._frames.clear()
+        self._camera = None
+        self.fresh = 0
+
+    def snapshot(self) -> RingSnapshot:
+        """The frames held now (``fresh`` counts from here)."""
+        if self._camera is None:
+            raise ValueError("the ring holds no frame")
+        self.fresh = 0
+        return RingSnapshot(tuple(self._frames), self._camera.scaled(*self.size))
+
+
+def split_held_back(frames: tuple[RingFrame, ...], held_back: int) -> tuple[tuple[RingFrame, ...],
+                                                                           tuple[RingFrame, ...]]:
+    """(frames to train on, frames held back): the last ``held_back`` pairs (``held_back + 1`` frames) are held
+    back, the frames before them trained on; no frame is in both, so the held-back pairs are unseen. ``ValueError``
+    when either part would hold no pair."""
+    if held_back < 1:
+        raise ValueError(f"at least one pair must be held back, got {held_back}")
+    train, held = frames[:-(held_back + 1)], frames[-(held_back + 1):]
+    if len(held) < held_back + 1 or len(train) < 2:
+        raise ValueError(f"{len(frames)} frames cannot give {held_back} held-back pair(s) and a pair to train on "
+                         f"(at least {held_back + 3} frames)")
+    return train, held
+
+
+def should_swap(before: float, after: float, margin: float) -> bool:
+    """Whether weights whose held-back photometric loss went from ``before`` to ``after`` replace the old ones:
+    only when it fell by at least ``margin`` of ``before`` (0.02: by 2 %), so that noise never swaps; a loss that
+    is not finite never does."""
+    return math.isfinite(before) and math.isfinite(after) and after <= before * (1.0 - margin)
+
+
+class _Frames:
+    """The images of a snapshot's frames as a :class:`StereoSource` reads them (``frames_from``)."""
+
+    def __init__(self, frames: tuple[RingFrame, ...]) -> None:
+        self.frames = frames
+
+    def image(self, position: int, right: bool) -> np.ndarray:
+        frame = self.frames[position]
+        return frame.right if right else frame.left
+
+
+def memory_source(frames: tuple[RingFrame, ...], camera: Camera) -> StereoSource:
+    """The frames as a training source: each frame pairs with the next (positions number them, so frames a
+    dropped frame apart still pair: they are the pairs the worker estimated)."""
+    count = len(frames)
+    return StereoSource(NAME, "stream", [FrameKey(NAME, k, False) for k in range(count)],
+                        [FrameKey(NAME, k, True) for k in range(count)], list(range(count)), camera,
+                        frames_from=_Frames(frames))
+
+
+Outcome = Literal["swapped", "kept"]
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What one :func:`adapt_round` did. ``checkpoint``: the new weights (``swapped`` only, else None)."""
+
+    outcome: Outcome
+    checkpoint: str | None
+    model_id: str  # the weights the stream runs from now on (the new ones, or the old ones kept)
+    previous_model_id: str  # the weights the round started from
+    photometric_before: float  # the old weights' photometric loss on the held-back pairs
+    photometric_after: float  # the trained weights' on the same pairs
+    steps: int
+    seconds: float  # the whole round (pseudo-labels, training, both measurements)
+    train_pairs: int  # pairs trained on (both time orders)
+    held_back_pairs: int  # pairs measured on (both time orders)
+    first_seq: int  # the frames of the round, oldest
+    last_seq: int  # and newest (the held-back pairs end there)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_back: int, minutes: float,
+                steps: int, margin: float, teacher_weight: float = 0.1, seed: int = 0,
+                should_stop: Callable[[int], bool] | None = None) -> RoundResult:
+    """Fine-tune the weights ``init`` on the snapshot's older frames for ``minutes`` or ``steps`` (whichever ends
+    first; ``should_stop(step)``, asked after each step, may end it sooner), measure the old and new weights on its
+    last ``held_back`` pairs and, if :func:`should_swap`, write the new weights to ``out/model.ckpt``. ``out`` is
+    the round's folder: only that file is left in it. Raises ``ValueError`` for a snapshot too short to split,
+    ``CheckpointError`` for a bad ``init``, and whatever training raises."""
+    from ..models.checkpoint import read_header, save_checkpoint
+    from .adapt import fine_tune_config, mean_photometric
+    from .dataset import StereoPairDataset, build_pairs
+    from .trainer import Trainer
+
+    started = time.perf_counter()
+    train, held = split_held_back(snapshot.frames, held_back)
+    header = read_header(init)
+    size = tuple(header["network"]["input_size"])
+    if size != tuple(snapshot.camera.size):
+        raise ValueError(f"the ring's frames are {snapshot.camera.width}x{snapshot.camera.height}, the model's "
+                         f"input size is {size[0]}x{size[1]}")
+    out = Path(out)
+    config = fine_tune_config(init, out / "train", minutes, teacher_weight, steps=steps, size=size, seed=seed,
+                              threads=None)  # None: the worker's own torch threads, never changed here
+    trainer = Trainer(config, sources=[memory_source(train, snapshot.camera)])
+    source = memory_source(held, snapshot.camera)
+    measured = StereoPairDataset([source], build_pairs([source]), size, trainer.networks.config.image_channels,
+                                 config.resize)
+    indices = list(range(len(measured)))
+    before = mean_photometric(trainer, indices, measured)
+    summary = trainer.run(should_stop=should_stop)
+    after = mean_photometric(trainer, indices, measured)
+    previous = str(header.get("model_id"))
+    checkpoint, model_id, outcome = None, previous, "kept"
+    if should_swap(before, after, margin):
+        checkpoint = str(out / "model.ckpt")
+        model_id = save_checkpoint(checkpoint, trainer.networks, step=trainer.step,
+                                   train={"adapted_from": previous, "stream_frames": [train[0].seq, held[-1].seq],
+                                          "held_back_pairs": held_back, "teacher_weight": teacher_weight})
+        outcome = "swapped"
+    shutil.rmtree(out / "train", ignore_errors=True)  # the trainer's log and last.ckpt (with its optimizer state)
+    return RoundResult(outcome, checkpoint, model_id, previous, before, after, int(summary["steps"]),
+                       time.perf_counter() - started, len(trainer.dataset), len(measured), train[0].seq,
+                       held[-1].seq)
