@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from egomotion.protocol import DROP_STATUSES, ResultHeader, ResultMessage
+from egomotion.protocol import DROP_STATUSES, Adaptation, ResultHeader, ResultMessage
 
 from .stream_errors import StreamError
 
@@ -72,6 +72,13 @@ class StreamResult:
         them, each replacing that pair's earlier pose (empty unless the worker refines: its ``window`` setting;
         :class:`Trajectory` applies them)."""
         return self.message.refined_poses
+
+    @property
+    def adaptation(self) -> Adaptation | None:
+        """The vehicle's adaptation round that ended before this answer, from a worker that adapts the vehicles'
+        models (``adapt_vehicles``): ``outcome`` swapped (this answer's ``model_id`` is the new weights'), kept or
+        failed, with the held-back photometric loss before and after (None on every other answer)."""
+        return self.message.header.adaptation
 
     @property
     def inlier_mask(self) -> np.ndarray | None:

@@ -10,6 +10,7 @@ from .envelope import MAGIC, VERSION
 from .errors import ERROR_CODES, ProtocolError
 from .messages import (
     DROP_STATUSES,
+    Adaptation,
     ArrayInfo,
     CameraModel,
     EncodedDepth,
@@ -32,7 +33,7 @@ from .messages import (
 PROTOCOL_VERSION = VERSION
 
 __all__ = [
-    "ArrayInfo", "CameraModel", "DROP_STATUSES", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits",
+    "Adaptation", "ArrayInfo", "CameraModel", "DROP_STATUSES", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits",
     "ImageInfo", "MAGIC",
     "PROTOCOL_VERSION", "ProtocolError", "RefinedPose", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
     "decode_frame_header", "decode_result", "encode_depth_blob", "encode_frame", "encode_result", "keys", "pose_list",

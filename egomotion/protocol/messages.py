@@ -110,6 +110,27 @@ class RefinedPose(_Model):
     pose: Pose
 
 
+class Adaptation(_Model):
+    """One background adaptation round of the vehicle's model, from a worker that adapts (``adapt_vehicles``): the
+    weights the round started from fine-tuned on the vehicle's recent frames (``first_seq`` on), then judged on its
+    last pairs (up to ``last_seq``), which it was not trained on. ``swapped``: the new weights lowered their
+    photometric loss enough and the vehicle's answers from this one on use them (``model_id``); ``kept``: they did
+    not, the old weights stay; ``failed``: the round broke off (``error``), the old weights stay."""
+
+    outcome: Literal["swapped", "kept", "failed"]
+    model_id: str  # the weights the vehicle's answers use from now on
+    previous_model_id: str  # the weights the round started from
+    photometric_before: float | None = None  # the old weights' photometric loss on the held-back pairs
+    photometric_after: float | None = None  # the trained weights' on the same pairs
+    steps: Annotated[int, Field(ge=0)] = 0
+    seconds: Annotated[float, Field(ge=0)] = 0.0
+    train_pairs: Annotated[int, Field(ge=0)] = 0
+    held_back_pairs: Annotated[int, Field(ge=0)] = 0
+    first_seq: Annotated[int, Field(ge=0)] | None = None
+    last_seq: Annotated[int, Field(ge=0)] | None = None
+    error: str | None = None
+
+
 class ResultHeader(_Model):
     """The answer to one frame. ``pose`` is ``T(prev_seq -> seq)`` (4x4, row-major, KITTI axes, metres).
 
@@ -125,6 +146,9 @@ class ResultHeader(_Model):
     frame's window, oldest first, with the poses the window refined them to (``RefinedPose``). ``pose`` stays this
     pair's two-frame estimate, sent at once; ``accumulated_pose`` chains the answers' ``pose``s, not the refined
     ones (docs/protocol.md, "Refined poses").
+
+    ``adaptation``, only from a worker that adapts the vehicles' models (``adapt_vehicles``), on the vehicle's
+    first answer after a round ended (``Adaptation``); after a ``swapped`` one ``model_id`` is the new weights'.
     """
 
     version: Literal[1] = 1
@@ -150,6 +174,9 @@ class ResultHeader(_Model):
     depth: ArrayInfo | None = None
     # absent from the header unless sent, as valid_mask, so that older receivers still read every result
     refined_poses: list[RefinedPose] | None = None
+    # the adaptation round that ended since the vehicle's previous answer, on the first answer after it; absent
+    # from the header otherwise, as valid_mask
+    adaptation: Adaptation | None = None
     # for ``stale``: how long the frame had waited at the worker when it was dropped (ms, worker clock); absent
     # otherwise, as valid_mask
     late_ms: Annotated[float, Field(ge=0)] | None = None
@@ -165,7 +192,7 @@ class ResultHeader(_Model):
     @model_serializer(mode="wrap")
     def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
-        for name in ("valid_mask", "refined_poses", "late_ms"):
+        for name in ("valid_mask", "refined_poses", "late_ms", "adaptation"):
             if name in data and data[name] is None:  # a header without it is exactly the one of before the field
                 del data[name]
         return data
