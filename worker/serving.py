@@ -25,6 +25,7 @@ from egomotion.protocol.envelope import header_prefix
 
 from .context import ServingContext
 from .inbox import Inbox, Pending
+from .adaptation import RoundOutcome
 from .ownership import Ownership
 from .reorder import Arrival, Reorder, fingerprint
 from .state import VehicleState
@@ -62,7 +63,8 @@ class Processing:
                 item = None
             self._serve_due()
             if item is not None:
-                self._guarded(item[1], self._handle_release if item[0] == "release" else self._turn, *item[1:])
+                handler = {"release": self._handle_release, "adapted": self._handle_adapted}.get(item[0], self._turn)
+                self._guarded(item[1], handler, *item[1:])
             if self._batch and (len(self._batch) >= self.batch_size or time.time() >= self._batch_due
                                 or (self.work.empty() and self.settings.batch_wait_ms == 0)):
                 self._guarded("-", self._run_batch)
@@ -214,16 +216,22 @@ class Processing:
         pairs, self._batch = self._batch, []
         if not pairs:
             return
-        try:
-            measurements: list = measure_batch(self.step.estimator, [self.step.batched_pair(p) for p in pairs])
-            self.stats["batches"] += 1
-            self.stats["batched_pairs"] += len(pairs)
-        except Exception:
-            log.debug("batched front end failed: measuring each pair alone", exc_info=True,
-                      extra={"worker_id": self.worker_id})
-            measurements = [self.step.measure(pair) for pair in pairs]
-        for pair, measurement in zip(pairs, measurements):
-            self._each_frame(pair.vehicle, pair.header, pair.item, self.step.finish, pair, measurement)
+        # one forward per estimator: a vehicle with its own adapted weights is batched with none but itself
+        groups: dict[int, list[PairInWork]] = {}
+        for pair in pairs:
+            groups.setdefault(id(pair.state.estimator), []).append(pair)
+        for group in groups.values():
+            try:
+                measurements: list = measure_batch(group[0].state.estimator,
+                                                   [self.step.batched_pair(p) for p in group])
+                self.stats["batches"] += 1
+                self.stats["batched_pairs"] += len(group)
+            except Exception:
+                log.debug("batched front end failed: measuring each pair alone", exc_info=True,
+                          extra={"worker_id": self.worker_id})
+                measurements = [self.step.measure(pair) for pair in group]
+            for pair, measurement in zip(group, measurements):
+                self._each_frame(pair.vehicle, pair.header, pair.item, self.step.finish, pair, measurement)
 
     def _state(self, vehicle: str) -> VehicleState:
         state = self._states.get(vehicle)
@@ -246,3 +254,15 @@ class Processing:
             item, header = arrival.item
             self.results.skipped(vehicle, header, item, reason)
         self.results.forget(vehicle)
+        if self.step.adapter is not None:  # its adaptation stops, its own weights go
+            self.step.adapter.forget(vehicle, None if state is None else state.adaptation)
+
+    def _handle_adapted(self, vehicle: str, outcome: RoundOutcome) -> None:
+        """An adaptation round of the vehicle ended: count it, and on a swap its next pairs use the new weights
+        (a pair of it in the batch is answered first, with the weights it began with)."""
+        if any(pair.vehicle == vehicle for pair in self._batch):
+            self._run_batch()
+        state = self._states.get(vehicle)
+        self.stats[f"adaptation_{outcome.report.outcome}"] += 1
+        if self.step.adapter.apply(vehicle, None if state is None else state.adaptation, outcome):
+            state.use_estimator(outcome.estimator)

@@ -14,9 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egomotion.camera import Camera
+from egomotion.estimator import Estimator
 from egomotion.motion import Motion
 from egomotion.odometry import HeldFrame, SequenceOdometry
 
+from .adaptation import VehicleAdaptation
 from .reorder import Reorder
 
 
@@ -34,6 +36,12 @@ class VehicleState:
     pending_reset: str | None = None
     # Received frames back in sequence order (duplicates dropped, a frame after a hole held a moment): reorder.py
     order: Reorder = field(default_factory=lambda: Reorder(window=64, wait_s=0.05))
+    adaptation: VehicleAdaptation | None = None  # its recent frames and own weights (adapt_vehicles), else None
+
+    @property
+    def estimator(self) -> Estimator:
+        """The estimator of the vehicle's pairs: the worker's, or the vehicle's own after an adaptation swap."""
+        return self.odometry.estimator
 
     @property
     def previous(self) -> HeldFrame | None:
@@ -83,6 +91,15 @@ class VehicleState:
         self.accumulated = self.accumulated @ np.asarray(motion.pose, dtype=np.float64)
         self.odometry.advance(seq, left, right, camera, motion)
         self.pending_reset = None
+
+    def use_estimator(self, estimator: Estimator) -> None:
+        """The vehicle's next pairs are estimated by ``estimator`` (new weights): the held frame stays the next
+        pair's start (its work done ahead is redone with them) and the chain of motion priors breaks there, as
+        at a skipped frame; the pairing and the accumulated pose go on."""
+        held = self.previous
+        self.odometry = SequenceOdometry(estimator)
+        if held is not None:
+            self.odometry.begin(held.index, held.left, held.right, held.camera)
 
     def fail(self, reason: str) -> None:
         """The estimator failed on a frame: the next frame must restart the pairing."""

@@ -18,6 +18,7 @@ from egomotion.images import ImageError
 from egomotion.motion import Motion
 from egomotion.odometry import HeldFrame
 from egomotion.protocol import (
+    Adaptation,
     EncodedDepth,
     Frame,
     FrameHeader,
@@ -30,6 +31,7 @@ from egomotion.protocol import (
     pose_list,
 )
 
+from .adaptation import Adapter
 from .context import ServingContext
 from .inbox import Pending
 from .state import VehicleState
@@ -40,12 +42,15 @@ log = logging.getLogger("egomotion.worker")
 class VehicleStep:
     """Estimates the frames of the vehicles a worker serves (processing thread only)."""
 
-    def __init__(self, context: ServingContext, estimator: Estimator, limits: FrameLimits, viewer: Any = None) -> None:
+    def __init__(self, context: ServingContext, estimator: Estimator, limits: FrameLimits, viewer: Any = None,
+                 adapter: Adapter | None = None) -> None:
+        """``estimator``: the worker's, each new vehicle's (a vehicle's own after an adaptation swap: its state's)."""
         self.settings, self.worker_id, self.stats, self.results = (context.settings, context.worker_id,
                                                                    context.stats, context.results)
         self.estimator = estimator
         self.limits = limits
         self.viewer = viewer  # the live Foxglove server (egomotion.foxglove.live.LiveServer), or None
+        self.adapter = adapter  # the background adaptation of the vehicles' models (adapt_vehicles), or None
 
     def prepare_ahead(self, vehicle: str, state: VehicleState | None) -> None:
         """While nothing waits: the per-frame work of the vehicle's next step (resize, SGBM disparity) on the
@@ -107,14 +112,15 @@ class VehicleStep:
         reason = state.reset_reason(header.seq, camera)
         base = dict(vehicle_id=vehicle, seq=header.seq, capture_time=header.capture_time,
                     worker_id=self.worker_id, received_time=item.received,
-                    frontend=self.estimator.frontend.name, model_id=self.estimator.frontend.model_id)
+                    frontend=state.estimator.frontend.name, model_id=state.estimator.frontend.model_id)
         if reason is not None:
             state.start_chain(header.seq, frame.left, frame.right, camera)
+            self._keep(state, header.seq, frame, camera, restart=True)
             self.stats["reset"] += 1
             result = ResultHeader(status="no_estimate", reason=f"no previous frame to pair with ({reason})",
                                   reset=True, reset_reason=reason, accumulated_pose=pose_list(state.accumulated),
                                   origin_seq=state.origin_seq, timings_ms=self._finish(timings, started),
-                                  refined_poses=self._refined_poses(state), **base)
+                                  refined_poses=self._refined_poses(state), adaptation=self._report(state), **base)
             self.results.publish(vehicle, result)
             return True
         return PairInWork(vehicle, header, item, state, frame, camera, state.previous, timings, started, base)
@@ -140,7 +146,7 @@ class VehicleStep:
                 raise measurement
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
-                                         lambda: self.estimator.solve(measurement))
+                                         lambda: state.estimator.solve(measurement))
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self.results.error(vehicle, header, item, "wrong_shape", str(exc))
@@ -153,6 +159,8 @@ class VehicleStep:
             return
         previous, timings = pair.previous, pair.timings
         state.advance(header.seq, pair.frame.left, pair.frame.right, pair.camera, motion)
+        if motion.ok:  # a pair the worker could not estimate is no pair to adapt on
+            self._keep(state, header.seq, pair.frame, pair.camera, restart=False)
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(
@@ -160,7 +168,7 @@ class VehicleStep:
             v=[float(x) for x in motion.v], w=[float(x) for x in motion.w],
             accumulated_pose=pose_list(state.accumulated), origin_seq=state.origin_seq,
             inlier_ratio=float(motion.inlier_ratio), timings_ms=self._finish(timings, pair.started),
-            refined_poses=self._refined_poses(state), **pair.base,
+            refined_poses=self._refined_poses(state), adaptation=self._report(state), **pair.base,
         )
         self.results.publish(vehicle, result, motion.inlier_mask if self.settings.send_mask else None, depth,
                              motion.valid_mask if self.settings.send_valid_mask else None)
@@ -193,6 +201,30 @@ class VehicleStep:
         """The poses the vehicle's window refined after its previous answer, for this answer (None: none)."""
         refined = state.odometry.take_refined()
         return [RefinedPose(prev_seq=a, seq=b, pose=pose_list(pose)) for a, b, pose in refined] or None
+
+    def _keep(self, state: VehicleState, seq: int, frame: Frame, camera: Camera, restart: bool) -> None:
+        """An estimated frame (``restart``: one that starts a chain) into the vehicle's ring of recent frames, when
+        the worker adapts; a failure here costs the ring, never the answer."""
+        if self.adapter is None:
+            return
+        if state.adaptation is None:
+            state.adaptation = self.adapter.vehicle()
+        try:
+            self.adapter.keep(state.vehicle_id, state.adaptation, seq, frame.left, frame.right, camera, restart,
+                              state.estimator.frontend.model_id)
+        except Exception:
+            log.exception("could not keep a frame for adaptation", extra={"worker_id": self.worker_id,
+                                                                         "vehicle_id": state.vehicle_id})
+            state.adaptation.ring.clear()
+
+    @staticmethod
+    def _report(state: VehicleState) -> Adaptation | None:
+        """The report of the vehicle's last adaptation round, once: on the first answer after it ended."""
+        adaptation = state.adaptation
+        if adaptation is None or adaptation.report is None:
+            return None
+        report, adaptation.report = adaptation.report, None
+        return report
 
     @staticmethod
     def _finish(timings: dict[str, float], started: float) -> dict[str, float]:

@@ -8,6 +8,8 @@ Threads (zenoh callbacks never wait on the estimator):
   hashing, ``worker.sharding``) and declares / undeclares the per-vehicle frame subscribers (``worker.ownership``);
 - the *watchdog* thread follows the processing thread's heartbeat and withdraws the worker's token when it stalls
   (``worker.watchdog``).
+- with ``adapt_vehicles``, the *adaptation* thread fine-tunes the vehicles' models on their recent frames, one round
+  at a time, and hands each outcome back to the processing thread, which swaps the weights (``worker.adaptation``).
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ from egomotion.protocol import DROP_STATUSES, FrameLimits, keys
 from egomotion.security.identity import checked_worker_id, client_certificate_name
 from egomotion.settings.streaming import WorkerSettings
 
+from .adaptation import Adapter
 from .context import ServingContext
 from .inbox import Inbox
 from .load import AnswerWindow, serve_metrics
@@ -91,6 +94,7 @@ class Worker:
         self._declared: list[Any] = []
         self._token: Any = None
         self.foxglove: Any = None  # the live Foxglove server (settings.foxglove), started by start()
+        self.adapter: Adapter | None = None  # the vehicles' background adaptation (settings.adapt_vehicles)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -103,6 +107,10 @@ class Worker:
         if self.settings.foxglove is not None and self.foxglove is None:
             self._start_foxglove()  # before joining zenoh: a worker never serves without the viewer it was asked for
         self.device = EstimatorOptions.from_fields(self.settings).resolved_device()
+        if self.settings.adapt_vehicles and self.adapter is None:  # before joining zenoh: a wrong front end stops it
+            self.adapter = Adapter(self.settings, self.estimator, self._estimator_on,
+                                   lambda vehicle, outcome: self._work.put(("adapted", vehicle, outcome)),
+                                   self.worker_id).start()
         if self._session is None:
             self._session = open_session(self.settings)
         session = self._session
@@ -110,7 +118,8 @@ class Worker:
                                         self.answers, self.settings.legacy_drop_status)
         context = ServingContext(self.settings, self.worker_id, self.stats, self._results)
         processing = Processing(context, self._work, self.inbox, self.ownership,
-                                VehicleStep(context, self.estimator, self.limits, self.foxglove), self.heartbeat)
+                                VehicleStep(context, self.estimator, self.limits, self.foxglove, self.adapter),
+                                self.heartbeat)
         liveliness = session.liveliness()
         self._declared.append(liveliness.declare_subscriber(keys.WORKER_TOKENS, self._on_worker_token, history=True))
         self._declared.append(liveliness.declare_subscriber(keys.VEHICLE_TOKENS, self._on_vehicle_token, history=True))
@@ -160,10 +169,16 @@ class Worker:
             self._session.close()
         if self.foxglove is not None:
             self.foxglove.stop()
+        if self.adapter is not None:
+            self.adapter.stop()
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
             self._metrics_server.server_close()
         log.info("worker stopped", extra={"worker_id": self.worker_id})
+
+    def _estimator_on(self, checkpoint: str) -> Estimator:
+        """An Estimator of the worker's settings on other weights (a vehicle's adapted ones)."""
+        return EstimatorOptions.from_fields({**self.settings.model_dump(), "checkpoint": checkpoint}).build()
 
     def _start_foxglove(self) -> None:
         """The live Foxglove server of ``settings.foxglove``; an ``OSError`` (its port taken) is raised."""
@@ -222,6 +237,7 @@ class Worker:
             "size": self.settings.size, "device": self.device, "behind_policy": self.settings.behind_policy,
             "max_age_ms": self.settings.max_age_ms, "answers_per_s": load["answers_per_s"],
             "drop_ratio": load["drop_ratio"], "max_vehicle_backlog": load["max_vehicle_backlog"],
+            **({"adaptation": self.adapter.status()} if self.adapter is not None else {}),
         }
 
     # ----------------------------------------------------------------------------------- zenoh callbacks

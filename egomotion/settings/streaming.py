@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, field_validator
+from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from ..estimator_options import EstimatorFields, parse_size
 from ..foxglove.address import parse_address
@@ -102,6 +102,36 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
                                   description="keep retrying to reach the router this long at start")
     foxglove: FoxgloveAddress = Field(default=None, description="HOST:PORT: run Foxglove's live WebSocket server "
                                                                 "there, each vehicle's channels under /VEHICLE")
+    adapt_vehicles: bool = Field(default=False, description="learned front end: adapt each vehicle's model in the "
+                                                            "background on its own recent frames, swapping the new "
+                                                            "weights in only when they lower the photometric loss on "
+                                                            "held-back frames (docs/streaming.md, \"Adaptation\")")
+    adapt_frames: int = Field(default=48, ge=4, le=1000,
+                              description="recent frames kept per vehicle for its adaptation; a round starts once "
+                                          "this many new ones were estimated")
+    adapt_held_back: int = Field(default=8, ge=1, le=500,
+                                 description="the most recent pairs of those, never trained on: the swap is judged "
+                                             "on them")
+    adapt_steps: int = Field(default=200, ge=1, le=1_000_000, description="training steps of one round at most")
+    adapt_minutes: float = Field(default=5.0, gt=0, le=1440.0, description="training time of one round at most")
+    adapt_margin: float = Field(default=0.02, ge=0.0, lt=1.0,
+                                description="swap only when the held-back photometric loss fell by this share of "
+                                            "the old weights' at least")
+    adapt_cpu_share: float = Field(default=0.5, gt=0.0, le=1.0,
+                                   description="the background training runs this share of the wall time at most "
+                                               "(after each step it rests in proportion), on one thread (torch's "
+                                               "torch_threads)")
+    adapt_dir: str | None = Field(default=None, description="folder for the adapted weights (unset: a temporary "
+                                                            "folder, removed when the worker stops)")
+
+    @model_validator(mode="after")
+    def _adaptation_fits(self) -> "WorkerSettings":
+        if self.adapt_vehicles and self.frontend != "learned":
+            raise ValueError("adapt_vehicles adapts the learned front end's model: set frontend to learned")
+        if self.adapt_held_back + 3 > self.adapt_frames:
+            raise ValueError(f"adapt_frames ({self.adapt_frames}) must leave a pair to train on besides the "
+                             f"adapt_held_back pairs: at least adapt_held_back + 3 ({self.adapt_held_back + 3})")
+        return self
 
     @field_validator("worker_id")
     @classmethod

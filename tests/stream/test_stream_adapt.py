@@ -1,0 +1,148 @@
+"""A worker that adapts each vehicle's model in the background (``adapt_vehicles``): a real KITTI stream over a
+loopback router, real rounds of training (a few steps), the swap judged on held-back frames.
+
+A round that lowers the held-back photometric loss swaps the vehicle's weights: its next answer reports the round
+and carries the new ``model_id``, another vehicle keeps the worker's. A round that does not lower it by the margin,
+and one that fails, keep the old weights, and the vehicle is served on throughout."""
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+
+import pytest
+from pydantic import ValidationError
+
+from clients.stream import VehicleClient
+from egomotion.data.kitti import open_kitti_sequence
+from egomotion.estimator_options import EstimatorOptions
+from egomotion.images import resize
+from egomotion.settings.streaming import StreamSettings, WorkerSettings
+from egomotion.transport import start_router
+from stream_support import free_endpoint, wait_until
+from worker.adaptation import Pacer
+from worker.worker import Worker
+
+SIZE = (448, 128)
+FRAMES, HELD_BACK = 12, 2  # a round on 12 frames: 9 trained on (16 pairs both ways), the last 2 pairs held back
+
+
+@pytest.fixture(scope="module")
+def clip(sample_root):
+    sequence = open_kitti_sequence(sample_root, "06").truncated(FRAMES + 4)
+    frames = [sequence.frame(i) for i in range(len(sequence))]
+    return sequence.camera.scaled(*SIZE), [(resize(f.left, *SIZE), resize(f.right, *SIZE)) for f in frames]
+
+
+@pytest.fixture(scope="module")
+def learned(one_torch_thread):
+    return EstimatorOptions(frontend="learned", size="448x128", hypotheses=30).build()
+
+
+def adapting(endpoint: str, worker_id: str, tmp_path, **options) -> WorkerSettings:
+    """A worker that answers every frame (in order, never stale on a loaded machine) and adapts after FRAMES."""
+    values = dict(zenoh_connect=[endpoint], worker_id=worker_id, frontend="learned", hypotheses=30,
+                  behind_policy="queue", max_age_ms=0, adapt_vehicles=True, adapt_frames=FRAMES,
+                  adapt_held_back=HELD_BACK, adapt_minutes=1.0, adapt_cpu_share=1.0, adapt_dir=str(tmp_path / "adapt"))
+    return WorkerSettings(**{**values, **options})
+
+
+def round_of(worker: Worker, vehicle: str, count: int = 1) -> dict:
+    """The vehicle's last round's report once ``count`` rounds of it ended (the worker's status says so)."""
+    wait_until(lambda: worker.status()["stats"].get("adaptation_swapped", 0)
+               + worker.status()["stats"].get("adaptation_kept", 0)
+               + worker.status()["stats"].get("adaptation_failed", 0) >= count
+               and vehicle in worker.status()["adaptation"]["vehicles"], 120, f"round {count} of {vehicle}",
+               interval=0.2)
+    return worker.status()["adaptation"]["vehicles"][vehicle]
+
+
+def test_a_round_that_lowers_the_held_back_loss_swaps_that_vehicles_weights(clip, learned, tmp_path):
+    camera, images = clip
+    endpoint = free_endpoint()
+    base = learned.frontend.model_id
+    # margin 0: any fall swaps (12 steps on these frames lower the held-back loss: docs/streaming.md has figures)
+    settings = adapting(endpoint, "w-adapt", tmp_path, adapt_steps=12, adapt_margin=0.0)
+    with start_router(endpoint), Worker(settings, estimator=learned) as worker:
+        car, other = (VehicleClient(v, camera, StreamSettings(zenoh_connect=[endpoint])) for v in ("car", "other"))
+        try:
+            car.wait_for_worker(10)
+            answers = [car.request(*images[i], timeout=60) for i in range(FRAMES)]  # the round starts at the last
+            assert {a.header.model_id for a in answers} == {base} and all(a.adaptation is None for a in answers)
+            during = [other.request(*images[i], timeout=60) for i in range(3)]  # served while the round runs
+            report = round_of(worker, "car")
+            after = car.request(*images[FRAMES], timeout=60)
+            later = car.request(*images[FRAMES + 1], timeout=60)
+            beside = other.request(*images[3], timeout=60)
+        finally:
+            car.close()
+            other.close()
+        status = worker.status()
+    assert report["outcome"] == "swapped", report
+    assert report["photometric_after"] <= report["photometric_before"]
+    assert report["previous_model_id"] == base != report["model_id"]
+    assert report["steps"] == 12 and report["train_pairs"] == 2 * (FRAMES - HELD_BACK - 2)
+    assert report["held_back_pairs"] == 2 * HELD_BACK and (report["first_seq"], report["last_seq"]) == (0, FRAMES - 1)
+    # the first answer after the swap reports it and is the new weights' estimate; the next ones stay on them
+    assert after.status == "ok" and after.adaptation is not None and after.adaptation.outcome == "swapped"
+    assert after.header.model_id == later.header.model_id == report["model_id"] and later.adaptation is None
+    assert later.status == "ok" and not after.reset  # the pairing went on across the swap
+    # the other vehicle was served meanwhile, and keeps the worker's weights
+    assert [a.status for a in during] == ["no_estimate", "ok", "ok"] and beside.status == "ok"
+    assert {a.header.model_id for a in [*during, beside]} == {base} and status["model_id"] == base
+    assert status["stats"]["adaptation_swapped"] == 1 and len(list((tmp_path / "adapt").iterdir())) == 1
+
+
+def test_a_round_that_does_not_lower_it_enough_and_a_failed_round_keep_the_weights(clip, learned, tmp_path):
+    camera, images = clip
+    endpoint = free_endpoint()
+    base = learned.frontend.model_id
+    # margin 0.99: the loss would have to fall by 99 %, which one step never does
+    settings = adapting(endpoint, "w-keep", tmp_path, adapt_steps=1, adapt_margin=0.99, adapt_frames=6,
+                        adapt_held_back=2)
+    with start_router(endpoint), Worker(settings, estimator=learned) as worker:
+        car = VehicleClient("car", camera, StreamSettings(zenoh_connect=[endpoint]))
+        try:
+            car.wait_for_worker(10)
+            answers = [car.request(*images[i], timeout=60) for i in range(6)]
+            kept = round_of(worker, "car")
+            answer = car.request(*images[6], timeout=60)
+            # the rounds' folder is a file now: the next round cannot write, and fails
+            shutil.rmtree(tmp_path / "adapt")
+            (tmp_path / "adapt").write_text("not a folder")
+            answers += [answer, *(car.request(*images[i], timeout=60) for i in range(7, 12))]
+            failed = round_of(worker, "car", count=2)
+            after_failure = car.request(*images[12], timeout=60)
+        finally:
+            car.close()
+        stats = worker.status()["stats"]
+    assert kept["outcome"] == "kept" and kept["model_id"] == kept["previous_model_id"] == base
+    assert answer.adaptation.outcome == "kept" and answer.header.model_id == base and answer.status == "ok"
+    assert failed["outcome"] == "failed" and failed["model_id"] == base and failed["error"]
+    assert after_failure.status == "ok" and after_failure.adaptation.outcome == "failed"
+    assert after_failure.header.model_id == base
+    assert stats["adaptation_kept"] == 1 and stats["adaptation_failed"] == 1
+    assert [a.status for a in answers] == ["no_estimate", *["ok"] * 11]  # every frame estimated, none lost
+
+
+def test_adaptation_needs_the_learned_front_end_and_frames_to_train_on_besides_the_held_back_ones():
+    with pytest.raises(ValidationError, match="adapt_vehicles adapts the learned front end's model"):
+        WorkerSettings(adapt_vehicles=True)
+    with pytest.raises(ValidationError, match=r"at least adapt_held_back \+ 3 \(11\)"):
+        WorkerSettings(frontend="learned", adapt_vehicles=True, adapt_frames=10, adapt_held_back=8)
+
+
+def test_the_pacer_rests_its_share_of_each_step_and_stops_at_once_when_cancelled():
+    cancel = threading.Event()
+    pacer = Pacer(0.25, cancel)  # a quarter of the wall time: rests three times what a step took
+    time.sleep(0.05)  # the "step"
+    started = time.perf_counter()
+    assert pacer(1) is False
+    assert 0.12 <= time.perf_counter() - started < 1.0
+    time.sleep(0.2)
+    threading.Timer(0.05, cancel.set).start()
+    started = time.perf_counter()
+    assert pacer(2) is True  # would rest 0.6 s: the cancel ends it
+    assert time.perf_counter() - started < 0.4
+    with pytest.raises(ValueError):
+        Pacer(0.0, cancel)
