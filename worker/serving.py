@@ -23,9 +23,9 @@ from egomotion.odometry import SequenceOdometry
 from egomotion.protocol import FrameHeader, ProtocolError, decode_frame_header
 from egomotion.protocol.envelope import header_prefix
 
+from .adaptation import RoundOutcome
 from .context import ServingContext
 from .inbox import Inbox, Pending
-from .adaptation import RoundOutcome
 from .ownership import Ownership
 from .reorder import Arrival, Reorder, fingerprint
 from .state import VehicleState
