@@ -28,7 +28,7 @@ from egomotion.camera import Camera
 from egomotion.estimator import Estimator
 from egomotion.protocol import Adaptation
 from egomotion.settings.streaming import WorkerSettings
-from egomotion.train.online import FrameRing, RingSnapshot, adapt_round
+from egomotion.train.online import FrameRing, RingSnapshot, RoundCancelled, adapt_round
 
 log = logging.getLogger("egomotion.worker")
 
@@ -191,7 +191,7 @@ class Adapter:
                 self._running = request.vehicle
             try:
                 outcome = None if request.cancel.is_set() else self._round(request)
-                if outcome is not None and request.cancel.is_set():  # the vehicle went (or the worker stops)
+                if outcome is not None and request.cancel.is_set():  # the vehicle went (or the worker stops) late
                     if outcome.checkpoint is not None:
                         _remove(outcome.checkpoint)
                 elif outcome is not None:
@@ -203,17 +203,23 @@ class Adapter:
                     if self._pending.get(request.vehicle) is request:
                         del self._pending[request.vehicle]
 
-    def _round(self, request: _Round) -> RoundOutcome:
-        """One round; a failure is reported, never raised: the vehicle keeps its weights and the worker serves on."""
+    def _round(self, request: _Round) -> RoundOutcome | None:
+        """One round (None: cancelled); a failure is reported, never raised: the vehicle keeps its weights and the
+        worker serves on."""
         settings, frames = self.settings, request.snapshot.frames
         out = self.folder / f"{request.vehicle}-{time.time_ns()}"
         extra = {"worker_id": self.worker_id, "vehicle_id": request.vehicle}
         try:
             result = adapt_round(request.snapshot, request.checkpoint, out, settings.adapt_held_back,
                                  settings.adapt_minutes, settings.adapt_steps, settings.adapt_margin,
-                                 should_stop=Pacer(settings.adapt_cpu_share, request.cancel))
+                                 should_stop=Pacer(settings.adapt_cpu_share, request.cancel),
+                                 cancelled=request.cancel.is_set)
             report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields})
             estimator = None if result.checkpoint is None else self.build(result.checkpoint)
+        except RoundCancelled:
+            shutil.rmtree(out, ignore_errors=True)
+            log.info("adaptation round cancelled", extra=extra)
+            return None
         except Exception as exc:
             shutil.rmtree(out, ignore_errors=True)
             log.exception("adaptation round failed: the vehicle keeps its weights", extra=extra)

@@ -109,24 +109,33 @@ def should_swap(before: float, after: float, margin: float) -> bool:
     return math.isfinite(before) and math.isfinite(after) and after <= before * (1.0 - margin)
 
 
-class _Frames:
-    """The images of a snapshot's frames as a :class:`StereoSource` reads them (``frames_from``)."""
+class RoundCancelled(Exception):
+    """:func:`adapt_round` was cancelled (its ``cancelled()`` said True): nothing was written."""
 
-    def __init__(self, frames: tuple[RingFrame, ...]) -> None:
-        self.frames = frames
+
+class _Frames:
+    """The images of a snapshot's frames as a :class:`StereoSource` reads them (``frames_from``). Each read first
+    asks ``cancelled()``: the pseudo-labels and the first measurements read their frames one pair after another,
+    so a cancelled round stops within a pair there too, not only between training steps."""
+
+    def __init__(self, frames: tuple[RingFrame, ...], cancelled: Callable[[], bool] | None = None) -> None:
+        self.frames, self.cancelled = frames, cancelled
 
     def image(self, position: int, right: bool) -> np.ndarray:
+        if self.cancelled is not None and self.cancelled():
+            raise RoundCancelled("the adaptation round was cancelled")
         frame = self.frames[position]
         return frame.right if right else frame.left
 
 
-def memory_source(frames: tuple[RingFrame, ...], camera: Camera) -> StereoSource:
+def memory_source(frames: tuple[RingFrame, ...], camera: Camera,
+                  cancelled: Callable[[], bool] | None = None) -> StereoSource:
     """The frames as a training source: each frame pairs with the next (positions number them, so frames a
-    dropped frame apart still pair: they are the pairs the worker estimated)."""
+    dropped frame apart still pair: they are the pairs the worker estimated). ``cancelled``: see ``_Frames``."""
     count = len(frames)
     return StereoSource(NAME, "stream", [FrameKey(NAME, k, False) for k in range(count)],
                         [FrameKey(NAME, k, True) for k in range(count)], list(range(count)), camera,
-                        frames_from=_Frames(frames))
+                        frames_from=_Frames(frames, cancelled))
 
 
 Outcome = Literal["swapped", "kept"]
@@ -155,12 +164,14 @@ class RoundResult:
 
 def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_back: int, minutes: float,
                 steps: int, margin: float, teacher_weight: float = 0.1, seed: int = 0,
-                should_stop: Callable[[int], bool] | None = None) -> RoundResult:
+                should_stop: Callable[[int], bool] | None = None,
+                cancelled: Callable[[], bool] | None = None) -> RoundResult:
     """Fine-tune the weights ``init`` on the snapshot's older frames for ``minutes`` or ``steps`` (whichever ends
     first; ``should_stop(step)``, asked after each step, may end it sooner), measure the old and new weights on its
     last ``held_back`` pairs and, if :func:`should_swap`, write the new weights to ``out/model.ckpt``. ``out`` is
-    the round's folder: only that file is left in it. Raises ``ValueError`` for a snapshot too short to split,
-    ``CheckpointError`` for a bad ``init``, and whatever training raises."""
+    the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read and once trained,
+    ends the round with ``RoundCancelled``, nothing written. Raises ``ValueError`` for a snapshot too short to
+    split, ``CheckpointError`` for a bad ``init``, and whatever training raises."""
     from ..models.checkpoint import read_header, save_checkpoint
     from .adapt import fine_tune_config, mean_photometric
     from .dataset import StereoPairDataset, build_pairs
@@ -176,13 +187,16 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
     out = Path(out)
     config = fine_tune_config(init, out / "train", minutes, teacher_weight, steps=steps, size=size, seed=seed,
                               threads=None)  # None: the worker's own torch threads, never changed here
-    trainer = Trainer(config, sources=[memory_source(train, snapshot.camera)])
-    source = memory_source(held, snapshot.camera)
+    trainer = Trainer(config, sources=[memory_source(train, snapshot.camera, cancelled)])
+    source = memory_source(held, snapshot.camera, cancelled)
     measured = StereoPairDataset([source], build_pairs([source]), size, trainer.networks.config.image_channels,
                                  config.resize)
     indices = list(range(len(measured)))
     before = mean_photometric(trainer, indices, measured)
     summary = trainer.run(should_stop=should_stop)
+    shutil.rmtree(out / "train", ignore_errors=True)  # the trainer's log and last.ckpt (with its optimizer state)
+    if cancelled is not None and cancelled():
+        raise RoundCancelled("the adaptation round was cancelled")
     after = mean_photometric(trainer, indices, measured)
     previous = str(header.get("model_id"))
     checkpoint, model_id, outcome = None, previous, "kept"
@@ -192,7 +206,6 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
                                    train={"adapted_from": previous, "stream_frames": [train[0].seq, held[-1].seq],
                                           "held_back_pairs": held_back, "teacher_weight": teacher_weight})
         outcome = "swapped"
-    shutil.rmtree(out / "train", ignore_errors=True)  # the trainer's log and last.ckpt (with its optimizer state)
     return RoundResult(outcome, checkpoint, model_id, previous, before, after, int(summary["steps"]),
                        time.perf_counter() - started, len(trainer.dataset), len(measured), train[0].seq,
                        held[-1].seq)

@@ -74,10 +74,12 @@ def test_a_round_that_lowers_the_held_back_loss_swaps_that_vehicles_weights(clip
             after = car.request(*images[FRAMES], timeout=60)
             later = car.request(*images[FRAMES + 1], timeout=60)
             beside = other.request(*images[3], timeout=60)
+            status = worker.status()
+            weights = list((tmp_path / "adapt").glob("*/model.ckpt"))  # the vehicle's own, while it is served
         finally:
             car.close()
             other.close()
-        status = worker.status()
+        wait_until(lambda: not list((tmp_path / "adapt").iterdir()), 30, "the weights of the vehicle gone to go")
     assert report["outcome"] == "swapped", report
     assert report["photometric_after"] <= report["photometric_before"]
     assert report["previous_model_id"] == base != report["model_id"]
@@ -90,7 +92,8 @@ def test_a_round_that_lowers_the_held_back_loss_swaps_that_vehicles_weights(clip
     # the other vehicle was served meanwhile, and keeps the worker's weights
     assert [a.status for a in during] == ["no_estimate", "ok", "ok"] and beside.status == "ok"
     assert {a.header.model_id for a in [*during, beside]} == {base} and status["model_id"] == base
-    assert status["stats"]["adaptation_swapped"] == 1 and len(list((tmp_path / "adapt").iterdir())) == 1
+    assert status["stats"]["adaptation_swapped"] == 1 and len(weights) == 1
+    assert status["adaptation"]["vehicles"]["car"]["model_id"] == report["model_id"]
 
 
 def test_a_round_that_does_not_lower_it_enough_and_a_failed_round_keep_the_weights(clip, learned, tmp_path):
@@ -123,6 +126,29 @@ def test_a_round_that_does_not_lower_it_enough_and_a_failed_round_keep_the_weigh
     assert after_failure.header.model_id == base
     assert stats["adaptation_kept"] == 1 and stats["adaptation_failed"] == 1
     assert [a.status for a in answers] == ["no_estimate", *["ok"] * 11]  # every frame estimated, none lost
+
+
+def test_a_vehicle_that_goes_away_stops_its_round_and_leaves_no_weights(clip, learned, tmp_path):
+    camera, images = clip
+    endpoint = free_endpoint()
+    settings = adapting(endpoint, "w-gone", tmp_path, adapt_steps=100_000, adapt_minutes=60.0, adapt_frames=6)
+    with start_router(endpoint), Worker(settings, estimator=learned) as worker:
+        car = VehicleClient("car", camera, StreamSettings(zenoh_connect=[endpoint]))
+        try:
+            car.wait_for_worker(10)
+            for i in range(6):
+                car.request(*images[i], timeout=60)
+            wait_until(lambda: worker.status()["adaptation"]["running"] == "car", 30, "the round to start")
+        finally:
+            car.close()  # its token goes: the worker releases the vehicle
+        started = time.monotonic()
+        wait_until(lambda: worker.status()["adaptation"]["running"] is None, 60, "the round to stop", interval=0.1)
+        stopped_s = time.monotonic() - started
+        status = worker.status()
+    assert stopped_s < 30  # within a training step or a frame read of the release, not after its hour
+    assert status["adaptation"] == {"rounds": 0, "running": None, "waiting": [], "vehicles": {}}
+    assert not any(key.startswith("adaptation_") for key in status["stats"])
+    assert list((tmp_path / "adapt").iterdir()) == []  # the round's folder went with it
 
 
 def test_adaptation_needs_the_learned_front_end_and_frames_to_train_on_besides_the_held_back_ones():
