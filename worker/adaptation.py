@@ -130,13 +130,14 @@ class Adapter:
     def apply(self, vehicle: str, adaptation: VehicleAdaptation | None, outcome: RoundOutcome) -> bool:
         """Note a round's outcome for the vehicle (None: it is gone). True when its estimator is to be swapped for
         ``outcome.estimator``: the weights it ran before are no longer needed (a round's are deleted)."""
+        if adaptation is None:  # the vehicle went away while its round ran: nothing to report it to
+            if outcome.checkpoint is not None:
+                _remove(outcome.checkpoint)
+            return False
         with self._lock:
             self._last[vehicle] = outcome.report.model_dump()
-        if adaptation is None or outcome.checkpoint is None:
-            if outcome.checkpoint is not None:  # the vehicle went away while its round ran
-                _remove(outcome.checkpoint)
-            if adaptation is not None:
-                adaptation.report = outcome.report
+        if outcome.checkpoint is None:
+            adaptation.report = outcome.report
             return False
         if adaptation.adapted:
             _remove(adaptation.checkpoint)
