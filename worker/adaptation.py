@@ -93,6 +93,7 @@ class Adapter:
         self.settings, self.build, self.deliver, self.worker_id = settings, build, deliver, worker_id
         self.checkpoint = str(base.frontend.checkpoint)
         self.size = tuple(base.frontend.input_size)
+        self.grey = base.frontend.config.image_channels == 1  # its rings keep what the model sees
         self._own_folder = settings.adapt_dir is None
         self.folder = Path(settings.adapt_dir or tempfile.mkdtemp(prefix="egomotion-adapt-"))
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -108,7 +109,7 @@ class Adapter:
 
     def vehicle(self) -> VehicleAdaptation:
         """A new vehicle's adaptation: an empty ring, the worker's weights."""
-        return VehicleAdaptation(FrameRing(self.settings.adapt_frames, self.size), self.checkpoint)
+        return VehicleAdaptation(FrameRing(self.settings.adapt_frames, self.size, self.grey), self.checkpoint)
 
     def keep(self, vehicle: str, adaptation: VehicleAdaptation, seq: int, left: np.ndarray,
              right: np.ndarray | None, camera: Camera, restart: bool, model_id: str) -> None:

@@ -22,7 +22,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from ..camera import Camera
-from ..images import resize
+from ..images import resize, to_gray
 from .sources import FrameKey, StereoSource
 
 NAME = "stream"  # the in-memory source's name (its cache keys); one source per round, so one name serves
@@ -46,14 +46,15 @@ class RingSnapshot:
 
 
 class FrameRing:
-    """The last ``capacity`` frames of one stream, resized to ``size`` (width, height), each paired with the one
-    before it. Bounded: ``capacity`` frames of two images at ``size``. Not thread-safe: its stream's thread adds,
-    and hands :meth:`snapshot` (immutable) to whoever trains."""
+    """The last ``capacity`` frames of one stream, resized to ``size`` (width, height) and, with ``grey`` (a model
+    of grey images), made grey first, as the training dataset would: each paired with the one before it. Bounded:
+    ``capacity`` frames of two images at ``size``. Not thread-safe: its stream's thread adds, and hands
+    :meth:`snapshot` (immutable) to whoever trains."""
 
-    def __init__(self, capacity: int, size: tuple[int, int]) -> None:
+    def __init__(self, capacity: int, size: tuple[int, int], grey: bool = False) -> None:
         if capacity < 2:
             raise ValueError(f"a ring holds at least one pair (2 frames), got {capacity}")
-        self.capacity, self.size = capacity, (int(size[0]), int(size[1]))
+        self.capacity, self.size, self.grey = capacity, (int(size[0]), int(size[1])), grey
         self._frames: deque[RingFrame] = deque(maxlen=capacity)
         self._camera: Camera | None = None  # the native camera of the frames held
         self.fresh = 0  # frames added since the last snapshot
@@ -71,6 +72,8 @@ class FrameRing:
         if self._camera is not None and camera != self._camera:
             self.clear()
         self._camera = camera
+        if self.grey:
+            left, right = to_gray(left), to_gray(right)
         self._frames.append(RingFrame(seq, resize(left, *self.size), resize(right, *self.size)))
         self.fresh += 1
 

@@ -33,6 +33,15 @@ def test_the_ring_keeps_the_last_frames_at_the_model_size_with_their_camera_scal
     assert snapshot.camera == CAMERA.scaled(448, 128)
 
 
+def test_a_ring_for_a_grey_model_keeps_grey_images():
+    ring = FrameRing(2, (448, 128), grey=True)
+    colour = np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8)
+    colour[..., 1] = 200
+    ring.add(0, colour, colour, CAMERA)
+    frame = ring.snapshot().frames[0]
+    assert frame.left.shape == (128, 448) and frame.left[0, 0] == frame.right[0, 0] == round(0.587 * 200)
+
+
 def test_the_ring_counts_the_frames_since_its_last_snapshot_and_restarts_on_a_new_calibration():
     ring = filled(8)
     assert ring.fresh == 8
