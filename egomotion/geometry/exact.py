@@ -19,6 +19,16 @@ docs/geometry.md for the measurements behind the defaults.
 
 Optionally the inliers are re-selected with the exact model (a threshold on the exact residual over
 all valid pixels) and the pose refined again on them.
+
+Symmetric disparity (``ExactRefinementConfig.symmetric_disparity``, where the caller gives the t+1 frame's
+disparity map): each inlier whose flow ends on valid t+1 disparity also gets a third residual, the disparity the
+moved point predicts against the one observed there (bilinear):
+
+    r_d = fx b / Z' - d1(u + flow_u, v + flow_v)
+
+so that both frames' stereo depth enter the pose, as a stereo SLAM's (uL, v, uR) observation does. It is whitened
+by the same disparity noise (d1's own, and d's as it reaches fx b / Z') and the robust loss acts on the norm of
+all three whitened residuals of a point; the re-selection and the reported residuals stay the reprojection's.
 """
 from __future__ import annotations
 
@@ -63,6 +73,17 @@ class ExactRefinementConfig:
     min_points: int = 20  # fewer usable inliers: not ok (keep the linear estimate)
     tolerance: float = 1e-7  # stop when the update's norm (m, rad) is below this (0.1 um, 0.1 urad)
     seed: int | None = 0  # subsampling seed; None: nondeterministic
+    # The t+1 frame's disparity at each inlier's flow end point as a third residual (module doc), where
+    # refine_pose_exact is given that map (a sequence's next frame's prepared disparity); without it, or False,
+    # only frame t's disparity enters, as in the paper's geometry.
+    symmetric_disparity: bool = False
+    # the four t+1 disparities a bilinear sample reads may differ by at most this (pixels); more is a depth edge
+    # between them, and the point gets no third residual
+    symmetric_max_step_px: float = 1.0
+    # sigma of the t+1 disparity in the third residual (pixels); None: disparity_noise_px. Larger trusts it less:
+    # SGBM's errors of two frames differ by ~0.1 px biases that are shared over regions (a pixel's error is not
+    # independent of its neighbours'), which a per-pixel sigma does not describe
+    symmetric_noise_px: float | None = None
 
     def __post_init__(self) -> None:
         if self.loss not in ("huber", "cauchy", "l2"):
@@ -100,14 +121,20 @@ class _Problem:
     """
 
     def __init__(self, camera: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray,
-                 fu: np.ndarray, fv: np.ndarray) -> None:
+                 fu: np.ndarray, fv: np.ndarray, disparity_t1: np.ndarray | None = None,
+                 t1_max_step: float = math.inf) -> None:
         c = camera
         self.fx, self.fy, self.cx, self.cy = c.fx, c.fy, c.cx, c.cy
-        z = (c.fx * c.baseline) / d
+        self.fb = c.fx * c.baseline
+        z = self.fb / d
         self.X = np.stack(((u - c.cx) / c.fx * z, (v - c.cy) / c.fy * z, z))  # (3, N)
         self.d = d
         self.tu = u + fu - c.cx  # matched pixel, relative to the principal point
         self.tv = v + fv - c.cy
+        # the t+1 disparity map (NaN where invalid), sampled only for the float64 subsets the LM fits
+        self._map_t1, self._t1_max_step = disparity_t1, t1_max_step
+        self.t1_at: np.ndarray | None = None  # positions (in this problem) of the points with a t+1 disparity
+        self.d1: np.ndarray | None = None  # their observed t+1 disparity
 
     def __len__(self) -> int:
         return self.d.shape[0]
@@ -118,6 +145,11 @@ class _Problem:
         sub.fx, sub.fy, sub.cx, sub.cy = self.fx, self.fy, self.cx, self.cy
         sub.X = self.X[:, positions].astype(dtype, copy=False)
         sub.d, sub.tu, sub.tv = (a[positions].astype(dtype, copy=False) for a in (self.d, self.tu, self.tv))
+        sub.fb, sub._map_t1, sub._t1_max_step, sub.t1_at, sub.d1 = self.fb, None, self._t1_max_step, None, None
+        if self._map_t1 is not None and dtype == np.float64:
+            d1 = _bilinear(self._map_t1, sub.tu + self.cx, sub.tv + self.cy, self._t1_max_step)
+            sub.t1_at = np.flatnonzero(np.isfinite(d1))
+            sub.d1 = d1[sub.t1_at]
         return sub
 
     def transform(self, Rp: np.ndarray, tp: np.ndarray) -> np.ndarray:
@@ -134,6 +166,20 @@ class _Problem:
         iz = 1.0 / np.where(z > 1e-3, z, np.inf)  # behind the camera: iz = 0 (masked by the caller)
         xn, yn = Xp[0] * iz, Xp[1] * iz
         return self.fx * xn - self.tu, self.fy * yn - self.tv, xn, yn, iz
+
+    def disparity_residuals(self, iz: np.ndarray) -> np.ndarray:
+        """``fx b / Z' - d1`` of the points with a t+1 disparity (``t1_at``), from :meth:`residuals`' ``iz``."""
+        return self.fb * iz[self.t1_at] - self.d1
+
+    def disparity_jacobian(self, xn: np.ndarray, yn: np.ndarray, iz: np.ndarray) -> np.ndarray:
+        """d(fx b / Z')/d(rho, phi) of the points ``t1_at`` (6, M): -fx b / Z'^2 dZ', dZ' = (0, 0, 1, Y', -X', 0)."""
+        at = self.t1_at
+        a = -self.fb * iz[at]
+        J = np.zeros((6, at.shape[0]))
+        J[2] = a * iz[at]
+        J[3] = a * yn[at]
+        J[4] = -a * xn[at]
+        return J
 
     def jacobian(self, xn: np.ndarray, yn: np.ndarray, iz: np.ndarray) -> np.ndarray:
         """d(ru, rv)/d(rho, phi) for the left perturbation X' <- X' + rho + phi x X': (6, 2N)."""
@@ -172,43 +218,139 @@ def _robust_cost(norm: np.ndarray, loss: str, k: float) -> float:
     return float(0.5 * (norm * norm).sum())
 
 
-def _noise_whitening(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, config: ExactRefinementConfig
-                     ) -> np.ndarray:
-    """Per-point factor s_i so that s_i * |r_i| is in units of the flow noise (1 for a zero-parallax point).
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray, max_step: float) -> np.ndarray:
+    """``image`` (H, W, NaN where invalid) bilinearly at (x, y); NaN where any of the four pixels is invalid or
+    outside, or they differ by more than ``max_step``: a depth edge between them, whose blend is neither surface
+    (on exactly rendered frames such blends kept the pose 0.4 mm off)."""
+    height, width = image.shape
+    x0, y0 = np.floor(x), np.floor(y)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 <= width - 2) & (y0 <= height - 2)
+    ax, ay = x - x0, y - y0
+    i = np.where(inside, y0 * width + x0, 0).astype(np.intp)
+    flat = image.reshape(-1)
+    corners = flat[i], flat[i + 1], flat[i + width], flat[i + width + 1]
+    top = corners[0] * (1.0 - ax) + corners[1] * ax
+    bottom = corners[2] * (1.0 - ax) + corners[3] * ax
+    with np.errstate(invalid="ignore"):  # NaN corners compare False: NaN out, as they should
+        smooth = (np.maximum(np.maximum(corners[0], corners[1]), np.maximum(corners[2], corners[3]))
+                  - np.minimum(np.minimum(corners[0], corners[1]), np.minimum(corners[2], corners[3]))) <= max_step
+    return np.where(inside & smooth, top * (1.0 - ay) + bottom * ay, np.nan)
+
+
+def _disparity_gains(problem: _Problem, Rp: np.ndarray, tp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far the reprojection (u, v) of each point moves per pixel of disparity error at t (2 x (N,)).
 
     A disparity error moves X along its ray (X is proportional to 1/d): dX'/dd = -Rp X / d, so the
     reprojection moves by (d pi/d X') dX'/dd per pixel of disparity error.
     """
-    if config.weighting == "uniform":
-        return np.ones(len(problem))
     Xp = problem.transform(Rp, tp)
     _, _, xn, yn, iz = problem.residuals(Xp)
     dX = -(problem.transform(Rp, np.zeros(3))) / problem.d  # (3, N)
-    su = problem.fx * iz * (dX[0] - xn * dX[2])
-    sv = problem.fy * iz * (dX[1] - yn * dX[2])
+    return problem.fx * iz * (dX[0] - xn * dX[2]), problem.fy * iz * (dX[1] - yn * dX[2])
+
+
+def _noise_whitening(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, config: ExactRefinementConfig
+                     ) -> np.ndarray:
+    """Per-point factor s_i so that s_i * |r_i| is in units of the flow noise (1 for a zero-parallax point): the
+    reprojection's variance is taken as isotropic, sigma_f^2 + sigma_d^2 |d pi / d d|^2 (:func:`_disparity_gains`).
+    """
+    if config.weighting == "uniform":
+        return np.ones(len(problem))
+    su, sv = _disparity_gains(problem, Rp, tp)
     sf2, sd2 = config.flow_noise_px ** 2, config.disparity_noise_px ** 2
     return np.sqrt(sf2 / (sf2 + sd2 * (su * su + sv * sv)))
 
 
+@dataclass
+class _SymmetricNoise:
+    """The whitened squared norm of a point's three residuals (ru, rv, rd), in units of the flow noise:
+
+        m^2 = ru^2 + rv^2 + disparity rd^2 - cross (bu ru + bv rv + bd rd)^2
+
+    With the noise model this is sigma_f^2 r^T C^-1 r for C = D + sigma_d^2 a a^T, D = diag(sigma_f^2, sigma_f^2,
+    sigma_1^2) (sigma_1: ``symmetric_noise_px``, the t+1 disparity's), a = d(ru, rv, rd)/dd the three residuals'
+    sensitivity to frame t's disparity error, which they share (the inverse by Sherman-Morrison: b = D^-1 a,
+    cross = sigma_f^2 sigma_d^2 / (1 + sigma_d^2 a^T D^-1 a)). Treating the shared error as independent would count
+    it twice (on exactly rendered frames with noisy disparity: a translation error 10 % lower than without the third
+    residual, against 50 % lower with the shared error); uniform weighting: m^2 = ru^2 + rv^2 + rd^2."""
+
+    disparity: float
+    cross: float | np.ndarray
+    b: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+
+    @classmethod
+    def of(cls, problem: _Problem, Rp: np.ndarray, tp: np.ndarray, config: ExactRefinementConfig) -> "_SymmetricNoise":
+        """The noise of the points ``problem.t1_at`` at the pose (Rp, tp)."""
+        if config.weighting == "uniform":
+            return cls(1.0, 0.0, None)
+        at = problem.t1_at
+        su, sv = (g[at] for g in _disparity_gains(problem, Rp, tp))
+        Xp = problem.transform(Rp, tp)[:, at]
+        # d(fx b / Z')/dd, with dZ'/dd = -(Rp X)_z / d
+        sd_gain = problem.fb * (Rp[2] @ problem.X[:, at]) / (Xp[2] * Xp[2] * problem.d[at])
+        sf2, sd2 = config.flow_noise_px ** 2, config.disparity_noise_px ** 2
+        s12 = sd2 if config.symmetric_noise_px is None else config.symmetric_noise_px ** 2
+        b = (su / sf2, sv / sf2, sd_gain / s12)
+        cross = sf2 * sd2 / (1.0 + sd2 * (su * b[0] + sv * b[1] + sd_gain * b[2]))
+        return cls(sf2 / s12, cross, b)
+
+    def squared(self, ru: np.ndarray, rv: np.ndarray, rd: np.ndarray) -> np.ndarray:
+        m2 = ru * ru + rv * rv + self.disparity * rd * rd
+        if self.b is not None:
+            shared = self.b[0] * ru + self.b[1] * rv + self.b[2] * rd
+            m2 = m2 - self.cross * shared * shared
+        return np.maximum(m2, 0.0)  # C^-1 is positive definite: only rounding takes it below 0
+
+    def normal_equations(self, w: np.ndarray, Ju: np.ndarray, Jv: np.ndarray, Jd: np.ndarray, ru: np.ndarray,
+                         rv: np.ndarray, rd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton's (H, g) of sum_i w_i m_i^2 / 2 over these points; Ju, Jv, Jd (6, M) their Jacobians."""
+        Jdw = Jd * (w * self.disparity)
+        Jf = np.concatenate((Ju, Jv), axis=1)
+        Jfw = Jf * np.concatenate((w, w))
+        H = Jfw @ Jf.T + Jdw @ Jd.T
+        g = Jfw @ np.concatenate((ru, rv)) + Jdw @ rd
+        if self.b is not None:
+            q = Ju * self.b[0] + Jv * self.b[1] + Jd * self.b[2]  # d(b . r)/d(rho, phi)
+            qw = q * (w * self.cross)
+            H -= qw @ q.T
+            g -= qw @ (self.b[0] * ru + self.b[1] * rv + self.b[2] * rd)
+        return H, g
+
+
 def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, config: ExactRefinementConfig
                          ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Minimise the robust whitened reprojection cost over the inverse pose; returns (Rp, tp, iterations)."""
+    """Minimise the robust whitened cost over the inverse pose: the reprojection of every point, and for the
+    points with a t+1 disparity (``problem.t1_at``) the norm of all three residuals (:class:`_SymmetricNoise`);
+    returns (Rp, tp, iterations)."""
     scale = _noise_whitening(problem, Rp, tp, config)
+    symmetric = problem.t1_at is not None and problem.t1_at.shape[0] > 0
+    if symmetric:
+        at = problem.t1_at
+        noise = _SymmetricNoise.of(problem, Rp, tp, config)
+        alone = np.ones(len(problem), dtype=bool)  # the points with the reprojection alone
+        alone[at] = False
+        scale = scale * alone  # their (isotropic) whitening; the others' is the noise's
     scale2 = np.concatenate((scale, scale)) ** 2
     k = config.loss_scale_px
 
     def evaluate(R: np.ndarray, t: np.ndarray):
         ru, rv, xn, yn, iz = problem.residuals(problem.transform(R, t))
         front = iz > 0
-        norm = np.where(front, np.sqrt(ru * ru + rv * rv) * scale, 0.0)
+        squared = (ru * ru + rv * rv) * (scale * scale)
+        rd = None
+        if symmetric:
+            rd = problem.disparity_residuals(iz)
+            squared[at] = noise.squared(ru[at], rv[at], rd)  # one robust norm over a point's three residuals
+        norm = np.where(front, np.sqrt(squared), 0.0)
         # A point pushed behind the camera costs as much as a gross outlier instead of vanishing.
         cost = _robust_cost(norm, config.loss, k) + float((~front).sum()) * 1e3 * k * k
-        return cost, ru, rv, xn, yn, iz, front, norm
+        return cost, ru, rv, rd, xn, yn, iz, front, norm
 
-    cost, ru, rv, xn, yn, iz, front, norm = evaluate(Rp, tp)
+    cost, ru, rv, rd, xn, yn, iz, front, norm = evaluate(Rp, tp)
     lam = 1e-4
     iterations = 0
     rebuild = True
+    n = len(problem)
     while iterations < config.iterations:
         if rebuild:
             w = _robust_weights(norm, config.loss, k) * front  # IRLS weight on the whitened residual
@@ -217,6 +359,11 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
             Jw = J * w2
             H = Jw @ J.T
             g = Jw @ np.concatenate((ru, rv))
+            if symmetric:
+                H_t1, g_t1 = noise.normal_equations(w[at], J[:, at], J[:, n + at],
+                                                    problem.disparity_jacobian(xn, yn, iz), ru[at], rv[at], rd)
+                H += H_t1
+                g += g_t1
             diag = np.diag(np.maximum(np.diagonal(H), 1e-12))
         iterations += 1
         try:
@@ -237,13 +384,25 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
         rebuild = candidate[0] <= cost
         if rebuild:  # accepted: move, trust the quadratic model more
             Rp, tp = R_new, t_new
-            cost, ru, rv, xn, yn, iz, front, norm = candidate
+            cost, ru, rv, rd, xn, yn, iz, front, norm = candidate
             lam = max(lam / 3.0, 1e-9)
         else:  # rejected: damp more and retry from the same linearisation
             lam *= 4.0
             if lam > 1e8:
                 break
     return Rp, tp, iterations
+
+
+def _disparity_map(disparity: np.ndarray, min_disparity: float, valid: np.ndarray | None) -> np.ndarray:
+    """The t+1 disparity (float32, a copy) with NaN wherever it may not be observed (invalid, <= ``min_disparity``,
+    not finite), which :func:`_bilinear` then never blends in."""
+    out = disparity.astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.isfinite(out) & (out > min_disparity))
+    if valid is not None:
+        bad |= ~valid
+    out[bad] = np.nan
+    return out
 
 
 def _subsample(positions: np.ndarray, max_points: int | None, rng: np.random.Generator) -> np.ndarray:
@@ -257,12 +416,15 @@ def _subsample(positions: np.ndarray, max_points: int | None, rng: np.random.Gen
 
 
 def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: ExactRefinementConfig | None = None,
-                      valid=None) -> ExactResult:
+                      valid=None, disparity_t1=None, valid_t1=None) -> ExactResult:
     """Refine ``T(t->t+1) = [R0 | t0]`` on the pixels of ``mask`` by exact reprojection (see module doc).
 
     ``flow`` (2, H, W) pixels t->t+1, ``disparity`` (H, W) left at t, ``mask`` (H, W) bool (the RANSAC
-    inliers), ``valid`` (H, W) bool or None; numpy arrays (or CPU tensors, converted). Never raises on bad
-    values: too few usable points or a non-finite solution give ``ok=False`` with the input pose and a reason.
+    inliers), ``valid`` (H, W) bool or None; numpy arrays (or CPU tensors, converted). ``disparity_t1`` (H, W):
+    the left disparity at t+1 (``valid_t1``: its validity, or None), used only with
+    ``config.symmetric_disparity`` (the module doc's third residual); without it the result is exactly that of
+    a call without ``disparity_t1``. Never raises on bad values: too few usable points or a non-finite solution
+    give ``ok=False`` with the input pose and a reason.
     """
     config = config or ExactRefinementConfig()
     flow = as_array(flow, "flow", (2, None, None))
@@ -273,6 +435,11 @@ def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: Exa
         valid = as_array(valid, "valid", (height, width), dtype=bool)
     if (camera.height, camera.width) != (height, width):
         raise ValueError(f"camera is {camera.width}x{camera.height} but the flow is {width}x{height}")
+    map_t1 = None
+    if config.symmetric_disparity and disparity_t1 is not None:
+        map_t1 = _disparity_map(as_array(disparity_t1, "disparity_t1", (height, width)), config.min_disparity,
+                                None if valid_t1 is None else as_array(valid_t1, "valid_t1", (height, width),
+                                                                       dtype=bool))
     R0 = as_array(R0, "R0", (3, 3), dtype=np.float64)
     t0 = as_array(t0, "t0", (3,), dtype=np.float64)
 
@@ -303,7 +470,7 @@ def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: Exa
     pool = usable_index if reselect else selected
     f32 = np.float32  # the pool is only thresholded; the points each LM round fits are float64 subsets
     base = _Problem(camera, (pool % width).astype(f32), (pool // width).astype(f32), disp_np[pool],
-                    flow_np[0, pool], flow_np[1, pool])
+                    flow_np[0, pool], flow_np[1, pool], map_t1, config.symmetric_max_step_px)
     chosen = np.flatnonzero(mask_np[pool]) if reselect else np.arange(pool.shape[0])  # positions in pool
 
     probe = None  # positions in pool tested by the intermediate re-selections (None: all)
