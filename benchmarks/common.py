@@ -47,18 +47,26 @@ def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) 
     """``estimator.step`` on each consecutive pair of ``frames`` (``indices``: each frame's index), each pair guided
     as ``egomotion run`` guides it (:class:`egomotion.odometry.SequenceOdometry`); estimators without guides (the
     OpenCV peer) step every pair on its own. With the windowed refinement on, the motions' poses are its final
-    ones, as in ``egomotion run``."""
+    ones, as in ``egomotion run``; with the symmetric disparity each pair's geometry gets its t+1 frame prepared.
+    """
     from egomotion.odometry import SequenceOdometry
 
     odometry = SequenceOdometry(estimator)
     motions: list = []
     final = odometry.final_motions(motions.append)
+    # an estimator that fits each pair's t+1 disparity: each frame prepared once, for the pair it ends and the one
+    # it starts, as egomotion run does
+    with_following = bool(getattr(estimator, "uses_following_disparity", False))
+    ready = None
     for (a, b), start, end in zip(zip(frames, frames[1:]), indices, indices[1:]):
-        if not odometry.uses_guides and final is None:
+        if not odometry.uses_guides and final is None and not with_following:
             motions.append(estimator.step(a.left, a.right, b.left, camera))
             continue
-        measurement = estimator.measure(a.left, a.right, b.left, camera, guide=odometry.guide(start, end))
-        motion = estimator.solve(measurement)
+        following = estimator.prepare(b.left, b.right, camera) if with_following else None
+        measurement = estimator.measure(a.left, a.right, b.left, camera, prepared=ready,
+                                        guide=odometry.guide(start, end))
+        motion = estimator.solve(measurement, following)
+        ready = following
         odometry.record(start, end, motion)
         if final is None:
             motions.append(motion)

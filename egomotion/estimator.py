@@ -95,6 +95,9 @@ class Measurement:
     camera: Camera  # at the processing resolution
     timings_ms: dict[str, float]  # preprocess and the front end's stages
     measure_ms: float  # wall time of Estimator.measure
+    # the caller's left_t1 array (a reference, never read): solve() takes a prepared frame as this pair's t+1 only
+    # if it was made from this very array
+    left_t1: np.ndarray | None = None
 
 
 @dataclass
@@ -147,10 +150,19 @@ class Estimator:
         return self._prepare(right, "right_t", camera)
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
-             prepared: PreparedFrame | None = None, guide: PairGuide = UNGUIDED) -> Motion:
+             prepared: PreparedFrame | None = None, guide: PairGuide = UNGUIDED,
+             following: PreparedFrame | None = None) -> Motion:
         """Estimate ``T(t->t+1)`` from the stereo pair at t and the left image at t+1 (``prepared``, ``guide``: see
-        :meth:`measure`)."""
-        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared, guide))
+        :meth:`measure`; ``following``: see :meth:`solve`)."""
+        return self.solve(self.measure(left_t, right_t, left_t1, camera, prepared, guide), following)
+
+    @property
+    def uses_following_disparity(self) -> bool:
+        """Whether :meth:`solve` uses the t+1 frame's disparity (``ExactRefinementConfig.symmetric_disparity``, with
+        the exact refinement and a front end whose prepared frame holds a disparity map): a sequence then prepares
+        each frame before solving the pair that ends at it, and hands it on as the next pair's ``prepared``."""
+        return (self.config.exact.symmetric_disparity and not self.config.linear_only
+                and hasattr(self.frontend, "prepared_disparity") and hasattr(self.frontend, "prepare"))
 
     @property
     def uses_motion_prior(self) -> bool:
@@ -286,12 +298,30 @@ class Estimator:
         timings.update(out.timings_ms)
         if prepared is not None:
             timings["prepared_ahead"] = prepared.prepare_ms  # spent before this step, not in its total
-        return Measurement(out, cam, timings, (time.perf_counter() - started) * 1e3)
+        return Measurement(out, cam, timings, (time.perf_counter() - started) * 1e3,
+                           left_t1 if isinstance(left_t1, np.ndarray) else None)
 
-    def solve(self, measurement: Measurement) -> Motion:
+    def _following_disparity(self, measurement: Measurement, following: PreparedFrame | None
+                             ) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The t+1 disparity and validity of the pair, from ``following`` where :attr:`uses_following_disparity`
+        and it is :meth:`prepare` of this pair's very ``left_t1`` array, at the size of the pair's maps; else None."""
+        if (following is None or not self.uses_following_disparity or measurement.left_t1 is None
+                or following.left is not measurement.left_t1
+                or self.processing_camera(following.camera) != measurement.camera
+                or following.frontend_state is None):
+            return None
+        maps = self.frontend.prepared_disparity(following.frontend_state)
+        if maps is None or maps[0].shape != measurement.output.disparity.shape:
+            return None
+        return maps
+
+    def solve(self, measurement: Measurement, following: PreparedFrame | None = None) -> Motion:
         """The second half of :meth:`step`: RANSAC on the motion field, then the exact refinement.
 
-        Stateless: safe to run on another thread than :meth:`measure`."""
+        ``following``: :meth:`prepare` of the pair's t+1 frame (its ``left_t1`` array and that frame's right
+        image), whose disparity the exact refinement then also fits where :attr:`uses_following_disparity`
+        (``ExactRefinementConfig.symmetric_disparity``); ignored otherwise, and the motion is exactly that of a
+        call without it. Stateless: safe to run on another thread than :meth:`measure`."""
         started = time.perf_counter()
         out, timings = measurement.output, dict(measurement.timings_ms)
         cam = map_camera(measurement.camera, out.disparity)  # the front end's maps may be at a working size below it
@@ -333,8 +363,10 @@ class Estimator:
         mask = result.inlier_mask
         if not self.config.linear_only:
             t0 = time.perf_counter()
+            next_maps = self._following_disparity(measurement, following)
             refined = refine_pose_exact(flow, disparity, mask, cam, rotation, translation, self.config.exact,
-                                        valid=valid)
+                                        valid=valid, disparity_t1=None if next_maps is None else next_maps[0],
+                                        valid_t1=None if next_maps is None else next_maps[1])
             timings["exact"] = (time.perf_counter() - t0) * 1e3
             if refined.ok:
                 rotation, translation = refined.rotation, refined.translation

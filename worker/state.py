@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from egomotion.camera import Camera
+from egomotion.estimator import PreparedFrame
 from egomotion.motion import Motion
 from egomotion.odometry import HeldFrame, SequenceOdometry
 
@@ -77,11 +78,13 @@ class VehicleState:
         self.origin_seq = seq
         self.pending_reset = None
 
-    def advance(self, seq: int, left: np.ndarray, right: np.ndarray | None, camera: Camera, motion: Motion) -> None:
+    def advance(self, seq: int, left: np.ndarray, right: np.ndarray | None, camera: Camera, motion: Motion,
+                prepared: PreparedFrame | None = None) -> None:
         """Chain the pair's ``motion`` (``T(previous -> seq)``) onto the accumulated pose (same product as
-        ``egomotion.poses.accumulate``); this frame is the next one's partner."""
+        ``egomotion.poses.accumulate``); this frame is the next one's partner (``prepared``: its work done
+        already, see ``SequenceOdometry.advance``)."""
         self.accumulated = self.accumulated @ np.asarray(motion.pose, dtype=np.float64)
-        self.odometry.advance(seq, left, right, camera, motion)
+        self.odometry.advance(seq, left, right, camera, motion, prepared)
         self.pending_reset = None
 
     def fail(self, reason: str) -> None:

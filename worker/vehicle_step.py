@@ -138,9 +138,12 @@ class VehicleStep:
         try:
             if isinstance(measurement, Exception):
                 raise measurement
+            # with the symmetric disparity the geometry needs this frame's disparity now, not once the answer is out
+            # (the next pair's, made once for both)
+            following = state.odometry.prepare_following(pair.frame.left, pair.frame.right, pair.camera)
             # the depth map is known once the front end is done: encode it while the geometry runs
             depth, motion = concurrently(lambda: self._encoded_depth(measurement),
-                                         lambda: self.estimator.solve(measurement))
+                                         lambda: self.estimator.solve(measurement, following))
         except ImageError as exc:
             state.fail(f"previous frame was rejected: {exc}")
             self.results.error(vehicle, header, item, "wrong_shape", str(exc))
@@ -152,7 +155,7 @@ class VehicleStep:
             self.results.error(vehicle, header, item, "internal", f"estimator failed: {type(exc).__name__}: {exc}")
             return
         previous, timings = pair.previous, pair.timings
-        state.advance(header.seq, pair.frame.left, pair.frame.right, pair.camera, motion)
+        state.advance(header.seq, pair.frame.left, pair.frame.right, pair.camera, motion, following)
         timings.update({f"estimator_{k}": v for k, v in motion.timings_ms.items()})
         self.stats[motion.status] += 1
         result = ResultHeader(

@@ -24,6 +24,7 @@ import numpy as np
 from ..camera import Camera
 from ..estimator import Estimator, Measurement, PreparedFrame
 from ..guide import UNGUIDED, PairGuide, guiding_pose
+from ..images import ImageError
 from ..motion import Motion
 from .chain import DEFAULT_BLOCK, starts_prior_chain
 from .window import FinalMotions, new_pose_window
@@ -110,12 +111,25 @@ class SequenceOdometry:
         return self.estimator.measure(held.left, held.right, left, camera, prepared=held.prepared,
                                       guide=self.guide(held.index, index))
 
+    def prepare_following(self, left: np.ndarray, right: np.ndarray | None, camera: Camera) -> PreparedFrame | None:
+        """The frame a pair ends at, prepared for that pair's geometry (``Estimator.solve(..., following)``) where
+        the estimator fits the t+1 disparity (``Estimator.uses_following_disparity``), else None; pass it on to
+        :meth:`advance`, whose held frame then needs no :meth:`prepare_previous`. None too where the frame cannot
+        be prepared (the pair then goes without it; the next pair reports the problem)."""
+        if not getattr(self.estimator, "uses_following_disparity", False):
+            return None
+        try:
+            return self.estimator.prepare(left, right, camera)
+        except ImageError:
+            return None
+
     def advance(self, index: int, left: np.ndarray, right: np.ndarray | None, camera: Camera,
-                motion: Motion) -> None:
-        """The pair from the held frame to this one gave ``motion``: record it and hold this frame."""
+                motion: Motion, prepared: PreparedFrame | None = None) -> None:
+        """The pair from the held frame to this one gave ``motion``: record it and hold this frame (``prepared``:
+        its :meth:`prepare_following`, or None)."""
         if self.previous is not None:
             self.record(self.previous.index, index, motion)
-        self.previous = HeldFrame(index, left, right, camera)
+        self.previous = HeldFrame(index, left, right, camera, prepared)
 
     def forget(self) -> None:
         """Hold no frame and break the chain (the estimator failed on the pair, or the frame was rejected): the

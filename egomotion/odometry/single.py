@@ -35,7 +35,10 @@ def estimate_in_one_process(
     pair (i, i+1) (``Estimator.solve``, on the calling thread). With guides (the motion prior) the front end of a
     pair must wait for the motion before it, so the front-end thread does the next frame's own work instead
     (``Estimator.prepare``: resize, SGBM) while this pair's flow and geometry run. ``overlap=False`` runs one pair
-    at a time (decoding still ahead unless ``read_ahead=False``); the motions are the same."""
+    at a time (decoding still ahead unless ``read_ahead=False``); the motions are the same. Where the estimator
+    fits each pair's t+1 disparity too (``Estimator.uses_following_disparity``) every frame is prepared before the
+    geometry of the pair that ends at it, and that same preparation is the next pair's: each frame's disparity is
+    still made once."""
     odometry = SequenceOdometry(estimator)
     motions: list[Motion] = []
     total = len(sequence) - 1
@@ -49,8 +52,8 @@ def estimate_in_one_process(
 
     final = odometry.final_motions(emit)  # with the window a motion is handed on once final
 
-    def finish(measurement: Measurement, pair: tuple[int, int]) -> None:
-        motion = estimator.solve(measurement)
+    def finish(measurement: Measurement, pair: tuple[int, int], following: PreparedFrame | None = None) -> None:
+        motion = estimator.solve(measurement, following)
         odometry.record(*pair, motion)
         if final is None:
             emit(motion)
@@ -70,6 +73,17 @@ def estimate_in_one_process(
     camera = sequence.camera
     prepare_ahead = overlap and odometry.uses_guides  # else overlap runs the next pair's front end during this geometry
     preparing: tuple[StereoFrame, Future] | None = None  # (the frame, Estimator.prepare of it) done ahead
+    # the pair's t+1 frame prepared for its geometry (the symmetric disparity) and then the next pair's own work
+    with_following = bool(getattr(estimator, "uses_following_disparity", False))
+    kept: tuple[StereoFrame, PreparedFrame | None] | None = None  # (the frame, its prepare()) without overlap
+
+    def prepare_now(frame: StereoFrame) -> PreparedFrame | None:
+        """``Estimator.prepare`` of the frame, or None where it fails (the pair's own measure reports a bad left image;
+        a bad right one leaves the pair without its t+1 disparity, and the next pair reports it)."""
+        try:
+            return estimator.prepare(frame.left, frame.right, camera)
+        except ImageError:
+            return None
 
     def prepared_for(frame: StereoFrame) -> PreparedFrame | None:
         """The frame's prepare() if it was done ahead (an error in it: None, measure() then reports it)."""
@@ -112,10 +126,17 @@ def estimate_in_one_process(
                     # previous's own work: done ahead, or now (never beside the next frame's: one SGBM at a time)
                     ready = prepared_for(previous) or estimator.prepare(previous.left, previous.right, camera)
                     preparing = None
-                    if i + 1 < len(sequence):
+                    if i + 1 < len(sequence) or with_following:
                         preparing = (frame, frontend.submit(estimator.prepare, frame.left, frame.right, camera))
+                    measurement = estimator.measure(previous.left, previous.right, frame.left, camera, ready,
+                                                    odometry.guide(*pair))
+                    finish(measurement, pair, prepared_for(frame) if with_following else None)
+                elif with_following:  # one pair at a time: each frame prepared once, for both its pairs
+                    ready = kept[1] if kept is not None and kept[0] is previous else None
+                    following = prepare_now(frame)
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready,
-                                             odometry.guide(*pair)), pair)
+                                             odometry.guide(*pair)), pair, following)
+                    kept = (frame, following)
                 elif not overlap and odometry.uses_guides:
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera,
                                              guide=odometry.guide(*pair)), pair)

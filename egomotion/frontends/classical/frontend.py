@@ -142,6 +142,12 @@ class ClassicalFrontend:
         disparity, valid = self.disparity(grey_left, grey_right, self.map_size(*camera.size))
         return PreparedDisparity(left_t, right_t, grey_left, disparity, valid, (time.perf_counter() - started) * 1e3)
 
+    @staticmethod
+    def prepared_disparity(prepared: PreparedDisparity) -> tuple[np.ndarray, np.ndarray]:
+        """The disparity and validity of a :meth:`prepare`d frame, at the size of :meth:`predict`'s maps: a pair's
+        t+1 disparity for the exact refinement's symmetric residual (``Estimator.solve``)."""
+        return prepared.disparity, prepared.valid
+
     def predict(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray,
                 camera: Camera, prepared: PreparedDisparity | None = None,
                 motion_prior: np.ndarray | None = None) -> FrontendOutput:
