@@ -14,6 +14,8 @@ from egomotion.images import ImageError
 from egomotion.guide import PairGuide
 from egomotion.odometry import Cancelled, SequenceOdometry, estimate_sequence, usable_processes
 
+from motion_support import assert_same_motions
+
 
 def _copy(sample_root, tmp_path, frames: int):
     seq_dir = tmp_path / "sequences" / "06"
@@ -23,15 +25,6 @@ def _copy(sample_root, tmp_path, frames: int):
             shutil.copy(sample_root / "sequences/06" / cam / f"{i:06d}.png", seq_dir / cam / f"{i:06d}.png")
     shutil.copy(sample_root / "sequences/06/calib.txt", seq_dir / "calib.txt")
     return seq_dir
-
-
-def _same_motions(a, b) -> None:
-    assert len(a) == len(b)
-    for x, y in zip(a, b):
-        assert (x.status, x.reason) == (y.status, y.reason)
-        np.testing.assert_array_equal(x.pose, y.pose)
-        np.testing.assert_array_equal(x.inlier_mask, y.inlier_mask)
-        np.testing.assert_array_equal(x.depth, y.depth)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +37,7 @@ def test_processes_give_the_motions_of_one_process_in_order(sample_root, estimat
     sequence = open_kitti_sequence(sample_root, "06").truncated(10)
     seen: list[int] = []
     split = estimate_sequence(sequence, estimator, progress=lambda done, total, m: seen.append(done), processes=3)
-    _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
+    assert_same_motions(split, estimate_sequence(sequence, estimator, processes=1))
     assert seen == list(range(1, 10))  # one call a motion, counted across the processes
 
 
@@ -55,7 +48,7 @@ def test_with_a_motion_prior_the_chunks_start_where_the_prior_chain_restarts(sam
     estimator = EstimatorOptions().build()
     assert estimator.uses_motion_prior and estimator.config.motion_prior_block == 8
     split = estimate_sequence(sequence, estimator, processes=2)  # chunks 0-8 and 8-19
-    _same_motions(split, estimate_sequence(sequence, estimator, processes=1))
+    assert_same_motions(split, estimate_sequence(sequence, estimator, processes=1))
     frames = [sequence.frame(i) for i in (7, 8, 9)]
     guided = estimator.step(frames[1].left, frames[1].right, frames[2].left, sequence.camera,
                             guide=PairGuide(prior=split[7].pose))
@@ -108,7 +101,7 @@ def test_skipped_frame_at_a_chunk_boundary_is_bridged_as_in_one_process(sample_r
 
     split_sequence, split = run(2)
     single_sequence, single = run(1)
-    _same_motions(split, single)
+    assert_same_motions(split, single)
     assert [m.status for m in split] == ["ok"] * 3 + ["no_estimate"] * 2 + ["ok"] * 3
     assert sorted(split_sequence.unreadable) == sorted(single_sequence.unreadable) == [4, 5]
     assert "image_0/000004.png" in split[3].reason
@@ -287,4 +280,4 @@ def test_a_chunk_whose_restart_falls_back_on_the_previous_motion_first_estimates
     assert warm_start_position(sequence, estimator, 8) == 0 and warm_start_position(sequence, estimator, 16) == 16
     single = estimate_sequence(sequence, estimator, processes=1)
     assert np.linalg.norm(single[8].pose[:3, 3] - frames[8].pose[:3, 3]) < 0.05  # the fallback: the rig's motion
-    _same_motions(estimate_sequence(sequence, estimator, processes=2), single)  # chunks 0-8 and 8-17
+    assert_same_motions(estimate_sequence(sequence, estimator, processes=2), single)  # chunks 0-8 and 8-17

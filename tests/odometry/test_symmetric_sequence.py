@@ -13,19 +13,13 @@ from egomotion.estimator import Estimator
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.odometry import SequenceOdometry, estimate_sequence
 
+from motion_support import assert_same_motions
+
 
 def _estimator(symmetric: bool = True, **options) -> Estimator:
     built = EstimatorOptions(**options).build()
     config = built.config
     return Estimator(built.frontend, replace(config, exact=replace(config.exact, symmetric_disparity=symmetric)))
-
-
-def _same_motions(a, b) -> None:
-    assert len(a) == len(b)
-    for x, y in zip(a, b):
-        assert (x.status, x.reason) == (y.status, y.reason)
-        np.testing.assert_array_equal(x.pose, y.pose)
-        np.testing.assert_array_equal(x.inlier_mask, y.inlier_mask)
 
 
 def _pair_by_pair(sequence, estimator: Estimator) -> list:
@@ -56,9 +50,9 @@ def test_solve_fits_only_this_pairs_own_t1_frame(sequence):
     following = symmetric.prepare(f1.left, f1.right, camera)
     alone = plain.step(f0.left, f0.right, f1.left, camera)
     # the setting off, or a prepared frame of other arrays (equal pixels): exactly the pair alone
-    _same_motions([plain.step(f0.left, f0.right, f1.left, camera, following=following)], [alone])
-    _same_motions([symmetric.step(f0.left, f0.right, f1.left.copy(), camera, following=following)], [alone])
-    _same_motions([symmetric.step(f0.left, f0.right, f1.left, camera)], [alone])
+    assert_same_motions([plain.step(f0.left, f0.right, f1.left, camera, following=following)], [alone])
+    assert_same_motions([symmetric.step(f0.left, f0.right, f1.left.copy(), camera, following=following)], [alone])
+    assert_same_motions([symmetric.step(f0.left, f0.right, f1.left, camera)], [alone])
     used = symmetric.step(f0.left, f0.right, f1.left, camera, following=following)
     assert used.ok and not np.array_equal(used.pose, alone.pose)
     assert np.linalg.norm(used.pose[:3, 3] - alone.pose[:3, 3]) < 0.05  # a refinement, not another motion
@@ -78,13 +72,13 @@ def test_a_sequence_run_gives_the_pair_by_pair_motions_and_makes_each_disparity_
     motions = estimate_sequence(sequence, estimator, overlap=overlap)
     assert len(calls) == len(sequence)  # each frame's SGBM once, for the pair it ends and the pair it starts
     del estimator.frontend.disparity
-    _same_motions(motions, _pair_by_pair(sequence, estimator))
+    assert_same_motions(motions, _pair_by_pair(sequence, estimator))
 
 
 def test_split_processes_give_one_processs_motions(sample_root):
     sequence = open_kitti_sequence(sample_root, "06").truncated(12)
     estimator = _estimator()
-    _same_motions(estimate_sequence(sequence, estimator, processes=2), estimate_sequence(sequence, estimator))
+    assert_same_motions(estimate_sequence(sequence, estimator, processes=2), estimate_sequence(sequence, estimator))
 
 
 def test_a_stream_prepares_the_arriving_frame_once_for_both_its_pairs(sequence):
@@ -102,4 +96,4 @@ def test_a_stream_prepares_the_arriving_frame_once_for_both_its_pairs(sequence):
     odometry.advance(1, f1.left, f1.right, camera, motion, following)
     odometry.prepare_previous()
     assert odometry.previous.prepared is following
-    _same_motions([motion], _pair_by_pair(sequence.window(0, 2), estimator))
+    assert_same_motions([motion], _pair_by_pair(sequence.window(0, 2), estimator))
