@@ -75,14 +75,16 @@ class ExactRefinementConfig:
     seed: int | None = 0  # subsampling seed; None: nondeterministic
     # The t+1 frame's disparity at each inlier's flow end point as a third residual (module doc), where
     # refine_pose_exact is given that map (a sequence's next frame's prepared disparity); without it, or False,
-    # only frame t's disparity enters, as in the paper's geometry.
+    # only frame t's disparity enters, as in the paper's geometry. Off: on the wide protocol it lowers the forward
+    # conditions' t_rel and raises the reversed ones' about as much (docs/benchmarks.md, "A lever measured and not
+    # kept: the symmetric disparity").
     symmetric_disparity: bool = False
     # the four t+1 disparities a bilinear sample reads may differ by at most this (pixels); more is a depth edge
     # between them, and the point gets no third residual
     symmetric_max_step_px: float = 1.0
     # sigma of the t+1 disparity in the third residual (pixels); None: disparity_noise_px. Larger trusts it less:
-    # SGBM's errors of two frames differ by ~0.1 px biases that are shared over regions (a pixel's error is not
-    # independent of its neighbours'), which a per-pixel sigma does not describe
+    # on KITTI 06 at 448x128 and the ground-truth pose the residual's median differs by up to 0.2 px between depth
+    # ranges and pairs, a bias shared by neighbouring pixels that a per-pixel sigma does not describe
     symmetric_noise_px: float | None = None
 
     def __post_init__(self) -> None:
@@ -295,6 +297,7 @@ class _SymmetricNoise:
         return cls(sf2 / s12, cross, b)
 
     def squared(self, ru: np.ndarray, rv: np.ndarray, rd: np.ndarray) -> np.ndarray:
+        """m^2 of each point from its three residuals."""
         m2 = ru * ru + rv * rv + self.disparity * rd * rd
         if self.b is not None:
             shared = self.b[0] * ru + self.b[1] * rv + self.b[2] * rd

@@ -131,7 +131,9 @@ def estimate_in_one_process(
                     measurement = estimator.measure(previous.left, previous.right, frame.left, camera, ready,
                                                     odometry.guide(*pair))
                     finish(measurement, pair, prepared_for(frame) if with_following else None)
-                elif with_following:  # one pair at a time: each frame prepared once, for both its pairs
+                elif with_following:
+                    # one pair at a time, overlapped or not (the geometry waits for the t+1 disparity anyway): each
+                    # frame prepared once, for both its pairs
                     ready = kept[1] if kept is not None and kept[0] is previous else None
                     following = prepare_now(frame)
                     finish(estimator.measure(previous.left, previous.right, frame.left, camera, ready,
