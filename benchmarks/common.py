@@ -65,7 +65,8 @@ def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) 
         following = estimator.prepare(b.left, b.right, camera) if with_following else None
         measurement = estimator.measure(a.left, a.right, b.left, camera, prepared=ready,
                                         guide=odometry.guide(start, end))
-        motion = estimator.solve(measurement, following)
+        # the OpenCV peer's solve takes the measurement alone; only estimators with following disparity get more
+        motion = estimator.solve(measurement, following) if with_following else estimator.solve(measurement)
         ready = following
         odometry.record(start, end, motion)
         if final is None:
