@@ -269,7 +269,7 @@ def register(parsers: CommandParsers) -> None:
                         help="left-only sequences (e.g. 07) for the flow network in the teacher stages")
     recipe.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="training time of this call at most; run again to continue")
-    _add_pair_options(recipe)
+    _add_pair_options(recipe, max_gap=3, mirrored=True, synthetic=9)
     _add_run_options(recipe)
     recipe.set_defaults(func=cmd_train_recipe)
 

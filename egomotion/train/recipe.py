@@ -1,9 +1,11 @@
 """The default model's training recipe: stages that converge on two CPU cores, each resumable.
 
     egomotion train-recipe --data ROOT [--data ROOT2 ...] --sequences 00,02,06 [--flow-sequences 07] --out DIR
-                           [--time-limit S]
+                           [--max-gap 3] [--mirrored] [--synthetic 9] [--time-limit S]
 
-Stages (docs/training.md says why, with the ablation figures):
+Every stage trains on the same pairs: 1 to ``--max-gap`` frames apart in both time orders, each stereo sequence
+also played mirrored, and ``--synthetic`` rendered streets with exact labels (the command's defaults made the
+shipped model). Stages (docs/training.md says why, with the ablation figures):
 
 1. ``teacher-224``: 224x64, the classical front end's pseudo-labels alone (:mod:`egomotion.train.teacher`), a
    high learning rate: the networks learn to match in minutes at a quarter of the pixels (left-only sequences for
@@ -47,7 +49,7 @@ class Stage:
 
 DEFAULT_STAGES: tuple[Stage, ...] = (
     Stage("teacher-224", (224, 64), steps=2000, batch_size=8, lr=1e-3, teacher_only=True),
-    Stage("teacher-448", (448, 128), steps=1000, batch_size=8, lr=5e-4, teacher_only=True),
+    Stage("teacher-448", (448, 128), steps=400, batch_size=8, lr=5e-4, teacher_only=True),
     Stage("paper-448", (448, 128), steps=100, batch_size=4, lr=1e-4, teacher_only=False, teacher_weight=0.1),
 )
 

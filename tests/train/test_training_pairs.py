@@ -100,4 +100,4 @@ def test_synthetic_streets_need_the_teacher_and_the_flags_reach_the_config(tmp_p
     config = config_from_args(args)
     assert (config.max_gap, config.mirrored, config.synthetic) == (3, True, 4)
     recipe = build_parser().parse_args(["train-recipe", "--data", str(root), "--out", str(tmp_path / "r")])
-    assert (recipe.max_gap, recipe.mirrored, recipe.synthetic) == (1, False, 0)
+    assert (recipe.max_gap, recipe.mirrored, recipe.synthetic) == (3, True, 9)  # what made the shipped model
