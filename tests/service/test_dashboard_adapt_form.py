@@ -1,6 +1,7 @@
-"""The dashboard's new-job form asks for an adapt-estimate job, in a real headless Chromium (Playwright): with the
-classical front end the API's 422 is shown beside the front end; with the learned one the job adapts the model,
-estimates with it, and its page says what the adaptation did."""
+"""The dashboard's new-job form asks for adaptation jobs, in a real headless Chromium (Playwright): an adapt-estimate
+job with the classical front end is refused beside the front end, with the learned one it adapts the model,
+estimates with it, and its page says what the adaptation did; an adapt job puts its model into the models folder
+under the name given (a name taken is refused beside the field)."""
 from __future__ import annotations
 
 import os
@@ -50,3 +51,44 @@ def test_the_form_submits_an_adapt_estimate_job_and_the_job_page_shows_the_adapt
     assert adaptation["model_id"] != adaptation["initial_model_id"] and adaptation["steps"] >= 1
     assert adaptation["model_id"] in shown and "then estimated with it" in shown
     assert job["frames_total"] == 2
+
+
+@pytest.mark.slow  # a real (short) training of a small model
+def test_the_form_submits_an_adapt_job_whose_model_goes_into_the_models_folder(tmp_path, sample_root):
+    import torch
+
+    from egomotion.models import NetworkConfig, Networks, save_checkpoint
+
+    make_clip(sample_root, tmp_path / "data" / "clip", 4)
+    models = tmp_path / "models"
+    models.mkdir()
+    torch.manual_seed(0)
+    save_checkpoint(models / "tiny.ckpt", Networks.build(NetworkConfig(image_channels=1, input_size=(112, 32),
+                                                                       disparity_input="stereo")))
+    env = {"EGOMOTION_DATA_ROOT": str(tmp_path / "data"), "EGOMOTION_MODELS_DIR": str(models)}
+    with ServiceProcess(tmp_path / "state", env=env) as server, sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        try:
+            _, page = open_signed_in_page(browser, server.url, USER_KEY, TIMEOUT_MS)
+            page.goto(f"{server.url}/ui/jobs/new")
+            page.select_option("#task", "adapt")
+            page.fill("#adapt_minutes", "0.02")
+            page.fill("#checkpoint", "tiny.ckpt")
+            page.fill("#model_name", "tiny.ckpt")  # taken: refused, and said beside the name
+            page.click("[data-submit]")
+            page.wait_for_selector("#model_name-error:not([hidden])")
+            refused = page.inner_text("#model_name-error")
+            page.fill("#model_name", "ours-clip.ckpt")
+            page.click("[data-submit]")
+            page.wait_for_url(re.compile(rf"{re.escape(server.url)}/ui/jobs/[0-9a-f]{{32}}$"))
+            job_id = page.url.rsplit("/", 1)[-1]
+            with server.client(USER_KEY) as api:
+                job = wait_job(api, job_id, timeout=300)
+            page.reload()
+            shown = page.inner_text('[data-field="adaptation"]')
+        finally:
+            browser.close()
+    assert "tiny.ckpt" in refused
+    assert job["state"] == "succeeded" and job["options"]["task"] == "adapt", job
+    assert job["options"]["model_name"] == "ours-clip.ckpt" and (models / "ours-clip.ckpt").is_file()
+    assert job["results"]["adaptation"]["model_id"] in shown and "then estimated" not in shown

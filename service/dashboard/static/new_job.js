@@ -55,6 +55,7 @@
         const minutes = Number(value("adapt_minutes"));
         chosen.adapt_minutes = Number.isFinite(minutes) ? minutes : value("adapt_minutes"); // the API says what is wrong
       }
+      if (value("task") === "adapt" && value("model_name")) chosen.model_name = value("model_name");
     }
     if (value("max_frames")) {
       const n = Number(value("max_frames"));
