@@ -337,8 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=str(SHARED_DATA), help="folder holding the KITTI-layout extracts")
     parser.add_argument("--sizes", default="448x128,native", help="comma-separated processing sizes")
     parser.add_argument("--methods", default=None,
-                        help=f"subset of {','.join(METHODS)} (default: all but learned; orbslam3 where the baselines extra is "
-                             f"installed)")
+                        help=f"subset of {','.join(METHODS)} (default: all but learned; orbslam3 where the "
+                             f"baselines extra is installed)")
     parser.add_argument("--clips", default=None, help="only clips whose folder name contains one of these (comma-separated)")
     parser.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each clip")
     parser.add_argument("--json", default=None, help="also write every figure to this JSON file")

@@ -5,9 +5,10 @@ exactly as ``egomotion run`` does: a first step gives the pair's motion, then th
 that motion (the estimator's motion prior, the most accurate flow it makes). What it keeps: the flow ``t0 -> t1``
 where the forward-backward check passed, and the left disparity at ``t0`` where SGBM's checks passed; a left-only
 sequence (``StereoSource.stereo`` False) gets unguided DIS flow and no disparity label; a synthetic street
-(:mod:`egomotion.train.synthetic_sources`) its exact flow and disparity instead. No ground truth of a real clip is read. The networks are then pulled towards these labels with a masked robust loss
-(:func:`teacher_loss`) beside, or before, the paper's photometric losses: a small network on two CPU cores learns
-flow from the teacher in minutes where the photometric loss alone left it near zero flow (docs/training.md).
+(:mod:`egomotion.train.synthetic_sources`) its exact flow and disparity instead. No ground truth of a real clip is
+read. The networks are then pulled towards these labels with a masked robust loss (:func:`teacher_loss`) beside,
+or before, the paper's photometric losses: a small network on two CPU cores learns flow from the teacher in minutes
+where the photometric loss alone left it near zero flow (docs/training.md).
 """
 from __future__ import annotations
 
