@@ -23,7 +23,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..images import resize, to_gray
-from .sources import FrameKey, StereoSource
+from .sources import StereoSource, read_through_source
 
 NAME = "stream"  # the in-memory source's name (its cache keys); one source per round, so one name serves
 
@@ -135,10 +135,7 @@ def memory_source(frames: tuple[RingFrame, ...], camera: Camera,
                   cancelled: Callable[[], bool] | None = None) -> StereoSource:
     """The frames as a training source: each frame pairs with the next (positions number them, so frames a
     dropped frame apart still pair: they are the pairs the worker estimated). ``cancelled``: see ``_Frames``."""
-    count = len(frames)
-    return StereoSource(NAME, "stream", [FrameKey(NAME, k, False) for k in range(count)],
-                        [FrameKey(NAME, k, True) for k in range(count)], list(range(count)), camera,
-                        frames_from=_Frames(frames, cancelled))
+    return read_through_source(NAME, "stream", _Frames(frames, cancelled), len(frames), camera)
 
 
 Outcome = Literal["swapped", "kept"]

@@ -82,6 +82,18 @@ class StereoSource:
         return np.ascontiguousarray(image[:, ::-1]) if self.mirrored else image
 
 
+def read_through_source(name: str, layout: str, reader: object, count: int, camera: Camera,
+                        frames: list[int] | None = None, key: str | None = None, **fields) -> StereoSource:
+    """A source of ``count`` stereo frames that are no files of their own, each image read through ``reader``
+    (``reader.image(position, right)``: a bag's sequence, a stream's ring, a rendered street) by its position;
+    ``frames``: their frame numbers (default ``0 .. count - 1``), ``key``: the :class:`FrameKey` input that tells
+    their images apart in the caches (default ``name``); ``fields``: other :class:`StereoSource` fields."""
+    key = name if key is None else key
+    return StereoSource(name, layout, [FrameKey(key, k, False) for k in range(count)],
+                        [FrameKey(key, k, True) for k in range(count)],
+                        list(range(count)) if frames is None else list(frames), camera, frames_from=reader, **fields)
+
+
 def mirrored_source(source: StereoSource) -> StereoSource:
     """``source`` played mirrored: each new left image is the old right one flipped left-right (and the new right
     the old left), the camera's principal point mirrored (:func:`egomotion.data.conditions.mirror_camera`): a
@@ -162,11 +174,9 @@ def _input_source(root: Path, confine_to: Path | None, max_pixels: int | None) -
     from ..data.inputs import open_input
 
     sequence = open_input(root, ground_truth=False, confine_to=confine_to, max_pixels=max_pixels)
-    count = len(sequence)
-    return StereoSource(sequence.sequence, sequence.meta.get("input", "input"),
-                        [FrameKey(str(root), k, False) for k in range(count)],
-                        [FrameKey(str(root), k, True) for k in range(count)], list(sequence.frame_indices),
-                        sequence.camera, confine_to=confine_to, max_pixels=max_pixels, frames_from=sequence)
+    return read_through_source(sequence.sequence, sequence.meta.get("input", "input"), sequence, len(sequence),
+                               sequence.camera, frames=list(sequence.frame_indices), key=str(root),
+                               confine_to=confine_to, max_pixels=max_pixels)
 
 
 def find_flow_sources(roots: list[str | Path], sequences: list[str]) -> list[StereoSource]:

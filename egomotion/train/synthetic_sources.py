@@ -18,7 +18,7 @@ import numpy as np
 
 from ..data.synthetic import (Scene, SyntheticFrame, make_following_scene, make_scene, make_turning_scene,
                               render_sequence)
-from .sources import FrameKey, StereoSource
+from .sources import StereoSource, read_through_source
 
 KINDS = ("street", "turn", "follow")
 SPEEDS = (1.0, 2.0, 3.0)  # times the scene's own ~1 m a frame: residential to highway
@@ -66,8 +66,6 @@ def synthetic_sources(count: int, size: tuple[int, int], frames: int = FRAMES) -
         rendered = render_sequence(frames, size[0], size[1], seed=SEED_BASE + n, scene=street_scene(n))
         street = SyntheticStreet(rendered)
         name = f"synthetic-{n}"
-        sources.append(StereoSource(
-            name, "synthetic", [FrameKey(name, k, False) for k in range(frames)],
-            [FrameKey(name, k, True) for k in range(frames)], list(range(frames)), rendered[0].camera,
-            frames_from=street, exact_labels=street, max_gap=1, both_directions=False))
+        sources.append(read_through_source(name, "synthetic", street, frames, rendered[0].camera,
+                                           exact_labels=street, max_gap=1, both_directions=False))
     return sources
