@@ -65,8 +65,7 @@ def guided_motions(estimator, frames: Sequence, camera, indices: Sequence[int]) 
         following = estimator.prepare(b.left, b.right, camera) if with_following else None
         measurement = estimator.measure(a.left, a.right, b.left, camera, prepared=ready,
                                         guide=odometry.guide(start, end))
-        # the OpenCV peer's solve takes the measurement alone; only estimators with following disparity get more
-        motion = estimator.solve(measurement, following) if with_following else estimator.solve(measurement)
+        motion = estimator.solve(measurement, following)
         ready = following
         odometry.record(start, end, motion)
         if final is None:

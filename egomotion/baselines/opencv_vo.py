@@ -76,7 +76,9 @@ class OpenCVStereoVO:
         return self.step(left_t, right_t, left_t1, camera)
 
     @staticmethod
-    def solve(motion: Motion) -> Motion:
+    def solve(motion: Motion, following: object = None) -> Motion:
+        """The step's motion as it is (``following``, ``Estimator.solve``'s t+1 frame, is not used: the peer fits no
+        second disparity)."""
         return motion
 
     def step(self, left_t: np.ndarray, right_t: np.ndarray, left_t1: np.ndarray, camera: Camera) -> Motion:

@@ -53,8 +53,7 @@ def estimate_in_one_process(
     final = odometry.final_motions(emit)  # with the window a motion is handed on once final
 
     def finish(measurement: Measurement, pair: tuple[int, int], following: PreparedFrame | None = None) -> None:
-        # duck-typed estimators (the OpenCV peer) solve a measurement alone, and never get a following frame
-        motion = estimator.solve(measurement) if following is None else estimator.solve(measurement, following)
+        motion = estimator.solve(measurement, following)
         odometry.record(*pair, motion)
         if final is None:
             emit(motion)
