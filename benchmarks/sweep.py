@@ -18,6 +18,15 @@ size given, and prints per setting the pooled t_rel, the worst condition, the co
 against the defaults (ratio) and whether the setting passes the protocol's rule (the pooled figure improves and no
 condition gets more than 5 % worse), then every condition's t_rel by setting. Frames are read from disk for each
 run there (the conditions are too many to keep decoded).
+
+    python -m benchmarks.sweep --protocol wide --size 448x128,native --seeds 4 --set classical.border=40
+
+``--seeds N`` runs every setting under RANSAC seeds 0..N-1: a condition's figure is its mean over the seeds, the
+pooled figure pools every seed's segments, and a condition counts as worse only when its mean is more than 5 %
+worse and the difference exceeds twice its standard error over the seeds (``benchmarks.wide_protocol.
+SeededChange``). A change of seed alone moves some short, low-error conditions by more than 5 % (the defaults
+against themselves are printed), so a single seed cannot tell such a condition's noise from a setting's effect.
+``--json`` writes every condition's figure under every seed.
 """
 from __future__ import annotations
 
@@ -34,8 +43,8 @@ import numpy as np
 from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
 from .common import (SHARED_DATA, cpu_seconds, discover_stereo_clips, format_table, guided_motions, machine_description,
-                     segment_step)
-from .wide_protocol import add_arguments
+                     segment_step, write_json)
+from .wide_protocol import MAX_WORSE, add_arguments
 
 LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: our extracts are 28-84 m long
 GROUPS = ("classical", "exact", "ransac", "estimator")
@@ -118,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     parser.add_argument("--clips", default=None,
                         help="only clips whose folder name contains one of these (comma-separated)")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="--protocol wide: run every setting under RANSAC seeds 0..N-1 and judge each condition "
+                             "on its mean, against the seeds' own spread")
+    parser.add_argument("--json", default=None, help="--protocol wide: also write every condition's figures here")
     args = parser.parse_args(argv)
     if args.frame_step < 1:
         parser.error("--frame-step must be >= 1")
@@ -174,19 +187,25 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser: argparse.ArgumentParser) -> int:
-    """``--protocol wide``: every combination of ``settings`` on every condition at every size of ``--size``."""
+    """``--protocol wide``: every combination of ``settings`` on every condition at every size of ``--size``, under
+    each of ``--seeds`` RANSAC seeds."""
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry
 
-    from .wide_protocol import (conditions_at, keeps, pool_conditions, protocol_from_arguments, worst_change,
-                                worst_condition)
+    from .wide_protocol import (conditions_at, keeps, pool_conditions, protocol_from_arguments, seeded_changes,
+                                worst_change, worst_condition)
 
     try:
         conditions, scenes = protocol_from_arguments(args)
     except ValueError as error:
         parser.error(str(error))
+    if args.seeds < 1:
+        parser.error("--seeds must be >= 1")
+    if args.seeds > 1 and any((group, field) == ("ransac", "seed") for group, field, _ in settings):
+        parser.error("--seeds sets the RANSAC seed itself: leave ransac.seed out of --set")
+    seeds = list(range(args.seeds))
     sizes = [s.strip() for s in args.size.split(",") if s.strip()]
-    per_combo: list[tuple[str, dict[str, float | None], object, dict[str, float]]] = []
+    per_combo: list[tuple[str, dict[str, list[float | None]], object, dict[str, float]]] = []
     with tempfile.TemporaryDirectory(prefix="sweep-wide-") as work:
         played = []  # (size, label, sequence, gt, frame step)
         for size in sizes:
@@ -200,41 +219,88 @@ def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser:
         for overrides in setting_overrides(settings):
             label = ", ".join(f"{g}.{f}={v!r}" for (g, f), v in overrides.items()) or "defaults"
             metrics, t_rel, stage_rows = {}, {}, []
-            for size in sizes:
-                try:
-                    estimator = build_estimator(size, overrides)
-                except (TypeError, ValueError) as error:
-                    parser.error(str(error))
-                for played_size, name, sequence, gt, step in played:
-                    if played_size != size:
-                        continue
-                    frames = [sequence.frame(i) for i in range(len(sequence))]
-                    poses, stages = run_clip(estimator, sequence, frames)
-                    metrics[name] = evaluate_odometry(gt, poses, lengths=LENGTHS, step=segment_step(step))
-                    t_rel[name] = metrics[name].t_rel_percent
-                    stage_rows.append(stages)
+            for seed in seeds:
+                seeded = overrides if args.seeds == 1 else {**overrides, ("ransac", "seed"): seed}
+                for size in sizes:
+                    try:
+                        estimator = build_estimator(size, seeded)
+                    except (TypeError, ValueError) as error:
+                        parser.error(str(error))
+                    for played_size, name, sequence, gt, step in played:
+                        if played_size != size:
+                            continue
+                        frames = [sequence.frame(i) for i in range(len(sequence))]
+                        poses, stages = run_clip(estimator, sequence, frames)
+                        metrics[(name, seed)] = evaluate_odometry(gt, poses, lengths=LENGTHS, step=segment_step(step))
+                        t_rel.setdefault(name, []).append(metrics[(name, seed)].t_rel_percent)
+                        stage_rows.append(stages)
             pooled = pool_conditions(metrics)
             cpu = float(np.mean([s.get("cpu", 0.0) for s in stage_rows]))
             per_combo.append((label, t_rel, pooled, {"cpu": cpu}))
             print(f"  {label}: pooled t_rel {pooled.t_rel_percent:.3f} %", file=sys.stderr, flush=True)
     base_label, base_t_rel, base_pooled, _ = per_combo[0]
-    rows = []
+    rows, report = [], {"sizes": sizes, "seeds": seeds, "machine": machine_description(), "settings": []}
     for label, t_rel, pooled, extra in per_combo:
-        worst = worst_condition(t_rel)
-        change = worst_change(t_rel, base_t_rel)
-        verdict = "-" if label == base_label else ("keep" if keeps(pooled.t_rel_percent, base_pooled.t_rel_percent,
-                                                                    change) else "reject")
+        means = {name: mean_of(values) for name, values in t_rel.items()}
+        worst = worst_condition(means)
+        if args.seeds == 1:
+            base_means = mean_dict(base_t_rel)
+            change = worst_change(means, base_means)
+            worse = sum(value / base_means[name] > MAX_WORSE for name, value in means.items()
+                        if value is not None and base_means.get(name))
+            kept = keeps(pooled.t_rel_percent, base_pooled.t_rel_percent, change)
+        else:
+            changes = seeded_changes(t_rel, base_t_rel)
+            most = max(changes.items(), key=lambda item: item[1].ratio) if changes else None
+            change = most and (most[0], most[1].ratio)
+            worse = sum(c.clearly_worse for c in changes.values())
+            kept = (change is not None and pooled.t_rel_percent is not None and base_pooled.t_rel_percent is not None
+                    and pooled.t_rel_percent < base_pooled.t_rel_percent and worse == 0)
+        base = label == base_label
         rows.append([label, pooled.t_rel_percent, pooled.r_rel_deg_per_100m, worst and worst[1], worst and worst[0],
-                     None if label == base_label else change and change[1],
-                     None if label == base_label else change and change[0], verdict, extra["cpu"]])
-    print(f"wide-protocol sweep at {', '.join(sizes)}: {len(base_t_rel)} conditions, on {machine_description()}; "
-          f"segments {', '.join(f'{v:g}' for v in LENGTHS)} m; rule: pooled improves, no condition > 5 % worse")
+                     None if base else change and change[1], None if base else change and change[0],
+                     None if base else worse, "-" if base else ("keep" if kept else "reject"), extra["cpu"]])
+        report["settings"].append({"setting": label, "pooled_t_rel_percent": pooled.t_rel_percent,
+                                   "pooled_r_rel_deg_per_100m": pooled.r_rel_deg_per_100m, "t_rel_percent": t_rel,
+                                   "verdict": "-" if base else ("keep" if kept else "reject"), "cpu_ms": extra["cpu"]})
+    rule = ("pooled improves, no condition > 5 % worse" if args.seeds == 1 else
+            f"pooled (all {args.seeds} seeds) improves, no condition's seed mean > 5 % worse by more than twice "
+            "its standard error")
+    print(f"wide-protocol sweep at {', '.join(sizes)}: {len(base_t_rel)} conditions x {args.seeds} RANSAC seed(s), "
+          f"on {machine_description()}; segments {', '.join(f'{v:g}' for v in LENGTHS)} m; rule: {rule}")
     print(format_table(["setting", "pooled t_rel %", "pooled r_rel", "worst t_rel %", "worst condition",
-                        "most worse (x defaults)", "where", "verdict", "CPU ms a pair"], rows))
+                        "most worse (x defaults)", "where", "conditions worse", "verdict", "CPU ms a pair"], rows))
+    if args.seeds > 1:
+        print_seed_noise(base_t_rel)
     print()
     print(format_table(["condition", *(label for label, *_ in per_combo)],
-                       [[name, *(t_rel.get(name) for _, t_rel, *_ in per_combo)] for name in base_t_rel]))
+                       [[name, *(mean_of(t_rel.get(name, [None])) for _, t_rel, *_ in per_combo)]
+                        for name in base_t_rel]))
+    if args.json:
+        write_json(args.json, report)
     return 0
+
+
+def mean_of(values: list[float | None]) -> float | None:
+    """The mean of a condition's figures over the seeds; None when a seed has none."""
+    return None if not values or any(v is None for v in values) else float(np.mean(values))
+
+
+def mean_dict(t_rel: dict[str, list[float | None]]) -> dict[str, float | None]:
+    """Each condition's :func:`mean_of`."""
+    return {name: mean_of(values) for name, values in t_rel.items()}
+
+
+def print_seed_noise(base_t_rel: dict[str, list[float | None]]) -> None:
+    """What a change of RANSAC seed alone does to the defaults: how many conditions the single-seed rule would call
+    more than 5 % worse, each seed against seed 0, and the largest ratio."""
+    first = {name: values[0] for name, values in base_t_rel.items()}
+    for index in range(1, max(len(v) for v in base_t_rel.values())):
+        other = {name: values[index] for name, values in base_t_rel.items() if len(values) > index}
+        ratios = [other[n] / first[n] for n in other if other[n] is not None and first.get(n)]
+        if ratios:
+            print(f"the defaults, RANSAC seed {index} against seed 0: {sum(r > MAX_WORSE for r in ratios)} of "
+                  f"{len(ratios)} conditions more than 5 % worse, at most {max(ratios):.2f}x")
 
 
 if __name__ == "__main__":

@@ -180,6 +180,40 @@ def worst_change(candidate: Mapping[str, float | None], baseline: Mapping[str, f
     return max(ratios.items(), key=lambda item: item[1]) if ratios else None
 
 
+@dataclass(frozen=True)
+class SeededChange:
+    """One condition's t_rel over several RANSAC seeds, a candidate's against the baseline's."""
+
+    ratio: float  # mean over the candidate's seeds / mean over the baseline's
+    difference: float  # the two means' difference, t_rel %
+    standard_error: float  # that difference's standard error (Welch: each side's seed variance over its count)
+
+    @property
+    def clearly_worse(self) -> bool:
+        """More than 5 % worse, and by more than twice the seeds' standard error of the difference: a condition
+        whose figure a change of seed alone moves by more than 5 % is judged against that noise, not the 5 %."""
+        return self.ratio > MAX_WORSE and self.difference > 2.0 * self.standard_error
+
+
+def seeded_changes(candidate: Mapping[str, Sequence[float | None]], baseline: Mapping[str, Sequence[float | None]]
+                   ) -> dict[str, SeededChange]:
+    """Each condition's :class:`SeededChange`, from its t_rel under each seed (conditions without a figure under
+    some seed, or none under the baseline, are left out; a single seed has no spread, standard error 0)."""
+    import statistics
+
+    changes = {}
+    for name, values in candidate.items():
+        base = baseline.get(name)
+        if not base or any(v is None for v in values) or any(v is None for v in base) or not values:
+            continue
+        mean_c, mean_b = statistics.fmean(values), statistics.fmean(base)
+        if mean_b <= 0:
+            continue
+        variance = sum(statistics.variance(v) / len(v) for v in (values, base) if len(v) > 1)
+        changes[name] = SeededChange(mean_c / mean_b, mean_c - mean_b, variance ** 0.5)
+    return changes
+
+
 def keeps(candidate_pooled: float | None, baseline_pooled: float | None, change: tuple[str, float] | None) -> bool:
     """The protocol's rule: the pooled t_rel improves and no condition gets more than 5 % worse."""
     if candidate_pooled is None or baseline_pooled is None or change is None:

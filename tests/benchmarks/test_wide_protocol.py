@@ -13,7 +13,7 @@ import pytest
 
 from benchmarks.common import REPO, discover_stereo_clips
 from benchmarks.wide_protocol import (choose_conditions, keeps, materialise, parse_steps, pool_conditions,
-                                      render_size, synthetic_clip, worst_change, worst_condition)
+                                      render_size, seeded_changes, synthetic_clip, worst_change, worst_condition)
 from egomotion.data.conditions import condition_poses
 from egomotion.data.kitti import open_kitti_sequence
 from egomotion.evaluation.odometry import evaluate_odometry, pool_sequences
@@ -114,6 +114,37 @@ def test_the_sweep_judges_a_setting_on_the_wide_protocol(tmp_path):
     setting = next(line for line in lines if line.startswith("exact.reselect_rounds=1"))
     assert setting.split()[-2] in ("keep", "reject")
     assert any(line.startswith("448x128 06 k3 mirrored ") for line in lines)
+
+
+def test_over_several_seeds_a_condition_is_worse_only_beyond_its_own_seed_noise():
+    base = {"steady": [1.00, 1.01, 0.99], "noisy": [0.5, 1.0, 0.6], "lost": [1.0, None, 1.0], "one": [2.0]}
+    candidate = {"steady": [1.10, 1.11, 1.09], "noisy": [0.9, 0.55, 0.8], "lost": [1.0, 1.0, 1.0], "one": [2.2]}
+    changes = seeded_changes(candidate, base)
+    assert set(changes) == {"steady", "noisy", "one"}  # a condition without a figure under some seed is left out
+    assert changes["steady"].ratio == pytest.approx(1.1) and changes["steady"].clearly_worse
+    # 7 % worse in the mean, but a change of seed alone moves it by more than that
+    assert changes["noisy"].ratio == pytest.approx(0.75 / 0.7) and not changes["noisy"].clearly_worse
+    assert changes["one"].standard_error == 0.0 and changes["one"].clearly_worse  # one seed: the plain 5 % rule
+    assert not seeded_changes({"steady": [1.04, 1.05, 1.03]}, base)["steady"].clearly_worse
+
+
+def test_the_sweep_runs_each_setting_under_several_seeds_and_writes_them(tmp_path):
+    out = tmp_path / "sweep.json"
+    done = _run("benchmarks.sweep", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--size", "448x128",
+                "--frame-steps", "3", "--max-frames", "19", "--direction", "forwards", "--synthetic", "",
+                "--seeds", "2", "--set", "exact.reselect_rounds=1", "--json", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "2 conditions x 2 RANSAC seed(s)" in done.stdout and "by more than twice its standard error" in done.stdout
+    assert "the defaults, RANSAC seed 1 against seed 0:" in done.stdout
+    report = json.loads(out.read_text())
+    assert report["seeds"] == [0, 1] and [s["setting"] for s in report["settings"]] == [
+        "defaults", "exact.reselect_rounds=1"]
+    for setting in report["settings"]:
+        assert sorted(setting["t_rel_percent"]) == ["448x128 06 k3", "448x128 06 k3 mirrored"]
+        assert all(len(values) == 2 for values in setting["t_rel_percent"].values())
+    clash = _run("benchmarks.sweep", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--seeds", "2",
+                 "--set", "ransac.seed=1,2")
+    assert clash.returncode == 2 and "leave ransac.seed out of --set" in clash.stderr
 
 
 def test_an_orbslam3_crash_on_a_condition_is_counted_not_fatal(tmp_path):
