@@ -33,8 +33,10 @@ class OpenCVVOConfig(SparsePnPConfig):
     scaled with the width), the processing size and the stereo matcher."""
 
     size: tuple[int, int] | None = PAPER_SIZE  # processing (width, height); None = native
-    # the textbook matcher: SGBM on the full images at every size (ours may halve them first, the peer does not)
-    stereo: ClassicalConfig = field(default_factory=lambda: ClassicalConfig(disparity_max_width=None))
+    # the textbook matcher: SGBM on the full images at every size, its disparity as SGBM gives it (ours may halve
+    # the images first and refines the sub-pixel disparity; the peer does neither)
+    stereo: ClassicalConfig = field(default_factory=lambda: ClassicalConfig(disparity_max_width=None,
+                                                                            disparity_refine_iterations=0))
 
     def describe(self) -> dict:
         """A JSON-able summary, recorded with every result."""

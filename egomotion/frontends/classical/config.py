@@ -84,11 +84,12 @@ class ClassicalConfig:
     stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Native at the working size").
 
     ``disparity_refine_iterations``: Gauss-Newton steps of a 1-D Lucas-Kanade alignment that refine SGBM's
-    sub-pixel disparity, which its interpolation pulls towards whole pixels
+    sub-pixel disparity, which its interpolation pulls towards whole pixels and, on KITTI's images, biases low
     (:func:`egomotion.frontends.classical.stereo.refine_subpixel`), over a ``disparity_refine_window`` px box (None:
-    ``block_size``) at SGBM's working size. Off (0): on the wide protocol one step lowers the pooled t_rel by 6 %
-    and KITTI 02 and 06 by 20-25 % at both sizes, but raises a few synthetic conditions by more than the protocol's
-    5 % (docs/benchmarks.md, "Wide protocol").
+    ``block_size``) at SGBM's working size. One step over 15 px: on the wide protocol over four RANSAC seeds the
+    pooled t_rel falls 5 % on KITTI's conditions and a third on the synthetic ones, 105 of 120 conditions better
+    and none clearly worse; 06 and 02 each 20-25 % lower (docs/benchmarks.md, "Sub-pixel disparity refinement"), for
+    ~2.5 ms a pair. 0: SGBM's disparity as it is (the OpenCV peer's).
 
     ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
     ``predict`` returns the flow and disparity at that working size instead of bringing them back to the
@@ -114,8 +115,8 @@ class ClassicalConfig:
     disp12_max_diff: int = 1
     pre_filter_cap: int = 63
     disparity_max_width: int | None = 640
-    disparity_refine_iterations: int = 0
-    disparity_refine_window: int | None = None
+    disparity_refine_iterations: int = 1
+    disparity_refine_window: int | None = 15
     maps_at_working_size: bool = True
     dis_preset: str = "ultrafast"
     dis_finest_width: int = 640
