@@ -24,9 +24,10 @@ shared data (``--clip``: KITTI 00 f0-99 by default, 06 f0-50 or the colour 02 f0
 passes each, every condition with a fresh worker and round; without it the clip is played as recorded (``k1``).
 Every condition must leave frames after the ring spanning the shortest segment (10 m), or the run stops before
 driving, naming it. Printed: each condition's passes, then one row a condition (frames/s off and during the
-round, the held-back loss old -> new, swapped or kept, t_rel of the drive and after the ring, before -> after)
-and the pooled line: the after-the-ring segments of all conditions in one mean, and the worst condition, before
-and after (a kept round's condition counts with its old weights, which the vehicle keeps).
+round, the held-back loss old -> new, swapped or kept, t_rel of the drive and after the ring, before -> after, and
+how many segments the frames after the ring hold) and the pooled line: the after-the-ring segments of all
+conditions in one mean, and the worst condition, before and after (a kept round's condition counts with its old
+weights, which the vehicle keeps).
 
 t_rel (%) over devkit segments of 10-50 m starting every 10 frames of the drive (docs/benchmarks.md, "The clips").
 The shipped model was trained on these clips (docs/model-card.md): pass ``--checkpoint`` for a model that has not
@@ -218,6 +219,7 @@ def adapt_condition(played: PlayedClip, base: dict, adapt: dict, endpoint: str, 
         "frames_per_s": {"off": frames_per_s(off["answers"]), "on_before_round": frames_per_s(
             on["answers"][:ring]), "on_during_round": frames_per_s(on["answers"], started, ended)},
         "round": report, "round_wall_s": ended - started,
+        "segments_after_ring": before_after["before"].num_segments,
         "t_rel_percent": {
             "off": {"drive": t_rel(gt, off["poses"], frame_step=step),
                     "after_ring": before_after["before"].t_rel_percent},
@@ -263,21 +265,34 @@ def summarise(results: Sequence[dict]) -> tuple[list[list], dict]:
     rows, done = [], [r for r in results if r["round"] is not None]
     for r in results:
         if r["round"] is None:
-            rows.append([r["condition"], "-", "-", "no round ended", "-", "-", "-"])
+            rows.append([r["condition"], "-", "-", "no round ended", "-", "-", "-", "-"])
             continue
         t, report = r["t_rel_percent"], r["round"]
         after = t["adapted"] or t["off"]
         rows.append([r["condition"], f"{r['frames_per_s']['off']:.1f}", f"{r['frames_per_s']['on_during_round']:.1f}",
                      f"{report['photometric_before']:.4f} -> {report['photometric_after']:.4f}", report["outcome"],
-                     _arrow(t["off"]["drive"], after["drive"]), _arrow(t["off"]["after_ring"], after["after_ring"])])
+                     _arrow(t["off"]["drive"], after["drive"]), _arrow(t["off"]["after_ring"], after["after_ring"]),
+                     r["segments_after_ring"]])
     pooled = {}
     for side in ("before", "after"):
         per = {r["condition"]: r["metrics"][side] for r in done if r["metrics"][side].t_rel_percent is not None}
         worst = worst_condition({name: m.t_rel_percent for name, m in per.items()})
-        pooled[side] = {"t_rel_percent": pool_conditions(per).t_rel_percent if per else None,
+        pool = pool_conditions(per) if per else None
+        pooled[side] = {"t_rel_percent": pool and pool.t_rel_percent, "segments": pool and pool.num_segments,
                         "conditions": len(per), "worst_condition": worst and worst[0],
                         "worst_t_rel_percent": worst and worst[1]}
     return rows, pooled
+
+
+def summary_text(rows: list[list], pooled: dict, ring: int) -> str:
+    """The table of :func:`summarise`'s rows and its pooled line."""
+    b, a = pooled["before"], pooled["after"]
+    table = format_table(["condition", "frames/s off", "frames/s round", "held-back loss old -> new", "round",
+                          "t_rel % drive", f"t_rel % f{ring}-end", "segments"], rows)
+    return (f"{table}\npooled t_rel % f{ring}-end over {b['conditions']} conditions ({b['segments']} segments), "
+            f"before -> after: {_arrow(b['t_rel_percent'], a['t_rel_percent'])}; worst condition before: "
+            f"{b['worst_condition']} {_number(b['worst_t_rel_percent'])}, after: {a['worst_condition']} "
+            f"{_number(a['worst_t_rel_percent'])}")
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -310,15 +325,9 @@ def run(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     rows, pooled = summarise(results)
-    ring = f"f{args.adapt_frames}-"
     print(f"machine: {machine_description()} (shared, noisy); weights {weights}; ring {args.adapt_frames} frames "
           f"({args.adapt_held_back} held back)")
-    print(format_table(["condition", "frames/s off", "frames/s round", "held-back loss old -> new", "round",
-                        "t_rel % drive", f"t_rel % {ring}end"], rows))
-    b, a = pooled["before"], pooled["after"]
-    print(f"pooled t_rel % {ring}end over {b['conditions']} conditions, before -> after: "
-          f"{_arrow(b['t_rel_percent'], a['t_rel_percent'])}; worst condition before: {b['worst_condition']} "
-          f"{_number(b['worst_t_rel_percent'])}, after: {a['worst_condition']} {_number(a['worst_t_rel_percent'])}")
+    print(summary_text(rows, pooled, args.adapt_frames))
     if args.json:
         write_json(args.json, {"machine": machine_description(), "clip": CLIPS[args.clip], "data": args.data,
                                "size": "448x128", "settings": {**adapt, "checkpoint": args.checkpoint,
