@@ -42,12 +42,16 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
 from benchmarks.common import SHARED_DATA, format_table, machine_description, segment_step, write_json
 from egomotion.data.conditions import Condition, ConditionError
+
+if TYPE_CHECKING:
+    from egomotion.camera import Camera
+    from egomotion.evaluation.odometry import OdometryMetrics
 
 CLIPS = {"00": "kitti_odom_00_stereo_f000-099", "06": "kitti_odom_06_stereo_f000-050",
          "02": "kitti_odom_02_color_f000-019"}  # --clip: the shared stereo extracts with ground truth
@@ -64,8 +68,8 @@ class PlayedClip:
 
     label: str
     condition: Condition
-    camera: object
-    images: list
+    camera: Camera
+    images: list[tuple[np.ndarray, np.ndarray]]
     gt: np.ndarray
 
 
@@ -124,7 +128,7 @@ def check_ring(played: PlayedClip, adapt_frames: int) -> None:
                              f"shortest segment ({LENGTHS[0]:.0f} m): lower --adapt-frames or play more frames")
 
 
-def evaluate(gt: np.ndarray, poses: np.ndarray, frame_step: int, first: int = 0):
+def evaluate(gt: np.ndarray, poses: np.ndarray, frame_step: int, first: int = 0) -> OdometryMetrics:
     """The odometry metrics of the drive's frames from ``first`` on (segments every 10 frames of the drive)."""
     from egomotion.evaluation.odometry import evaluate_odometry
 
