@@ -204,12 +204,14 @@ def write_euroc(clip: Clip, out: Path, raw: tuple[RawModel, RawModel] | None = N
         (folder / "data.csv").write_text("\n".join(rows) + "\n")
         T_BS = np.eye(4)
         T_BS[0, 3] = side * cam.baseline
+        # every digit: the poses must match the KITTI run's to 1e-6, and a pair's rounding in the camera grows
+        # along the prior chain
         fu, fv, cu, cv = cam.fx, cam.fy, cam.cx, cam.cy
         (folder / "sensor.yaml").write_text(
             "sensor_type: camera\ncomment: a copy of a KITTI clip\n"
-            f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{', '.join(f'{v:.12g}' for v in T_BS.reshape(-1))}]\n"
+            f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{', '.join(f'{v:.17g}' for v in T_BS.reshape(-1))}]\n"
             f"rate_hz: 10\nresolution: [{clip.lefts[0].shape[1]}, {clip.lefts[0].shape[0]}]\n"
-            f"camera_model: pinhole\nintrinsics: [{fu:.12g}, {fv:.12g}, {cu:.12g}, {cv:.12g}]\n"
+            f"camera_model: pinhole\nintrinsics: [{fu:.17g}, {fv:.17g}, {cu:.17g}, {cv:.17g}]\n"
             "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
     if ground_truth:
         gt = np.linalg.inv(clip.sequence.gt_poses[0]) @ clip.sequence.gt_poses

@@ -3,6 +3,7 @@ later job names; an adapt-estimate job adapts the model and estimates with it in
 own results; a learned job without a checkpoint uses the model shipped in the package."""
 from __future__ import annotations
 
+import os
 import shutil
 
 import httpx
@@ -141,8 +142,10 @@ def test_an_adaptation_refuses_a_frame_linked_out_of_the_root_after_it_started(s
         # the trainer's reads are still to come
         wait_for(lambda: client.get(f"/v1/jobs/{job_id}").json()["frames_total"] == 6, 120, interval=0.05,
                  what="the adaptation to start training")
-        frame.unlink()
-        frame.symlink_to(outside)
+        # swapped in at once (a link renamed over the file): the job never sees the frame missing, only linked out
+        link = frame.parent.parent / "000050-link.png"
+        link.symlink_to(outside)
+        os.replace(link, frame)
         job = wait_job(client, job_id, timeout=300)
         assert job["state"] == "failed", job
         assert "links outside the data root" in job["error"], job["error"]
@@ -159,7 +162,8 @@ def test_adaptation_needs_a_models_folder(tmp_path) -> None:
         accepted = _submit(client, {"task": "adapt-estimate", "frontend": "learned"})
         assert accepted.status_code == 202, accepted.text
         assert client.delete(f"/v1/jobs/{accepted.json()['id']}").status_code in (200, 202)
-        assert wait_job(client, accepted.json()["id"])["state"] == "cancelled"
+        # the cancel takes effect at the first training step, after the pseudo-labels: a minute on a loaded machine
+        assert wait_job(client, accepted.json()["id"], timeout=300)["state"] == "cancelled"
         named = _submit(client, {"task": "adapt-estimate", "frontend": "learned", "checkpoint": TINY_MODEL})
         assert named.status_code == 422 and named.json()["field"] == "options.checkpoint"
 
