@@ -81,7 +81,8 @@ class ClassicalConfig:
 
     ``disparity_max_width``: SGBM runs on the images halved until they are at most this wide (None: at full
     size), its disparity brought back to full size. At native size SGBM on the full images was the largest
-    stage; halved, it costs a fifth for ~1 % pooled native t_rel (docs/benchmarks.md, "Native at the working size").
+    stage; halved, it costs a fifth, and with the sub-pixel refinement below it is also the more accurate
+    (docs/benchmarks.md, "full-size SGBM at native").
 
     ``disparity_refine_iterations``: Gauss-Newton steps of a 1-D Lucas-Kanade alignment that refine SGBM's
     sub-pixel disparity, which its interpolation pulls towards whole pixels and, on KITTI's images, biases low
