@@ -6,18 +6,22 @@ anyway), as consecutive pairs. :func:`adapt_round` splits a snapshot of it (:fun
 recent ``held_back`` pairs are not trained on; the older frames are, with the adaptation's training
 (:func:`egomotion.train.adapt.fine_tune_config`: the paper's losses, the RANSAC refinement losses, the classical
 front end's pseudo-labels at 0.1) from the stream's current weights. The photometric loss of the old and the new
-weights on the held-back pairs (:func:`egomotion.train.adapt.mean_photometric`) decides (:func:`should_swap`).
-No ground truth is read. The streaming worker runs such rounds in the background (``worker.adaptation``).
+weights on the held-back pairs (:func:`egomotion.train.adapt.mean_photometric`) is the first test
+(:func:`should_swap`); a lower photometric loss does not always mean better poses, so with a :class:`PoseReferee`
+the new weights must also estimate the held-back pairs' motions no further from the classical front end's than
+the old weights do (:func:`pose_disagreement`, :func:`decide`). No ground truth is read. The streaming worker runs
+such rounds in the background (``worker.adaptation``).
 """
 from __future__ import annotations
 
+import logging
 import math
 import shutil
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Literal
+from typing import TYPE_CHECKING, Callable, Literal
 
 import numpy as np
 
@@ -25,6 +29,10 @@ from ..camera import Camera
 from ..images import resize, to_gray
 from .sources import StereoSource, read_through_source
 
+if TYPE_CHECKING:
+    from ..estimator import Estimator
+
+log = logging.getLogger(__name__)
 NAME = "stream"  # the in-memory source's name (its cache keys); one source per round, so one name serves
 
 
@@ -112,6 +120,89 @@ def should_swap(before: float, after: float, margin: float) -> bool:
     return math.isfinite(before) and math.isfinite(after) and after <= before * (1.0 - margin)
 
 
+STILL_M = 0.05  # a pair's reference translation counts as at least this (m): a standing vehicle's 1 cm is no scale
+
+
+def pose_disagreement(poses: list[np.ndarray], reference: list[np.ndarray | None]) -> float:
+    """How far pair motions (4x4 ``T(t->t+1)``) are from the reference's, a mean over the pairs of
+    ``|t - t_ref| / max(|t_ref|, STILL_M)`` plus the angle (radians) of ``R_ref^T R``: both are fractions of the
+    distance driven, since a heading off by θ radians displaces each later metre by θ metres, as a relative
+    translation error θ does (KITTI's t_rel, what the swap is meant to improve, counts both). A pair the
+    reference has no estimate of is given as None there and skipped; NaN when none is left. ``ValueError`` when
+    the lists differ in length or a pose is not 4x4."""
+    if len(poses) != len(reference):
+        raise ValueError(f"{len(poses)} poses against {len(reference)} reference poses")
+    scores = []
+    for pose, ref in zip(poses, reference):
+        if ref is None:
+            continue
+        pose, ref = np.asarray(pose, float), np.asarray(ref, float)
+        if pose.shape != (4, 4) or ref.shape != (4, 4):
+            raise ValueError(f"poses are 4x4, got {pose.shape} against {ref.shape}")
+        translation = np.linalg.norm(pose[:3, 3] - ref[:3, 3]) / max(np.linalg.norm(ref[:3, 3]), STILL_M)
+        cos = (np.trace(ref[:3, :3].T @ pose[:3, :3]) - 1.0) / 2.0
+        scores.append(translation + math.acos(min(1.0, max(-1.0, cos))))
+    return float(np.mean(scores)) if scores else math.nan
+
+
+Outcome = Literal["swapped", "kept"]
+# why a round kept the old weights: the photometric test failed; the pose check did (the new weights' motions
+# were further from the classical ones); the pose check could not judge (it raised, or the referee estimated no
+# held-back pair)
+KeptReason = Literal["photometric", "pose", "pose_check_failed"]
+
+
+def decide(before: float, after: float, margin: float, pose_before: float | None = None,
+           pose_after: float | None = None) -> tuple[Outcome, KeptReason | None]:
+    """The round's outcome and, when kept, why: swapped only if :func:`should_swap` (photometric ``before`` ->
+    ``after`` by ``margin``) and, with a pose check (both pose scores given, :func:`pose_disagreement` of the old
+    and the new weights), ``pose_after <= pose_before``: new weights that agree with the classical front end no
+    worse than the old ones. Pose scores None: no pose check. A pose score that is not finite cannot judge: kept.
+    ``ValueError`` when only one pose score is given."""
+    if (pose_before is None) != (pose_after is None):
+        raise ValueError(f"the pose check needs both scores, got {pose_before} and {pose_after}")
+    if not should_swap(before, after, margin):
+        return "kept", "photometric"
+    if pose_before is None:
+        return "swapped", None
+    if not (math.isfinite(pose_before) and math.isfinite(pose_after)):
+        return "kept", "pose_check_failed"
+    return ("swapped", None) if pose_after <= pose_before else ("kept", "pose")
+
+
+@dataclass(frozen=True)
+class PoseReferee:
+    """The estimators of a round's pose check: ``build(checkpoint)`` makes the stream's learned estimator on those
+    weights (its estimator settings, exact refinement, as the stream runs them), ``classical`` is the same
+    configuration with the classical front end (the referee the model was distilled from)."""
+
+    build: Callable[[str], "Estimator"]
+    classical: "Estimator"
+
+
+def pair_poses(estimator: "Estimator", frames: tuple[RingFrame, ...], camera: Camera) -> list[np.ndarray | None]:
+    """Each consecutive pair's ``T(t->t+1)`` as ``estimator`` gives it, every pair on its own (None where it has no
+    estimate)."""
+    poses = []
+    for first, second in zip(frames, frames[1:]):
+        motion = estimator.step(first.left, first.right, second.left, camera)
+        poses.append(motion.pose if motion.status == "ok" else None)
+    return poses
+
+
+def pose_scores(referee: PoseReferee, old: str, new: str, frames: tuple[RingFrame, ...],
+                camera: Camera) -> tuple[float, float]:
+    """(old weights', new weights') :func:`pose_disagreement` with ``referee.classical`` on the pairs of
+    ``frames``; a learned estimate missing counts as the identity, as the stream would chain it."""
+    reference = pair_poses(referee.classical, frames, camera)
+
+    def score(checkpoint: str) -> float:
+        poses = [np.eye(4) if p is None else p for p in pair_poses(referee.build(checkpoint), frames, camera)]
+        return pose_disagreement(poses, reference)
+
+    return score(old), score(new)
+
+
 class RoundCancelled(Exception):
     """:func:`adapt_round` was cancelled (its ``cancelled()`` said True): nothing was written."""
 
@@ -138,12 +229,10 @@ def memory_source(frames: tuple[RingFrame, ...], camera: Camera,
     return read_through_source(NAME, "stream", _Frames(frames, cancelled), len(frames), camera)
 
 
-Outcome = Literal["swapped", "kept"]
-
-
 @dataclass(frozen=True)
 class RoundResult:
-    """What one :func:`adapt_round` did. ``checkpoint``: the new weights (``swapped`` only, else None)."""
+    """What one :func:`adapt_round` did. ``checkpoint``: the new weights (``swapped`` only, else None). The pose
+    scores are None when no pose check ran (none asked for, or the photometric test already kept the weights)."""
 
     outcome: Outcome
     checkpoint: str | None
@@ -157,6 +246,10 @@ class RoundResult:
     held_back_pairs: int  # pairs measured on (both time orders)
     first_seq: int  # the frames of the round, oldest
     last_seq: int  # and newest (the held-back pairs end there)
+    kept_reason: KeptReason | None = None  # why the old weights were kept (``kept`` only)
+    pose_before: float | None = None  # the old weights' pose_disagreement with the classical front end
+    pose_after: float | None = None  # the trained weights'
+    error: str | None = None  # what broke the pose check (``pose_check_failed`` only)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -165,13 +258,17 @@ class RoundResult:
 def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_back: int, minutes: float,
                 steps: int, margin: float, teacher_weight: float = 0.1, seed: int = 0,
                 should_stop: Callable[[int], bool] | None = None,
-                cancelled: Callable[[], bool] | None = None) -> RoundResult:
+                cancelled: Callable[[], bool] | None = None, referee: PoseReferee | None = None) -> RoundResult:
     """Fine-tune the weights ``init`` on the snapshot's older frames for ``minutes`` or ``steps`` (whichever ends
     first; ``should_stop(step)``, asked after each step, may end it sooner), measure the old and new weights on its
-    last ``held_back`` pairs and, if :func:`should_swap`, write the new weights to ``out/model.ckpt``. ``out`` is
-    the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read and once trained,
-    ends the round with ``RoundCancelled``, nothing written. Raises ``ValueError`` for a snapshot too short to
-    split, ``CheckpointError`` for a bad ``init``, and whatever training raises."""
+    last ``held_back`` pairs and swap (:func:`decide`): write the new weights to ``out/model.ckpt`` only if they
+    pass. With a ``referee``, new weights that pass the photometric test are written there first and both weights'
+    held-back motions scored (:func:`pose_scores`); the file is deleted when the pose check refuses them, and a pose
+    check that raises keeps the old weights (``pose_check_failed``, its ``error`` reported), never failing the
+    round. ``out`` is the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read,
+    once trained and before the pose check, ends the round with ``RoundCancelled``, nothing written. Raises
+    ``ValueError`` for a snapshot too short to split, ``CheckpointError`` for a bad ``init``, and whatever training
+    raises."""
     from ..models.checkpoint import read_header, save_checkpoint
     from .adapt import fine_tune_config, mean_photometric
     from .dataset import StereoPairDataset, build_pairs
@@ -199,13 +296,36 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
         raise RoundCancelled("the adaptation round was cancelled")
     after = mean_photometric(trainer, indices, measured)
     previous = str(header.get("model_id"))
-    checkpoint, model_id, outcome = None, previous, "kept"
-    if should_swap(before, after, margin):
+    outcome, reason = decide(before, after, margin)
+    checkpoint, model_id, scores, error = None, previous, (None, None), None
+    if outcome == "swapped":
         checkpoint = str(out / "model.ckpt")
         model_id = save_checkpoint(checkpoint, trainer.networks, step=trainer.step,
                                    train={"adapted_from": previous, "stream_frames": [train[0].seq, held[-1].seq],
                                           "held_back_pairs": held_back, "teacher_weight": teacher_weight})
-        outcome = "swapped"
+        if referee is not None:
+            scores, error = _checked_poses(referee, str(init), checkpoint, held, snapshot.camera, cancelled)
+            outcome, reason = ("kept", "pose_check_failed") if error else decide(before, after, margin, *scores)
+        if outcome == "kept":
+            Path(checkpoint).unlink(missing_ok=True)
+            checkpoint, model_id = None, previous
     return RoundResult(outcome, checkpoint, model_id, previous, before, after, int(summary["steps"]),
                        time.perf_counter() - started, len(trainer.dataset), len(measured), train[0].seq,
-                       held[-1].seq)
+                       held[-1].seq, reason, *scores, error)
+
+
+def _checked_poses(referee: PoseReferee, old: str, new: str, held: tuple[RingFrame, ...], camera: Camera,
+                   cancelled: Callable[[], bool] | None) -> tuple[tuple[float | None, float | None], str | None]:
+    """:func:`pose_scores`, or (None, None) and the error that broke it: the round then keeps the old weights (its
+    caller, a worker, serves on); a cancel still ends the round (``RoundCancelled``, the new weights deleted)."""
+    if cancelled is not None and cancelled():
+        Path(new).unlink(missing_ok=True)
+        raise RoundCancelled("the adaptation round was cancelled")
+    try:
+        scores = pose_scores(referee, old, new, held, camera)
+    except Exception as exc:  # a broken check must not stop the stream's adaptation, only this swap
+        log.exception("the pose check failed: the old weights are kept")
+        return (None, None), f"{type(exc).__name__}: {exc}"
+    if not all(math.isfinite(score) for score in scores):
+        return (None, None), "the classical front end estimated none of the held-back pairs"
+    return scores, None

@@ -1,13 +1,18 @@
-"""Online adaptation's pieces (egomotion.train.online): the ring of a stream's recent frames, its held-back split
-and the swap decision."""
+"""Online adaptation's pieces (egomotion.train.online): the ring of a stream's recent frames, its held-back split,
+the swap decision (photometric test and pose check), and real rounds on the bundled KITTI clip whose pose check
+runs on real estimators."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from egomotion.camera import Camera
+from egomotion.data.kitti import open_kitti_sequence
+from egomotion.estimator_options import EstimatorOptions
+from egomotion.models.default_model import DEFAULT_MODEL_PATH
 from egomotion.train.dataset import build_pairs
-from egomotion.train.online import FrameRing, memory_source, should_swap, split_held_back
+from egomotion.train.online import (FrameRing, PoseReferee, adapt_round, decide, memory_source, pose_disagreement,
+                                    should_swap, split_held_back)
 
 CAMERA = Camera(fx=700.0, fy=700.0, cx=600.0, cy=180.0, baseline=0.54, width=1200, height=360)
 
@@ -73,3 +78,82 @@ def test_a_swap_needs_the_held_back_loss_to_fall_by_the_margin():
     assert not should_swap(0.100, 0.101, 0.0)  # worse
     assert should_swap(0.100, 0.100, 0.0)  # margin 0: equal is enough
     assert not should_swap(0.100, float("nan"), 0.0) and not should_swap(float("inf"), 0.05, 0.0)
+
+
+def test_the_decision_swaps_only_when_the_loss_fell_and_the_poses_agree_no_worse_saying_why_it_kept():
+    assert decide(0.100, 0.097, 0.02) == ("swapped", None)  # no pose check: the photometric test alone
+    assert decide(0.100, 0.099, 0.02, 0.10, 0.05) == ("kept", "photometric")  # better poses cannot save it
+    assert decide(0.100, 0.097, 0.02, 0.10, 0.09) == ("swapped", None)
+    assert decide(0.100, 0.097, 0.02, 0.10, 0.10) == ("swapped", None)  # no worse is enough
+    assert decide(0.100, 0.097, 0.02, 0.10, 0.11) == ("kept", "pose")  # lower loss, worse poses
+    assert decide(0.100, 0.097, 0.02, float("nan"), 0.05) == ("kept", "pose_check_failed")
+    with pytest.raises(ValueError, match="needs both scores"):
+        decide(0.100, 0.097, 0.02, 0.10, None)
+
+
+def _pose(yaw: float, t: tuple[float, float, float]) -> np.ndarray:
+    pose = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    pose[:3, 3] = t
+    return pose
+
+
+def test_the_pose_disagreement_is_relative_translation_error_plus_rotation_angle_skipping_unreferenced_pairs():
+    reference = [_pose(0.0, (0, 0, 1.0)), _pose(0.01, (0, 0, 2.0)), None, _pose(0.0, (0, 0, 0.01))]
+    poses = [_pose(0.0, (0, 0, 1.1)), _pose(0.03, (0, 0, 2.0)), _pose(0.5, (9, 9, 9)), _pose(0.0, (0, 0, 0.02))]
+    # 10 % of 1 m; 0.02 rad; skipped; 1 cm of a standing vehicle measured against STILL_M (5 cm), not 1 cm
+    assert pose_disagreement(poses, reference) == pytest.approx((0.1 + 0.02 + 0.2) / 3)
+    assert pose_disagreement(reference[:2], reference[:2]) == pytest.approx(0.0, abs=1e-7)
+    assert np.isnan(pose_disagreement(poses[2:3], [None]))
+    with pytest.raises(ValueError, match="2 poses against 1"):
+        pose_disagreement(poses[:2], reference[:1])
+    with pytest.raises(ValueError, match="4x4"):
+        pose_disagreement([np.eye(3)], [np.eye(4)])
+
+
+FRAMES, HELD_BACK = 8, 3  # 4 frames trained on (6 pairs both ways), the last 3 pairs held back
+
+
+@pytest.fixture(scope="module")
+def snapshot(sample_root):
+    from egomotion.models.checkpoint import read_header
+
+    sequence = open_kitti_sequence(sample_root, "06")
+    grey = read_header(DEFAULT_MODEL_PATH)["network"].get("image_channels", 3) == 1
+    ring = FrameRing(FRAMES, (448, 128), grey)
+    for i in range(FRAMES):
+        frame = sequence.frame(i)
+        ring.add(i, frame.left, frame.right, sequence.camera)
+    return ring.snapshot()
+
+
+def learned_on(checkpoint: str):
+    """The stream's learned estimator on other weights (a worker's ``build``)."""
+    return EstimatorOptions(frontend="learned", checkpoint=checkpoint, size="448x128", hypotheses=30).build()
+
+
+def test_a_round_scores_both_weights_poses_against_the_classical_front_end(snapshot, one_torch_thread, tmp_path):
+    referee = PoseReferee(learned_on, EstimatorOptions(frontend="classical", size="448x128", hypotheses=30).build())
+    # margin -1: the photometric test passes whatever two steps did to the loss, so the pose check decides
+    result = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path, HELD_BACK, 1.0, 2, -1.0, referee=referee)
+    assert np.isfinite(result.pose_before) and np.isfinite(result.pose_after) and result.error is None
+    assert (result.outcome, result.kept_reason) == decide(result.photometric_before, result.photometric_after, -1.0,
+                                                          result.pose_before, result.pose_after)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == (["model.ckpt"] if result.outcome == "swapped" else [])  # a refused swap leaves no weights
+    assert result.to_dict()["pose_before"] == result.pose_before
+
+
+def test_new_weights_that_agree_worse_with_the_referee_are_kept_and_deleted(snapshot, one_torch_thread, tmp_path):
+    # the referee is the old weights themselves: they agree with it exactly (seeded RANSAC, the same network), so
+    # any trained weights agree worse, whatever the photometric loss says
+    referee = PoseReferee(learned_on, learned_on(str(DEFAULT_MODEL_PATH)))
+    result = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path, HELD_BACK, 1.0, 2, -1.0, referee=referee)
+    assert result.pose_before == pytest.approx(0.0, abs=1e-6) and result.pose_after > result.pose_before
+    assert (result.outcome, result.kept_reason) == ("kept", "pose")
+    assert result.checkpoint is None and result.model_id == result.previous_model_id
+    assert list(tmp_path.iterdir()) == []
+    # without the pose check the same round swaps
+    plain = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path / "plain", HELD_BACK, 1.0, 2, -1.0)
+    assert plain.outcome == "swapped" and plain.pose_before is None and plain.kept_reason is None
