@@ -115,7 +115,13 @@ class Adaptation(_Model):
     weights the round started from fine-tuned on the vehicle's recent frames (``first_seq`` on), then judged on its
     last pairs (up to ``last_seq``), which it was not trained on. ``swapped``: the new weights lowered their
     photometric loss enough and the vehicle's answers from this one on use them (``model_id``); ``kept``: they did
-    not, the old weights stay; ``failed``: the round broke off (``error``), the old weights stay."""
+    not, the old weights stay; ``failed``: the round broke off (``error``), the old weights stay.
+
+    From a worker with the pose check (``adapt_pose_check``): ``pose_before`` / ``pose_after``, the old and the new
+    weights' disagreement with the classical front end's motions on the held-back pairs
+    (``egomotion.train.online.pose_disagreement``; absent when the check did not run), and, on ``kept``,
+    ``kept_reason``: ``photometric`` (the loss did not fall enough), ``pose`` (the new weights' motions were further
+    from the classical ones) or ``pose_check_failed`` (the check could not judge; ``error`` says why)."""
 
     outcome: Literal["swapped", "kept", "failed"]
     model_id: str  # the weights the vehicle's answers use from now on
@@ -129,6 +135,18 @@ class Adaptation(_Model):
     first_seq: Annotated[int, Field(ge=0)] | None = None
     last_seq: Annotated[int, Field(ge=0)] | None = None
     error: str | None = None
+    # absent from the report unless set, so that receivers that predate them still read every result
+    kept_reason: Literal["photometric", "pose", "pose_check_failed"] | None = None
+    pose_before: Annotated[float, Field(ge=0)] | None = None
+    pose_after: Annotated[float, Field(ge=0)] | None = None
+
+    @model_serializer(mode="wrap")
+    def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        for name in ("kept_reason", "pose_before", "pose_after"):
+            if name in data and data[name] is None:  # a report without them is exactly the one of before the fields
+                del data[name]
+        return data
 
 
 class ResultHeader(_Model):
