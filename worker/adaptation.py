@@ -9,6 +9,8 @@ the fleet (one training's CPU and memory at most), resting between training step
 worker shows as its usual ``stale`` answers, never as lost frames. A round's outcome goes back through the work
 queue (``("adapted", vehicle, outcome)``): the processing thread alone swaps a vehicle's estimator, as it alone
 touches per-vehicle state, and the vehicle's next answer carries the round's report (``ResultHeader.adaptation``).
+With ``adapt_pose_check`` a round also checks the new weights' held-back motions against the classical front end's
+(:class:`egomotion.train.online.PoseReferee`: ``build`` and a classical estimator of the worker's settings).
 """
 from __future__ import annotations
 
@@ -26,9 +28,10 @@ import numpy as np
 
 from egomotion.camera import Camera
 from egomotion.estimator import Estimator
+from egomotion.estimator_options import EstimatorOptions
 from egomotion.protocol import Adaptation
 from egomotion.settings.streaming import WorkerSettings
-from egomotion.train.online import FrameRing, RingSnapshot, RoundCancelled, adapt_round
+from egomotion.train.online import FrameRing, PoseReferee, RingSnapshot, RoundCancelled, adapt_round
 
 log = logging.getLogger("egomotion.worker")
 
@@ -104,6 +107,7 @@ class Adapter:
         self._count = 0
         self._last: dict[str, dict] = {}  # each vehicle's last report (the worker's status)
         self._thread: threading.Thread | None = None
+        self._referee: PoseReferee | None = None  # made by the adaptation thread's first round (adapt_pose_check)
 
     # ------------------------------------------------------------------------------- the processing thread's
 
@@ -205,6 +209,17 @@ class Adapter:
                     if self._pending.get(request.vehicle) is request:
                         del self._pending[request.vehicle]
 
+    def _pose_referee(self) -> PoseReferee | None:
+        """The pose check's estimators (None with ``adapt_pose_check`` off): ``build`` for the learned ones and the
+        worker's estimator settings with the classical front end, made once. A failure to make it raises: the
+        round fails and is reported, the vehicle keeps its weights."""
+        if not self.settings.adapt_pose_check:
+            return None
+        if self._referee is None:
+            fields = {**self.settings.model_dump(), "frontend": "classical", "checkpoint": None}
+            self._referee = PoseReferee(self.build, EstimatorOptions.from_fields(fields).build())
+        return self._referee
+
     def _round(self, request: _Round) -> RoundOutcome | None:
         """One round (None: cancelled); a failure is reported, never raised: the vehicle keeps its weights and the
         worker serves on."""
@@ -215,7 +230,7 @@ class Adapter:
             result = adapt_round(request.snapshot, request.checkpoint, out, settings.adapt_held_back,
                                  settings.adapt_minutes, settings.adapt_steps, settings.adapt_margin,
                                  should_stop=Pacer(settings.adapt_cpu_share, request.cancel),
-                                 cancelled=request.cancel.is_set)
+                                 cancelled=request.cancel.is_set, referee=self._pose_referee())
             report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields})
             estimator = None if result.checkpoint is None else self.build(result.checkpoint)
         except RoundCancelled:
@@ -228,12 +243,18 @@ class Adapter:
             return RoundOutcome(Adaptation(outcome="failed", model_id=request.model_id,
                                            previous_model_id=request.model_id, first_seq=frames[0].seq,
                                            last_seq=frames[-1].seq, error=f"{type(exc).__name__}: {exc}"))
-        log.info("adaptation round %s: held-back photometric loss %.5f -> %.5f after %d steps in %.1f s (model %s)",
-                 report.outcome, result.photometric_before, result.photometric_after, result.steps, result.seconds,
-                 report.model_id, extra=extra)
+        log.info("adaptation round %s%s: held-back photometric loss %.5f -> %.5f, pose disagreement %s -> %s, "
+                 "after %d steps in %.1f s (model %s)", report.outcome,
+                 f" ({result.kept_reason})" if result.kept_reason else "", result.photometric_before,
+                 result.photometric_after, _score(result.pose_before), _score(result.pose_after), result.steps,
+                 result.seconds, report.model_id, extra=extra)
         if result.checkpoint is None:
             shutil.rmtree(out, ignore_errors=True)
         return RoundOutcome(report, result.checkpoint, estimator)
+
+
+def _score(value: float | None) -> str:
+    return "unchecked" if value is None else f"{value:.4f}"
 
 
 def _remove(checkpoint: str) -> None:

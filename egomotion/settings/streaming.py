@@ -117,6 +117,10 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
     adapt_margin: float = Field(default=0.02, ge=0.0, lt=1.0,
                                 description="swap only when the held-back photometric loss fell by this share of "
                                             "the old weights' at least")
+    adapt_pose_check: bool = Field(default=True, description="swap only when the new weights' motions on the "
+                                                             "held-back pairs also agree with the classical front "
+                                                             "end's no worse than the old weights' do (a lower "
+                                                             "photometric loss alone can come with worse poses)")
     adapt_cpu_share: float = Field(default=0.5, gt=0.0, le=1.0,
                                    description="the background training runs this share of the wall time at most "
                                                "(after each step it rests in proportion), on one thread (torch's "

@@ -1,9 +1,9 @@
 """A worker that adapts each vehicle's model in the background (``adapt_vehicles``): a real KITTI stream over a
 loopback router, real rounds of training (a few steps), the swap judged on held-back frames.
 
-A round that lowers the held-back photometric loss swaps the vehicle's weights: its next answer reports the round
-and carries the new ``model_id``, another vehicle keeps the worker's. A round that does not lower it by the margin,
-and one that fails, keep the old weights, and the vehicle is served on throughout."""
+A round that lowers the held-back photometric loss swaps the vehicle's weights (the pose check off): its next answer
+reports the round and carries the new ``model_id``, another vehicle keeps the worker's. A round that does not lower
+it by the margin, and one that fails, keep the old weights, and the vehicle is served on throughout."""
 from __future__ import annotations
 
 import shutil
@@ -61,8 +61,10 @@ def test_a_round_that_lowers_the_held_back_loss_swaps_that_vehicles_weights(clip
     camera, images = clip
     endpoint = free_endpoint()
     base = learned.frontend.model_id
-    # margin 0: any fall swaps (12 steps on these frames lower the held-back loss: docs/streaming.md has figures)
-    settings = adapting(endpoint, "w-adapt", tmp_path, adapt_steps=12, adapt_margin=0.0)
+    # margin 0: any fall swaps (12 steps on these frames lower the held-back loss: docs/streaming.md has figures).
+    # The pose check off: this test is about the swap itself; whether 12 steps' weights agree better with the
+    # classical front end on 2 held-back pairs is the data's call (tests/train/test_online_adapt.py runs the check)
+    settings = adapting(endpoint, "w-adapt", tmp_path, adapt_steps=12, adapt_margin=0.0, adapt_pose_check=False)
     with start_router(endpoint), Worker(settings, estimator=learned) as worker:
         car, other = (VehicleClient(v, camera, StreamSettings(zenoh_connect=[endpoint])) for v in ("car", "other"))
         try:
@@ -82,6 +84,7 @@ def test_a_round_that_lowers_the_held_back_loss_swaps_that_vehicles_weights(clip
         wait_until(lambda: not list((tmp_path / "adapt").iterdir()), 30, "the weights of the vehicle gone to go")
     assert report["outcome"] == "swapped", report
     assert report["photometric_after"] <= report["photometric_before"]
+    assert "pose_before" not in report and "kept_reason" not in report  # no check ran: the report of before it
     assert report["previous_model_id"] == base != report["model_id"]
     assert report["steps"] == 12 and report["train_pairs"] == 2 * (FRAMES - HELD_BACK - 2)
     assert report["held_back_pairs"] == 2 * HELD_BACK and (report["first_seq"], report["last_seq"]) == (0, FRAMES - 1)
@@ -100,7 +103,8 @@ def test_a_round_that_does_not_lower_it_enough_and_a_failed_round_keep_the_weigh
     camera, images = clip
     endpoint = free_endpoint()
     base = learned.frontend.model_id
-    # margin 0.99: the loss would have to fall by 99 %, which one step never does
+    # margin 0.99: the loss would have to fall by 99 %, which one step never does (the pose check, on by default,
+    # then never runs: it judges only weights that passed the photometric test)
     settings = adapting(endpoint, "w-keep", tmp_path, adapt_steps=1, adapt_margin=0.99, adapt_frames=6,
                         adapt_held_back=2)
     with start_router(endpoint), Worker(settings, estimator=learned) as worker:
@@ -120,7 +124,9 @@ def test_a_round_that_does_not_lower_it_enough_and_a_failed_round_keep_the_weigh
             car.close()
         stats = worker.status()["stats"]
     assert kept["outcome"] == "kept" and kept["model_id"] == kept["previous_model_id"] == base
+    assert kept["kept_reason"] == "photometric" and "pose_before" not in kept
     assert answer.adaptation.outcome == "kept" and answer.header.model_id == base and answer.status == "ok"
+    assert answer.adaptation.kept_reason == "photometric"  # through the protocol to the SDK
     assert failed["outcome"] == "failed" and failed["model_id"] == base and failed["error"]
     assert after_failure.status == "ok" and after_failure.adaptation.outcome == "failed"
     assert after_failure.header.model_id == base
