@@ -157,3 +157,15 @@ def test_new_weights_that_agree_worse_with_the_referee_are_kept_and_deleted(snap
     # without the pose check the same round swaps
     plain = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path / "plain", HELD_BACK, 1.0, 2, -1.0)
     assert plain.outcome == "swapped" and plain.pose_before is None and plain.kept_reason is None
+
+
+def test_a_pose_check_that_breaks_keeps_the_old_weights_and_says_why(snapshot, one_torch_thread, tmp_path):
+    # a referee that cannot build its learned estimators (no such CUDA device, here or on any one-GPU machine)
+    def on_a_missing_gpu(checkpoint: str):
+        return EstimatorOptions(frontend="learned", checkpoint=checkpoint, device="cuda:63").build()
+
+    referee = PoseReferee(on_a_missing_gpu, EstimatorOptions(frontend="classical", size="448x128").build())
+    result = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path, HELD_BACK, 1.0, 1, -1.0, referee=referee)
+    assert (result.outcome, result.kept_reason) == ("kept", "pose_check_failed")
+    assert "cuda:63" in result.error and result.pose_before is None and result.pose_after is None
+    assert result.checkpoint is None and list(tmp_path.iterdir()) == []
