@@ -89,7 +89,7 @@ class ClassicalConfig:
     (:func:`egomotion.frontends.classical.stereo.refine_subpixel`), over a ``disparity_refine_window`` px box (None:
     ``block_size``) at SGBM's working size. One step over 15 px: on the wide protocol over four RANSAC seeds the
     pooled t_rel falls 5 % on KITTI's conditions and a third on the synthetic ones, 105 of 120 conditions better
-    and none clearly worse; 06 and 02 each 20-25 % lower (docs/benchmarks.md, "Sub-pixel disparity refinement"), for
+    and none clearly worse; 06 and 02 each 19-25 % lower (docs/benchmarks.md, "Sub-pixel disparity refinement"), for
     ~2.5 ms a pair. 0: SGBM's disparity as it is (the OpenCV peer's).
 
     ``maps_at_working_size``: where both DIS and SGBM work on halved images (native KITTI: wider than 640 px),
