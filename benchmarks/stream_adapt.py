@@ -48,6 +48,7 @@ import numpy as np
 
 from benchmarks.common import SHARED_DATA, format_table, machine_description, segment_step, write_json
 from egomotion.data.conditions import Condition, ConditionError
+from egomotion.evaluation.odometry import DEFAULT_LENGTHS
 
 if TYPE_CHECKING:
     from egomotion.camera import Camera
@@ -57,7 +58,7 @@ CLIPS = {"00": "kitti_odom_00_stereo_f000-099", "06": "kitti_odom_06_stereo_f000
          "02": "kitti_odom_02_color_f000-019"}  # --clip: the shared stereo extracts with ground truth
 CLIP = CLIPS["00"]
 SIZE = (448, 128)
-LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)  # the extracts are 28-84 m long (benchmarks.odometry's segments)
+LENGTHS = DEFAULT_LENGTHS  # devkit segments of 10-50 m: the extracts are 28-84 m long
 ADAPT_SETTINGS = ("adapt_frames", "adapt_held_back", "adapt_steps", "adapt_minutes", "adapt_cpu_share", "adapt_margin")
 BENCH_DEFAULTS = {"adapt_steps": 40, "adapt_minutes": 4.0}  # one round in a few minutes of a loaded 2-core machine
 

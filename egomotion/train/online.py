@@ -130,6 +130,8 @@ def pose_disagreement(poses: list[np.ndarray], reference: list[np.ndarray | None
     translation error θ does (KITTI's t_rel, what the swap is meant to improve, counts both). A pair the
     reference has no estimate of is given as None there and skipped; NaN when none is left. ``ValueError`` when
     the lists differ in length or a pose is not 4x4."""
+    from ..evaluation.odometry import rotation_angles  # here, not at import: a worker's start-up needs none of it
+
     if len(poses) != len(reference):
         raise ValueError(f"{len(poses)} poses against {len(reference)} reference poses")
     scores = []
@@ -140,8 +142,7 @@ def pose_disagreement(poses: list[np.ndarray], reference: list[np.ndarray | None
         if pose.shape != (4, 4) or ref.shape != (4, 4):
             raise ValueError(f"poses are 4x4, got {pose.shape} against {ref.shape}")
         translation = np.linalg.norm(pose[:3, 3] - ref[:3, 3]) / max(np.linalg.norm(ref[:3, 3]), STILL_M)
-        cos = (np.trace(ref[:3, :3].T @ pose[:3, :3]) - 1.0) / 2.0
-        scores.append(translation + math.acos(min(1.0, max(-1.0, cos))))
+        scores.append(translation + float(rotation_angles(ref[:3, :3].T @ pose[:3, :3])))
     return float(np.mean(scores)) if scores else math.nan
 
 
@@ -186,7 +187,7 @@ def pair_poses(estimator: "Estimator", frames: tuple[RingFrame, ...], camera: Ca
     poses = []
     for first, second in zip(frames, frames[1:]):
         motion = estimator.step(first.left, first.right, second.left, camera)
-        poses.append(motion.pose if motion.status == "ok" else None)
+        poses.append(motion.pose if motion.ok else None)
     return poses
 
 
