@@ -143,9 +143,11 @@ def adapt_model(job_id: str, data_path: str, sequence_name: str, options: JobOpt
     """``egomotion adapt`` on the job's sequence for ``options.adapt_minutes``, from ``options.checkpoint`` (else
     the shipped model), written into ``out`` (``model.ckpt``, ``adapt.json``, ``train/``). Progress counts
     seconds of training (``frames_done`` / ``frames_total``), 0 first and the whole last; raises
-    ``egomotion.odometry.Cancelled`` when ``should_cancel`` answers True (asked after every step)."""
+    ``egomotion.odometry.Cancelled`` when ``should_cancel`` answers True (asked before each pair's pseudo-label and
+    after every training step)."""
     from egomotion.odometry import Cancelled
     from egomotion.train.adapt import adapt
+    from egomotion.train.teacher import LabellingCancelled
 
     # opened as every job is (a bad sequence fails here, before any training); the trainer then reads each file
     # itself, confined to the same root and bounded alike at the moment it opens it
@@ -163,9 +165,12 @@ def adapt_model(job_id: str, data_path: str, sequence_name: str, options: JobOpt
         cancelled["asked"] = should_cancel()
         return cancelled["asked"]
 
-    result = adapt(data_path, source.sequence, out, options.adapt_minutes,
-                   init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop,
-                   confine_to=input_root(settings, job_id, data_path), max_pixels=settings.max_frame_pixels)
+    try:
+        result = adapt(data_path, source.sequence, out, options.adapt_minutes,
+                       init=resolve_checkpoint(options.checkpoint, settings), should_stop=should_stop,
+                       confine_to=input_root(settings, job_id, data_path), max_pixels=settings.max_frame_pixels)
+    except LabellingCancelled:
+        raise Cancelled(f"job {job_id} cancelled while its pseudo-labels were made") from None
     if cancelled["asked"]:
         raise Cancelled(f"job {job_id} cancelled during adaptation")
     progress(total, total, None)

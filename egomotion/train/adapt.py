@@ -88,8 +88,9 @@ def adapt(data: str | Path, sequence: str | None, out: str | Path, minutes: floa
     """Fine-tune ``init`` (default: the shipped model) on ``sequence`` under ``data`` for ``minutes``; see the
     module docstring. ``data`` is any input of :func:`egomotion.data.inputs.open_input` that needs no flags (a
     KITTI root, ``sequence`` None where it holds one; a bag with one image pair; a EuRoC folder; a stereo folder
-    with its calibration file in it). ``should_stop(seconds_trained)``, asked after every step, ends the training
-    early when True (the model so far is still written). ``confine_to``, ``max_pixels``: every file of the
+    with its calibration file in it). ``should_stop(seconds_trained)`` is asked before each pair's pseudo-label (with
+    0 seconds: True there raises :class:`~egomotion.train.teacher.LabellingCancelled`, nothing written) and after
+    every training step (True ends the training early; the model so far is still written). ``confine_to``, ``max_pixels``: every file of the
     sequence is checked to lie inside that folder, and every frame's declared size, as it is opened (the service's
     adaptation jobs: ``OutsideRootError`` / ``FrameTooLargeError`` naming the file). Raises ``DatasetError`` for a missing
     sequence, ``CheckpointError`` for a bad ``init``."""
@@ -113,7 +114,7 @@ def adapt(data: str | Path, sequence: str | None, out: str | Path, minutes: floa
         max_pixels=max_pixels,
     )
     started = time.perf_counter()
-    trainer = Trainer(config)
+    trainer = Trainer(config, cancelled=None if should_stop is None else (lambda: should_stop(0.0)))
     indices = sorted({round(v) for v in np.linspace(0, len(trainer.dataset) - 1, EVAL_PAIRS)})
     before = mean_photometric(trainer, indices)
     training_started = time.perf_counter()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -25,6 +26,10 @@ from .dataset import Pair
 from .sources import StereoSource
 
 log = logging.getLogger(__name__)
+
+
+class LabellingCancelled(Exception):
+    """:func:`compute_teacher_labels`' cancel check answered True: no labels were made (nothing was trained)."""
 
 
 @dataclass
@@ -56,8 +61,11 @@ class TeacherLabels:
                 "disparity": float(np.mean([v.mean() for v in self.disparity_valid]))}
 
 
-def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size: tuple[int, int]) -> TeacherLabels:
-    """Run the classical estimator on every pair (see the module docstring); about 50 ms a pair at 448x128."""
+def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size: tuple[int, int],
+                           cancelled: Callable[[], bool] | None = None) -> TeacherLabels:
+    """Run the classical estimator on every pair (see the module docstring); about 50 ms a pair at 448x128.
+    ``cancelled()``, asked before each pair, ends it with :class:`LabellingCancelled` when True: labelling a
+    service job's sequence takes a minute, too long for a cancel to wait on."""
     from ..estimator import Estimator, EstimatorConfig
     from ..frontends.classical import ClassicalFrontend
 
@@ -74,6 +82,8 @@ def compute_teacher_labels(sources: list[StereoSource], pairs: list[Pair], size:
         return images[key]
 
     for pair in pairs:
+        if cancelled is not None and cancelled():
+            raise LabellingCancelled(f"labelling cancelled after {len(labels.flow)} of {len(pairs)} pairs")
         source = sources[pair.source]
         if source.exact_labels is not None:
             _add_exact(labels, source.exact_labels.labels(pair.i0, pair.i1), size)

@@ -89,9 +89,12 @@ def cpu_computes_bf16() -> bool:
 class Trainer:
     """Builds data, networks and optimizer from a :class:`TrainConfig`; :meth:`run` trains."""
 
-    def __init__(self, config: TrainConfig, sources: list[StereoSource] | None = None) -> None:
+    def __init__(self, config: TrainConfig, sources: list[StereoSource] | None = None,
+                 cancelled: Callable[[], bool] | None = None) -> None:
         """``sources``: train on these (frames held in memory: a stream's recent frames) instead of finding the
-        sequences of ``config.data``; the other data options (flow sequences, mirrored, synthetic) add to them."""
+        sequences of ``config.data``; the other data options (flow sequences, mirrored, synthetic) add to them.
+        ``cancelled()``, asked before each pair's pseudo-label, ends the construction with
+        :class:`~egomotion.train.teacher.LabellingCancelled` when True (:meth:`run` has its own ``should_stop``)."""
         self.cfg = cfg = config
         check_size(*cfg.size)
         if cfg.batch_size < 1:
@@ -162,7 +165,7 @@ class Trainer:
         if cfg.teacher:
             from .teacher import compute_teacher_labels
 
-            teacher = compute_teacher_labels(self.sources, self.pairs, tuple(cfg.size))
+            teacher = compute_teacher_labels(self.sources, self.pairs, tuple(cfg.size), cancelled)
         self.dataset = StereoPairDataset(self.sources, self.pairs, tuple(cfg.size), networks.config.image_channels,
                                          cfg.resize, teacher=teacher)
 

@@ -125,6 +125,26 @@ def test_an_adapt_estimate_job_is_cancelled_while_it_adapts(server) -> None:
         assert job["results"] is None
 
 
+def test_an_adaptation_job_is_cancelled_while_its_pseudo_labels_are_made(server) -> None:
+    with server.client() as client:
+        response = _submit(client, {"task": "adapt", "frontend": "learned", "checkpoint": TINY_MODEL,
+                                    "adapt_minutes": 5, "model_name": "cancelled-early.ckpt"})
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+
+        def started() -> bool:  # counting seconds of training (300), none yet: the pseudo-labels come first
+            job = client.get(f"/v1/jobs/{job_id}").json()
+            return job["state"] == "running" and job["frames_total"] == 300
+
+        wait_for(started, 120, interval=0.05, what="the adaptation to start")
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 202
+        job = wait_job(client, job_id, timeout=120)
+        # cancelled, not failed: the labelling's own cancel reached the job as a cancel
+        assert job["state"] == "cancelled", job
+        assert job["frames_done"] == 0 and job["results"] is None
+        assert not (server.models / "cancelled-early.ckpt").exists()
+
+
 def test_an_adaptation_refuses_a_frame_linked_out_of_the_root_after_it_started(server, tmp_path) -> None:
     """Item 8 for adaptation jobs: the trainer's own reads are confined, at the moment each file is opened."""
     data = tmp_path / "data"

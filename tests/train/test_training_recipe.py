@@ -16,7 +16,8 @@ from egomotion.losses.refinement import ransac_inliers, sample_seed
 from egomotion.models import load_checkpoint, read_header, save_checkpoint
 from egomotion.models.networks import NetworkConfig, Networks
 from egomotion.train.recipe import Stage, run_recipe
-from egomotion.train.teacher import compute_teacher_labels, teacher_loss
+from egomotion.train.adapt import adapt
+from egomotion.train.teacher import LabellingCancelled, compute_teacher_labels, teacher_loss
 from egomotion.train.trainer import ResumeError, Trainer
 from test_train import TINY, few_frames_root, tiny_config
 
@@ -43,6 +44,37 @@ def test_teacher_labels_are_the_classical_front_ends_and_need_no_ground_truth(tm
     assert (mean_u < 0) == forward
     disparity = labels.disparity[0].astype(np.float32)[labels.disparity_valid[0]]
     assert 0.5 < float(np.median(disparity)) < 20  # px at 224 wide: KITTI's street depths
+
+
+def test_a_cancel_stops_the_labelling_at_the_next_pair(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(10, 14))
+    trainer = Trainer(tiny_config(root, tmp_path / "out", size=(224, 64)))  # no teacher: its pairs, unlabelled
+    assert len(trainer.pairs) == 6
+    asked = []
+
+    def cancelled() -> bool:  # a cancel that arrives while the third pair is labelled
+        asked.append(len(asked))
+        return len(asked) > 3
+
+    with pytest.raises(LabellingCancelled, match="after 3 of 6 pairs"):
+        compute_teacher_labels(trainer.sources, trainer.pairs, (224, 64), cancelled)
+    assert len(asked) == 4  # asked once a pair, and not again after it answered True
+    labels = compute_teacher_labels(trainer.sources, trainer.pairs, (224, 64), lambda: False)
+    assert len(labels.flow) == 6
+
+
+def test_an_adaptation_cancelled_while_labelling_trains_nothing_and_writes_no_model(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(10, 14))
+    asked = []
+
+    def should_stop(seconds: float) -> bool:
+        asked.append(seconds)
+        return True
+
+    with pytest.raises(LabellingCancelled):
+        adapt(root, "06", tmp_path / "adapt", minutes=1, threads=1, should_stop=should_stop)
+    assert asked == [0.0]  # before the first pair's label: the training never began
+    assert not (tmp_path / "adapt" / "model.ckpt").exists()
 
 
 def test_teacher_loss_is_zero_at_the_labels_and_masked():
