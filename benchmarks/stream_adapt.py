@@ -19,6 +19,12 @@ shared data (``--clip``: KITTI 00 f0-99 by default, 06 f0-50 or the colour 02 f0
    frames/s while the round ran, against the off pass;
 3. **adapted**: adaptation off, the worker on the round's weights (when it swapped them): t_rel as in 1.
 
+After a swap, the worker's probation (``adapt_probation``) is judged as its next round would judge it: both weights
+scored against the classical front end on the ring of frames after the round's (``--adapt-frames`` on, as many as
+the clip has, at least 3), :func:`egomotion.train.online.judge_probation`. The row says its verdict, and the pooled
+line gives the figure with it too: a rolled-back condition counts with the old weights (which the vehicle would run
+again after its next ring: an approximation, it drives that ring on the swapped ones).
+
 ``--conditions`` plays the clip under each of a set of exact conditions (``egomotion.data.conditions``: labels as
 ``Condition.label`` writes them, ``k2``, ``k1 mirrored``, ``k1 reversed``, ``k2 mirrored reversed``), the three
 passes each, every condition with a fresh worker and round; without it the clip is played as recorded (``k1``).
@@ -208,11 +214,14 @@ def adapt_condition(played: PlayedClip, base: dict, adapt: dict, endpoint: str, 
         return {"condition": played.label, "frames": len(images), "round": None}
     adapted = None
     print(f"[{played.label}] round: {report}", file=sys.stderr, flush=True)
+    probation = None
     if report["outcome"] == "swapped":
         print(f"[{played.label}] [adapted] the round's weights ...", file=sys.stderr, flush=True)
         adapted_settings = WorkerSettings(**{**base, "checkpoint": str(kept)})
         adapted = drive(adapted_settings, estimator_from_settings(adapted_settings), endpoint, camera, images)
         assert {m for _, m, _ in adapted["answers"]} == {report["model_id"]}
+        probation = judge_next_ring(played, ring, on_settings, str(estimator.frontend.checkpoint), str(kept))
+        print(f"[{played.label}] probation: {probation}", file=sys.stderr, flush=True)
 
     # the round ran from the answer of frame ring-1 (its request) to the answer that reported it
     started = on["answers"][ring - 1][0]
@@ -223,7 +232,7 @@ def adapt_condition(played: PlayedClip, base: dict, adapt: dict, endpoint: str, 
         "condition": played.label, "frames": len(images),
         "frames_per_s": {"off": frames_per_s(off["answers"]), "on_before_round": frames_per_s(
             on["answers"][:ring]), "on_during_round": frames_per_s(on["answers"], started, ended)},
-        "round": report, "round_wall_s": ended - started,
+        "round": report, "round_wall_s": ended - started, "probation": probation,
         "segments_after_ring": before_after["before"].num_segments,
         "t_rel_percent": {
             "off": {"drive": t_rel(gt, off["poses"], frame_step=step),
@@ -232,6 +241,31 @@ def adapt_condition(played: PlayedClip, base: dict, adapt: dict, endpoint: str, 
                                                      "after_ring": before_after["after"].t_rel_percent}},
         "metrics": before_after,
     }
+
+
+def judge_next_ring(played: PlayedClip, ring: int, settings, previous: str, swapped: str) -> dict | None:
+    """The probation of the swap on the frames after the round's ring (``ring`` to ``2 ring``, those the clip has;
+    None when fewer than 3): ``{"verdict", "pose_previous", "pose_swapped", "frames": [first, last]}``, or the
+    verdict None when the referee estimated none of the pairs."""
+    from egomotion.estimator_options import EstimatorOptions
+    from egomotion.train.online import FrameRing, judge_probation
+    from worker.adaptation import classical_referee
+
+    window = played.images[ring:2 * ring]
+    if len(window) < 3:
+        return None
+
+    def build(checkpoint: str):
+        return EstimatorOptions.from_fields({**settings.model_dump(), "checkpoint": checkpoint}).build()
+
+    learned = build(previous)
+    frames = FrameRing(len(window), SIZE, learned.frontend.config.image_channels == 1)
+    for n, (left, right) in enumerate(window):
+        frames.add(ring + n, left, right, played.camera)
+    verdict = judge_probation(classical_referee(settings, build), previous, swapped, frames.snapshot())
+    return {"verdict": None if verdict is None else verdict.verdict, "frames": [ring, ring + len(window) - 1],
+            "pose_previous": None if verdict is None else verdict.pose_previous,
+            "pose_swapped": None if verdict is None else verdict.pose_swapped}
 
 
 def print_condition(figures: dict, weights: str, ring: int) -> None:
@@ -245,6 +279,11 @@ def print_condition(figures: dict, weights: str, ring: int) -> None:
     print(f"round: {report['outcome']}, held-back photometric {report['photometric_before']} -> "
           f"{report['photometric_after']}, {report['steps']} steps, {report['seconds']:.1f} s "
           f"({figures['round_wall_s']:.1f} s until answered)")
+    probation = figures.get("probation")
+    if probation is not None:
+        print(f"probation on f{probation['frames'][0]}-{probation['frames'][1]}: {probation['verdict']} (pose "
+              f"disagreement {_number(probation['pose_previous'])} before the swap, "
+              f"{_number(probation['pose_swapped'])} after)")
     rows = [[weights, figures["t_rel_percent"]["off"]["drive"], figures["t_rel_percent"]["off"]["after_ring"]]]
     if figures["t_rel_percent"]["adapted"] is not None:
         rows.append(["adapted", figures["t_rel_percent"]["adapted"]["drive"],
@@ -270,17 +309,19 @@ def summarise(results: Sequence[dict]) -> tuple[list[list], dict]:
     rows, done = [], [r for r in results if r["round"] is not None]
     for r in results:
         if r["round"] is None:
-            rows.append([r["condition"], "-", "-", "no round ended", "-", "-", "-", "-"])
+            rows.append([r["condition"], "-", "-", "no round ended", "-", "-", "-", "-", "-"])
             continue
         t, report = r["t_rel_percent"], r["round"]
         after = t["adapted"] or t["off"]
+        probation = r.get("probation")
         rows.append([r["condition"], f"{r['frames_per_s']['off']:.1f}", f"{r['frames_per_s']['on_during_round']:.1f}",
                      f"{report['photometric_before']:.4f} -> {report['photometric_after']:.4f}", report["outcome"],
                      _arrow(t["off"]["drive"], after["drive"]), _arrow(t["off"]["after_ring"], after["after_ring"]),
-                     r["segments_after_ring"]])
+                     r["segments_after_ring"], "-" if probation is None else str(probation["verdict"])])
     pooled = {}
-    for side in ("before", "after"):
-        per = {r["condition"]: r["metrics"][side] for r in done if r["metrics"][side].t_rel_percent is not None}
+    for side in ("before", "after", "with_probation"):
+        per = {r["condition"]: r["metrics"][_side_of(r, side)] for r in done
+               if r["metrics"][_side_of(r, side)].t_rel_percent is not None}
         worst = worst_condition({name: m.t_rel_percent for name, m in per.items()})
         pool = pool_conditions(per) if per else None
         pooled[side] = {"t_rel_percent": pool and pool.t_rel_percent, "segments": pool and pool.num_segments,
@@ -289,15 +330,25 @@ def summarise(results: Sequence[dict]) -> tuple[list[list], dict]:
     return rows, pooled
 
 
+def _side_of(result: dict, side: str) -> str:
+    """Which metrics of a condition count on ``side``: with probation, a rolled-back swap's are the old weights'."""
+    if side != "with_probation":
+        return side
+    rolled_back = (result.get("probation") or {}).get("verdict") == "rolled_back"
+    return "before" if rolled_back else "after"
+
+
 def summary_text(rows: list[list], pooled: dict, ring: int) -> str:
     """The table of :func:`summarise`'s rows and its pooled line."""
-    b, a = pooled["before"], pooled["after"]
+    b, a, w = pooled["before"], pooled["after"], pooled["with_probation"]
     table = format_table(["condition", "frames/s off", "frames/s round", "held-back loss old -> new", "round",
-                          "t_rel % drive", f"t_rel % f{ring}-end", "segments"], rows)
+                          "t_rel % drive", f"t_rel % f{ring}-end", "segments", "probation"], rows)
     return (f"{table}\npooled t_rel % f{ring}-end over {b['conditions']} conditions ({b['segments']} segments), "
-            f"before -> after: {_arrow(b['t_rel_percent'], a['t_rel_percent'])}; worst condition before: "
+            f"before -> after: {_arrow(b['t_rel_percent'], a['t_rel_percent'])}, with probation's rollbacks: "
+            f"{_number(w['t_rel_percent'])}; worst condition before: "
             f"{b['worst_condition']} {_number(b['worst_t_rel_percent'])}, after: {a['worst_condition']} "
-            f"{_number(a['worst_t_rel_percent'])}")
+            f"{_number(a['worst_t_rel_percent'])}, with probation: {w['worst_condition']} "
+            f"{_number(w['worst_t_rel_percent'])}")
 
 
 def run(argv: list[str] | None = None) -> int:

@@ -10,7 +10,10 @@ worker shows as its usual ``stale`` answers, never as lost frames. A round's out
 queue (``("adapted", vehicle, outcome)``): the processing thread alone swaps a vehicle's estimator, as it alone
 touches per-vehicle state, and the vehicle's next answer carries the round's report (``ResultHeader.adaptation``).
 With ``adapt_pose_check`` a round also checks the new weights' held-back motions against the classical front end's
-(:class:`egomotion.train.online.PoseReferee`: ``build`` and a classical estimator of the worker's settings).
+(:class:`egomotion.train.online.PoseReferee`: ``build`` and a classical estimator of the worker's settings). With
+``adapt_probation`` a swap stays on probation until the vehicle's next round: the weights before it are kept, and
+that round first judges the swap on its own frames, all of which came after it
+(:func:`egomotion.train.online.judge_probation`), rolling it back when the swapped-in weights did worse.
 """
 from __future__ import annotations
 
@@ -29,9 +32,11 @@ import numpy as np
 from egomotion.camera import Camera
 from egomotion.estimator import Estimator
 from egomotion.estimator_options import EstimatorOptions
-from egomotion.protocol import Adaptation
+from egomotion.models.checkpoint import read_header
+from egomotion.protocol import Adaptation, ProbationReport
 from egomotion.settings.streaming import WorkerSettings
-from egomotion.train.online import FrameRing, PoseReferee, RingSnapshot, RoundCancelled, adapt_round
+from egomotion.train.online import (FrameRing, PoseReferee, Probation, RingSnapshot, RoundCancelled, adapt_round,
+                                    judge_probation)
 
 log = logging.getLogger("egomotion.worker")
 
@@ -64,6 +69,14 @@ class VehicleAdaptation:
     checkpoint: str  # the weights of the vehicle's estimator (the worker's own until a swap)
     report: Adaptation | None = None
     adapted: bool = False  # its weights are a round's (their file is the worker's to delete)
+    previous: str | None = None  # the weights before the last swap, while that swap is on probation
+    previous_adapted: bool = False  # they are a round's
+
+    def drop_previous(self) -> None:
+        """The swap on probation stays: the weights before it are no longer needed (a round's are deleted)."""
+        if self.previous is not None and self.previous_adapted:
+            _remove(self.previous)
+        self.previous, self.previous_adapted = None, False
 
 
 @dataclass
@@ -72,6 +85,7 @@ class _Round:
     snapshot: RingSnapshot
     checkpoint: str
     model_id: str
+    previous: str | None = None  # the weights before the swap on probation (adapt_probation)
     cancel: threading.Event = field(default_factory=threading.Event)
 
 
@@ -80,16 +94,20 @@ class RoundOutcome:
     """A round's end, for the processing thread: its report and, for a swap, the vehicle's new estimator."""
 
     report: Adaptation
-    checkpoint: str | None = None  # the new weights (swapped only)
-    estimator: Estimator | None = None  # built on them, ready to serve (swapped only)
+    checkpoint: str | None = None  # the new weights (swapped only; rolled back: the weights from before the swap)
+    estimator: Estimator | None = None  # built on them, ready to serve (swapped and rolled back only)
+    probation: Probation | None = None  # the verdict on the vehicle's last swap, judged first
 
 
 class Adapter:
     """The worker's adaptation rounds (see the module doc). ``build(checkpoint)`` makes an Estimator like the
-    worker's on other weights; ``deliver(vehicle, outcome)`` hands an outcome to the processing thread."""
+    worker's on other weights; ``deliver(vehicle, outcome)`` hands an outcome to the processing thread;
+    ``referee``: the pose check's and the probation's (default: ``build`` and the classical front end of the
+    worker's estimator settings, made by the first round that needs it)."""
 
     def __init__(self, settings: WorkerSettings, base: Estimator, build: Callable[[str], Estimator],
-                 deliver: Callable[[str, RoundOutcome], None], worker_id: str) -> None:
+                 deliver: Callable[[str, RoundOutcome], None], worker_id: str,
+                 referee: PoseReferee | None = None) -> None:
         if base.frontend.name != "learned":
             raise ValueError(f"adapt_vehicles adapts the learned front end's model; this worker runs the "
                              f"{base.frontend.name} front end")
@@ -107,7 +125,7 @@ class Adapter:
         self._count = 0
         self._last: dict[str, dict] = {}  # each vehicle's last report (the worker's status)
         self._thread: threading.Thread | None = None
-        self._referee: PoseReferee | None = None  # made by the adaptation thread's first round (adapt_pose_check)
+        self._referee = referee  # else made by the adaptation thread's first round that needs it
 
     # ------------------------------------------------------------------------------- the processing thread's
 
@@ -129,24 +147,41 @@ class Adapter:
             with self._lock:
                 if vehicle in self._pending:
                     return
-                request = self._pending[vehicle] = _Round(vehicle, ring.snapshot(), adaptation.checkpoint, model_id)
+                request = self._pending[vehicle] = _Round(vehicle, ring.snapshot(), adaptation.checkpoint, model_id,
+                                                          adaptation.previous)
             self._rounds.put(request)
 
     def apply(self, vehicle: str, adaptation: VehicleAdaptation | None, outcome: RoundOutcome) -> bool:
         """Note a round's outcome for the vehicle (None: it is gone). True when its estimator is to be swapped for
-        ``outcome.estimator``: the weights it ran before are no longer needed (a round's are deleted)."""
-        if adaptation is None:  # the vehicle went away while its round ran: nothing to report it to
-            if outcome.checkpoint is not None:
+        ``outcome.estimator``. Weights no longer needed are deleted when they are a round's: after a rollback the
+        swapped-in ones; after a passed probation the ones from before the swap; after a swap without probation
+        the ones it ran before (with probation those stay until the next round judges the swap)."""
+        rolled_back = outcome.report.outcome == "rolled_back"
+        if adaptation is None:  # the vehicle went away while its round ran (forget deleted its weights)
+            if outcome.checkpoint is not None and not rolled_back:
                 _remove(outcome.checkpoint)
             return False
         with self._lock:
             self._last[vehicle] = outcome.report.model_dump()
+        adaptation.report = outcome.report
+        if rolled_back:
+            if adaptation.previous != outcome.checkpoint:  # never so (one round a vehicle), but never a swap either
+                return False
+            if adaptation.adapted:
+                _remove(adaptation.checkpoint)
+            adaptation.checkpoint, adaptation.adapted = adaptation.previous, adaptation.previous_adapted
+            adaptation.previous, adaptation.previous_adapted = None, False
+            return True
+        if outcome.probation is not None:  # passed
+            adaptation.drop_previous()
         if outcome.checkpoint is None:
-            adaptation.report = outcome.report
             return False
-        if adaptation.adapted:
+        adaptation.drop_previous()  # a swap on probation that could not be judged: the newer swap is judged instead
+        if self.settings.adapt_probation:
+            adaptation.previous, adaptation.previous_adapted = adaptation.checkpoint, adaptation.adapted
+        elif adaptation.adapted:
             _remove(adaptation.checkpoint)
-        adaptation.checkpoint, adaptation.adapted, adaptation.report = outcome.checkpoint, True, outcome.report
+        adaptation.checkpoint, adaptation.adapted = outcome.checkpoint, True
         return True
 
     def forget(self, vehicle: str, adaptation: VehicleAdaptation | None) -> None:
@@ -156,8 +191,10 @@ class Adapter:
             self._last.pop(vehicle, None)
         if request is not None:
             request.cancel.set()
-        if adaptation is not None and adaptation.adapted:
-            _remove(adaptation.checkpoint)
+        if adaptation is not None:
+            if adaptation.adapted:
+                _remove(adaptation.checkpoint)
+            adaptation.drop_previous()
 
     # ------------------------------------------------------------------------------------------- lifecycle
 
@@ -198,8 +235,8 @@ class Adapter:
             try:
                 outcome = None if request.cancel.is_set() else self._round(request)
                 if outcome is not None and request.cancel.is_set():  # the vehicle went (or the worker stops) late
-                    if outcome.checkpoint is not None:
-                        _remove(outcome.checkpoint)
+                    if outcome.checkpoint is not None and outcome.report.outcome != "rolled_back":
+                        _remove(outcome.checkpoint)  # a rollback's are the vehicle's own, which forget() handles
                 elif outcome is not None:
                     self.deliver(request.vehicle, outcome)
             finally:
@@ -210,14 +247,13 @@ class Adapter:
                         del self._pending[request.vehicle]
 
     def _pose_referee(self) -> PoseReferee | None:
-        """The pose check's estimators (None with ``adapt_pose_check`` off): ``build`` for the learned ones and the
-        worker's estimator settings with the classical front end, made once. A failure to make it raises: the
-        round fails and is reported, the vehicle keeps its weights."""
-        if not self.settings.adapt_pose_check:
+        """The estimators of the pose check and the probation (None with both off): the one given, else ``build``
+        for the learned ones and the worker's estimator settings with the classical front end, made once. A failure
+        to make it raises: the round fails and is reported, the vehicle keeps its weights."""
+        if not (self.settings.adapt_pose_check or self.settings.adapt_probation):
             return None
         if self._referee is None:
-            fields = {**self.settings.model_dump(), "frontend": "classical", "checkpoint": None}
-            self._referee = PoseReferee(self.build, EstimatorOptions.from_fields(fields).build())
+            self._referee = classical_referee(self.settings, self.build)
         return self._referee
 
     def _round(self, request: _Round) -> RoundOutcome | None:
@@ -226,12 +262,22 @@ class Adapter:
         settings, frames = self.settings, request.snapshot.frames
         out = self.folder / f"{request.vehicle}-{time.time_ns()}"
         extra = {"worker_id": self.worker_id, "vehicle_id": request.vehicle}
+        started = time.perf_counter()
         try:
+            probation = self._probation(request, extra)
+            if probation is not None and probation[0].verdict == "rolled_back":
+                return RoundOutcome(Adaptation(
+                    outcome="rolled_back", model_id=probation[1].previous_model_id,
+                    previous_model_id=request.model_id, seconds=time.perf_counter() - started,
+                    first_seq=frames[0].seq, last_seq=frames[-1].seq, probation=probation[1]),
+                    request.previous, self.build(request.previous), probation[0])
+            referee = self._pose_referee() if settings.adapt_pose_check else None
             result = adapt_round(request.snapshot, request.checkpoint, out, settings.adapt_held_back,
                                  settings.adapt_minutes, settings.adapt_steps, settings.adapt_margin,
                                  should_stop=Pacer(settings.adapt_cpu_share, request.cancel),
-                                 cancelled=request.cancel.is_set, referee=self._pose_referee())
-            report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields})
+                                 cancelled=request.cancel.is_set, referee=referee)
+            report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields},
+                                probation=None if probation is None else probation[1])
             estimator = None if result.checkpoint is None else self.build(result.checkpoint)
         except RoundCancelled:
             shutil.rmtree(out, ignore_errors=True)
@@ -250,7 +296,39 @@ class Adapter:
                  result.seconds, report.model_id, extra=extra)
         if result.checkpoint is None:
             shutil.rmtree(out, ignore_errors=True)
-        return RoundOutcome(report, result.checkpoint, estimator)
+        return RoundOutcome(report, result.checkpoint, estimator, None if probation is None else probation[0])
+
+    def _probation(self, request: _Round, extra: dict) -> tuple[Probation, ProbationReport] | None:
+        """The verdict on the vehicle's swap on probation, on the round's frames (None: no swap on probation, or
+        no verdict: the check raised or could not judge, logged; the swap stays on probation). Raises
+        ``RoundCancelled``."""
+        if request.previous is None or not self.settings.adapt_probation:
+            return None
+        try:
+            probation = judge_probation(self._pose_referee(), request.previous, request.checkpoint, request.snapshot,
+                                        request.cancel.is_set)
+            previous_model_id = str(read_header(request.previous).get("model_id"))
+        except RoundCancelled:
+            raise
+        except Exception:  # a broken check must not stop the vehicle's adaptation, only this verdict
+            log.exception("the probation of the last swap failed: it stays on probation", extra=extra)
+            return None
+        if probation is None:
+            log.warning("the probation of the last swap could not judge: the classical front end estimated none "
+                        "of the round's pairs", extra=extra)
+            return None
+        log.info("probation of the last swap: %s (pose disagreement %.4f before it, %.4f after)", probation.verdict,
+                 probation.pose_previous, probation.pose_swapped, extra=extra)
+        return probation, ProbationReport(verdict=probation.verdict, previous_model_id=previous_model_id,
+                                          swapped_model_id=request.model_id, pose_previous=probation.pose_previous,
+                                          pose_swapped=probation.pose_swapped)
+
+
+def classical_referee(settings: WorkerSettings, build: Callable[[str], Estimator]) -> PoseReferee:
+    """The pose check's and the probation's referee of a worker: ``build`` for the learned estimators, the
+    classical front end under the worker's estimator settings (the front end the model was distilled from)."""
+    fields = {**settings.model_dump(), "frontend": "classical", "checkpoint": None}
+    return PoseReferee(build, EstimatorOptions.from_fields(fields).build())
 
 
 def _score(value: float | None) -> str:

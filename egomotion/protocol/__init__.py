@@ -18,6 +18,7 @@ from .messages import (
     FrameHeader,
     FrameLimits,
     ImageInfo,
+    ProbationReport,
     RefinedPose,
     ResultHeader,
     ResultMessage,
@@ -35,6 +36,6 @@ PROTOCOL_VERSION = VERSION
 __all__ = [
     "Adaptation", "ArrayInfo", "CameraModel", "DROP_STATUSES", "ERROR_CODES", "EncodedDepth", "Frame", "FrameHeader", "FrameLimits",
     "ImageInfo", "MAGIC",
-    "PROTOCOL_VERSION", "ProtocolError", "RefinedPose", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
+    "PROTOCOL_VERSION", "ProbationReport", "ProtocolError", "RefinedPose", "ResultHeader", "ResultMessage", "VERSION", "codecs", "decode_frame",
     "decode_frame_header", "decode_result", "encode_depth_blob", "encode_frame", "encode_result", "keys", "pose_list",
 ]

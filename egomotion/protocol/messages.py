@@ -110,12 +110,29 @@ class RefinedPose(_Model):
     pose: Pose
 
 
+class ProbationReport(_Model):
+    """The check of the vehicle's last swap on the round's frames, which came after it (``adapt_probation``):
+    ``rolled_back`` when the swapped-in weights' motions were further from the classical front end's than those of
+    the weights before the swap (``pose_swapped`` > ``pose_previous``), ``passed`` otherwise."""
+
+    verdict: Literal["passed", "rolled_back"]
+    previous_model_id: str  # the weights before the swap
+    swapped_model_id: str  # the weights it swapped in
+    pose_previous: Annotated[float, Field(ge=0)]
+    pose_swapped: Annotated[float, Field(ge=0)]
+
+
 class Adaptation(_Model):
     """One background adaptation round of the vehicle's model, from a worker that adapts (``adapt_vehicles``): the
     weights the round started from fine-tuned on the vehicle's recent frames (``first_seq`` on), then judged on its
     last pairs (up to ``last_seq``), which it was not trained on. ``swapped``: the new weights lowered their
     photometric loss enough and the vehicle's answers from this one on use them (``model_id``); ``kept``: they did
-    not, the old weights stay; ``failed``: the round broke off (``error``), the old weights stay.
+    not, the old weights stay; ``failed``: the round broke off (``error``), the old weights stay; ``rolled_back``:
+    the round's probation (``probation``) found the last swap's weights worse on the frames after it, and the
+    vehicle's answers use the weights from before that swap again (``model_id``; nothing was trained).
+
+    From a worker with probation (``adapt_probation``), the round after a swap first judges that swap on the
+    round's frames: ``probation`` (absent when no swap was on probation, or its check could not judge).
 
     From a worker with the pose check (``adapt_pose_check``): ``pose_before`` / ``pose_after``, the old and the new
     weights' disagreement with the classical front end's motions on the held-back pairs
@@ -123,7 +140,7 @@ class Adaptation(_Model):
     ``kept_reason``: ``photometric`` (the loss did not fall enough), ``pose`` (the new weights' motions were further
     from the classical ones) or ``pose_check_failed`` (the check could not judge; ``error`` says why)."""
 
-    outcome: Literal["swapped", "kept", "failed"]
+    outcome: Literal["swapped", "kept", "failed", "rolled_back"]
     model_id: str  # the weights the vehicle's answers use from now on
     previous_model_id: str  # the weights the round started from
     photometric_before: float | None = None  # the old weights' photometric loss on the held-back pairs
@@ -139,11 +156,12 @@ class Adaptation(_Model):
     kept_reason: Literal["photometric", "pose", "pose_check_failed"] | None = None
     pose_before: Annotated[float, Field(ge=0)] | None = None
     pose_after: Annotated[float, Field(ge=0)] | None = None
+    probation: ProbationReport | None = None
 
     @model_serializer(mode="wrap")
     def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
-        for name in ("kept_reason", "pose_before", "pose_after"):
+        for name in ("kept_reason", "pose_before", "pose_after", "probation"):
             if name in data and data[name] is None:  # a report without them is exactly the one of before the fields
                 del data[name]
         return data

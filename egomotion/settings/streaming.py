@@ -121,6 +121,10 @@ class WorkerSettings(StreamingZenohSettings, EstimatorFields):
                                                              "held-back pairs also agree with the classical front "
                                                              "end's no worse than the old weights' do (a lower "
                                                              "photometric loss alone can come with worse poses)")
+    adapt_probation: bool = Field(default=True, description="the round after a swap first judges the swapped-in "
+                                                            "weights on its frames, which came after the swap: "
+                                                            "motions further from the classical front end's than "
+                                                            "the weights' before it roll the swap back")
     adapt_cpu_share: float = Field(default=0.5, gt=0.0, le=1.0,
                                    description="the background training runs this share of the wall time at most "
                                                "(after each step it rests in proportion), on one thread (torch's "

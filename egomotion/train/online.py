@@ -9,8 +9,9 @@ front end's pseudo-labels at 0.1) from the stream's current weights. The photome
 weights on the held-back pairs (:func:`egomotion.train.adapt.mean_photometric`) is the first test
 (:func:`should_swap`); a lower photometric loss does not always mean better poses, so with a :class:`PoseReferee`
 the new weights must also estimate the held-back pairs' motions no further from the classical front end's than
-the old weights do (:func:`pose_disagreement`, :func:`decide`). No ground truth is read. The streaming worker runs
-such rounds in the background (``worker.adaptation``).
+the old weights do (:func:`pose_disagreement`, :func:`decide`); a swap can then be judged again on the frames that
+came after it (:func:`judge_probation`) and rolled back. No ground truth is read. The streaming worker runs such
+rounds in the background (``worker.adaptation``).
 """
 from __future__ import annotations
 
@@ -202,6 +203,33 @@ def pose_scores(referee: PoseReferee, old: str, new: str, frames: tuple[RingFram
         return pose_disagreement(poses, reference)
 
     return score(old), score(new)
+
+
+Verdict = Literal["passed", "rolled_back"]
+
+
+@dataclass(frozen=True)
+class Probation:
+    """The verdict on weights a stream swapped in, judged on frames that came after the swap (neither weights
+    trained on them): ``rolled_back`` when the swapped weights' motions on them are further from the classical
+    front end's than the weights before the swap (:func:`pose_disagreement`), else ``passed``."""
+
+    verdict: Verdict
+    pose_previous: float  # the weights before the swap
+    pose_swapped: float  # the swapped-in weights
+
+
+def judge_probation(referee: PoseReferee, previous: str, swapped: str, snapshot: RingSnapshot,
+                    cancelled: Callable[[], bool] | None = None) -> Probation | None:
+    """The probation of ``swapped`` against ``previous`` on every pair of ``snapshot`` (None: the referee estimated
+    none of its pairs, no verdict). ``cancelled()``, asked first, ends it with ``RoundCancelled``. A swap can pass
+    its held-back pairs' pose check by chance (a few pairs); the next ring's pairs are several times as many."""
+    if cancelled is not None and cancelled():
+        raise RoundCancelled("the adaptation round was cancelled")
+    before, after = pose_scores(referee, previous, swapped, snapshot.frames, snapshot.camera)
+    if not (math.isfinite(before) and math.isfinite(after)):
+        return None
+    return Probation("rolled_back" if after > before else "passed", before, after)
 
 
 class RoundCancelled(Exception):

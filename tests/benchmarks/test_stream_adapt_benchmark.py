@@ -88,3 +88,17 @@ def test_the_pooled_line_counts_a_kept_round_with_the_old_weights_and_names_a_sw
     assert min(t_before) < before["t_rel_percent"] < max(t_before)
     text = summary_text(rows, pooled, 24)
     assert "t_rel % f24-end" in text and f"worst condition before: better {before['worst_t_rel_percent']:.2f}" in text
+
+
+def test_with_probation_a_rolled_back_swap_counts_with_the_old_weights_and_a_passed_one_with_the_new(sample_root):
+    gt = open_kitti_sequence(sample_root, "06").gt_poses
+    rolled, passed = _result("rolled", gt, 1.0, 3.0), _result("passed", gt, 2.0, 0.5)
+    rolled["probation"] = {"verdict": "rolled_back", "frames": [24, 47], "pose_previous": 0.1, "pose_swapped": 0.2}
+    passed["probation"] = {"verdict": "passed", "frames": [24, 47], "pose_previous": 0.2, "pose_swapped": 0.1}
+    rows, pooled = summarise([rolled, passed, _result("kept", gt, 1.5, None)])
+    assert [r[8] for r in rows] == ["rolled_back", "passed", "-"]
+    after, probation = pooled["after"], pooled["with_probation"]
+    assert after["worst_condition"] == "rolled" and probation["worst_condition"] == "kept"
+    assert probation["t_rel_percent"] < after["t_rel_percent"]  # the rollback undid the swap that made it worse
+    assert probation["conditions"] == after["conditions"] == 3
+    assert f"with probation's rollbacks: {probation['t_rel_percent']:.2f}" in summary_text(rows, pooled, 24)

@@ -6,9 +6,11 @@ reports the round and carries the new ``model_id``, another vehicle keeps the wo
 it by the margin, and one that fails, keep the old weights, and the vehicle is served on throughout."""
 from __future__ import annotations
 
+import queue
 import shutil
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from pydantic import ValidationError
@@ -20,7 +22,8 @@ from egomotion.images import resize
 from egomotion.settings.streaming import StreamSettings, WorkerSettings
 from egomotion.transport import start_router
 from stream_support import free_endpoint, wait_until
-from worker.adaptation import Pacer
+from egomotion.train.online import PoseReferee
+from worker.adaptation import Adapter, Pacer
 from worker.worker import Worker
 
 SIZE = (448, 128)
@@ -155,6 +158,51 @@ def test_a_vehicle_that_goes_away_stops_its_round_and_leaves_no_weights(clip, le
     assert status["adaptation"] == {"rounds": 0, "running": None, "waiting": [], "vehicles": {}}
     assert not any(key.startswith("adaptation_") for key in status["stats"])
     assert list((tmp_path / "adapt").iterdir()) == []  # the round's folder went with it
+
+
+def test_a_swap_on_probation_is_rolled_back_when_the_frames_after_it_find_it_worse(clip, learned, tmp_path):
+    camera, images = clip
+    base = str(learned.frontend.checkpoint)
+
+    def build(checkpoint: str):
+        return EstimatorOptions(frontend="learned", checkpoint=checkpoint, size="448x128", hypotheses=30).build()
+
+    # the referee is the worker's own weights: they agree with it exactly, so any weights a round trained agree
+    # worse on the frames after their swap (the swap itself is photometric only: the pose check is off)
+    settings = adapting("tcp/127.0.0.1:1", "w-probation", tmp_path, adapt_steps=12, adapt_margin=0.0,
+                        adapt_pose_check=False)  # the first test's round, which swaps
+    delivered: queue.Queue = queue.Queue()
+    adapter = Adapter(settings, learned, build, lambda vehicle, outcome: delivered.put(outcome), "w-probation",
+                      referee=PoseReferee(build, build(base))).start()
+    try:
+        vehicle = adapter.vehicle()
+
+        def drive(first_seq: int, model_id: str):  # the clip's first FRAMES frames as frames first_seq on
+            for i in range(FRAMES):
+                adapter.keep("car", vehicle, first_seq + i, *images[i], camera, restart=i == 0, model_id=model_id)
+            return delivered.get(timeout=300)
+
+        swap = drive(0, learned.frontend.model_id)
+        assert swap.report.outcome == "swapped" and swap.report.probation is None
+        assert adapter.apply("car", vehicle, swap) is True
+        swapped = vehicle.checkpoint
+        assert vehicle.previous == base and vehicle.adapted and Path(swapped).is_file()
+        verdict = drive(FRAMES, swap.report.model_id)  # a ring of new frames: the next round, which first judges the swap
+        report = verdict.report
+        assert report.outcome == "rolled_back" and report.steps == 0, report
+        assert report.probation.verdict == "rolled_back"
+        assert report.probation.pose_swapped > report.probation.pose_previous == pytest.approx(0.0, abs=1e-6)
+        assert report.model_id == learned.frontend.model_id == report.probation.previous_model_id
+        assert report.previous_model_id == report.probation.swapped_model_id == swap.report.model_id
+        assert (report.first_seq, report.last_seq) == (FRAMES, 2 * FRAMES - 1)
+        assert adapter.apply("car", vehicle, verdict) is True  # the processing thread swaps the estimator back
+        assert verdict.estimator.frontend.model_id == learned.frontend.model_id
+        assert vehicle.checkpoint == base and not vehicle.adapted and vehicle.previous is None
+        assert not Path(swapped).exists() and Path(base).is_file()  # the round's weights go, never the worker's
+        assert adapter.status()["vehicles"]["car"]["outcome"] == "rolled_back"
+        assert "probation" in verdict.report.model_dump()  # on the wire
+    finally:
+        adapter.stop()
 
 
 def test_adaptation_needs_the_learned_front_end_and_frames_to_train_on_besides_the_held_back_ones():

@@ -11,8 +11,8 @@ from egomotion.data.kitti import open_kitti_sequence
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.models.default_model import DEFAULT_MODEL_PATH
 from egomotion.train.dataset import build_pairs
-from egomotion.train.online import (FrameRing, PoseReferee, adapt_round, decide, memory_source, pose_disagreement,
-                                    should_swap, split_held_back)
+from egomotion.train.online import (FrameRing, PoseReferee, RoundCancelled, adapt_round, decide, judge_probation,
+                                    memory_source, pose_disagreement, should_swap, split_held_back)
 
 CAMERA = Camera(fx=700.0, fy=700.0, cx=600.0, cy=180.0, baseline=0.54, width=1200, height=360)
 
@@ -169,3 +169,20 @@ def test_a_pose_check_that_breaks_keeps_the_old_weights_and_says_why(snapshot, o
     assert (result.outcome, result.kept_reason) == ("kept", "pose_check_failed")
     assert "cuda:63" in result.error and result.pose_before is None and result.pose_after is None
     assert result.checkpoint is None and list(tmp_path.iterdir()) == []
+
+
+def test_probation_rolls_a_swap_back_when_its_weights_agree_worse_on_the_frames_after_it(snapshot, one_torch_thread,
+                                                                                          tmp_path):
+    swapped = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path, HELD_BACK, 1.0, 2, -1.0).checkpoint  # two steps
+    assert swapped is not None
+    # the referee is the weights from before the swap: they agree with it exactly, the swapped ones worse
+    before_is_right = PoseReferee(learned_on, learned_on(str(DEFAULT_MODEL_PATH)))
+    verdict = judge_probation(before_is_right, str(DEFAULT_MODEL_PATH), swapped, snapshot)
+    assert verdict.verdict == "rolled_back"
+    assert verdict.pose_previous == pytest.approx(0.0, abs=1e-6) and verdict.pose_swapped > 1e-3
+    # and the other way round: the swapped weights are the referee, so the swap passes
+    swap_is_right = PoseReferee(learned_on, learned_on(swapped))
+    verdict = judge_probation(swap_is_right, str(DEFAULT_MODEL_PATH), swapped, snapshot)
+    assert verdict.verdict == "passed" and verdict.pose_swapped == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(RoundCancelled):
+        judge_probation(swap_is_right, str(DEFAULT_MODEL_PATH), swapped, snapshot, cancelled=lambda: True)
