@@ -49,7 +49,7 @@ class Stage:
 
 DEFAULT_STAGES: tuple[Stage, ...] = (
     Stage("teacher-224", (224, 64), steps=2000, batch_size=8, lr=1e-3, teacher_only=True),
-    Stage("teacher-448", (448, 128), steps=400, batch_size=8, lr=5e-4, teacher_only=True),
+    Stage("teacher-448", (448, 128), steps=1200, batch_size=8, lr=5e-4, teacher_only=True),
     Stage("paper-448", (448, 128), steps=100, batch_size=4, lr=1e-4, teacher_only=False, teacher_weight=0.1),
 )
 
