@@ -248,6 +248,7 @@ def judge_next_ring(played: PlayedClip, ring: int, settings, previous: str, swap
     None when fewer than 3): ``{"verdict", "pose_previous", "pose_swapped", "frames": [first, last]}``, or the
     verdict None when the referee estimated none of the pairs."""
     from egomotion.estimator_options import EstimatorOptions
+    from egomotion.models.checkpoint import read_header
     from egomotion.train.online import FrameRing, judge_probation
     from worker.adaptation import classical_referee
 
@@ -258,8 +259,8 @@ def judge_next_ring(played: PlayedClip, ring: int, settings, previous: str, swap
     def build(checkpoint: str):
         return EstimatorOptions.from_fields({**settings.model_dump(), "checkpoint": checkpoint}).build()
 
-    learned = build(previous)
-    frames = FrameRing(len(window), SIZE, learned.frontend.config.image_channels == 1)
+    grey = read_header(previous)["network"]["image_channels"] == 1  # the ring keeps what the model sees
+    frames = FrameRing(len(window), SIZE, grey)
     for n, (left, right) in enumerate(window):
         frames.add(ring + n, left, right, played.camera)
     verdict = judge_probation(classical_referee(settings, build), previous, swapped, frames.snapshot())

@@ -35,8 +35,7 @@ from egomotion.estimator_options import EstimatorOptions
 from egomotion.models.checkpoint import read_header
 from egomotion.protocol import Adaptation, ProbationReport
 from egomotion.settings.streaming import WorkerSettings
-from egomotion.train.online import (FrameRing, PoseReferee, Probation, RingSnapshot, RoundCancelled, adapt_round,
-                                    judge_probation)
+from egomotion.train.online import FrameRing, PoseReferee, RingSnapshot, RoundCancelled, adapt_round, judge_probation
 
 log = logging.getLogger("egomotion.worker")
 
@@ -96,7 +95,6 @@ class RoundOutcome:
     report: Adaptation
     checkpoint: str | None = None  # the new weights (swapped only; rolled back: the weights from before the swap)
     estimator: Estimator | None = None  # built on them, ready to serve (swapped and rolled back only)
-    probation: Probation | None = None  # the verdict on the vehicle's last swap, judged first
 
 
 class Adapter:
@@ -172,11 +170,11 @@ class Adapter:
             adaptation.checkpoint, adaptation.adapted = adaptation.previous, adaptation.previous_adapted
             adaptation.previous, adaptation.previous_adapted = None, False
             return True
-        if outcome.probation is not None:  # passed
+        if outcome.report.probation is not None or outcome.checkpoint is not None:
+            # a passed probation ends it; a newer swap replaces one that could not be judged
             adaptation.drop_previous()
         if outcome.checkpoint is None:
             return False
-        adaptation.drop_previous()  # a swap on probation that could not be judged: the newer swap is judged instead
         if self.settings.adapt_probation:
             adaptation.previous, adaptation.previous_adapted = adaptation.checkpoint, adaptation.adapted
         elif adaptation.adapted:
@@ -265,19 +263,19 @@ class Adapter:
         started = time.perf_counter()
         try:
             probation = self._probation(request, extra)
-            if probation is not None and probation[0].verdict == "rolled_back":
+            if probation is not None and probation.verdict == "rolled_back":
                 return RoundOutcome(Adaptation(
-                    outcome="rolled_back", model_id=probation[1].previous_model_id,
+                    outcome="rolled_back", model_id=probation.previous_model_id,
                     previous_model_id=request.model_id, seconds=time.perf_counter() - started,
-                    first_seq=frames[0].seq, last_seq=frames[-1].seq, probation=probation[1]),
-                    request.previous, self.build(request.previous), probation[0])
+                    first_seq=frames[0].seq, last_seq=frames[-1].seq, probation=probation),
+                    request.previous, self.build(request.previous))
             referee = self._pose_referee() if settings.adapt_pose_check else None
             result = adapt_round(request.snapshot, request.checkpoint, out, settings.adapt_held_back,
                                  settings.adapt_minutes, settings.adapt_steps, settings.adapt_margin,
                                  should_stop=Pacer(settings.adapt_cpu_share, request.cancel),
                                  cancelled=request.cancel.is_set, referee=referee)
             report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields},
-                                probation=None if probation is None else probation[1])
+                                probation=probation)
             estimator = None if result.checkpoint is None else self.build(result.checkpoint)
         except RoundCancelled:
             shutil.rmtree(out, ignore_errors=True)
@@ -296,9 +294,9 @@ class Adapter:
                  result.seconds, report.model_id, extra=extra)
         if result.checkpoint is None:
             shutil.rmtree(out, ignore_errors=True)
-        return RoundOutcome(report, result.checkpoint, estimator, None if probation is None else probation[0])
+        return RoundOutcome(report, result.checkpoint, estimator)
 
-    def _probation(self, request: _Round, extra: dict) -> tuple[Probation, ProbationReport] | None:
+    def _probation(self, request: _Round, extra: dict) -> ProbationReport | None:
         """The verdict on the vehicle's swap on probation, on the round's frames (None: no swap on probation, or
         no verdict: the check raised or could not judge, logged; the swap stays on probation). Raises
         ``RoundCancelled``."""
@@ -319,7 +317,7 @@ class Adapter:
             return None
         log.info("probation of the last swap: %s (pose disagreement %.4f before it, %.4f after)", probation.verdict,
                  probation.pose_previous, probation.pose_swapped, extra=extra)
-        return probation, ProbationReport(verdict=probation.verdict, previous_model_id=previous_model_id,
+        return ProbationReport(verdict=probation.verdict, previous_model_id=previous_model_id,
                                           swapped_model_id=request.model_id, pose_previous=probation.pose_previous,
                                           pose_swapped=probation.pose_swapped)
 

@@ -101,6 +101,16 @@ class FrameHeader(_Model):
         return self
 
 
+def _without_none(data: dict[str, Any], names: tuple[str, ...]) -> dict[str, Any]:
+    """``data`` without those of ``names`` that are None: a message without an optional field added later is
+    exactly the message of before it, which receivers that predate the field (their schema forbids unknown fields)
+    still read."""
+    for name in names:
+        if name in data and data[name] is None:
+            del data[name]
+    return data
+
+
 class RefinedPose(_Model):
     """An earlier pair's pose as the worker's windowed refinement now has it: ``pose`` is ``T(prev_seq -> seq)``,
     replacing what that pair's own answer (and any earlier refinement of it) said."""
@@ -160,11 +170,7 @@ class Adaptation(_Model):
 
     @model_serializer(mode="wrap")
     def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        for name in ("kept_reason", "pose_before", "pose_after", "probation"):
-            if name in data and data[name] is None:  # a report without them is exactly the one of before the fields
-                del data[name]
-        return data
+        return _without_none(handler(self), ("kept_reason", "pose_before", "pose_after", "probation"))
 
 
 class ResultHeader(_Model):
@@ -227,11 +233,7 @@ class ResultHeader(_Model):
 
     @model_serializer(mode="wrap")
     def _without_unsent_fields(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        for name in ("valid_mask", "refined_poses", "late_ms", "adaptation"):
-            if name in data and data[name] is None:  # a header without it is exactly the one of before the field
-                del data[name]
-        return data
+        return _without_none(handler(self), ("valid_mask", "refined_poses", "late_ms", "adaptation"))
 
 
 def _validate(model: type[_Model], data: dict, what: str) -> Any:
