@@ -35,7 +35,8 @@ from egomotion.estimator_options import EstimatorOptions
 from egomotion.models.checkpoint import read_header
 from egomotion.protocol import Adaptation, ProbationReport
 from egomotion.settings.streaming import WorkerSettings
-from egomotion.train.online import FrameRing, PoseReferee, RingSnapshot, RoundCancelled, adapt_round, judge_probation
+from egomotion.train.online import (FrameRing, PoseMemo, PoseReferee, RingSnapshot, RoundCancelled, adapt_round,
+                                    judge_probation)
 
 log = logging.getLogger("egomotion.worker")
 
@@ -261,8 +262,9 @@ class Adapter:
         out = self.folder / f"{request.vehicle}-{time.time_ns()}"
         extra = {"worker_id": self.worker_id, "vehicle_id": request.vehicle}
         started = time.perf_counter()
+        memo = PoseMemo()  # the probation's estimates of the ring's last pairs serve the pose check after it
         try:
-            probation = self._probation(request, extra)
+            probation = self._probation(request, extra, memo)
             if probation is not None and probation.verdict == "rolled_back":
                 return RoundOutcome(Adaptation(
                     outcome="rolled_back", model_id=probation.previous_model_id,
@@ -273,7 +275,7 @@ class Adapter:
             result = adapt_round(request.snapshot, request.checkpoint, out, settings.adapt_held_back,
                                  settings.adapt_minutes, settings.adapt_steps, settings.adapt_margin,
                                  should_stop=Pacer(settings.adapt_cpu_share, request.cancel),
-                                 cancelled=request.cancel.is_set, referee=referee)
+                                 cancelled=request.cancel.is_set, referee=referee, memo=memo)
             report = Adaptation(**{k: v for k, v in result.to_dict().items() if k in Adaptation.model_fields},
                                 probation=probation)
             estimator = None if result.checkpoint is None else self.build(result.checkpoint)
@@ -296,7 +298,7 @@ class Adapter:
             shutil.rmtree(out, ignore_errors=True)
         return RoundOutcome(report, result.checkpoint, estimator)
 
-    def _probation(self, request: _Round, extra: dict) -> ProbationReport | None:
+    def _probation(self, request: _Round, extra: dict, memo: PoseMemo) -> ProbationReport | None:
         """The verdict on the vehicle's swap on probation, on the round's frames (None: no swap on probation, or
         no verdict: the check raised or could not judge, logged; the swap stays on probation). Raises
         ``RoundCancelled``."""
@@ -304,7 +306,7 @@ class Adapter:
             return None
         try:
             probation = judge_probation(self._pose_referee(), request.previous, request.checkpoint, request.snapshot,
-                                        request.cancel.is_set)
+                                        request.cancel.is_set, memo)
             previous_model_id = str(read_header(request.previous).get("model_id"))
         except RoundCancelled:
             raise

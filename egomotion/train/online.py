@@ -192,15 +192,43 @@ def pair_poses(estimator: "Estimator", frames: tuple[RingFrame, ...], camera: Ca
     return poses
 
 
+CLASSICAL = "classical"  # the referee's classical estimator in a PoseMemo, beside the checkpoints' paths
+
+
+class PoseMemo:
+    """The pair motions one round has estimated, by estimator (a checkpoint's path, or :data:`CLASSICAL`) and the
+    pair's sequence numbers: a probation and the pose check after it score some of the same pairs with the same
+    estimators, and an estimate is deterministic, so each is made once. For the frames of one snapshot only (a
+    restarted stream may number other frames alike)."""
+
+    def __init__(self) -> None:
+        self._poses: dict[tuple[str, int, int], np.ndarray | None] = {}
+        self.estimated = 0  # pairs estimated through the memo (the rest were known)
+
+    def poses(self, who: str, estimator: Callable[[], "Estimator"], frames: tuple[RingFrame, ...],
+              camera: Camera) -> list[np.ndarray | None]:
+        """:func:`pair_poses` of ``who`` on ``frames``; ``estimator()`` is made only if a pair is not known."""
+        keys = [(who, first.seq, second.seq) for first, second in zip(frames, frames[1:])]
+        missing = [n for n, key in enumerate(keys) if key not in self._poses]
+        if missing:
+            made = estimator()
+            for n in missing:
+                self._poses[keys[n]] = pair_poses(made, frames[n:n + 2], camera)[0]
+            self.estimated += len(missing)
+        return [self._poses[key] for key in keys]
+
+
 def pose_scores(referee: PoseReferee, old: str, new: str, frames: tuple[RingFrame, ...],
-                camera: Camera) -> tuple[float, float]:
+                camera: Camera, memo: PoseMemo | None = None) -> tuple[float, float]:
     """(old weights', new weights') :func:`pose_disagreement` with ``referee.classical`` on the pairs of
-    ``frames``; a learned estimate missing counts as the identity, as the stream would chain it."""
-    reference = pair_poses(referee.classical, frames, camera)
+    ``frames``; a learned estimate missing counts as the identity, as the stream would chain it. ``memo``: the
+    pairs already estimated by the same estimators on these frames (see :class:`PoseMemo`)."""
+    memo = memo or PoseMemo()
+    reference = memo.poses(CLASSICAL, lambda: referee.classical, frames, camera)
 
     def score(checkpoint: str) -> float:
-        poses = [np.eye(4) if p is None else p for p in pair_poses(referee.build(checkpoint), frames, camera)]
-        return pose_disagreement(poses, reference)
+        poses = memo.poses(checkpoint, lambda: referee.build(checkpoint), frames, camera)
+        return pose_disagreement([np.eye(4) if p is None else p for p in poses], reference)
 
     return score(old), score(new)
 
@@ -220,13 +248,14 @@ class Probation:
 
 
 def judge_probation(referee: PoseReferee, previous: str, swapped: str, snapshot: RingSnapshot,
-                    cancelled: Callable[[], bool] | None = None) -> Probation | None:
+                    cancelled: Callable[[], bool] | None = None, memo: PoseMemo | None = None) -> Probation | None:
     """The probation of ``swapped`` against ``previous`` on every pair of ``snapshot`` (None: the referee estimated
     none of its pairs, no verdict). ``cancelled()``, asked first, ends it with ``RoundCancelled``. A swap can pass
-    its held-back pairs' pose check by chance (a few pairs); the next ring's pairs are several times as many."""
+    its held-back pairs' pose check by chance (a few pairs); the next ring's pairs are several times as many.
+    ``memo`` keeps the estimates for the round's pose check on the same snapshot (:class:`PoseMemo`)."""
     if cancelled is not None and cancelled():
         raise RoundCancelled("the adaptation round was cancelled")
-    before, after = pose_scores(referee, previous, swapped, snapshot.frames, snapshot.camera)
+    before, after = pose_scores(referee, previous, swapped, snapshot.frames, snapshot.camera, memo)
     if not (math.isfinite(before) and math.isfinite(after)):
         return None
     return Probation("rolled_back" if after > before else "passed", before, after)
@@ -287,14 +316,16 @@ class RoundResult:
 def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_back: int, minutes: float,
                 steps: int, margin: float, teacher_weight: float = 0.1, seed: int = 0,
                 should_stop: Callable[[int], bool] | None = None,
-                cancelled: Callable[[], bool] | None = None, referee: PoseReferee | None = None) -> RoundResult:
+                cancelled: Callable[[], bool] | None = None, referee: PoseReferee | None = None,
+                memo: PoseMemo | None = None) -> RoundResult:
     """Fine-tune the weights ``init`` on the snapshot's older frames for ``minutes`` or ``steps`` (whichever ends
     first; ``should_stop(step)``, asked after each step, may end it sooner), measure the old and new weights on its
     last ``held_back`` pairs and swap (:func:`decide`): write the new weights to ``out/model.ckpt`` only if they
     pass. With a ``referee``, new weights that pass the photometric test are written there first and both weights'
     held-back motions scored (:func:`pose_scores`); the file is deleted when the pose check refuses them, and a pose
     check that raises keeps the old weights (``pose_check_failed``, its ``error`` reported), never failing the
-    round. ``out`` is the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read,
+    round; ``memo``: the snapshot's pairs already estimated by the referee's estimators (a probation's on it),
+    which the pose check then reuses. ``out`` is the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read,
     once trained and before the pose check, ends the round with ``RoundCancelled``, nothing written. Raises
     ``ValueError`` for a snapshot too short to split, ``CheckpointError`` for a bad ``init``, and whatever training
     raises."""
@@ -333,7 +364,7 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
                                    train={"adapted_from": previous, "stream_frames": [train[0].seq, held[-1].seq],
                                           "held_back_pairs": held_back, "teacher_weight": teacher_weight})
         if referee is not None:
-            scores, error = _checked_poses(referee, str(init), checkpoint, held, snapshot.camera, cancelled)
+            scores, error = _checked_poses(referee, str(init), checkpoint, held, snapshot.camera, cancelled, memo)
             outcome, reason = ("kept", "pose_check_failed") if error else decide(before, after, margin, *scores)
         if outcome == "kept":
             Path(checkpoint).unlink(missing_ok=True)
@@ -344,14 +375,15 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
 
 
 def _checked_poses(referee: PoseReferee, old: str, new: str, held: tuple[RingFrame, ...], camera: Camera,
-                   cancelled: Callable[[], bool] | None) -> tuple[tuple[float | None, float | None], str | None]:
+                   cancelled: Callable[[], bool] | None, memo: PoseMemo | None = None
+                   ) -> tuple[tuple[float | None, float | None], str | None]:
     """:func:`pose_scores`, or (None, None) and the error that broke it: the round then keeps the old weights (its
     caller, a worker, serves on); a cancel still ends the round (``RoundCancelled``, the new weights deleted)."""
     if cancelled is not None and cancelled():
         Path(new).unlink(missing_ok=True)
         raise RoundCancelled("the adaptation round was cancelled")
     try:
-        scores = pose_scores(referee, old, new, held, camera)
+        scores = pose_scores(referee, old, new, held, camera, memo)
     except Exception as exc:  # a broken check must not stop the stream's adaptation, only this swap
         log.exception("the pose check failed: the old weights are kept")
         return (None, None), f"{type(exc).__name__}: {exc}"

@@ -11,8 +11,9 @@ from egomotion.data.kitti import open_kitti_sequence
 from egomotion.estimator_options import EstimatorOptions
 from egomotion.models.default_model import DEFAULT_MODEL_PATH
 from egomotion.train.dataset import build_pairs
-from egomotion.train.online import (FrameRing, PoseReferee, RoundCancelled, adapt_round, decide, judge_probation,
-                                    memory_source, pose_disagreement, should_swap, split_held_back)
+from egomotion.train.online import (FrameRing, PoseMemo, PoseReferee, RoundCancelled, adapt_round, decide,
+                                    judge_probation, memory_source, pose_disagreement, pose_scores, should_swap,
+                                    split_held_back)
 
 CAMERA = Camera(fx=700.0, fy=700.0, cx=600.0, cy=180.0, baseline=0.54, width=1200, height=360)
 
@@ -186,3 +187,22 @@ def test_probation_rolls_a_swap_back_when_its_weights_agree_worse_on_the_frames_
     assert verdict.verdict == "passed" and verdict.pose_swapped == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(RoundCancelled):
         judge_probation(swap_is_right, str(DEFAULT_MODEL_PATH), swapped, snapshot, cancelled=lambda: True)
+
+
+def test_the_pose_check_after_a_probation_estimates_only_what_the_probation_did_not(snapshot, one_torch_thread,
+                                                                                    tmp_path):
+    swapped = adapt_round(snapshot, DEFAULT_MODEL_PATH, tmp_path / "swap", HELD_BACK, 1.0, 2, -1.0).checkpoint
+    referee = PoseReferee(learned_on, EstimatorOptions(frontend="classical", size="448x128", hypotheses=30).build())
+    memo = PoseMemo()
+    judge_probation(referee, str(DEFAULT_MODEL_PATH), swapped, snapshot, memo=memo)
+    pairs = len(snapshot.frames) - 1
+    assert memo.estimated == 3 * pairs  # the classical referee and both weights, every pair of the ring
+    # the next round starts from the swapped weights: its pose check reuses their and the referee's estimates of
+    # the held-back pairs and estimates only the new weights' (the round folder's model.ckpt is new to the memo)
+    result = adapt_round(snapshot, swapped, tmp_path / "round", HELD_BACK, 1.0, 2, -1.0, referee=referee, memo=memo)
+    assert memo.estimated == 3 * pairs + HELD_BACK
+    fresh = adapt_round(snapshot, swapped, tmp_path / "fresh", HELD_BACK, 1.0, 2, -1.0, referee=referee)
+    assert result.pose_before == fresh.pose_before  # the same deterministic estimates, made once
+    held = snapshot.frames[-(HELD_BACK + 1):]
+    assert pose_scores(referee, swapped, swapped, held, snapshot.camera, memo)[0] == result.pose_before
+    assert memo.estimated == 3 * pairs + HELD_BACK
