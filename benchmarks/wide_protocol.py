@@ -137,11 +137,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     wide.add_argument("--synthetic", default=",".join(SYNTHETIC_SCENES),
                       help="synthetic scenes added to the clips (comma-separated turn,follow; '' for none)")
     wide.add_argument("--synthetic-frames", type=int, default=SYNTHETIC_FRAMES, help="frames rendered a scene")
+    wide.add_argument("--synthetic-seeds", default="0",
+                      help="the streets each synthetic scene is rendered as (scene seeds, comma-separated): one "
+                           "street is one sample of its kind of drive, as one clip is")
 
 
 def protocol_from_arguments(args: argparse.Namespace) -> tuple[list[Condition], list[str]]:
     """(conditions, synthetic scenes) from :func:`add_arguments`' options; ``ValueError`` naming a bad one."""
     conditions = choose_conditions(parse_steps(args.frame_steps), args.mirror, args.direction)
+    scene_seeds(args.synthetic_seeds)  # a bad list is named here, before any condition is written
     scenes = [s.strip() for s in args.synthetic.split(",") if s.strip()]
     unknown = sorted(set(scenes) - set(SYNTHETIC_SCENES))
     if unknown:
@@ -149,14 +153,31 @@ def protocol_from_arguments(args: argparse.Namespace) -> tuple[list[Condition], 
     return conditions, scenes
 
 
+def scene_seeds(text: str) -> list[int]:
+    """The ``--synthetic-seeds`` list: distinct integers >= 0; ``ValueError`` naming a bad entry."""
+    seeds = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit():
+            raise ValueError(f"--synthetic-seeds takes integers >= 0, comma-separated; got {part!r} in {text!r}")
+        if int(part) not in seeds:
+            seeds.append(int(part))
+    return seeds
+
+
+def synthetic_source(scene: str, seed: int) -> str:
+    """A synthetic street's source label: ``synthetic follow`` for seed 0 (the protocol's default street),
+    ``synthetic follow s2`` for another."""
+    return f"synthetic {scene}" + (f" s{seed}" if seed else "")
+
+
 def conditions_at(size: str, clips: Sequence[StereoClip], scenes: Sequence[str], conditions: Sequence[Condition],
-                  workdir: Path, max_frames: int | None = None,
-                  synthetic_frames: int = SYNTHETIC_FRAMES) -> list[WideCondition]:
-    """Every condition of the clips and of the synthetic scenes (rendered for ``size``), written under
-    ``workdir``."""
+                  workdir: Path, max_frames: int | None = None, synthetic_frames: int = SYNTHETIC_FRAMES,
+                  synthetic_seeds: Sequence[int] = (0,)) -> list[WideCondition]:
+    """Every condition of the clips and of the synthetic scenes (each rendered for ``size`` as the street of
+    every seed in ``synthetic_seeds``), written under ``workdir``."""
     sources = [(clip.sequence, clip) for clip in clips]
-    sources += [(f"synthetic {scene}", synthetic_clip(scene, render_size(size), synthetic_frames))
-                for scene in scenes]
+    sources += [(synthetic_source(scene, seed), synthetic_clip(scene, render_size(size), synthetic_frames, seed))
+                for scene in scenes for seed in synthetic_seeds]
     return materialise(sources, conditions, workdir / size.replace("x", "_"), max_frames)
 
 

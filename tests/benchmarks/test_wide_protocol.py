@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from benchmarks.common import REPO, discover_stereo_clips
-from benchmarks.wide_protocol import (choose_conditions, keeps, materialise, parse_steps, pool_conditions,
-                                      render_size, seeded_changes, synthetic_clip, worst_change, worst_condition)
+from benchmarks.wide_protocol import (choose_conditions, conditions_at, keeps, materialise, parse_steps,
+                                      pool_conditions, render_size, scene_seeds, seeded_changes, synthetic_clip,
+                                      worst_change, worst_condition)
 from egomotion.data.conditions import condition_poses
 from egomotion.data.kitti import open_kitti_sequence
 from egomotion.evaluation.odometry import evaluate_odometry, pool_sequences
@@ -81,6 +82,19 @@ def test_a_synthetic_scene_is_rendered_once_into_its_cache(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [first.root.name]  # no half-written folder left behind
     with pytest.raises(ValueError, match="synthetic scene must be one of"):
         synthetic_clip("roundabout", (96, 32), cache=tmp_path)
+
+
+def test_each_scene_seed_is_another_street_with_a_label_of_its_own(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    conditions = choose_conditions([1], "plain", "forwards")
+    written = conditions_at("96x32", [], ["follow"], conditions, tmp_path / "work", synthetic_frames=3,
+                            synthetic_seeds=scene_seeds("0, 2"))
+    assert [w.label for w in written] == ["synthetic follow k1", "synthetic follow s2 k1"]
+    first, second = (open_kitti_sequence(w.clip.root, w.clip.sequence) for w in written)
+    assert not np.array_equal(first.gt_poses, second.gt_poses)  # another street, another drive down it
+    assert scene_seeds("3,1,3") == [3, 1]
+    with pytest.raises(ValueError, match="--synthetic-seeds takes integers >= 0.*'-1'"):
+        scene_seeds("0,-1")
 
 
 def test_the_odometry_benchmark_runs_the_wide_protocol_and_reports_pooled_and_worst(tmp_path):
