@@ -98,6 +98,7 @@ class Measurement:
     # the caller's left_t1 array (a reference, never read): solve() takes a prepared frame as this pair's t+1 only
     # if it was made from this very array
     left_t1: np.ndarray | None = None
+    guide: np.ndarray | None = None  # the 4x4 T(t->t+1) the front end was guided by (None: unguided)
 
 
 @dataclass
@@ -299,7 +300,8 @@ class Estimator:
         if prepared is not None:
             timings["prepared_ahead"] = prepared.prepare_ms  # spent before this step, not in its total
         return Measurement(out, cam, timings, (time.perf_counter() - started) * 1e3,
-                           left_t1 if isinstance(left_t1, np.ndarray) else None)
+                           left_t1 if isinstance(left_t1, np.ndarray) else None,
+                           options.get("motion_prior"))
 
     def _following_disparity(self, measurement: Measurement, following: PreparedFrame | None
                              ) -> tuple[np.ndarray, np.ndarray | None] | None:
@@ -366,7 +368,8 @@ class Estimator:
             next_maps = self._following_disparity(measurement, following)
             refined = refine_pose_exact(flow, disparity, mask, cam, rotation, translation, self.config.exact,
                                         valid=valid, disparity_t1=None if next_maps is None else next_maps[0],
-                                        valid_t1=None if next_maps is None else next_maps[1])
+                                        valid_t1=None if next_maps is None else next_maps[1],
+                                        starts=() if measurement.guide is None else (measurement.guide,))
             timings["exact"] = (time.perf_counter() - t0) * 1e3
             if refined.ok:
                 rotation, translation = refined.rotation, refined.translation

@@ -86,6 +86,13 @@ class ExactRefinementConfig:
     # on KITTI 06 at 448x128 and the ground-truth pose the residual's median differs by up to 0.2 px between depth
     # ranges and pairs, a bias shared by neighbouring pixels that a per-pixel sigma does not describe
     symmetric_noise_px: float | None = None
+    # Other starting poses (the pose the pair's flow was guided by, where the caller gives one): the refinement
+    # starts from one when it fits more than (1 + start_margin) times as many pixels within reselect_threshold_px
+    # by the exact model as the RANSAC pose does. RANSAC fits the first-order motion field, which fits a small
+    # motion (a lead vehicle's, nearly still in the image) better than a metre-a-pair drive whose near points its
+    # linearisation misplaces, so where those compete the linear consensus can prefer the vehicle. None (off): on
+    # the wide protocol a chain that follows a vehicle is held by it too (docs/benchmarks.md, "Other streets").
+    start_margin: float | None = None
 
     def __post_init__(self) -> None:
         if self.loss not in ("huber", "cauchy", "l2"):
@@ -98,6 +105,8 @@ class ExactRefinementConfig:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if self.reselect_sigmas is not None and not self.reselect_sigmas > 0:
             raise ValueError(f"reselect_sigmas must be > 0 or None, got {self.reselect_sigmas}")
+        if self.start_margin is not None and not self.start_margin >= 0:
+            raise ValueError(f"start_margin must be >= 0 or None, got {self.start_margin}")
 
 
 @dataclass
@@ -396,6 +405,44 @@ def _levenberg_marquardt(problem: _Problem, Rp: np.ndarray, tp: np.ndarray, conf
     return Rp, tp, iterations
 
 
+# A start is a rival to the RANSAC pose only where their translations differ by this share of the longer one: a
+# start near it would only seed the rounds with its own inliers, which hold the pose near the start
+START_MIN_DIFFERENCE = 0.25
+
+
+def _best_start(problem: _Problem, probe: np.ndarray | None, Rp: np.ndarray, tp: np.ndarray, chosen: np.ndarray,
+                starts, config: ExactRefinementConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Rp, tp, chosen) to start from: the RANSAC pose and its inliers, or the one of ``starts`` (4x4 T(t->t+1);
+    only those whose translation is ``START_MIN_DIFFERENCE`` away from the pose's) whose exact residual is below ``reselect_threshold_px`` on more than (1 + ``start_margin``) times as many of
+    ``problem``'s points (the probe, at positions ``probe`` in the pool, or the whole pool) with the points it fits
+    as the inliers."""
+    threshold2 = config.reselect_threshold_px ** 2
+
+    def fitting(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        ru, rv, _, _, iz = problem.residuals(problem.transform(R, t))
+        return (iz > 0) & (ru * ru + rv * rv < threshold2)
+
+    best = int(fitting(Rp, tp).sum()) * (1.0 + config.start_margin)
+    picked = None
+    translation = -(Rp.T @ tp)  # of T(t->t+1)
+    for start in starts:
+        start = np.asarray(start, dtype=np.float64)
+        if start.shape != (4, 4) or not np.isfinite(start).all():
+            continue
+        if (np.linalg.norm(start[:3, 3] - translation)
+                < START_MIN_DIFFERENCE * max(np.linalg.norm(start[:3, 3]), np.linalg.norm(translation))):
+            continue  # the same motion, which the rounds refine anyway: no rival to start from
+        R, t = start[:3, :3].T, -(start[:3, :3].T @ start[:3, 3])
+        fits = fitting(R, t)
+        if fits.sum() > best and fits.sum() >= config.min_points:
+            best, picked = float(fits.sum()), (R, t, fits)
+    if picked is None:
+        return Rp, tp, chosen
+    R, t, fits = picked
+    passed = np.flatnonzero(fits)
+    return R, t, (passed if probe is None else probe[passed])
+
+
 def _disparity_map(disparity: np.ndarray, min_disparity: float, valid: np.ndarray | None) -> np.ndarray:
     """The t+1 disparity (float32, a copy) with NaN wherever it may not be observed (invalid, <= ``min_disparity``,
     not finite), which :func:`_bilinear` then never blends in."""
@@ -419,14 +466,16 @@ def _subsample(positions: np.ndarray, max_points: int | None, rng: np.random.Gen
 
 
 def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: ExactRefinementConfig | None = None,
-                      valid=None, disparity_t1=None, valid_t1=None) -> ExactResult:
+                      valid=None, disparity_t1=None, valid_t1=None, starts=()) -> ExactResult:
     """Refine ``T(t->t+1) = [R0 | t0]`` on the pixels of ``mask`` by exact reprojection (see module doc).
 
     ``flow`` (2, H, W) pixels t->t+1, ``disparity`` (H, W) left at t, ``mask`` (H, W) bool (the RANSAC
     inliers), ``valid`` (H, W) bool or None; numpy arrays (or CPU tensors, converted). ``disparity_t1`` (H, W):
     the left disparity at t+1 (``valid_t1``: its validity, or None), used only with
     ``config.symmetric_disparity`` (the module doc's third residual); without it the result is exactly that of
-    a call without ``disparity_t1``. Never raises on bad values: too few usable points or a non-finite solution
+    a call without ``disparity_t1``. ``starts``: other 4x4 ``T(t->t+1)`` to start from instead of ``[R0 | t0]``
+    where they fit clearly more pixels (``config.start_margin``; ignored when that is None, when the inliers are
+    not re-selected, and where not finite). Never raises on bad values: too few usable points or a non-finite solution
     give ``ok=False`` with the input pose and a reason.
     """
     config = config or ExactRefinementConfig()
@@ -506,6 +555,9 @@ def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: Exa
         return (passed if tested is None else tested[passed]), r2, iz
 
     Rp, tp = R0.T.copy(), -(R0.T @ t0)  # the inverse pose maps X (frame t) to X' (frame t+1)
+    if reselect and config.start_margin is not None and len(starts):
+        Rp, tp, chosen = _best_start(base if probe is None else probe_problem, probe, Rp, tp, chosen, starts,
+                                     config)
     total_iterations = 0
     for round_ in range(1 + (config.reselect_rounds if reselect else 0)):
         if round_ > 0:

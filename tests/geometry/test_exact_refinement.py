@@ -146,3 +146,26 @@ def test_ransac_threshold_config_reaches_the_estimator_result(frames):
     exact = refine_pose_exact(flow, disparity, strict.inlier_mask, frame.camera, so3_exp(strict.w), strict.v,
                               valid=valid)
     assert exact.ok and exact.num_inliers > loose.num_inliers
+
+
+def test_a_guide_pose_that_fits_clearly_more_pixels_is_the_refinements_start():
+    """Behind a truck at the rig's speed, a start on the truck (its motion, its pixels as inliers) stays on the
+    truck; offered the rig's motion as another start, the refinement takes it: it fits the world, most pixels."""
+    from egomotion.data.synthetic import make_following_scene
+
+    frame = render_sequence(1, 448, 128, seed=0, scene=make_following_scene(0))[0]
+    flow, disparity, valid = _arrays(frame)
+    on_truck = np.linalg.inv(frame.object_motion) @ frame.pose  # the pose under which the truck's points stand
+    truck = valid & frame.moving_mask
+    args = (flow, disparity, truck, frame.camera, on_truck[:3, :3], on_truck[:3, 3])
+    stays = refine_pose_exact(*args, ExactRefinementConfig(start_margin=None), valid=valid, starts=(frame.pose,))
+    assert _errors(stays.rotation, stays.translation, frame)[0] > 0.5  # the truck's ~0 m against the rig's 0.9 m
+    guided = refine_pose_exact(*args, ExactRefinementConfig(start_margin=0.05), valid=valid, starts=(frame.pose,))
+    t_err, r_err = _errors(guided.rotation, guided.translation, frame)
+    assert guided.ok and t_err < 1e-4 and r_err < 1e-5
+    assert float((guided.inlier_mask & frame.moving_mask).sum()) < 0.05 * float(truck.sum())
+    # a start that fits no more than the given pose changes nothing
+    again = refine_pose_exact(*args, ExactRefinementConfig(start_margin=0.05), valid=valid, starts=(on_truck,))
+    np.testing.assert_array_equal(again.translation, stays.translation)
+    with pytest.raises(ValueError, match="start_margin"):
+        ExactRefinementConfig(start_margin=-1.0)
