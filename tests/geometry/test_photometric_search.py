@@ -68,3 +68,15 @@ def test_a_best_candidate_at_the_grids_end_is_no_guide(fast_pair):
     found = search_forward_motion(grey, following, disparity, valid, camera, [np.eye(3)],
                                   config=ForwardSearchConfig(max_forward_m=1.0))
     assert found.pose is None
+
+
+def test_the_corners_pose_is_replaced_only_by_a_clearly_better_different_motion(fast_pair):
+    """The sparse guide's check (``sparse_guide.checked_pose``): corners on the truck give its standstill, which
+    the images refute; a right pose is kept as it is, not moved to the search's coarser grid."""
+    from egomotion.frontends.classical.sparse_guide import checked_pose
+
+    grey, following, disparity, valid, camera, truth = fast_pair
+    corrected = checked_pose(np.eye(4), grey, following, disparity, valid, camera)
+    assert abs(corrected[2, 3] - truth[2, 3]) < 0.15  # measured 1.85 m against 1.76 m (the search's grid)
+    kept = checked_pose(truth, grey, following, disparity, valid, camera)
+    np.testing.assert_array_equal(kept, truth)

@@ -67,6 +67,13 @@ class ClassicalConfig:
     under the wrong motion disagrees on the world, most of the image (docs/benchmarks.md, "Wide protocol"). It
     runs only where KLT failed twice. False: such a pair is guided by the rotation alone, or the previous motion.
 
+    ``sparse_photometric_check``: where KLT + PnP do find a pose, that search (with PnP's rotation, or none, and
+    PnP's pose beside them) checks it, and a forward motion at least 0.25 m from PnP's that the images agree with on
+    at least 5 % more of the scored pixels guides the pair instead
+    (:func:`egomotion.frontends.classical.sparse_guide.checked_pose`): PnP keeps the largest consistent set of
+    corners, and a textured truck ahead at the rig's speed can give more tracked corners than the world behind it
+    (at 448x128 some 50-100 corners are tracked at all). It costs the search at each restart of a chain.
+
     ``unguided_retry_valid``: a pair measured without a prior (``--no-motion-prior``, ``linear_only``, or a guide
     the estimator found implausible) whose flow passes the checks on fewer than this fraction of the pixels inside
     the border is measured again guided by the rotation of a yaw search (as ``sparse_yaw_search``), and the result
@@ -129,6 +136,7 @@ class ClassicalConfig:
     guided_retry_valid: float | None = 0.15
     sparse_yaw_search: bool = True
     sparse_photometric_search: bool = True
+    sparse_photometric_check: bool = True
     unguided_retry_valid: float | None = 0.05
     concurrent: bool = True  # SGBM, forward and backward DIS of a pair on three threads (same result)
 
@@ -186,4 +194,5 @@ class ClassicalConfig:
                 + (f"-gr{self.guided_retry_valid:g}" if self.guided_retry_valid is not None else "")
                 + ("" if self.sparse_yaw_search else "-noyaw")
                 + ("-ps" if self.sparse_photometric_search else "")
+                + ("-pc" if self.sparse_photometric_check else "")
                 + (f"-ur{self.unguided_retry_valid:g}" if self.unguided_retry_valid is not None else ""))

@@ -91,7 +91,8 @@ class ClassicalFrontend:
         pair's own guide whatever came before it."""
         following = self._grey((left_t1,), ("left_t1",), camera)[0]
         return sparse_motion(prepared, following, camera, self.config.sparse_yaw_search,
-                             self.config.sparse_photometric_search, fallback, corners_only)
+                             self.config.sparse_photometric_search, fallback, corners_only,
+                             self.config.sparse_photometric_check)
 
     # -- the unguided retry ----------------------------------------------------------------------
     def _retry_unguided(self, valid: np.ndarray) -> bool:
