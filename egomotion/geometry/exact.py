@@ -413,9 +413,9 @@ START_MIN_DIFFERENCE = 0.25
 def _best_start(problem: _Problem, probe: np.ndarray | None, Rp: np.ndarray, tp: np.ndarray, chosen: np.ndarray,
                 starts, config: ExactRefinementConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Rp, tp, chosen) to start from: the RANSAC pose and its inliers, or the one of ``starts`` (4x4 T(t->t+1);
-    only those whose translation is ``START_MIN_DIFFERENCE`` away from the pose's) whose exact residual is below ``reselect_threshold_px`` on more than (1 + ``start_margin``) times as many of
-    ``problem``'s points (the probe, at positions ``probe`` in the pool, or the whole pool) with the points it fits
-    as the inliers."""
+    only those whose translation is ``START_MIN_DIFFERENCE`` away from the pose's) whose exact residual is below
+    ``reselect_threshold_px`` on more than (1 + ``start_margin``) times as many of ``problem``'s points (the
+    probe, at positions ``probe`` in the pool, or the whole pool), with the points it fits as the inliers."""
     threshold2 = config.reselect_threshold_px ** 2
 
     def fitting(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -475,8 +475,8 @@ def refine_pose_exact(flow, disparity, mask, camera: Camera, R0, t0, config: Exa
     ``config.symmetric_disparity`` (the module doc's third residual); without it the result is exactly that of
     a call without ``disparity_t1``. ``starts``: other 4x4 ``T(t->t+1)`` to start from instead of ``[R0 | t0]``
     where they fit clearly more pixels (``config.start_margin``; ignored when that is None, when the inliers are
-    not re-selected, and where not finite). Never raises on bad values: too few usable points or a non-finite solution
-    give ``ok=False`` with the input pose and a reason.
+    not re-selected, and where not finite). Never raises on bad values: too few usable points or a non-finite
+    solution give ``ok=False`` with the input pose and a reason.
     """
     config = config or ExactRefinementConfig()
     flow = as_array(flow, "flow", (2, None, None))

@@ -325,8 +325,8 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
     held-back motions scored (:func:`pose_scores`); the file is deleted when the pose check refuses them, and a pose
     check that raises keeps the old weights (``pose_check_failed``, its ``error`` reported), never failing the
     round; ``memo``: the snapshot's pairs already estimated by the referee's estimators (a probation's on it),
-    which the pose check then reuses. ``out`` is the round's folder: only that file is left in it. ``cancelled()``, asked at each frame read,
-    once trained and before the pose check, ends the round with ``RoundCancelled``, nothing written. Raises
+    which the pose check then reuses. ``out`` is the round's folder: only that file is left in it. ``cancelled()``,
+    asked at each frame read, once trained and before the pose check, ends the round with ``RoundCancelled``, nothing written. Raises
     ``ValueError`` for a snapshot too short to split, ``CheckpointError`` for a bad ``init``, and whatever training
     raises."""
     from ..models.checkpoint import read_header, save_checkpoint

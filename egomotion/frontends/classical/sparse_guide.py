@@ -31,11 +31,11 @@ def sparse_motion(prepared: PreparedDisparity, following: np.ndarray, camera: Ca
                   corners_only: bool = False, photometric_check: bool = False) -> np.ndarray | None:
     """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``following`` (grey ``left_t1`` at the
     camera's size), or None; with ``photometric_check`` the first corners' pose is :func:`checked_pose`. Where KLT
-    loses the corners and ``yaw_search`` is set, they are tracked again from a
-    yaw search's rotation. Where that finds no pose either (and not ``corners_only``): with
-    ``photometric_search``, the forward motion the images agree with best (:func:`search_forward_motion`, the
-    ``fallback``, the previous pair's motion, scored beside it); without, None where there is a ``fallback`` (the
-    caller's to use), else the yaw search's rotation alone (where it turns by at least ``YAW_GUIDE_MIN_DEG``)."""
+    loses the corners and ``yaw_search`` is set, they are tracked again from a yaw search's rotation. Where that
+    finds no pose either (and not ``corners_only``): with ``photometric_search``, the forward motion the images
+    agree with best (:func:`search_forward_motion`, the ``fallback``, the previous pair's motion, scored beside
+    it); without, None where there is a ``fallback`` (the caller's to use), else the yaw search's rotation alone
+    (where it turns by at least ``YAW_GUIDE_MIN_DEG``)."""
     disparity, valid = prepared.disparity, prepared.valid
     if (disparity.shape[1], disparity.shape[0]) != camera.size:  # a map at the working size: corners are not
         disparity, valid = resize_disparity(disparity, valid, camera.size)
