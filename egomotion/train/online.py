@@ -326,9 +326,9 @@ def adapt_round(snapshot: RingSnapshot, init: str | Path, out: str | Path, held_
     check that raises keeps the old weights (``pose_check_failed``, its ``error`` reported), never failing the
     round; ``memo``: the snapshot's pairs already estimated by the referee's estimators (a probation's on it),
     which the pose check then reuses. ``out`` is the round's folder: only that file is left in it. ``cancelled()``,
-    asked at each frame read, once trained and before the pose check, ends the round with ``RoundCancelled``, nothing written. Raises
-    ``ValueError`` for a snapshot too short to split, ``CheckpointError`` for a bad ``init``, and whatever training
-    raises."""
+    asked at each frame read, once trained and before the pose check, ends the round with ``RoundCancelled``,
+    nothing written. Raises ``ValueError`` for a snapshot too short to split, ``CheckpointError`` for a bad
+    ``init``, and whatever training raises."""
     from ..models.checkpoint import read_header, save_checkpoint
     from .adapt import fine_tune_config, mean_photometric
     from .dataset import StereoPairDataset, build_pairs
