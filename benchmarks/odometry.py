@@ -295,10 +295,10 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 
 def run_wide(args, methods: list[str], clips: list[StereoClip]) -> int:
     """``--protocol wide``: every condition of every clip (and of the synthetic scenes) at every size, by method."""
-    from .wide_protocol import conditions_at, protocol_from_arguments, scene_seeds
+    from .wide_protocol import conditions_at, protocol_from_arguments
 
     try:
-        conditions, scenes = protocol_from_arguments(args)
+        conditions, scenes, street_seeds = protocol_from_arguments(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -311,7 +311,7 @@ def run_wide(args, methods: list[str], clips: list[StereoClip]) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-wide-") as work:
         for size in sizes:
             for wide in conditions_at(size, clips, scenes, conditions, Path(work), args.max_frames,
-                                      args.synthetic_frames, scene_seeds(args.synthetic_seeds)):
+                                      args.synthetic_frames, street_seeds):
                 for method in methods:
                     result = run_one(wide.clip, size, method, None, args.blas_threads or None, args.processes,
                                      motion_prior=args.motion_prior, orb_runs=args.orb_runs, keep_going=True,

@@ -192,11 +192,11 @@ def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser:
     from egomotion.data.kitti import open_kitti_sequence
     from egomotion.evaluation.odometry import evaluate_odometry
 
-    from .wide_protocol import (conditions_at, keeps, pool_conditions, protocol_from_arguments, scene_seeds,
-                                seeded_changes, worst_change, worst_condition)
+    from .wide_protocol import (conditions_at, keeps, pool_conditions, protocol_from_arguments, seeded_changes,
+                                worst_change, worst_condition)
 
     try:
-        conditions, scenes = protocol_from_arguments(args)
+        conditions, scenes, street_seeds = protocol_from_arguments(args)
     except ValueError as error:
         parser.error(str(error))
     if args.seeds < 1:
@@ -210,7 +210,7 @@ def sweep_wide(args, settings: list[tuple[str, str, list]], clips: list, parser:
         played = []  # (size, label, sequence, gt, frame step)
         for size in sizes:
             for wide in conditions_at(size, clips, scenes, conditions, Path(work), args.max_frames,
-                                      args.synthetic_frames, scene_seeds(args.synthetic_seeds)):
+                                      args.synthetic_frames, street_seeds):
                 sequence = open_kitti_sequence(wide.clip.root, wide.clip.sequence)
                 played.append((size, f"{size} {wide.label}", sequence, sequence.gt_poses, wide.condition.frame_step))
         if not played:

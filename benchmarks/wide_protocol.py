@@ -142,15 +142,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "street is one sample of its kind of drive, as one clip is")
 
 
-def protocol_from_arguments(args: argparse.Namespace) -> tuple[list[Condition], list[str]]:
-    """(conditions, synthetic scenes) from :func:`add_arguments`' options; ``ValueError`` naming a bad one."""
+def protocol_from_arguments(args: argparse.Namespace) -> tuple[list[Condition], list[str], list[int]]:
+    """(conditions, synthetic scenes, their streets' seeds) from :func:`add_arguments`' options; ``ValueError``
+    naming a bad one, before any condition is written."""
     conditions = choose_conditions(parse_steps(args.frame_steps), args.mirror, args.direction)
-    scene_seeds(args.synthetic_seeds)  # a bad list is named here, before any condition is written
+    seeds = scene_seeds(args.synthetic_seeds)
     scenes = [s.strip() for s in args.synthetic.split(",") if s.strip()]
     unknown = sorted(set(scenes) - set(SYNTHETIC_SCENES))
     if unknown:
         raise ValueError(f"unknown synthetic scenes {unknown}; choose from {', '.join(SYNTHETIC_SCENES)}")
-    return conditions, scenes
+    return conditions, scenes, seeds
 
 
 def scene_seeds(text: str) -> list[int]:

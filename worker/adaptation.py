@@ -320,8 +320,8 @@ class Adapter:
         log.info("probation of the last swap: %s (pose disagreement %.4f before it, %.4f after)", probation.verdict,
                  probation.pose_previous, probation.pose_swapped, extra=extra)
         return ProbationReport(verdict=probation.verdict, previous_model_id=previous_model_id,
-                                          swapped_model_id=request.model_id, pose_previous=probation.pose_previous,
-                                          pose_swapped=probation.pose_swapped)
+                               swapped_model_id=request.model_id, pose_previous=probation.pose_previous,
+                               pose_swapped=probation.pose_swapped)
 
 
 def classical_referee(settings: WorkerSettings, build: Callable[[str], Estimator]) -> PoseReferee:

@@ -116,6 +116,8 @@ def test_the_odometry_benchmark_runs_the_wide_protocol_and_reports_pooled_and_wo
         assert min(rows.values()) <= summary[method]["pooled_t_rel_percent"] <= max(rows.values())
     bad = _run("benchmarks.odometry", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--frame-step", "2")
     assert bad.returncode == 2 and "use --frame-steps" in bad.stderr
+    bad = _run("benchmarks.odometry", "--protocol", "wide", "--data", str(SAMPLE_DATA), "--synthetic-seeds", "0,x")
+    assert bad.returncode == 2 and "--synthetic-seeds takes integers" in bad.stderr
 
 
 def test_the_sweep_judges_a_setting_on_the_wide_protocol(tmp_path):
