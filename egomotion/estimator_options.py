@@ -93,7 +93,7 @@ class EstimationFields(BaseModel):
     linear_only: bool = Field(default=False, description="the paper's first-order motion field only (no exact SE(3) "
                                                         "refinement; every pair on its own, without the motion prior)")
     motion_prior: bool = Field(default=True, description="guide each pair's flow by the previous pair's motion "
-                                                         "(classical front end; off: every pair on its own)")
+                                                         "(off: every pair on its own)")
     window: int = Field(default=0, ge=0, le=16, description="windowed refinement: refine each pair's pose with the "
                                                             "pairs after it over the dense inliers' tracks, this "
                                                             "many pairs together (0: off)")
@@ -198,9 +198,9 @@ class EstimatorOptions(EstimatorFields):
 
     @property
     def uses_motion_prior(self) -> bool:
-        """What ``build().uses_motion_prior`` will say, without building: the classical front end takes the prior,
-        unless it is off or ``linear_only`` (tests/odometry/test_motion_prior.py checks the two agree)."""
-        return self.motion_prior and not self.linear_only and self.frontend == "classical"
+        """What ``build().uses_motion_prior`` will say, without building: both front ends take the prior, unless it
+        is off or ``linear_only`` (tests/odometry/test_motion_prior.py checks the two agree)."""
+        return self.motion_prior and not self.linear_only
 
     def build(self) -> "Estimator":
         """The Estimator these options describe."""

@@ -18,7 +18,7 @@ import threading
 import time
 from typing import Any, Callable
 
-from egomotion.batched import batches, measure_batch
+from egomotion.batched import BatchedPair, batches, measure_batch
 from egomotion.odometry import SequenceOdometry
 from egomotion.protocol import FrameHeader, ProtocolError, decode_frame_header
 from egomotion.protocol.envelope import header_prefix
@@ -216,21 +216,29 @@ class Processing:
         pairs, self._batch = self._batch, []
         if not pairs:
             return
-        # one forward per estimator: a vehicle with its own adapted weights is batched with none but itself
-        groups: dict[int, list[PairInWork]] = {}
+        # one forward per estimator: a vehicle with its own adapted weights is batched with none but itself; a
+        # chain's restart (guided by its own sparse estimate) is measured alone
+        groups: dict[int, list[tuple[PairInWork, BatchedPair]]] = {}
+        alone: list[PairInWork] = []
         for pair in pairs:
-            groups.setdefault(id(pair.state.estimator), []).append(pair)
+            batched = self.step.batched_pair(pair)
+            if batched is None:
+                alone.append(pair)
+            else:
+                groups.setdefault(id(pair.state.estimator), []).append((pair, batched))
+        for pair in alone:
+            self._each_frame(pair.vehicle, pair.header, pair.item, self.step.finish, pair, self.step.measure(pair))
         for group in groups.values():
+            members = [pair for pair, _ in group]
             try:
-                measurements: list = measure_batch(group[0].state.estimator,
-                                                   [self.step.batched_pair(p) for p in group])
+                measurements: list = measure_batch(members[0].state.estimator, [batched for _, batched in group])
                 self.stats["batches"] += 1
                 self.stats["batched_pairs"] += len(group)
             except Exception:
                 log.debug("batched front end failed: measuring each pair alone", exc_info=True,
                           extra={"worker_id": self.worker_id})
-                measurements = [self.step.measure(pair) for pair in group]
-            for pair, measurement in zip(group, measurements):
+                measurements = [self.step.measure(pair) for pair in members]
+            for pair, measurement in zip(members, measurements):
                 self._each_frame(pair.vehicle, pair.header, pair.item, self.step.finish, pair, measurement)
 
     def _state(self, vehicle: str) -> VehicleState:

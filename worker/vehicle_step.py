@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from egomotion.batched import BatchedPair
+from egomotion.batched import BatchedPair, joins_batch
 from egomotion.camera import Camera
 from egomotion.concurrency import concurrently
 from egomotion.estimator import Estimator, Measurement
@@ -132,10 +132,15 @@ class VehicleStep:
         except Exception as exc:  # answered by finish(), like a failure of the geometry
             return exc
 
-    def batched_pair(self, pair: PairInWork) -> BatchedPair:
-        """The pair as :func:`egomotion.batched.measure_batch` takes it (front ends that batch take no guide)."""
+    def batched_pair(self, pair: PairInWork) -> BatchedPair | None:
+        """The pair as :func:`egomotion.batched.measure_batch` takes it (with its vehicle's motion prior), or None
+        where it may not join a batch (:func:`egomotion.batched.joins_batch`: a chain's restart, guided by its own
+        sparse estimate): :meth:`measure` it alone."""
         held = pair.previous
-        return BatchedPair(held.left, held.right, pair.frame.left, pair.camera, held.prepared)
+        guide = pair.state.odometry.guide(held.index, pair.header.seq)
+        if not joins_batch(pair.state.estimator, guide):
+            return None
+        return BatchedPair(held.left, held.right, pair.frame.left, pair.camera, held.prepared, guide.prior)
 
     def finish(self, pair: PairInWork, measurement: Measurement | Exception) -> None:
         """The second part of :meth:`process`: the geometry on the pair's ``measurement`` (or the front end's

@@ -8,6 +8,11 @@
 Images arrive at the processing size (the estimator resizes them); if that differs from the size the
 networks were trained at, they are resized to it and the flow and disparity are scaled back, so the
 output is always in pixels of the processing size, as the front-end interface requires.
+
+With a motion prior (a guess of the pair's motion: a sequence passes the previous pair's) the flow network runs on
+``left_t1`` pre-warped by the flow that guess and the predicted disparity give the static scene, and measures the
+residual, as the classical front end's DIS does: unguided, the network's flow falls short of large motions (a pair
+2-3 m apart), guided it only has to measure what the guess got wrong (docs/learned.md, "Guided flow").
 """
 from __future__ import annotations
 
@@ -22,13 +27,22 @@ import torch
 
 from ..camera import REFERENCE_WIDTH, Camera
 from ..concurrency import available_cores
+from ..geometry.rigid_flow import rigid_flow
 from ..images import ImageError, to_gray
 from .base import FrontendOutput
 from .classical import ClassicalConfig, inside_border
+from .classical.sparse_guide import sparse_motion
+from .classical.stereo import PreparedDisparity
 
 RUNTIMES = ("onnx", "torch")
-# One pair of :meth:`LearnedFrontend.predict_batch`: (left_t, right_t, left_t1, camera, prepared or None).
-BatchPair = tuple[np.ndarray, Union[np.ndarray, None], np.ndarray, Camera, Union["PreparedLeft", None]]
+# One pair of :meth:`LearnedFrontend.predict_batch`: (left_t, right_t, left_t1, camera, prepared or None), optionally
+# followed by the pair's motion prior (a 4x4 guess of T(t->t+1), or None).
+BatchPair = Union[tuple[np.ndarray, Union[np.ndarray, None], np.ndarray, Camera, Union["PreparedLeft", None]],
+                  tuple[np.ndarray, Union[np.ndarray, None], np.ndarray, Camera, Union["PreparedLeft", None],
+                        Union[np.ndarray, None]]]
+# The sparse guide of a chain's restart, as the classical front end's defaults make it (corners, yaw search,
+# photometric search and check): it needs a disparity and two images, which the networks provide as well as SGBM.
+_SPARSE_GUIDE = ClassicalConfig()
 
 
 class LearnedFrontend:
@@ -37,10 +51,13 @@ class LearnedFrontend:
     name = "learned"
 
     def __init__(self, checkpoint: str | Path, runtime: str = "onnx", threads: int | None = None,
-                 device: str = "cpu", channels_last: bool = False, border: float | None = None) -> None:
+                 device: str = "cpu", channels_last: bool = False, border: float | None = None,
+                 motion_prior: bool = True) -> None:
         """``border``: px at KITTI's native width (scaled with the image) where the predictions are not used; None
         takes the classical front end's (``ClassicalConfig.border``): the networks' outputs there come from zero
-        padding, and the pseudo-labels they were trained on have none there either."""
+        padding, and the pseudo-labels they were trained on have none there either. ``motion_prior``: whether
+        :meth:`predict` takes one (the Estimator then passes it, and guides a chain's restart by
+        :meth:`sparse_motion`); False: every pair unguided."""
         from ..models.checkpoint import load_checkpoint
 
         if runtime not in RUNTIMES:
@@ -52,6 +69,7 @@ class LearnedFrontend:
         self.config = ckpt.networks.config
         # the paper's disparity network sees the left image only (Monodepth-style); a stereo one both
         self.uses_right_image = self.config.disparity_input == "stereo"
+        self.uses_motion_prior = bool(motion_prior)
         self.runtime = runtime
         # onnxruntime on the CPU may go on in a forked process, with new sessions from after_fork(); torch
         # (CUDA contexts, OpenMP pools) may not (egomotion.odometry.processes)
@@ -135,12 +153,37 @@ class LearnedFrontend:
         return PreparedLeft(left_t, tensor, disparity, (time.perf_counter() - started) * 1e3)
 
     def predict(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray,
-                camera: Camera, prepared: PreparedLeft | None = None) -> FrontendOutput:
+                camera: Camera, prepared: PreparedLeft | None = None,
+                motion_prior: np.ndarray | None = None) -> FrontendOutput:
         """Flow and left disparity in pixels of the input (processing) size; ``right_t`` is not needed by the
         paper's Monodepth-style disparity network (it may be None then) but, when given, is checked for
         consistency; a stereo disparity network (``uses_right_image``) needs it.
-        ``prepared``: :meth:`prepare` of this very ``left_t`` array (else ignored), whose disparity is used."""
-        return self.predict_batch([(left_t, right_t, left_t1, camera, prepared)])[0]
+        ``prepared``: :meth:`prepare` of this very ``left_t`` array (else ignored), whose disparity is used.
+        ``motion_prior``: a guess of ``T(t->t+1)`` (4x4): the flow network then measures the residual on
+        ``left_t1`` pre-warped by the flow the guess gives the predicted disparity (:meth:`prior_flow`), and the
+        flow returned is that residual composed with the guess's flow."""
+        return self.predict_batch([(left_t, right_t, left_t1, camera, prepared, motion_prior)])[0]
+
+    def sparse_motion(self, prepared: PreparedLeft, left_t1: np.ndarray, camera: Camera,
+                      fallback: np.ndarray | None = None, corners_only: bool = False) -> np.ndarray | None:
+        """``T(t->t+1)`` from sparse corners of the prepared frame tracked into ``left_t1`` at the network's
+        disparity, else from the searches the classical front end makes (its
+        :meth:`egomotion.frontends.classical.ClassicalFrontend.sparse_motion`, with its default settings), or None:
+        the guide of a pair that has no previous motion. ``left_t1`` and ``camera`` at the processing size."""
+        height, width = prepared.left.shape[:2]
+        _check_camera(camera, width, height)
+        disparity = self._at_processing_size(prepared.disparity[0, 0], width, height)
+        valid = _disparity_valid(disparity) & inside_border(height, width, self._border_px(width))
+        frame = PreparedDisparity(prepared.left, None, to_gray(prepared.left), disparity, valid, prepared.prepare_ms)
+        return sparse_motion(frame, to_gray(left_t1), camera, _SPARSE_GUIDE.sparse_yaw_search,
+                             _SPARSE_GUIDE.sparse_photometric_search, fallback, corners_only,
+                             _SPARSE_GUIDE.sparse_photometric_check)
+
+    def prior_flow(self, disparity: np.ndarray, camera: Camera, pose: np.ndarray) -> np.ndarray:
+        """The flow (HxWx2, network pixels) that ``pose`` gives the static scene at the network's ``disparity``
+        (HxW at the network size; at or below 0: infinitely far), ``camera`` at the processing size."""
+        net_w, net_h = self.input_size
+        return rigid_flow(np.maximum(disparity, 0.0), camera.scaled(net_w, net_h), pose)
 
     def predict_batch(self, pairs: Sequence[BatchPair]) -> list[FrontendOutput]:
         """:meth:`predict` of several pairs (of one sequence or of many) with one network forward each: one flow
@@ -158,22 +201,31 @@ class LearnedFrontend:
                 inputs[i].disparity = disparity[None]
         disparity_ms = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
-        flows = self._flow(np.concatenate([item.left for item in inputs], axis=0),
-                           np.concatenate([item.following for item in inputs], axis=0))
+        priors = [None if item.motion_prior is None
+                  else self.prior_flow(item.disparity[0, 0], item.camera, item.motion_prior) for item in inputs]
+        targets = [item.following if prior is None else _warped(item.following, prior)
+                   for item, prior in zip(inputs, priors)]
+        prior_ms = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        flows = self._flow(np.concatenate([item.left for item in inputs], axis=0), np.concatenate(targets, axis=0))
         flow_ms = (time.perf_counter() - t0) * 1e3
         outputs = []
-        for item, flow in zip(inputs, flows):
+        for item, flow, prior in zip(inputs, flows, priors):
             timings = {"network_preprocess": item.preprocess_ms, "flow": flow_ms}
             if item.disparity_input is not None:  # its disparity was this batch's work, not prepared ahead
                 timings["disparity"] = disparity_ms
+            if prior is not None:
+                flow = _composed(flow, prior)
+                timings["flow_prior"] = prior_ms
             if len(inputs) > 1:
                 timings["batch_pairs"] = float(len(inputs))
             outputs.append(self._output(flow[None], item.disparity, item.width, item.height, timings))
         return outputs
 
     def _inputs(self, left_t: np.ndarray, right_t: np.ndarray | None, left_t1: np.ndarray, camera: Camera,
-                prepared: PreparedLeft | None) -> _NetworkInputs:
-        """One pair checked and made network inputs (its prepared disparity, if any, taken over)."""
+                prepared: PreparedLeft | None, motion_prior: np.ndarray | None = None) -> _NetworkInputs:
+        """One pair checked and made network inputs (its prepared disparity, if any, taken over; its motion prior
+        dropped unless :attr:`uses_motion_prior`)."""
         height, width = left_t.shape[:2]
         for name, image in (("right_t", right_t), ("left_t1", left_t1)):
             if image is not None and image.shape[:2] != (height, width):
@@ -185,29 +237,74 @@ class LearnedFrontend:
         left = prepared.tensor if prepared is not None else self._tensor(left_t, "left_t")
         following = self._tensor(left_t1, "left_t1")
         disparity_input = None if prepared is not None else self._disparity_input(left, right_t)
+        if motion_prior is not None:
+            motion_prior = np.asarray(motion_prior, dtype=np.float64)
+            if motion_prior.shape != (4, 4) or not np.isfinite(motion_prior).all():
+                raise ValueError(f"motion_prior must be a finite 4x4 pose, got shape {motion_prior.shape}")
         return _NetworkInputs(width, height, left, following, disparity_input,
-                              None if prepared is None else prepared.disparity, (time.perf_counter() - t0) * 1e3)
+                              None if prepared is None else prepared.disparity, (time.perf_counter() - t0) * 1e3,
+                              camera, motion_prior if self.uses_motion_prior else None)
 
     def _output(self, flow: np.ndarray, disparity: np.ndarray, width: int, height: int,
                 timings: dict[str, float]) -> FrontendOutput:
         """The networks' (1, 2, h, w) flow and disparity as a front-end output at the processing size."""
         flow = flow[0].transpose(1, 2, 0)  # (h, w, 2)
-        disp = disparity[0, 0]
         net_w, net_h = self.input_size
         if (net_w, net_h) != (width, height):
             flow = cv2.resize(flow, (width, height), interpolation=cv2.INTER_LINEAR)
             flow = flow * np.array([width / net_w, height / net_h], dtype=np.float32)
-            disp = cv2.resize(disp, (width, height), interpolation=cv2.INTER_LINEAR) * (width / net_w)
         flow = np.ascontiguousarray(flow, dtype=np.float32)
-        disp = np.ascontiguousarray(disp, dtype=np.float32)
+        disp = self._at_processing_size(disparity[0, 0], width, height)
         xs = np.arange(width, dtype=np.float32)[None, :]
         ys = np.arange(height, dtype=np.float32)[:, None]
         tx, ty = xs + flow[..., 0], ys + flow[..., 1]
         flow_valid = (tx >= 0) & (tx <= width - 1) & (ty >= 0) & (ty <= height - 1)
-        flow_valid &= inside_border(height, width, int(round(self.border * width / REFERENCE_WIDTH)))
-        disparity_valid = (disp > 0) & (xs - disp >= 0)  # the matching right pixel is inside the image
+        flow_valid &= inside_border(height, width, self._border_px(width))
+        disparity_valid = _disparity_valid(disp)
         return FrontendOutput(flow=flow, disparity=disp, flow_valid=flow_valid, disparity_valid=disparity_valid,
                               timings_ms=timings)
+
+
+    def _at_processing_size(self, disparity: np.ndarray, width: int, height: int) -> np.ndarray:
+        """The network's left disparity (HxW, network pixels) at the processing size, in its pixels."""
+        net_w, net_h = self.input_size
+        if (net_w, net_h) != (width, height):
+            disparity = cv2.resize(disparity, (width, height), interpolation=cv2.INTER_LINEAR) * (width / net_w)
+        return np.ascontiguousarray(disparity, dtype=np.float32)
+
+    def _border_px(self, width: int) -> int:
+        """The unused border in px at ``width``."""
+        return int(round(self.border * width / REFERENCE_WIDTH))
+
+
+def _disparity_valid(disparity: np.ndarray) -> np.ndarray:
+    """Positive disparities whose matching right pixel is inside the image."""
+    xs = np.arange(disparity.shape[1], dtype=np.float32)[None, :]
+    return (disparity > 0) & (xs - disparity >= 0)
+
+
+def _grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (x, y), float32 HxW each."""
+    return np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+
+
+def _warped(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """A (1, C, h, w) network input sampled at ``x + flow(x)`` (bilinear, the border replicated, as DIS's guided
+    input): the t+1 image as the guess says the t image sees it."""
+    grid_x, grid_y = _grid(*flow.shape[:2])
+    planes = np.ascontiguousarray(image[0].transpose(1, 2, 0))
+    warped = cv2.remap(planes, grid_x + flow[..., 0], grid_y + flow[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return warped.reshape(planes.shape).transpose(2, 0, 1)[None].astype(np.float32, copy=False)
+
+
+def _composed(residual: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """The flow (2, h, w) of a pixel x that the network moved by ``residual`` (2, h, w) in the warped image, i.e.
+    to ``x + r`` there, which is the t+1 image at ``x + r + prior(x + r)``."""
+    grid_x, grid_y = _grid(*prior.shape[:2])
+    landed = cv2.remap(prior, grid_x + residual[0], grid_y + residual[1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return residual + landed.transpose(2, 0, 1)
 
 
 @dataclass
@@ -221,6 +318,8 @@ class _NetworkInputs:
     disparity_input: np.ndarray | None  # (1, C or 2C, h, w) when the batch must run the disparity network
     disparity: np.ndarray | None  # (1, 2, h, w)
     preprocess_ms: float
+    camera: Camera  # at the processing size
+    motion_prior: np.ndarray | None  # the 4x4 guess of T(t->t+1) the flow is guided by, or None
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from clients.stream import VehicleClient
-from egomotion.batched import BatchedPair, batches, measure_batch
+from egomotion.batched import BatchedPair, batches, joins_batch, measure_batch
 from egomotion.data.kitti import open_kitti_sequence
 from egomotion.estimator_options import EstimatorOptions
+from egomotion.guide import PairGuide
 from egomotion.images import resize
+from egomotion.odometry import SequenceOdometry
 from egomotion.settings.streaming import StreamSettings, WorkerSettings
 from egomotion.transport import start_router
 from stream_support import free_endpoint
@@ -37,22 +39,27 @@ def learned(one_torch_thread):
 def test_a_batched_measure_equals_each_pair_measured_alone(clip, learned):
     camera, images = clip
     prepared = learned.prepare(*images[2], camera)  # one pair's disparity done ahead, the others' in the batch
-    pairs = [BatchedPair(images[0][0], images[0][1], images[1][0], camera),
-             BatchedPair(images[2][0], images[2][1], images[3][0], camera, prepared),
-             BatchedPair(images[4][0], images[4][1], images[5][0], camera)]
+    prior = learned.step(images[3][0], images[3][1], images[4][0], camera).pose  # a motion prior, as a chain's
+    pairs = [BatchedPair(images[0][0], images[0][1], images[1][0], camera, prior=prior),
+             BatchedPair(images[2][0], images[2][1], images[3][0], camera, prepared, prior),
+             BatchedPair(images[4][0], images[4][1], images[5][0], camera, prior=prior)]
     batched = measure_batch(learned, pairs)
     for pair, measurement in zip(pairs, batched):
-        alone = learned.measure(pair.left_t, pair.right_t, pair.left_t1, camera, prepared=pair.prepared)
+        alone = learned.measure(pair.left_t, pair.right_t, pair.left_t1, camera, prepared=pair.prepared,
+                                guide=PairGuide(prior=pair.prior))
         np.testing.assert_array_equal(measurement.output.flow, alone.output.flow)
         np.testing.assert_array_equal(measurement.output.disparity, alone.output.disparity)
         np.testing.assert_array_equal(learned.solve(measurement).pose, learned.solve(alone).pose)
-        assert measurement.timings_ms["batch_pairs"] == 3
+        np.testing.assert_array_equal(measurement.guide, prior)
+        assert measurement.timings_ms["batch_pairs"] == 3 and "flow_prior" in measurement.timings_ms
     assert "disparity" not in batched[1].timings_ms and "prepared_ahead" in batched[1].timings_ms
+    # a chain's restart is guided by its own sparse estimate, a one-pair measure's work: it does not join a batch
+    assert joins_batch(learned, PairGuide(prior=prior)) and not joins_batch(learned, PairGuide())
 
 
-def test_only_a_front_end_without_guides_batches(clip):
+def test_only_a_front_end_that_batches_batches(clip):
     classical = EstimatorOptions(size="448x128", hypotheses=30).build()
-    assert not batches(classical)
+    assert not batches(classical) and not joins_batch(classical, PairGuide(prior=np.eye(4)))
     camera, images = clip
     with pytest.raises(ValueError, match="does not batch"):
         measure_batch(classical, [BatchedPair(images[0][0], images[0][1], images[1][0], camera)])
@@ -90,8 +97,18 @@ def test_a_worker_batches_the_frames_of_several_vehicles_and_answers_each_as_alo
     for k, vehicle in enumerate(vehicles):
         results = answers[vehicle]
         assert [r.status for r in results] == ["no_estimate", "ok", "ok"]
-        for i in (1, 2):
-            a, b = images[(k + i - 1) % len(images)], images[(k + i) % len(images)]
-            np.testing.assert_array_equal(results[i].pose, offline.step(a[0], a[1], b[0], camera).pose)
+        # each vehicle's answers are its own sequence's: the first pair guided by its own sparse estimate, the
+        # second by the first's motion
+        odometry = SequenceOdometry(offline)
+        for i in range(3):
+            frame = images[(k + i) % len(images)]
+            if i == 0:
+                odometry.begin(i, frame[0], frame[1], camera)
+                continue
+            motion = offline.solve(odometry.measure(i, frame[0], camera))
+            odometry.advance(i, frame[0], frame[1], camera, motion)
+            np.testing.assert_array_equal(results[i].pose, motion.pose)
             batched_answers += results[i].header.timings_ms.get("estimator_batch_pairs", 1) > 1
     assert batched_answers >= 2  # answers that came out of a shared forward, each equal to its pair alone
+    assert not any(r.header.timings_ms.get("estimator_batch_pairs", 1) > 1 for r in
+                   (answers[v][1] for v in vehicles))  # the restarts were measured alone
