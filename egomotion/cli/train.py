@@ -40,7 +40,7 @@ def config_from_args(args: argparse.Namespace):
         ransac_threshold=args.threshold, loss=loss, teacher=args.teacher, teacher_weight=args.teacher_weight,
         photometric_from_step=args.photometric_from_step, disparity_input=args.disparity_input,
         geometric_augment=args.geometric_augment, flow_sequences=parse_sequences(args.flow_sequences) or [],
-        mirrored=args.mirrored, synthetic=args.synthetic,
+        mirrored=args.mirrored, synthetic=args.synthetic, guided_inputs=args.guided_inputs,
     )
 
 
@@ -241,6 +241,9 @@ def register(parsers: CommandParsers) -> None:
                             "teacher's labels; teacher-only runs (--photometric-from-step = --steps)")
     train.add_argument("--geometric-augment", action="store_true",
                        help="teacher phase: random zoom-and-crop and mirrored flow pairs, labels moved with them")
+    train.add_argument("--guided-inputs", type=float, default=0.0, metavar="P",
+                       help="teacher phase: this fraction of the flow samples with the t+1 image pre-warped by a "
+                            "guess of the flow and the residual as label, as the pipeline's guided flow (default 0)")
     train.add_argument("--disparity-input", default="left", choices=["left", "stereo"],
                        help="a new model's disparity network sees the left image (the paper) or the stereo pair")
     train.add_argument("--no-augment", action="store_true", help="no photometric augmentation")
@@ -294,7 +297,8 @@ def register(parsers: CommandParsers) -> None:
 
     ship = parsers.root.add_parser(
         "ship-model", help="write a checkpoint's weights (float16, no optimizer state) as the package's default model")
-    ship.add_argument("--checkpoint", required=True, help="the trained checkpoint (e.g. OUT/paper-448/last.ckpt)")
+    ship.add_argument("--checkpoint", required=True,
+                      help="the trained checkpoint (e.g. OUT/guided-448/last.ckpt, the recipe's last stage)")
     ship.add_argument("--out", default=None, help="where to write it (default: the package's default model file)")
     ship.add_argument("--fp32", action="store_true", help="keep float32 weights")
     ship.set_defaults(func=cmd_ship_model)

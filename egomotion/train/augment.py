@@ -4,6 +4,8 @@ Photometric: per sample, one random gamma, brightness and (RGB) per-channel colo
 images of the sample, so the stereo and temporal pairs stay photometrically consistent with each other;
 Monodepth's ranges. Geometric (the teacher phase only, whose labels move with the images): a random zoom-and-crop
 and a mirrored flow pair (:func:`zoom_augment`), so that a few hundred frames look like more than they are.
+Guided (the teacher phase too): the t+1 image pre-warped by a guess of the flow, the label the residual
+(:func:`guess_augment`), the input the pipeline's guided flow gives the network.
 """
 from __future__ import annotations
 
@@ -92,3 +94,78 @@ def zoom_augment(flow_inputs: torch.Tensor, disparity_inputs: torch.Tensor, labe
     out["teacher_flow"] = torch.where(flip, mirrored, out["teacher_flow"])
     out["teacher_flow_valid"] = torch.where(flip, out["teacher_flow_valid"].flip(-1), out["teacher_flow_valid"])
     return flows, disparities, out
+
+
+@dataclass
+class GuessConfig:
+    """Guided flow inputs of the teacher phase, as the pipeline's guided flow sees them
+    (:class:`egomotion.frontends.learned.LearnedFrontend` with a motion prior): with probability ``fraction`` a
+    sample's t+1 image is pre-warped by a guess of its flow and its flow label becomes the residual the network
+    must then measure. The guess is the sample's own label, holes filled, scaled by a factor in ``scale`` (a
+    constant-velocity guess of a car that sped up or braked) and shifted by up to ``shift_px`` horizontally and a
+    third of that vertically (a turn that changed), px of the network's input."""
+
+    fraction: float = 0.5
+    scale: tuple[float, float] = (0.7, 1.3)
+    shift_px: float = 3.0
+
+
+def _filled(label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``label`` (B, 2, H, W) with its holes (``valid`` 0) filled by the mean of the valid labels around them,
+    in growing boxes; what no box reaches stays 0."""
+    import torch.nn.functional as F
+
+    filled, known = label * valid, valid
+    for box in (5, 17, 65):
+        weight = F.avg_pool2d(valid, box, stride=1, padding=box // 2, count_include_pad=False)
+        mean = F.avg_pool2d(label * valid, box, stride=1, padding=box // 2, count_include_pad=False)
+        fill = (known < 0.5) & (weight > 0)
+        filled = torch.where(fill, mean / weight.clamp_min(1e-6), filled)
+        known = torch.where(fill, torch.ones_like(known), known)
+    return filled
+
+
+def _sample(field: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """``field`` (B, K, H, W) read at ``x + flow(x)`` (bilinear, the border replicated)."""
+    import torch.nn.functional as F
+
+    _, _, height, width = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=flow.dtype, device=flow.device),
+                            torch.arange(width, dtype=flow.dtype, device=flow.device), indexing="ij")
+    grid = torch.stack((2.0 * (xs + flow[:, 0]) / max(width - 1, 1) - 1.0,
+                        2.0 * (ys + flow[:, 1]) / max(height - 1, 1) - 1.0), dim=-1)
+    return F.grid_sample(field, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+def guess_augment(flow_inputs: torch.Tensor, labels: dict[str, torch.Tensor], generator: torch.Generator,
+                  config: GuessConfig | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Guided copies of the teacher phase's first-``B`` flow inputs (B, 2C, H, W: t then t+1) and their flow
+    labels (see :class:`GuessConfig`). A guided sample's t+1 image is read at ``x + G(x)``; its label becomes the
+    residual ``r`` with ``r + G(x + r) = L(x)`` (two fixed-point steps from ``L - G``), valid where ``L`` was and
+    ``x + r`` stays in the image: the flow the network's output is composed with ``G`` to give."""
+    config = config or GuessConfig()
+    batch, channels, height, width = flow_inputs.shape
+    device = flow_inputs.device
+    chosen = (torch.rand(batch, generator=generator) < config.fraction).to(device)
+    if not bool(chosen.any()):
+        return flow_inputs, labels
+    label, valid = labels["teacher_flow"], labels["teacher_flow_valid"]
+    scale = _uniform(generator, batch, *config.scale, 1, 1, 1).to(device)
+    shift = torch.cat((_uniform(generator, batch, -config.shift_px, config.shift_px, 1, 1, 1),
+                       _uniform(generator, batch, -config.shift_px / 3, config.shift_px / 3, 1, 1, 1)), dim=1)
+    guess = _filled(label, valid) * scale + shift.to(device)
+    half = channels // 2
+    warped = _sample(flow_inputs[:, half:], guess)
+    residual = label - guess
+    for _ in range(2):
+        residual = label - _sample(guess, residual)
+    ys, xs = torch.meshgrid(torch.arange(height, device=device, dtype=label.dtype),
+                            torch.arange(width, device=device, dtype=label.dtype), indexing="ij")
+    end_x, end_y = xs + residual[:, 0], ys + residual[:, 1]
+    inside = ((end_x >= 0) & (end_x <= width - 1) & (end_y >= 0) & (end_y <= height - 1)).unsqueeze(1)
+    pick = chosen.view(batch, 1, 1, 1)
+    out = dict(labels)
+    out["teacher_flow"] = torch.where(pick, residual, label)
+    out["teacher_flow_valid"] = torch.where(pick, valid * inside.to(valid.dtype), valid)
+    inputs = torch.cat((flow_inputs[:, :half], torch.where(pick, warped, flow_inputs[:, half:])), dim=1)
+    return inputs, out

@@ -78,5 +78,8 @@ class TrainConfig(DictConfig):
     mirrored: bool = False  # each stereo sequence also played mirrored (sources.mirrored_source)
     synthetic: int = 0  # synthetic streets with exact labels mixed in (synthetic_sources; needs the teacher)
     geometric_augment: bool = False  # teacher phase: random zoom-and-crop and mirrored flow pairs (augment.zoom_augment)
+    # teacher phase: this fraction of the flow samples pre-warped by a guess, labelled with the residual
+    # (augment.guess_augment), as the pipeline's guided flow runs the network
+    guided_inputs: float = 0.0
     disparity_input: str = "left"
     loss: LossConfig = field(default_factory=LossConfig)

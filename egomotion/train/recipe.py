@@ -13,7 +13,10 @@ shipped model). Stages (docs/training.md says why, with the ablation figures):
 2. ``teacher-448``: 448x128, the same at the size the pipeline runs at, from stage 1's weights;
 3. ``paper-448``: 448x128, the paper's losses (photometric + SSIM, forward-backward consistency, edge-aware
    smoothness, out-of-image masks) with the RANSAC refinement losses from the first step, the pseudo-labels kept
-   at a small weight so the photometric terms refine the flow without letting it drift.
+   at a small weight so the photometric terms refine the flow without letting it drift;
+4. ``guided-448``: 448x128, the pseudo-labels again, half the flow samples with their t+1 image pre-warped by a
+   guess of the flow and the residual as label (:func:`egomotion.train.augment.guess_augment`): the input the
+   pipeline's guided flow gives the network (:mod:`egomotion.frontends.learned`).
 
 Each stage writes ``DIR/<stage>/`` (``last.ckpt``, ``train_log.jsonl``, ``config.json``); a rerun skips finished
 stages and resumes an interrupted one, so ``--time-limit`` runs can be chained across sessions. No ground truth is
@@ -45,12 +48,14 @@ class Stage:
     teacher_weight: float = 1.0
     refinement: bool = True  # with the paper's losses: the RANSAC refinement losses from the stage's first step
     geometric_augment: bool = False  # teacher-only stages: zoom-and-crop and mirrored flow pairs (off in the shipped model)
+    guided_inputs: float = 0.0  # teacher-only stages: the fraction of flow samples pre-warped by a guess (residual labels)
 
 
 DEFAULT_STAGES: tuple[Stage, ...] = (
     Stage("teacher-224", (224, 64), steps=2000, batch_size=8, lr=1e-3, teacher_only=True),
     Stage("teacher-448", (448, 128), steps=1200, batch_size=8, lr=5e-4, teacher_only=True),
     Stage("paper-448", (448, 128), steps=100, batch_size=4, lr=1e-4, teacher_only=False, teacher_weight=0.1),
+    Stage("guided-448", (448, 128), steps=300, batch_size=8, lr=2.5e-4, teacher_only=True, guided_inputs=0.5),
 )
 
 
@@ -62,6 +67,7 @@ def stage_config(stage: Stage, base: TrainConfig, out: Path, init: Path | None) 
         photometric_from_step=stage.steps if stage.teacher_only else 0,
         refinement=stage.refinement and not stage.teacher_only, refine_from_step=0,
         geometric_augment=stage.geometric_augment and stage.teacher_only,
+        guided_inputs=stage.guided_inputs if stage.teacher_only else 0.0,
         flow_sequences=list(base.flow_sequences) if stage.teacher_only else [],
         init=None if init is None else str(init), resume=(out / "last.ckpt").is_file(),
     )

@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader
 from ..losses.unsupervised import StereoPairs, base_loss
 from ..models.checkpoint import load_checkpoint, save_checkpoint
 from ..models.networks import NetworkConfig, Networks, check_size
-from .augment import photometric_augment, zoom_augment
+from .augment import GuessConfig, guess_augment, photometric_augment, zoom_augment
 from .config import PAPER_EPOCHS, TrainConfig
 from .dataset import EpochBatchSampler, StereoPairDataset, build_pairs, steps_per_epoch
 from .sources import StereoSource, find_flow_sources, find_sources, mirrored_source
@@ -122,6 +122,10 @@ class Trainer:
             self.sources += find_flow_sources(cfg.data, cfg.flow_sequences)
         if cfg.mirrored:
             self.sources += [mirrored_source(s) for s in self.sources if s.stereo]
+        if not 0.0 <= cfg.guided_inputs <= 1.0:
+            raise ValueError(f"guided_inputs is a fraction of the samples, 0 to 1, got {cfg.guided_inputs}")
+        if cfg.guided_inputs and not cfg.teacher:
+            raise ValueError("guided_inputs need the teacher: a guided sample's label is the residual of its label")
         if cfg.synthetic:
             if not cfg.teacher:
                 raise ValueError("synthetic streets need the teacher: their exact labels are what they add")
@@ -256,6 +260,10 @@ class Trainer:
             if self.cfg.geometric_augment and self.flow_model.training:
                 generator = torch.Generator().manual_seed(self.cfg.seed * 104729 + step * 131 + self.dist.rank)
                 flow_inputs, disparity_inputs, labels = zoom_augment(flow_inputs, disparity_inputs, labels, generator)
+            if self.cfg.guided_inputs > 0 and self.flow_model.training:
+                generator = torch.Generator().manual_seed(self.cfg.seed * 15485863 + step * 131 + self.dist.rank)
+                flow_inputs, labels = guess_augment(flow_inputs, labels, generator,
+                                                    GuessConfig(fraction=self.cfg.guided_inputs))
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
             flows = self.flow_model(flow_inputs.contiguous(memory_format=self.memory_format))
             disps = self.disparity_model(disparity_inputs.contiguous(memory_format=self.memory_format))

@@ -107,6 +107,22 @@ def test_teacher_phase_trains_only_on_labels_then_the_paper_losses_join(tmp_path
     assert summary["steps"] == 4
 
 
+def test_guided_inputs_change_the_teacher_phase_and_bad_values_are_named(tmp_path, sample_root):
+    root = few_frames_root(tmp_path, sample_root, range(10, 13))
+    with pytest.raises(ValueError, match="guided_inputs is a fraction"):
+        Trainer(tiny_config(root, tmp_path / "a", teacher=True, guided_inputs=1.5))
+    with pytest.raises(ValueError, match="guided_inputs need the teacher"):
+        Trainer(tiny_config(root, tmp_path / "b", guided_inputs=0.5))
+    first_epe = {}
+    for fraction in (0.0, 1.0):  # the same seed, data and weights: only the guided inputs differ
+        out = tmp_path / f"guided-{fraction}"
+        Trainer(tiny_config(root, out, teacher=True, photometric_from_step=2, steps=2, guided_inputs=fraction)).run()
+        log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+        assert [r["phase"] for r in log] == ["teacher", "teacher"]
+        first_epe[fraction] = log[0]["teacher_flow_epe"]
+    assert first_epe[0.0] != pytest.approx(first_epe[1.0], rel=1e-3)
+
+
 def test_stereo_disparity_network_sees_both_images(tmp_path):
     config = NetworkConfig(image_channels=1, input_size=TINY, disparity_input="stereo")
     nets = Networks.build(config)
@@ -237,6 +253,43 @@ def test_zoom_augment_moves_the_labels_with_the_images():
                                  ZoomConfig(zoom=(1.0, 1.0), flip=1.0))
     torch.testing.assert_close(flows, flow_inputs.flip(-1))
     torch.testing.assert_close(out["teacher_flow"][:, 0], torch.full((2, height, width), -shift))
+
+
+def test_guess_augment_labels_the_residual_that_maps_the_warped_image():
+    """A smooth image moved by a known, non-uniform flow: a guided sample's label is the residual that maps image 0
+    onto the guess-warped image 1 (and composed with the guess gives the flow); an unguided sample is untouched."""
+    from egomotion.train.augment import GuessConfig, guess_augment
+
+    height, width = 32, 64
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
+                            indexing="ij")
+
+    def pattern(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return 0.5 + 0.25 * torch.sin(x * 0.3) + 0.2 * torch.cos(y * 0.25 + x * 0.05)
+
+    flow = torch.stack((2.0 + 0.02 * xs, torch.full_like(xs, 0.5)))  # x moves to x + flow(x)
+    image0 = pattern(xs, ys)
+    image1 = pattern((xs - 2.0) / 1.02, ys - 0.5)  # image1(x + flow(x)) = image0(x)
+    flow_inputs = torch.stack((image0, image1))[None].repeat(2, 1, 1, 1)
+    valid = torch.ones(2, 1, height, width)
+    valid[:, :, 10:14, 20:30] = 0  # a hole the guess fills
+    labels = {"teacher_flow": flow[None].repeat(2, 1, 1, 1), "teacher_flow_valid": valid}
+    config = GuessConfig(fraction=1.0, scale=(1.3, 1.3), shift_px=0.0)
+    inputs, out = guess_augment(flow_inputs, labels, torch.Generator().manual_seed(0), config)
+    torch.testing.assert_close(inputs[:, 0], flow_inputs[:, 0])  # image 0 as it was
+    residual, kept = out["teacher_flow"][0], out["teacher_flow_valid"][0, 0] > 0
+    assert not kept[10:14, 20:30].any() and kept.float().mean() > 0.8
+    # the guess G was 1.3 x the flow L = a + b x: r + G(x + r) = L(x) gives r = -0.3 L(x) / (1 + 1.3 b)
+    torch.testing.assert_close(residual[0][kept], -0.3 * flow[0][kept] / (1 + 1.3 * 0.02), atol=0.03, rtol=0)
+    import torch.nn.functional as F
+
+    grid = torch.stack((2 * (xs + residual[0]) / (width - 1) - 1, 2 * (ys + residual[1]) / (height - 1) - 1), dim=-1)
+    landed = F.grid_sample(inputs[:1, 1:], grid[None], align_corners=True, padding_mode="border")[0, 0]
+    inner = kept.clone()
+    inner[:, :4] = inner[:, -8:] = inner[:2] = inner[-2:] = False
+    assert float((landed - image0).abs()[inner].max()) < 0.02
+    untouched, same = guess_augment(flow_inputs, labels, torch.Generator().manual_seed(0), GuessConfig(fraction=0.0))
+    assert untouched is flow_inputs and same is labels
 
 
 def test_left_only_sequences_train_the_flow_network_only(tmp_path, sample_root, shared_data):
