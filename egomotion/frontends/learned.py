@@ -264,7 +264,6 @@ class LearnedFrontend:
         return FrontendOutput(flow=flow, disparity=disp, flow_valid=flow_valid, disparity_valid=disparity_valid,
                               timings_ms=timings)
 
-
     def _at_processing_size(self, disparity: np.ndarray, width: int, height: int) -> np.ndarray:
         """The network's left disparity (HxW, network pixels) at the processing size, in its pixels."""
         net_w, net_h = self.input_size
