@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..losses.warping import in_image_mask, sample_at
+
 
 @dataclass
 class AugmentConfig:
@@ -125,18 +127,6 @@ def _filled(label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return filled
 
 
-def _sample(field: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
-    """``field`` (B, K, H, W) read at ``x + flow(x)`` (bilinear, the border replicated)."""
-    import torch.nn.functional as F
-
-    _, _, height, width = flow.shape
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=flow.dtype, device=flow.device),
-                            torch.arange(width, dtype=flow.dtype, device=flow.device), indexing="ij")
-    grid = torch.stack((2.0 * (xs + flow[:, 0]) / max(width - 1, 1) - 1.0,
-                        2.0 * (ys + flow[:, 1]) / max(height - 1, 1) - 1.0), dim=-1)
-    return F.grid_sample(field, grid, mode="bilinear", padding_mode="border", align_corners=True)
-
-
 def guess_augment(flow_inputs: torch.Tensor, labels: dict[str, torch.Tensor], generator: torch.Generator,
                   config: GuessConfig | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Guided copies of the teacher phase's first-``B`` flow inputs (B, 2C, H, W: t then t+1) and their flow
@@ -144,7 +134,7 @@ def guess_augment(flow_inputs: torch.Tensor, labels: dict[str, torch.Tensor], ge
     residual ``r`` with ``r + G(x + r) = L(x)`` (two fixed-point steps from ``L - G``), valid where ``L`` was and
     ``x + r`` stays in the image: the flow the network's output is composed with ``G`` to give."""
     config = config or GuessConfig()
-    batch, channels, height, width = flow_inputs.shape
+    batch, channels = flow_inputs.shape[:2]
     device = flow_inputs.device
     chosen = (torch.rand(batch, generator=generator) < config.fraction).to(device)
     if not bool(chosen.any()):
@@ -155,17 +145,13 @@ def guess_augment(flow_inputs: torch.Tensor, labels: dict[str, torch.Tensor], ge
                        _uniform(generator, batch, -config.shift_px / 3, config.shift_px / 3, 1, 1, 1)), dim=1)
     guess = _filled(label, valid) * scale + shift.to(device)
     half = channels // 2
-    warped = _sample(flow_inputs[:, half:], guess)
+    warped = sample_at(flow_inputs[:, half:], guess)
     residual = label - guess
     for _ in range(2):
-        residual = label - _sample(guess, residual)
-    ys, xs = torch.meshgrid(torch.arange(height, device=device, dtype=label.dtype),
-                            torch.arange(width, device=device, dtype=label.dtype), indexing="ij")
-    end_x, end_y = xs + residual[:, 0], ys + residual[:, 1]
-    inside = ((end_x >= 0) & (end_x <= width - 1) & (end_y >= 0) & (end_y <= height - 1)).unsqueeze(1)
+        residual = label - sample_at(guess, residual)
     pick = chosen.view(batch, 1, 1, 1)
     out = dict(labels)
     out["teacher_flow"] = torch.where(pick, residual, label)
-    out["teacher_flow_valid"] = torch.where(pick, valid * inside.to(valid.dtype), valid)
+    out["teacher_flow_valid"] = torch.where(pick, valid * in_image_mask(residual).to(valid.dtype), valid)
     inputs = torch.cat((flow_inputs[:, :half], torch.where(pick, warped, flow_inputs[:, half:])), dim=1)
     return inputs, out
