@@ -37,10 +37,12 @@ class ForwardSearchConfig:
 @dataclass(frozen=True)
 class ForwardSearchResult:
     """The best pose (4x4 ``T(t->t+1)``, or None where no candidate reached ``min_agreement``) and its share of
-    agreeing pixels among those kept in view."""
+    agreeing pixels among those kept in view; ``extra_agreements``: each extra pose's share as given (NaN for one
+    that kept too few in view), where the candidates were scored."""
 
     pose: np.ndarray | None
     agreement: float
+    extra_agreements: tuple[float, ...] = ()
 
 
 def _scored_pixels(grey: np.ndarray, disparity: np.ndarray, valid: np.ndarray,
@@ -119,23 +121,24 @@ def search_forward_motion(grey: np.ndarray, following: np.ndarray, disparity: np
         return ForwardSearchResult(None, 0.0)
     poses = np.concatenate(candidates)
     scores = photometric_agreement(grey, following, disparity, valid, camera, poses, c)
+    extras = tuple(float(v) for v in scores[len(poses) - len(extra_poses):])
     if not np.isfinite(scores).any():
-        return ForwardSearchResult(None, 0.0)
+        return ForwardSearchResult(None, 0.0, extras)
     best_index = int(np.nanargmax(scores))
     best = poses[best_index]
     if best_index < len(poses) - len(extra_poses) and abs(best[2, 3]) >= c.max_forward_m - 1e-9:
         # best at the grid's end: the motion is beyond the range, or nothing in it explains the images
-        return ForwardSearchResult(None, float(scores[best_index]))
+        return ForwardSearchResult(None, float(scores[best_index]), extras)
     fine = best[2, 3] + np.arange(-c.coarse_step_m, c.coarse_step_m + 1e-9, c.fine_step_m)
     fine = fine[np.abs(fine) <= c.max_forward_m + 1e-9]
     refined = np.tile(best, (len(fine), 1, 1))
     refined[:, 2, 3] = fine
     refined_scores = photometric_agreement(grey, following, disparity, valid, camera, refined, c)
     if not np.isfinite(refined_scores).any():
-        return ForwardSearchResult(None, 0.0)
+        return ForwardSearchResult(None, 0.0, extras)
     k = int(np.nanargmax(refined_scores))
     agreement = float(refined_scores[k])
-    return ForwardSearchResult(refined[k] if agreement >= c.min_agreement else None, agreement)
+    return ForwardSearchResult(refined[k] if agreement >= c.min_agreement else None, agreement, extras)
 
 
 __all__ = ["ForwardSearchConfig", "ForwardSearchResult", "photometric_agreement", "search_forward_motion"]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from ...camera import Camera
-from ...geometry.photometric_search import photometric_agreement, search_forward_motion
+from ...geometry.photometric_search import search_forward_motion
 from ...geometry.rotation_search import search_yaw
 from ...geometry.sparse_pnp import SparsePnPConfig, sparse_pnp_motion
 from .sizes import resize_disparity
@@ -78,5 +78,5 @@ def checked_pose(pose: np.ndarray, grey: np.ndarray, following: np.ndarray, disp
     found = search_forward_motion(grey, following, disparity, valid, camera, [pose[:3, :3], np.eye(3)], [pose])
     if found.pose is None or abs(found.pose[2, 3] - pose[2, 3]) < CHECK_MIN_FORWARD_M:
         return pose
-    own = float(photometric_agreement(grey, following, disparity, valid, camera, pose[None])[0])
+    own = found.extra_agreements[0]  # the corners' pose, scored with the search's candidates
     return found.pose if not math.isfinite(own) or found.agreement >= own + CHECK_MIN_GAIN else pose
