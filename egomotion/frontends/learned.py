@@ -27,6 +27,7 @@ import torch
 
 from ..camera import REFERENCE_WIDTH, Camera
 from ..concurrency import available_cores
+from ..geometry.arrays import pixel_coordinates
 from ..geometry.rigid_flow import rigid_flow
 from ..images import ImageError, to_gray
 from .base import FrontendOutput
@@ -282,15 +283,10 @@ def _disparity_valid(disparity: np.ndarray) -> np.ndarray:
     return (disparity > 0) & (xs - disparity >= 0)
 
 
-def _grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (x, y), float32 HxW each."""
-    return np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-
-
 def _warped(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """A (1, C, h, w) network input sampled at ``x + flow(x)`` (bilinear, the border replicated, as DIS's guided
     input): the t+1 image as the guess says the t image sees it."""
-    grid_x, grid_y = _grid(*flow.shape[:2])
+    grid_x, grid_y = pixel_coordinates(*flow.shape[:2])
     planes = np.ascontiguousarray(image[0].transpose(1, 2, 0))
     warped = cv2.remap(planes, grid_x + flow[..., 0], grid_y + flow[..., 1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
@@ -300,7 +296,7 @@ def _warped(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
 def _composed(residual: np.ndarray, prior: np.ndarray) -> np.ndarray:
     """The flow (2, h, w) of a pixel x that the network moved by ``residual`` (2, h, w) in the warped image, i.e.
     to ``x + r`` there, which is the t+1 image at ``x + r + prior(x + r)``."""
-    grid_x, grid_y = _grid(*prior.shape[:2])
+    grid_x, grid_y = pixel_coordinates(*prior.shape[:2])
     landed = cv2.remap(prior, grid_x + residual[0], grid_y + residual[1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
     return residual + landed.transpose(2, 0, 1)

@@ -1,5 +1,8 @@
-"""Array inputs of the numpy geometry: converted once, shapes checked with errors that name the input."""
+"""Array inputs of the numpy geometry: converted once, shapes checked with errors that name the input; the pixel
+coordinate maps every warp reads."""
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
@@ -16,3 +19,13 @@ def as_array(value, name: str, shape: tuple[int, ...] | None = None, dtype=np.fl
         wanted = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must be {wanted}, got {tuple(array.shape)}")
     return array
+
+
+@lru_cache(maxsize=8)
+def pixel_coordinates(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's column and row, float32 HxW maps: one read-only pair a size, shared by every caller (a warp's
+    ``cv2.remap`` maps are these plus a displacement)."""
+    columns, rows = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    columns.flags.writeable = False
+    rows.flags.writeable = False
+    return columns, rows

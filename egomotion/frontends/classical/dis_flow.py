@@ -7,20 +7,19 @@ import numpy as np
 
 from ...camera import Camera
 from ...concurrency import concurrently
+from ...geometry.arrays import pixel_coordinates
 from ...geometry.rigid_flow import rigid_flow
 from .config import DIS_PRESETS, ClassicalConfig
 from .sizes import halved_size, halvings, inset_keeping_pyramid
 
 
 class DisFlow:
-    """DIS flow t->t+1 between grey uint8 images; the engines (one per direction, so both may run at once) and the
-    pixel grids are made once."""
+    """DIS flow t->t+1 between grey uint8 images; the engines (one per direction, so both may run at once) are made
+    once."""
 
     def __init__(self, config: ClassicalConfig) -> None:
         self.config = config
         self._dis: dict[tuple[str, bool], cv2.DISOpticalFlow] = {}
-        self._grids_size: tuple[int, int] | None = None
-        self._grids: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
 
     def finest_scale(self, width: int) -> int:
         """DIS's finest pyramid level at this width: 0 (full resolution) unless wider than ``dis_finest_width``."""
@@ -88,7 +87,7 @@ class DisFlow:
         rows, cols = self.region(height, width, guided=prior is not None and not reduced,
                                       keep_pyramid=keep_pyramid)
         whole = (rows.stop - rows.start, cols.stop - cols.start) == (height, width)
-        grid_x, grid_y = self._grid(height, width)
+        grid_x, grid_y = pixel_coordinates(height, width)
         if not whole:
             grid_x, grid_y = grid_x[rows, cols], grid_y[rows, cols]
         source = left_t if whole else np.ascontiguousarray(left_t[rows, cols])
@@ -179,9 +178,3 @@ class DisFlow:
             self._dis[key] = engine
         return self._dis[key]
 
-    def _grid(self, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinate maps (float32), cached per size."""
-        if self._grids_size != (height, width):
-            self._grids = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-            self._grids_size = (height, width)
-        return self._grids

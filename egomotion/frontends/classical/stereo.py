@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from ...camera import REFERENCE_WIDTH
+from ...geometry.arrays import pixel_coordinates
 from .config import SGBM_MODES, ClassicalConfig
 from .sizes import halved_size, halvings, resize_disparity
 
@@ -19,7 +20,6 @@ class SgbmDisparity:
     def __init__(self, config: ClassicalConfig) -> None:
         self.config = config
         self._matchers: dict[int, tuple[cv2.StereoSGBM, int]] = {}
-        self._columns: dict[tuple[int, int], np.ndarray] = {}
 
     def _matcher(self, width: int) -> tuple[cv2.StereoSGBM, int]:
         if width not in self._matchers:
@@ -64,20 +64,13 @@ class SgbmDisparity:
         right_p = cv2.copyMakeBorder(right, 0, 0, num, 0, cv2.BORDER_REPLICATE)
         raw = matcher.compute(left_p, right_p)[:, num:]
         disparity = raw.astype(np.float32) * (1.0 / 16.0)
-        valid = (raw > 0) & (disparity <= self._column_indices(height, width))  # the match lies inside the right image
+        valid = (raw > 0) & (disparity <= pixel_coordinates(height, width)[0])  # the match lies inside the right image
         disparity[~valid] = 0.0
         if self.config.disparity_refine_iterations:
             disparity, valid = refine_subpixel(left, right, disparity, valid,
                                                self.config.disparity_refine_window or self.config.block_size,
                                                self.config.disparity_refine_iterations)
         return disparity, valid
-
-    def _column_indices(self, height: int, width: int) -> np.ndarray:
-        """Each pixel's column (float32), cached per size."""
-        if (height, width) not in self._columns:
-            self._columns[(height, width)] = np.meshgrid(np.arange(width, dtype=np.float32),
-                                                         np.arange(height, dtype=np.float32))[0]
-        return self._columns[(height, width)]
 
 
 def refine_subpixel(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, valid: np.ndarray, window: int,
@@ -91,7 +84,7 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, 
     right_f = right.astype(np.float32)
     gradient = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
     height, width = left.shape
-    columns, rows = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    columns, rows = pixel_coordinates(height, width)
     weight = valid.astype(np.float32)
     box = (window, window)
 
