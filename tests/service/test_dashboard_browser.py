@@ -395,6 +395,8 @@ def test_running_job_page_follows_progress(server, browser) -> None:
         assert points == done + 1, seen  # the path so far: frame 0 and one position per pair
     with server.client(USER_KEY) as api:
         final = [line.split() for line in api.get(f"/v1/jobs/{job['id']}/poses").text.splitlines()]
+    # the finished job's last refresh draws the whole path; the slider can be set a moment before the plot is
+    _until(page, "() => document.querySelector('[data-plot=\"trajectory\"]').dataset.points === '31'")
     assert int(page.get_attribute('[data-plot="trajectory"]', "data-points")) == len(final) == 31
     context.close()
 
